@@ -1,0 +1,8 @@
+"""lensd: visual place recognition with LENS on a SynSense Speck2f, as a daemon.
+
+The numerical core (:mod:`lensd.network`, :mod:`lensd.chip`, :mod:`lensd.matching`,
+:mod:`lensd.metrics`, :mod:`lensd.mapfile`) does no I/O beyond what its callers hand it;
+the daemon, bus, devices and command line are thin adapters around it.
+"""
+
+__version__ = "0.1.0"

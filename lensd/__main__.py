@@ -1,0 +1,5 @@
+import sys
+
+from lensd.cli import main
+
+sys.exit(main())

@@ -1,0 +1,388 @@
+"""Speck2f numerics: quantisation, integer inference, fits-on-chip, the software Speck."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ChipNetwork:
+    """A LENS network as the Speck2f runs it: integers only.
+
+    Weights are int8 (features x inputs, places x features); thresholds int16 per neuron;
+    ``vmin_*`` is the lower bound of the int16 membrane state; ``leak_*`` is subtracted from
+    every positive membrane state per slow-clock tick (0 = pure IAF). ``scale_*`` is the float
+    value of one weight step of that layer (float weight ~= int weight * scale), kept so that
+    a chip network can be compared to the float one it came from.
+    """
+
+    w_feat: np.ndarray  # int8 (F, I)
+    w_out: np.ndarray  # int8 (P, F)
+    thr_feat: np.ndarray  # int16 (F,)
+    thr_out: np.ndarray  # int16 (P,)
+    vmin_feat: int = -1
+    vmin_out: int = -1
+    leak_feat: int = 0
+    leak_out: int = 0
+    scale_feat: float = 1.0
+    scale_out: float = 1.0
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(inputs, features, places)."""
+        return (int(self.w_feat.shape[1]), int(self.w_feat.shape[0]), int(self.w_out.shape[0]))
+
+
+INT8 = (-128, 127)
+INT16 = (-32768, 32767)
+
+
+def _fit_threshold(drive: np.ndarray, target: float) -> int:
+    """A per-layer integer threshold giving about ``target`` spikes per bin at full drive."""
+    top = float(np.percentile(drive, 99.5)) if drive.size else 0.0
+    return int(np.clip(np.ceil(top / max(target, 1.0)), 1, INT16[1]))
+
+
+def quantize(
+    net,
+    reference_counts: np.ndarray | None = None,
+    *,
+    target_feat_spikes: float = 200.0,
+    target_out_spikes: float = 200.0,
+) -> ChipNetwork:
+    """Quantise a float :class:`~lensd.network.LensNetwork` to Speck2f integers.
+
+    One scale per layer maps the layer's largest |weight| to 127 (8-bit signed). Each layer
+    gets one int16 threshold, chosen so that the busiest neuron fires about
+    ``target_*_spikes`` times per bin on the mapping traverse (``reference_counts``: event
+    counts per input per bin, (N, I)); the float model's per-neuron thresholds are biases
+    the chip does not have, so they are not carried over. More spikes per bin means finer
+    counts and fewer ties between places, at the price of more spikes on the chip: 200 is
+    well inside the chip's spike budget at one bin per second. The lower bound of the
+    membrane state is minus one threshold, as the original's ``max(v, -1)``.
+    """
+    w1 = np.asarray(net.w_feat, dtype=np.float64)
+    w2 = np.asarray(net.w_out, dtype=np.float64)
+    s1 = float(np.abs(w1).max()) / 127.0 or 1.0
+    s2 = float(np.abs(w2).max()) / 127.0 or 1.0
+    q1 = np.clip(np.rint(w1 / s1), *INT8).astype(np.int8)
+    q2 = np.clip(np.rint(w2 / s2), *INT8).astype(np.int8)
+    if reference_counts is None:  # no data: assume inputs up to 1/input_scale events per bin
+        reference_counts = np.full((1, w1.shape[1]), 1.0 / max(net.input_scale, 1e-12))
+    c = np.asarray(reference_counts, dtype=np.float64)
+    d1 = np.maximum(c @ q1.T.astype(np.float64), 0)
+    t1 = _fit_threshold(d1, target_feat_spikes)
+    d2 = np.maximum(np.floor(d1 / t1) @ q2.T.astype(np.float64), 0)
+    t2 = _fit_threshold(d2, target_out_spikes)
+    return ChipNetwork(
+        w_feat=q1,
+        w_out=q2,
+        thr_feat=np.full(w1.shape[0], t1, dtype=np.int16),
+        thr_out=np.full(w2.shape[0], t2, dtype=np.int16),
+        vmin_feat=-t1,
+        vmin_out=-t2,
+        scale_feat=s1,
+        scale_out=s2,
+    )
+
+
+def spread_counts(counts: np.ndarray, steps: int) -> np.ndarray:
+    """Spread per-bin event counts (N, I) evenly over ``steps`` time steps: (steps, N, I).
+
+    Pixel i with c events spikes at the steps where floor((t+1) c / T) > floor(t c / T),
+    at most once per step while c <= T (more events than steps pile up, as on a busy
+    chip). Deterministic, unlike the original's random rate code, so no seed decides a match.
+    """
+    c = np.asarray(counts, dtype=np.int64)
+    t = np.arange(steps + 1, dtype=np.int64)[:, None, None]
+    cum = (t * c[None]) // steps
+    return np.diff(cum, axis=0).astype(np.int32)
+
+
+def run_frames(chip: ChipNetwork, counts: np.ndarray, steps: int = 256) -> np.ndarray:
+    """Integer inference of many bins at once: output spike counts (N, P).
+
+    Each bin's input events are spread over ``steps`` steps (:func:`spread_counts`); per
+    step every layer adds its int8 weights times the arriving spikes to int32-held state
+    (clamped to int16 range, as the chip's 16-bit state saturates), every neuron at or above
+    threshold emits one spike and is reduced by the threshold, and state is clamped from
+    below. State starts at 0 for every bin, so bins are independent and batchable; the
+    event-driven :class:`SoftSpeck` carries state across bins as the chip does.
+    """
+    c = np.asarray(counts)
+    n = len(c)
+    i_, f_, p_ = chip.shape
+    if c.ndim != 2 or c.shape[1] != i_:
+        raise ValueError(f"expected counts of shape (N, {i_}), got {c.shape}")
+    w1 = chip.w_feat.astype(np.int32).T  # (I, F)
+    w2 = chip.w_out.astype(np.int32).T  # (F, P)
+    t1 = chip.thr_feat.astype(np.int32)
+    t2 = chip.thr_out.astype(np.int32)
+    v1 = np.zeros((n, f_), np.int32)
+    v2 = np.zeros((n, p_), np.int32)
+    out = np.zeros((n, p_), np.int32)
+    spikes_in = spread_counts(c, steps)
+    for s in spikes_in:
+        v1 += s @ w1
+        np.clip(v1, chip.vmin_feat, INT16[1], out=v1)
+        s1 = v1 >= t1
+        v1 -= s1 * t1
+        v2 += s1.astype(np.int32) @ w2
+        np.clip(v2, chip.vmin_out, INT16[1], out=v2)
+        s2 = v2 >= t2
+        v2 -= s2 * t2
+        out += s2
+    return out
+
+
+SPIKE_DTYPE = np.dtype([("t", "<i8"), ("place", "<u2")])
+
+
+class SoftSpeck:
+    """The software Speck2f: the configured network run event by event, in chip integers.
+
+    Input events (already through the DVS front end: time in µs and input index) add their
+    int8 weight column to the feature layer's membrane state; a neuron at or above its
+    threshold spikes and is reduced by the threshold (several times if the state holds
+    several thresholds); state is clamped below at ``vmin``; ``leak`` is taken from every
+    positive state once per slow-clock tick. Feature spikes drive the output layer the same
+    way. Output spikes come back as ``SPIKE_DTYPE`` records ``(t, place)``: what the chip's
+    output stream gives, so the daemon counts them per bin in exactly one way.
+
+    Why time steps: events within one ``step_us`` (default 10 ms) are applied together.
+    On the chip they are applied one by one; grouping changes when, inside a step, a
+    neuron crosses threshold, never how much charge it received. That is what makes the
+    simulation fast enough (>= 100x real time) to be the daemon's default device. State
+    carries over between calls and bins, as on the chip; :meth:`reset` clears it (a new map).
+    """
+
+    def __init__(self, chip: ChipNetwork, step_us: int = 10_000, tick_us: int = 1000):
+        self.chip = chip
+        self.step_us = int(step_us)
+        self.tick_us = int(tick_us)
+        i_, f_, p_ = chip.shape
+        self._w1f = chip.w_feat.astype(np.float32).T.copy()  # (I, F)
+        self._w2f = chip.w_out.astype(np.float32).T.copy()  # (F, P)
+        self._t1 = chip.thr_feat.astype(np.float32)
+        self._t2 = chip.thr_out.astype(np.float32)
+        self.n_inputs = i_
+        self.reset()
+
+    def reset(self) -> None:
+        # float32 holding integers: exact below 2**24, and the state is clamped to int16
+        self._v1 = np.zeros(self.chip.shape[1], np.float32)
+        self._v2 = np.zeros(self.chip.shape[2], np.float32)
+        self._last_step: int | None = None
+        self.input_events = 0
+        self.output_spikes = 0
+
+    def _leak(self, v: np.ndarray, leak: int, steps_elapsed: int) -> None:
+        if leak and steps_elapsed > 0:
+            ticks = steps_elapsed * self.step_us // max(self.tick_us, 1)
+            np.subtract(v, np.minimum(np.maximum(v, 0), leak * ticks), out=v)
+
+    def feed(self, t: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Run time-sorted input events (µs, input index) through; return output spikes."""
+        t = np.asarray(t, dtype=np.int64)
+        idx = np.asarray(idx, dtype=np.int64)
+        if len(t) == 0:
+            return np.zeros(0, SPIKE_DTYPE)
+        if idx.min() < 0 or idx.max() >= self.n_inputs:
+            raise ValueError(f"input index outside 0..{self.n_inputs - 1}")
+        step = t // self.step_us
+        starts = np.r_[0, np.nonzero(np.diff(step))[0] + 1]
+        # All of a step's input charge at once: one gather and one segmented sum for the
+        # whole call; the Python loop below only thresholds. float32 keeps the matmuls in
+        # BLAS and is exact for these integer sums (|x| < 2**24).
+        drive = np.add.reduceat(self._w1f[idx], starts, axis=0)
+        c = self.chip
+        out_t: list[np.ndarray] = []
+        out_p: list[np.ndarray] = []
+        v1, v2, w2, t1, t2 = self._v1, self._v2, self._w2f, self._t1, self._t2
+        leaky = bool(c.leak_feat or c.leak_out)
+        for k, a in enumerate(starts):
+            s = int(step[a])
+            if leaky and self._last_step is not None:
+                gap = s - self._last_step
+                self._leak(v1, c.leak_feat, gap)
+                self._leak(v2, c.leak_out, gap)
+            self._last_step = s
+            v1 += drive[k]
+            np.clip(v1, c.vmin_feat, 32767, out=v1)
+            if not (v1 >= t1).any():
+                continue
+            n1 = np.where(v1 >= t1, np.floor(v1 / t1), 0).astype(np.float32)
+            v1 -= n1 * t1
+            v2 += n1 @ w2
+            np.clip(v2, c.vmin_out, 32767, out=v2)
+            if not (v2 >= t2).any():
+                continue
+            n2 = np.where(v2 >= t2, np.floor(v2 / t2), 0)
+            v2 -= n2 * t2
+            fired = np.nonzero(n2)[0]
+            reps = n2[fired].astype(np.int64)
+            out_p.append(np.repeat(fired, reps))
+            out_t.append(np.full(int(reps.sum()), s * self.step_us + self.step_us - 1, np.int64))
+        self._last_step = int(step[-1])
+        self.input_events += len(t)
+        spikes = np.zeros(sum(len(x) for x in out_p), SPIKE_DTYPE)
+        if out_p:
+            spikes["t"] = np.concatenate(out_t)
+            spikes["place"] = np.concatenate(out_p)
+        self.output_spikes += len(spikes)
+        return spikes
+
+
+def count_spikes(spikes: np.ndarray, n_places: int, t0: int, bin_us: int, n_bins: int) -> np.ndarray:
+    """Count output spikes per place per bin: (n_bins, n_places) int32 from ``SPIKE_DTYPE``."""
+    b = (spikes["t"] - t0) // bin_us
+    keep = (b >= 0) & (b < n_bins) & (spikes["place"] < n_places)
+    flat = b[keep] * n_places + spikes["place"][keep].astype(np.int64)
+    return np.bincount(flat, minlength=n_bins * n_places).reshape(n_bins, n_places).astype(np.int32)
+
+
+# --- Does it fit on the chip? -------------------------------------------------------------
+
+KI = 1024
+#: Speck2f cores: (kernel memory, neuron memory), in words, cores 0..8.
+SPECK2F_CORES: tuple[tuple[int, int], ...] = (
+    (16 * KI, 64 * KI), (16 * KI, 64 * KI), (16 * KI, 64 * KI),
+    (32 * KI, 32 * KI), (32 * KI, 32 * KI),
+    (64 * KI, 16 * KI), (64 * KI, 16 * KI),
+    (16 * KI, 16 * KI), (16 * KI, 16 * KI),
+)
+
+
+def _clog2(n: int) -> int:
+    return max(0, int(np.ceil(np.log2(max(int(n), 1)))))
+
+
+@dataclass(frozen=True)
+class LayerSpec:
+    """One layer as a Speck core sees it: a convolution (a dense layer is a convolution
+    whose kernel covers its whole input).
+
+    ``c`` input channels, kernel ``kx`` x ``ky``, ``f`` output channels of ``fx`` x ``fy``.
+    """
+
+    name: str
+    c: int
+    kx: int
+    ky: int
+    f: int
+    fx: int = 1
+    fy: int = 1
+
+    @property
+    def kernel_memory(self) -> int:
+        return self.c * 2 ** (_clog2(self.kx * self.ky) + _clog2(self.f))
+
+    @property
+    def neuron_memory(self) -> int:
+        return self.f * 2 ** (_clog2(self.fy) + _clog2(self.fx))
+
+
+def lens_layers(inputs: int, features: int, places: int, input_shape=None, selection=None) -> list[LayerSpec]:
+    """The LENS network as chip layers: optional selection conv, feature, output.
+
+    ``input_shape`` (w, h) of the network input grid (default: square of ``inputs``);
+    ``selection`` (roi_w, roi_h, stride) adds the stride-k centre-pixel convolution that
+    turns the ROI into that grid on the chip itself.
+    """
+    if input_shape is None:
+        side = int(round(np.sqrt(inputs)))
+        input_shape = (side, side) if side * side == inputs else (inputs, 1)
+    w, h = input_shape
+    layers = []
+    if selection is not None:
+        _, _, k = selection
+        layers.append(LayerSpec("selection", 1, k, k, 1, w, h))
+    layers.append(LayerSpec("feature", 1, w, h, features))
+    layers.append(LayerSpec("output", features, 1, 1, places))
+    return layers
+
+
+@dataclass
+class FitReport:
+    fits: bool
+    cores: dict[str, int]  # layer name -> core index, when it fits
+    problems: list[str]
+    layers: list[LayerSpec]
+
+    def describe(self) -> str:
+        lines = []
+        for l in self.layers:
+            core = self.cores.get(l.name)
+            lines.append(
+                f"{l.name:9s} c={l.c} k={l.kx}x{l.ky} f={l.f} out={l.fx}x{l.fy}: "
+                f"kernel {l.kernel_memory} words, neurons {l.neuron_memory} words"
+                + (f" -> core {core}" if core is not None else "")
+            )
+        lines.append("fits on Speck2f" if self.fits else "does NOT fit on Speck2f:")
+        lines += [f"  - {p}" for p in self.problems]
+        return "\n".join(lines)
+
+
+def check_fit(layers: list[LayerSpec], cores=SPECK2F_CORES) -> FitReport:
+    """Assign each layer to its own core (a matching, by backtracking) or say why not.
+
+    A layer that fits no core at all is named with the memory that is over and the limit;
+    if every layer fits somewhere but they cannot all be placed at once, that is said too.
+    """
+    problems = []
+    if len(layers) > len(cores):
+        problems.append(f"{len(layers)} layers but only {len(cores)} cores")
+    options = []
+    for l in layers:
+        ok = [i for i, (km, nm) in enumerate(cores) if l.kernel_memory <= km and l.neuron_memory <= nm]
+        options.append(ok)
+        if not ok:
+            kmax = max(km for km, _ in cores)
+            nmax = max(nm for _, nm in cores)
+            why = []
+            if l.kernel_memory > kmax:
+                why.append(
+                    f"kernel memory {l.kernel_memory} = {l.c} x 2^({_clog2(l.kx * l.ky)}+{_clog2(l.f)}) "
+                    f"exceeds the largest core kernel memory {kmax}"
+                )
+            if l.neuron_memory > nmax:
+                why.append(f"neuron memory {l.neuron_memory} exceeds the largest core neuron memory {nmax}")
+            if not why:
+                why.append(
+                    f"no single core has both {l.kernel_memory} kernel and {l.neuron_memory} neuron words"
+                )
+            problems.append(f"layer '{l.name}' ({l.c}x{l.kx}x{l.ky} -> {l.f}): " + "; ".join(why))
+    assignment: dict[str, int] = {}
+    if not problems:
+        order = sorted(range(len(layers)), key=lambda i: len(options[i]))
+        used: set[int] = set()
+
+        def place(k: int) -> bool:
+            if k == len(order):
+                return True
+            i = order[k]
+            for core in options[i]:
+                if core not in used:
+                    used.add(core)
+                    assignment[layers[i].name] = core
+                    if place(k + 1):
+                        return True
+                    used.discard(core)
+                    del assignment[layers[i].name]
+            return False
+
+        if not place(0):
+            problems.append("every layer fits some core, but not all at once (too few suitable cores)")
+    return FitReport(fits=not problems, cores=dict(assignment) if not problems else {}, problems=problems, layers=layers)
+
+
+def check_network_fit(inputs: int, features: int, places: int, preprocessing=None) -> FitReport:
+    """Fits-on-chip check for a LENS network with the map's preprocessing."""
+    shape = sel = None
+    if preprocessing is not None:
+        shape = preprocessing.input_shape
+        if preprocessing.stride > 1:
+            rw, rh = preprocessing.roi_size
+            sel = (rw, rh, preprocessing.stride)
+    return check_fit(lens_layers(inputs, features, places, shape, sel))

@@ -1,0 +1,297 @@
+"""The ``lensd`` command line: train, eval, map, demo-data, run, watch, status."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+class Progress:
+    """A one-line progress bar on stderr (only on a terminal, or when forced)."""
+
+    def __init__(self, enabled: bool | None = None):
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self._last = 0.0
+
+    def __call__(self, done: int, total: int, what: str = "") -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if done < total and now - self._last < 0.1:
+            return
+        self._last = now
+        width = 30
+        k = int(width * done / max(total, 1))
+        sys.stderr.write(f"\r{what:8s} [{'#' * k}{'.' * (width - k)}] {done}/{total}")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _fail(msg: str, code: int = 2) -> int:
+    print(f"lensd: {msg}", file=sys.stderr)
+    return code
+
+
+# --- train ------------------------------------------------------------------------------
+
+def cmd_train(a) -> int:
+    from lensd import dataset, mapfile, pipeline
+    from lensd.network import TrainConfig
+
+    frames = dataset.load_frames(a.reference, a.csv)
+    pre = None
+    scale = 1.0 / 255.0  # PNG event frames are 8-bit
+    if frames.shape[1:] != (a.input_size, a.input_size) and frames.shape[1] > a.input_size:
+        stride = frames.shape[1] // a.input_size
+        pre = mapfile.Preprocessing(
+            sensor_size=(frames.shape[2], frames.shape[1]),
+            roi_origin=(0, 0),
+            roi_cut=(frames.shape[2] - 1, frames.shape[1] - 1),
+            stride=stride,
+            pixel=(stride // 2 - 1, stride // 2 - 1),
+        )
+        frames = dataset.select_pixels(frames, stride)[:, : a.input_size, : a.input_size]
+    counts = frames.reshape(len(frames), -1)
+    cfg = TrainConfig(features=a.features, seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
+    m = pipeline.make_map(
+        counts, cfg, preprocessing=pre, input_scale=scale, sequence_length=a.sequence_length,
+        source=f"lensd train {Path(a.reference).name}", progress=Progress(None if not a.quiet else False),
+    )
+    fit = _fit(m)
+    mapfile.save(m, a.out)
+    print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} in {m.training['train_seconds']:.2f} s; "
+          f"map {m.map_id} -> {a.out}; {'fits' if fit.fits else 'does NOT fit'} on Speck2f")
+    if not fit.fits:
+        print(fit.describe())
+    return 0
+
+
+def _fit(m):
+    from lensd.chip import check_network_fit
+
+    return check_network_fit(*m.shape, preprocessing=m.preprocessing)
+
+
+# --- eval -------------------------------------------------------------------------------
+
+def _input_counts(m, directory, csv_path):
+    from lensd import dataset
+
+    w, h = m.preprocessing.input_shape
+    frames = dataset.load_frames(directory, csv_path, input_shape=(w, h), stride=max(m.preprocessing.stride, 1))
+    return frames.reshape(len(frames), -1)
+
+
+def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",
+                 numerics="chip", tolerance_mode="strict"):
+    """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices."""
+    from lensd import matching, metrics, pipeline
+
+    truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
+    rows, cols = pipeline.aligned_truth(truth, length, matcher)
+    out = {}
+    resp = pipeline.responses(m, q_counts, numerics)
+    singles = {"lens": pipeline.scores(m, resp, numerics)}
+    if r_counts is not None:
+        singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
+    for name, single in singles.items():
+        seq = pipeline.sequence_scores(single, length, matcher)
+        if matcher == "online":
+            seq = seq[length - 1 :]
+        out[name] = (metrics.evaluate(seq, truth[rows, cols]), seq)
+    return out
+
+
+def cmd_eval(a) -> int:
+    from lensd import dataset, mapfile
+
+    m = mapfile.load(a.map)
+    q = _input_counts(m, a.query, a.csv)
+    r = _input_counts(m, a.reference, a.reference_csv) if a.reference else None
+    gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
+    L = a.sequence_length or int(m.matching.get("sequence_length", 10))
+    res = evaluate_all(m, q, gt, r_counts=r, tolerance=a.tolerance, length=L, matcher=a.matcher,
+                       numerics=a.numerics, tolerance_mode=a.tolerance_mode)
+    ns = (1, 5, 10, 15, 20, 25)
+    print(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
+          f"L={L}, tolerance ±{a.tolerance} ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics")
+    print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}")
+    for name, (ev, _) in res.items():
+        print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}")
+    if r is None:
+        print("(SAD needs the reference frames: --reference DIR)")
+    if a.save_similarity:
+        for name, (_, seq) in res.items():
+            np.save(f"{a.save_similarity}.{name}.npy", seq)
+    if a.plots:
+        _plots(a.plots, res, gt, L, a)
+    if a.json:
+        obj = {name: ev.as_json() for name, (ev, _) in res.items()}
+        obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
+                   numerics=a.numerics, queries=len(q), references=m.shape[2])
+        print(json.dumps(obj))
+    return 0
+
+
+def _plots(outdir, res, gt, L, a) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("lensd: --plots needs matplotlib: pip install 'lensd[tools]'", file=sys.stderr)
+        return
+    from lensd.metrics import recall_at_n, tolerance_truth
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, (ev, seq) in res.items():
+        fig, ax = plt.subplots(figsize=(7, 6))
+        ax.imshow(seq.T, aspect="auto", cmap="viridis", origin="lower")
+        best = seq.argmax(axis=1)
+        ax.scatter(np.arange(len(best)), best, s=2, c="r", label="best match")
+        ax.set_xlabel("query (after warm-up)"), ax.set_ylabel("reference place"), ax.legend()
+        ax.set_title(f"{name.upper()} sequence scores, L={L}")
+        fig.savefig(out / f"similarity_{name}.png", dpi=120), plt.close(fig)
+    fig, ax = plt.subplots()
+    for name, (ev, _) in res.items():
+        ax.plot(ev.recall_curve, ev.precision_curve, label=f"{name.upper()} (AUC {ev.pr_auc:.2f})")
+    ax.set_xlabel("recall"), ax.set_ylabel("precision"), ax.legend(), ax.set_title("Precision-recall")
+    fig.savefig(out / "pr_curve.png", dpi=120), plt.close(fig)
+    fig, ax = plt.subplots()
+    ns = list(range(1, 26))
+    for name, (ev, seq) in res.items():
+        truth = tolerance_truth(gt, a.tolerance, a.tolerance_mode)
+        t = truth[L - 1 :] if a.matcher == "online" else truth[L - 1 :, L - 1 :]
+        r = recall_at_n(seq, t, ns)
+        ax.plot(ns, [r[n] for n in ns], marker=".", label=name.upper())
+    ax.set_xlabel("N"), ax.set_ylabel("Recall@N"), ax.legend(), ax.set_title("Recall@N")
+    fig.savefig(out / "recall_at_n.png", dpi=120), plt.close(fig)
+
+
+# --- map ----------------------------------------------------------------------------------
+
+def cmd_map(a) -> int:
+    from lensd import mapfile
+
+    if a.map_cmd == "info":
+        m = mapfile.load(a.map)
+        print(json.dumps(mapfile.summary(m), indent=2, default=str))
+        return 0
+    if a.map_cmd == "check":
+        m = mapfile.load(a.map)
+        rep = _fit(m)
+        print(f"map {m.map_id}: {m.shape[0]}-{m.shape[1]}-{m.shape[2]}")
+        print(rep.describe())
+        return 0 if rep.fits else 1
+    if a.map_cmd == "import":
+        from lensd.pth import import_lens_pth
+
+        m = import_lens_pth(a.map, sequence_length=a.sequence_length)
+        out = a.out or str(Path(a.map).with_suffix(".lensmap").name)
+        mapfile.save(m, out)
+        rep = _fit(m)
+        print(f"imported {a.map} -> {out}: map {m.map_id}, {m.shape[0]}-{m.shape[1]}-{m.shape[2]}, "
+              f"{'fits' if rep.fits else 'does NOT fit'} on Speck2f")
+        return 0
+    if a.map_cmd == "push":
+        from lensd import daemon_client
+
+        return daemon_client.push_main(a)
+    return _fail(f"unknown map command {a.map_cmd!r}")
+
+
+# --- parser -------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lensd", description="Visual place recognition with LENS on a Speck2f.")
+    p.add_argument("--version", action="version", version=f"lensd {__import__('lensd').__version__}")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    t = sub.add_parser("train", help="train a place map from a directory of event frames")
+    t.add_argument("--reference", required=True, metavar="DIR")
+    t.add_argument("--csv", metavar="FILE", help="frame order (Image_name,index); default: name order")
+    t.add_argument("--features", type=int, default=63)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--epochs-feat", type=int, default=64)
+    t.add_argument("--epochs-out", type=int, default=128)
+    t.add_argument("--input-size", type=int, default=10, help="side of the input grid for frames larger than it")
+    t.add_argument("--sequence-length", type=int, default=10, help="matcher sequence length stored in the map")
+    t.add_argument("--out", required=True, metavar="MAP")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a map on a query traverse (LENS and SAD)")
+    e.add_argument("--map", required=True)
+    e.add_argument("--query", required=True, metavar="DIR")
+    e.add_argument("--csv", metavar="FILE")
+    e.add_argument("--reference", metavar="DIR", help="reference frames, for the SAD baseline")
+    e.add_argument("--reference-csv", metavar="FILE")
+    e.add_argument("--ground-truth", required=True, metavar="GT.npy", help="(queries x references)")
+    e.add_argument("--tolerance", type=int, default=3)
+    e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict")
+    e.add_argument("--sequence-length", type=int, default=0, help="0 = the map's")
+    e.add_argument("--matcher", choices=("online", "offline"), default="online")
+    e.add_argument("--numerics", choices=("float", "chip"), default="chip")
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--plots", metavar="OUTDIR")
+    e.add_argument("--save-similarity", metavar="PREFIX")
+    e.set_defaults(func=cmd_eval)
+
+    mp = sub.add_parser("map", help="inspect, import, check or push place maps")
+    ms = mp.add_subparsers(dest="map_cmd", required=True)
+    for name, hlp in (("info", "show a map's metadata"), ("check", "check that a map fits on Speck2f")):
+        x = ms.add_parser(name, help=hlp)
+        x.add_argument("map")
+    x = ms.add_parser("import", help="import an original LENS .pth model")
+    x.add_argument("map", metavar="PTH")
+    x.add_argument("--out", metavar="MAP")
+    x.add_argument("--sequence-length", type=int, default=None)
+    mp.set_defaults(func=cmd_map)
+    _register_optional(sub, ms)
+    return p
+
+
+def _register_optional(sub, map_sub) -> None:
+    """Subcommands whose modules may not be importable in a stripped install."""
+    try:
+        from lensd import demo
+
+        demo.add_arguments(sub)
+    except ImportError:
+        pass
+    try:
+        from lensd import daemon
+
+        daemon.add_arguments(sub, map_sub)
+    except ImportError:
+        pass
+    try:
+        from lensd import watch
+
+        watch.add_arguments(sub)
+    except ImportError:
+        pass
+
+
+def main(argv=None) -> int:
+    from lensd.dataset import DatasetError
+    from lensd.mapfile import MapError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (MapError, DatasetError) as e:
+        return _fail(str(e))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,514 @@
+"""The daemon's configuration: one TOML file, every key optional, checked strictly.
+
+Why strict: a robot that silently ignores ``[matcher] topk = 3`` (a typo) runs for a
+week with the wrong setting. So unknown keys, wrong types (``true`` where an integer is
+due: a bool is not an int here) and out-of-range values are all :class:`ConfigError`,
+whose message names the dotted key, the value and what is allowed. The daemon exits
+with :data:`EX_CONFIG` (78, sysexits.h; systemd shows it as ``status=78/CONFIG``).
+
+Why a frozen dataclass tree: the daemon hands sections to the adapters that need them
+(``cfg.zenoh`` to :class:`lensd.bus.Bus`, ``cfg.matcher`` to the matcher) and nothing
+can change them behind its back; a reload builds a new tree and swaps it.
+
+The schema is the dataclasses themselves: a field's type annotation is its TOML type
+and its ``metadata`` holds the constraint, so the defaults, the checks and the
+documentation in ``config/lensd.toml`` cannot drift apart without a test failing.
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import re
+import socket
+import sys
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+EX_CONFIG = 78
+"""Exit status for a configuration error (sysexits.h ``EX_CONFIG``)."""
+
+DEFAULT_CONFIG_PATH = Path("/etc/lensd/lensd.toml")
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+"""The daemon's default zenoh endpoint: loopback only, zenoh's usual port."""
+
+_ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_PREFIX_CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+_ENDPOINT_RE = re.compile(
+    r"^(?P<proto>tcp|udp|tls|quic)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>[0-9]{1,5})$"
+)
+RESERVED_ROBOT_IDS = frozenset({"all"})
+"""``lensd watch all`` means every robot, so no robot may be called that."""
+
+
+class ConfigError(ValueError):
+    """A configuration value (or the file itself) is not acceptable.
+
+    ``key`` is the dotted key (``"matcher.top_k"``) or ``None`` for a file-level error,
+    ``value`` the offending value, ``allowed`` a human phrase for what would be accepted,
+    ``origin`` the file path or ``"command line"`` where the value came from.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        key: str | None = None,
+        value: object = None,
+        allowed: str | None = None,
+        origin: str | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.key = key
+        self.value = value
+        self.allowed = allowed
+        self.origin = origin
+
+    @classmethod
+    def bad_value(cls, key: str, value: object, allowed: str, origin: str | None = None) -> ConfigError:
+        msg = f"config key {key!r} = {show_value(value)}: {allowed}" + _where(origin)
+        return cls(msg, key=key, value=value, allowed=allowed, origin=origin)
+
+
+def _where(origin: str | None) -> str:
+    if not origin:
+        return ""
+    if origin == "command line":
+        return " (from the command line)"
+    return f" (in {origin})"
+
+
+def show_value(value: object) -> str:
+    """Render a value the way it would be written in TOML, for error messages."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(show_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {show_value(v)}" for k, v in value.items()) + "}"
+    return repr(value)
+
+
+# --- constraints ---------------------------------------------------------------------
+# A constraint is a function (value) -> None | str: None when fine, else the "allowed"
+# phrase. Types are checked before constraints, from the field annotation.
+
+Check = Callable[[Any], "str | None"]
+
+
+def _choice(*options: str) -> Check:
+    phrase = "must be one of " + ", ".join(show_value(o) for o in options)
+
+    def check(v: str) -> str | None:
+        if v in options:
+            return None
+        close = difflib.get_close_matches(v, options, n=1)
+        return phrase + (f" (did you mean {show_value(close[0])}?)" if close else "")
+
+    return check
+
+
+def _int_range(lo: int, hi: int | None = None) -> Check:
+    phrase = f"must be an integer from {lo} to {hi}" if hi is not None else f"must be an integer >= {lo}"
+    return lambda v: None if v >= lo and (hi is None or v <= hi) else phrase
+
+
+def _positive(v: float) -> str | None:
+    return None if math.isfinite(v) and v > 0 else "must be a number > 0"
+
+
+def _non_negative(v: float) -> str | None:
+    return None if math.isfinite(v) and v >= 0 else "must be a number >= 0"
+
+
+def _endpoints(v: tuple[str, ...]) -> str | None:
+    for ep in v:
+        problem = endpoint_problem(ep)
+        if problem:
+            return f"{show_value(ep)} {problem}"
+    return None
+
+
+def endpoint_problem(ep: str) -> str | None:
+    """Why ``ep`` is not a zenoh endpoint we accept (``proto/HOST:PORT``), or None."""
+    m = _ENDPOINT_RE.match(ep)
+    if not m:
+        return "is not an endpoint of the form tcp/HOST:PORT (or udp/, tls/, quic/; IPv6 as [addr])"
+    port = int(m.group("port"))
+    if not 1 <= port <= 65535:
+        return f"has port {port}: must be from 1 to 65535"
+    return None
+
+
+def _robot_id(v: str) -> str | None:
+    if not _ROBOT_ID_RE.match(v):
+        return "must be 1 to 64 characters from A-Z a-z 0-9 _ - (it is a zenoh key chunk)"
+    if v in RESERVED_ROBOT_IDS:
+        return f"is reserved ({show_value(v)} means every robot in 'lensd watch')"
+    return None
+
+
+def _key_prefix(v: str) -> str | None:
+    chunks = v.split("/")
+    if not v or not all(_PREFIX_CHUNK_RE.match(c) for c in chunks):
+        return "must be zenoh key chunks of A-Z a-z 0-9 _ . - joined by '/', no wildcards, no leading or trailing '/'"
+    return None
+
+
+def _c(check: Check | None = None, example: bool = False) -> dict[str, Any]:
+    """Field metadata: the constraint, and whether the example file may differ."""
+    return {"check": check, "example": example}
+
+
+def sanitise_robot_id(name: str) -> str:
+    """Make a hostname into a robot id: runs of other characters become '-'."""
+    rid = re.sub(r"[^A-Za-z0-9_-]+", "-", name.split(".")[0]).strip("-")[:64]
+    if not rid:
+        return "lensd"
+    if rid in RESERVED_ROBOT_IDS:
+        return "lensd-" + rid
+    return rid
+
+
+def default_robot_id() -> str:
+    """The short hostname, sanitised; robots are usually named after their host."""
+    return sanitise_robot_id(socket.gethostname())
+
+
+# --- the schema ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated device: where its events come from and how fast they are replayed."""
+
+    source: str = field(default="synthetic", metadata=_c(_choice("synthetic", "events", "frames")))
+    path: str = field(default="", metadata=_c())
+    speed: float = field(default=1.0, metadata=_c(_positive))
+    loop: bool = field(default=False, metadata=_c())
+    seed: int = field(default=0, metadata=_c(_int_range(0)))
+    power_trace: str = field(default="", metadata=_c())
+
+
+@dataclass(frozen=True)
+class SpeckConfig:
+    """The real Speck2f on USB."""
+
+    serial: str = field(default="", metadata=_c())
+    power_monitor: bool = field(default=True, metadata=_c())
+    power_rate_hz: float = field(default=10.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    backend: str = field(default="auto", metadata=_c(_choice("auto", "sim", "speck")))
+    sim: SimConfig = field(default_factory=SimConfig)
+    speck: SpeckConfig = field(default_factory=SpeckConfig)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    dir: str = field(default="/var/lib/lensd/maps", metadata=_c())
+    file: str = field(default="", metadata=_c())
+    demo_if_empty: bool = field(default=True, metadata=_c())
+    poll_s: float = field(default=1.0, metadata=_c(_positive))
+    allow_remote_load: bool = field(default=False, metadata=_c())
+    max_bytes: int = field(default=64 * 1024 * 1024, metadata=_c(_int_range(1)))
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    sequence_length: int = field(default=0, metadata=_c(_int_range(0)))
+    min_spikes: int = field(default=1, metadata=_c(_int_range(0)))
+    top_k: int = field(default=5, metadata=_c(_int_range(1, 50)))
+    bin_s: float = field(default=1.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    enabled: bool = field(default=False, metadata=_c())
+    process_noise: float = field(default=0.5, metadata=_c(_positive))
+    measurement_noise: float = field(default=2.0, metadata=_c(_positive))
+    lost_after_s: float = field(default=5.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """How the daemon joins the zenoh network. See config/lensd.toml for the why of the defaults."""
+
+    mode: str = field(default="peer", metadata=_c(_choice("peer", "client", "router")))
+    listen: tuple[str, ...] = field(default=(DEFAULT_LISTEN,), metadata=_c(_endpoints))
+    connect: tuple[str, ...] = field(default=(), metadata=_c(_endpoints))
+    scouting: bool = field(default=False, metadata=_c())
+    gossip: bool = field(default=True, metadata=_c())
+    key_prefix: str = field(default="lensd", metadata=_c(_key_prefix))
+    status_period_s: float = field(default=5.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    level: str = field(default="info", metadata=_c(_choice("debug", "info", "warning", "error", "critical")))
+    format: str = field(default="auto", metadata=_c(_choice("auto", "json", "console")))
+
+
+@dataclass(frozen=True)
+class PowerConfig:
+    period_s: float = field(default=1.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration. ``Config()`` alone is a valid one, save for robot_id."""
+
+    robot_id: str = field(default="lensd", metadata=_c(_robot_id, example=True))
+    device: DeviceConfig = field(default_factory=DeviceConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    power: PowerConfig = field(default_factory=PowerConfig)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain nested dict (tuples as lists), e.g. for ``lensd config --dump``."""
+        return _as_dict(self)
+
+
+def _as_dict(obj: Any) -> Any:
+    if is_dataclass(obj):
+        return {f.name: _as_dict(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, tuple):
+        return [_as_dict(v) for v in obj]
+    return obj
+
+
+# --- loading -------------------------------------------------------------------------
+
+
+def all_keys(cls: type = Config, prefix: str = "") -> list[str]:
+    """Every dotted leaf key of the schema, in declaration order."""
+    out: list[str] = []
+    hints = typing.get_type_hints(cls)
+    for f in fields(cls):
+        t = hints[f.name]
+        if is_dataclass(t):
+            out.extend(all_keys(t, prefix + f.name + "."))
+        else:
+            out.append(prefix + f.name)
+    return out
+
+
+def example_keys() -> set[str]:
+    """Keys whose value in config/lensd.toml is an example, not the default."""
+    return {k for k in all_keys() if _field_for(k).metadata.get("example")}
+
+
+def _field_for(key: str) -> Any:
+    cls: Any = Config
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        f = {f.name: f for f in fields(cls)}[part]
+        if i == len(parts) - 1:
+            return f
+        cls = typing.get_type_hints(cls)[part]
+    raise KeyError(key)  # pragma: no cover
+
+
+def _suggest(key: str) -> str:
+    close = difflib.get_close_matches(key, all_keys() + _section_keys(), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _section_keys(cls: type = Config, prefix: str = "") -> list[str]:
+    out: list[str] = []
+    hints = typing.get_type_hints(cls)
+    for f in fields(cls):
+        if is_dataclass(hints[f.name]):
+            out.append(prefix + f.name)
+            out.extend(_section_keys(hints[f.name], prefix + f.name + "."))
+    return out
+
+
+def _type_name(t: Any) -> str:
+    if t is bool:
+        return "a boolean (true or false)"
+    if t is int:
+        return "an integer"
+    if t is float:
+        return "a number"
+    if t is str:
+        return "a string"
+    return "a list of strings"
+
+
+def _coerce(key: str, t: Any, value: object, origin: str) -> object:
+    """Check the TOML type strictly; the only conversions are int -> float and list -> tuple."""
+    ok: bool
+    if t is bool:
+        ok = isinstance(value, bool)
+    elif t is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif t is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok:
+            value = float(value)  # type: ignore[arg-type]
+    elif t is str:
+        ok = isinstance(value, str)
+    else:  # tuple[str, ...]
+        ok = isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)
+        if ok:
+            value = tuple(value)  # type: ignore[arg-type]
+    if not ok:
+        raise ConfigError.bad_value(key, value, "must be " + _type_name(t), origin)
+    return value
+
+
+def _build(cls: Any, table: Mapping[str, Any], prefix: str, origins: Mapping[str, str]) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name: f for f in fields(cls)}
+    for k in table:
+        if k not in names:
+            key = prefix + k
+            where = origins.get(key) or next(
+                (o for ok, o in origins.items() if ok.startswith(key + ".")), origins.get("", "")
+            )
+            msg = f"config key {key!r} is unknown{_suggest(key)}" + _where(where)
+            raise ConfigError(msg, key=key, value=table[k], allowed="a known key", origin=where or None)
+    kwargs: dict[str, Any] = {}
+    for name, f in names.items():
+        key = prefix + name
+        t = hints[name]
+        if is_dataclass(t):
+            sub = table.get(name, {})
+            if not isinstance(sub, Mapping):
+                raise ConfigError.bad_value(key, sub, "must be a table (a [section])", origins.get(key))
+            kwargs[name] = _build(t, sub, key + ".", origins)
+        elif name in table:
+            origin = origins.get(key, "")
+            value = _coerce(key, t, table[name], origin)
+            check = f.metadata.get("check")
+            problem = check(value) if check else None
+            if problem:
+                raise ConfigError.bad_value(key, value, problem, origin or None)
+            kwargs[name] = value
+        elif name == "robot_id" and prefix == "":
+            kwargs[name] = default_robot_id()
+    return cls(**kwargs)
+
+
+def _cross_check(cfg: Config, origins: Mapping[str, str]) -> None:
+    """Rules that involve more than one key."""
+    sim = cfg.device.sim
+    if cfg.device.backend != "speck" and sim.source in ("events", "frames") and not sim.path:
+        raise ConfigError.bad_value(
+            "device.sim.path", sim.path,
+            f"required when device.sim.source = {show_value(sim.source)}",
+            origins.get("device.sim.path") or origins.get("device.sim.source"),
+        )
+    z = cfg.zenoh
+    if z.mode == "client" and not z.connect and not z.scouting:
+        raise ConfigError.bad_value(
+            "zenoh.connect", list(z.connect),
+            "a client needs at least one endpoint to connect to (or zenoh.scouting = true)",
+            origins.get("zenoh.connect") or origins.get("zenoh.mode"),
+        )
+
+
+def _set_dotted(table: dict[str, Any], key: str, value: object) -> None:
+    parts = key.split(".")
+    node = table
+    for i, part in enumerate(parts[:-1]):
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError.bad_value(".".join(parts[: i + 1]), nxt, "must be a table (a [section])", "command line")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, object] | None = None) -> Config:
+    """Read ``path`` (``None``: no file, all defaults) and apply dotted ``overrides``.
+
+    Overrides come from the command line, already typed:
+    ``{"robot_id": "r1", "zenoh.listen": ["tcp/127.0.0.1:7500"], "device.sim.speed": 10.0}``;
+    they are checked exactly like file values. A path given but missing, unreadable or
+    not valid TOML is a :class:`ConfigError` (the TOML error carries its line).
+    """
+    table: dict[str, Any] = {}
+    origins: dict[str, str] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            raw = p.read_bytes()
+        except FileNotFoundError:
+            raise ConfigError(f"config file {str(p)!r} does not exist", origin=str(p)) from None
+        except OSError as exc:
+            raise ConfigError(f"config file {str(p)!r} cannot be read: {exc.strerror or exc}", origin=str(p)) from None
+        try:
+            table = tomllib.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"config file {str(p)!r} is not UTF-8: {exc}", origin=str(p)) from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}", origin=str(p)) from None
+        origins[""] = str(p)
+        for key in _leaf_keys(table):
+            origins[key] = str(p)
+    for key, value in (overrides or {}).items():
+        _set_dotted(table, key, value)
+        origins[key] = "command line"
+    cfg = _build(Config, table, "", origins)
+    _cross_check(cfg, origins)
+    return cfg
+
+
+def _leaf_keys(table: Mapping[str, Any], prefix: str = "") -> list[str]:
+    out: list[str] = []
+    for k, v in table.items():
+        if isinstance(v, Mapping):
+            out.append(prefix + k)
+            out.extend(_leaf_keys(v, prefix + k + "."))
+        else:
+            out.append(prefix + k)
+    return out
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """Parse a ``--set KEY=VALUE`` argument; VALUE is TOML (``10``, ``true``, ``["a"]``)
+    and, when it is not valid TOML, a bare string (so ``--set robot_id=r1`` works)."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"override {text!r} is not KEY=VALUE", origin="command line")
+    try:
+        parsed: object = tomllib.loads("v = " + value.strip())["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return key, parsed
+
+
+def default_config_path() -> Path | None:
+    """``$LENSD_CONFIG`` if set (an explicit request: it must exist), else
+    /etc/lensd/lensd.toml if it exists, else None (run on defaults)."""
+    env = os.environ.get("LENSD_CONFIG")
+    if env:
+        return Path(env)
+    return DEFAULT_CONFIG_PATH if DEFAULT_CONFIG_PATH.exists() else None
+
+
+def with_overrides(cfg: Config, overrides: Mapping[str, object]) -> Config:
+    """A copy of ``cfg`` with dotted overrides applied (and checked)."""
+    base = cfg.as_dict()
+    for key, value in overrides.items():
+        _set_dotted(base, key, value)
+    origins = {k: "command line" for k in overrides}
+    out = _build(Config, base, "", origins)
+    _cross_check(out, origins)
+    return out

@@ -1,0 +1,166 @@
+"""Matching place responses: SAD baseline, score normalisation, sequence matching.
+
+Orientation: ``(queries, references)``, higher score = better match. A sequence score at
+query ``q`` and reference ``r`` is aligned at the *end* of the sequence: it sums the
+single-bin scores ``S[q - k, r - k]`` for ``k = 0 .. L-1``, so it only uses bins already
+seen — the offline and online matchers agree wherever the online one has warmed up.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def sad_distance(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Sum of absolute differences between every query and reference frame (pixel-wise).
+
+    ``query`` is (Q, ...) and ``reference`` (R, ...); frames are flattened. Returns a float64
+    (Q, R) distance matrix. Chunked so 10^3 x 10^3 frames of 10^4 pixels stay in memory.
+    """
+    q = np.asarray(query, dtype=np.float64).reshape(len(query), -1)
+    r = np.asarray(reference, dtype=np.float64).reshape(len(reference), -1)
+    if q.shape[1] != r.shape[1]:
+        raise ValueError(f"query frames have {q.shape[1]} pixels, references {r.shape[1]}")
+    out = np.empty((len(q), len(r)))
+    step = max(1, int(2**24 // max(1, r.size)))
+    for i in range(0, len(q), step):
+        out[i : i + step] = np.abs(q[i : i + step, None, :] - r[None, :, :]).sum(axis=2)
+    return out
+
+
+def standardise_rows(scores: np.ndarray) -> np.ndarray:
+    """Z-score each query's row across references.
+
+    Why: sequence matching adds bins together, and without this a bin with many spikes (a
+    busy, fast second of driving) outweighs quiet bins whatever their content. A row with
+    no spread (no spikes at all) becomes all zeros: it votes for nobody.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    mu = s.mean(axis=-1, keepdims=True)
+    sd = s.std(axis=-1, keepdims=True)
+    return np.divide(s - mu, sd, out=np.zeros_like(s), where=sd > 1e-12)
+
+
+def place_scores(
+    counts: np.ndarray,
+    place_mean: np.ndarray | None = None,
+    place_std: np.ndarray | None = None,
+) -> np.ndarray:
+    """Turn output spike counts (..., P) into match scores (higher = better).
+
+    With calibration (each place neuron's mean and spread of response over the mapping
+    traverse, stored in the map) a neuron that fires for everything stops winning every
+    query: its count is measured against its own usual response. Then each bin is
+    standardised across places (:func:`standardise_rows`). Works on one bin (P,) or many.
+    """
+    c = np.asarray(counts, dtype=np.float64)
+    if place_mean is not None:
+        c = c - np.asarray(place_mean, dtype=np.float64)
+    if place_std is not None:
+        c = c / np.maximum(np.asarray(place_std, dtype=np.float64), 1e-6)
+    return standardise_rows(c)
+
+
+def sequence_match(scores: np.ndarray, length: int) -> np.ndarray:
+    """Offline sequence matching, as the paper: an identity kernel of ``length`` L.
+
+    Valid region only: returns (Q - L + 1, R - L + 1) mean scores, row ``i`` belonging to
+    query ``i + L - 1`` and column ``j`` to reference ``j + L - 1`` (end-aligned), so
+    compare it with ``truth[L-1:, L-1:]``.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    if length < 1:
+        raise ValueError(f"sequence length must be >= 1, got {length}")
+    q, r = s.shape
+    if length > min(q, r):
+        raise ValueError(f"sequence length {length} exceeds the matrix {s.shape}")
+    out = np.zeros((q - length + 1, r - length + 1))
+    for k in range(length):
+        out += s[k : q - length + 1 + k, k : r - length + 1 + k]
+    return out / length
+
+
+@dataclass(frozen=True)
+class Match:
+    """One bin's sequence-matched answer."""
+
+    place: int  # best reference place
+    score: float  # its sequence score (mean per bin)
+    margin: float  # best minus runner-up score (outside the best's neighbourhood)
+    top_k: list[tuple[int, float]]
+    warming_up: bool  # fewer bins seen than the sequence length
+    bins: int  # bins that went into this sequence (<= length)
+
+
+class OnlineMatcher:
+    """Causal, sliding sequence matcher: one score vector in, one answer out, per bin.
+
+    It keeps the last L score vectors (a ring) and the running diagonal sums, so a bin
+    costs O(L x R). From the very first bin it answers with the sequence it has; until L
+    bins are in, ``warming_up`` is set and the score is the mean over the bins it has.
+    References near the start of the map, whose diagonal runs off the map's beginning,
+    count the missing bins as 0 — the expected score of a non-match once scores are
+    standardised — rather than averaging the few that fit, which would let short, noisy
+    diagonals win.
+    ``score_matrix`` reproduces, bin by bin, what :func:`sequence_match` computes offline.
+    """
+
+    def __init__(self, n_places: int, length: int, top_k: int = 5, exclusion: int = 2):
+        if n_places < 1:
+            raise ValueError("a matcher needs at least one place")
+        if length < 1:
+            raise ValueError(f"sequence length must be >= 1, got {length}")
+        self.n_places = int(n_places)
+        self.length = int(length)
+        self.top_k = max(1, min(int(top_k), self.n_places))
+        self.exclusion = int(exclusion)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every bin (a new map, or the robot was moved)."""
+        self._ring = np.zeros((self.length, self.n_places))
+        self._seen = 0
+
+    @property
+    def bins_seen(self) -> int:
+        return self._seen
+
+    def push_scores(self, scores: np.ndarray) -> np.ndarray:
+        """Add one bin's single-bin scores (R,); return the sequence scores (R,)."""
+        s = np.asarray(scores, dtype=np.float64)
+        if s.shape != (self.n_places,):
+            raise ValueError(f"expected {self.n_places} scores, got shape {s.shape}")
+        self._ring[self._seen % self.length] = s
+        self._seen += 1
+        n = min(self._seen, self.length)
+        total = np.zeros(self.n_places)
+        for k in range(min(n, self.n_places)):  # the bin of k steps ago votes via place r - k
+            row = self._ring[(self._seen - 1 - k) % self.length]
+            total[k:] += row[: self.n_places - k]
+        return total / n
+
+    def push(self, scores: np.ndarray) -> Match:
+        """Add one bin's scores and return the best place with its margin and top-k."""
+        seq = self.push_scores(scores)
+        return self.decide(seq)
+
+    def decide(self, seq: np.ndarray) -> Match:
+        order = np.argsort(-seq, kind="stable")
+        best = int(order[0])
+        far = np.abs(order - best) > self.exclusion
+        runner = seq[order[far][0]] if far.any() else seq[best]
+        top = order[: self.top_k]
+        return Match(
+            place=best,
+            score=float(seq[best]),
+            margin=float(seq[best] - runner),
+            top_k=[(int(i), float(seq[i])) for i in top],
+            warming_up=self._seen < self.length,
+            bins=min(self._seen, self.length),
+        )
+
+    def score_matrix(self, scores: np.ndarray) -> np.ndarray:
+        """Run a whole (Q, R) score matrix through the matcher; (Q, R) sequence scores."""
+        self.reset()
+        return np.stack([self.push_scores(row) for row in np.asarray(scores)])

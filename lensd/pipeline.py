@@ -1,0 +1,103 @@
+"""Glue of the numerical core: frames in, a map out; a map and frames in, scores out.
+
+Everything here works on arrays; the command line, the benchmarks and the daemon call it.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from lensd import chip as chipmod
+from lensd import matching
+from lensd.mapfile import Place, PlaceMap, Preprocessing
+from lensd.network import LensNetwork, TrainConfig, infer, train
+
+NUMERICS = ("float", "chip")
+
+
+def responses(m: PlaceMap, counts: np.ndarray, numerics: str = "chip") -> np.ndarray:
+    """Output responses (N, P) of the map's network to event counts (N, I)."""
+    if numerics == "float":
+        return infer(m.network, counts)
+    if numerics == "chip":
+        return chipmod.run_frames(m.chip, np.rint(np.asarray(counts)).astype(np.int64)).astype(np.float64)
+    raise ValueError(f"numerics must be one of {NUMERICS}, got {numerics!r}")
+
+
+def calibrate(m: PlaceMap, reference_counts: np.ndarray) -> None:
+    """Store each place neuron's response mean and spread over the mapping traverse.
+
+    The matcher measures a neuron's count against its own usual response (see
+    :func:`lensd.matching.place_scores`); computed once here, from the reference data only,
+    so localisation stays causal. Kept per numerics, since chip counts and float activity
+    differ in scale.
+    """
+    for numerics, prefix in (("chip", ""), ("float", "float_")):
+        r = responses(m, reference_counts, numerics)
+        m.calibration[prefix + "place_mean"] = r.mean(axis=0).astype(np.float32)
+        m.calibration[prefix + "place_std"] = np.maximum(r.std(axis=0), 1e-3).astype(np.float32)
+
+
+def scores(m: PlaceMap, resp: np.ndarray, numerics: str = "chip") -> np.ndarray:
+    """Single-bin match scores from responses, with the map's calibration if present."""
+    prefix = "" if numerics == "chip" else "float_"
+    return matching.place_scores(resp, m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std"))
+
+
+def make_map(
+    reference_counts: np.ndarray,
+    cfg: TrainConfig = TrainConfig(),
+    *,
+    preprocessing: Preprocessing | None = None,
+    places: list[Place] | None = None,
+    input_scale: float | None = None,
+    sequence_length: int = 10,
+    source: str = "lensd train",
+    progress=None,
+) -> PlaceMap:
+    """Train, quantise and calibrate a map from one count vector per place."""
+    c = np.asarray(reference_counts, dtype=np.float64)
+    t0 = time.perf_counter()
+    net = train(c, cfg, input_scale, progress)
+    t_train = time.perf_counter() - t0
+    chip = chipmod.quantize(net, c)
+    n = c.shape[0]
+    if preprocessing is None:
+        side = int(round(np.sqrt(c.shape[1])))
+        preprocessing = Preprocessing(sensor_size=(side, side), roi_origin=(0, 0), roi_cut=(side - 1, side - 1), stride=1, pixel=(0, 0))
+    m = PlaceMap(
+        network=net,
+        chip=chip,
+        preprocessing=preprocessing,
+        places=places if places is not None else [Place(i) for i in range(n)],
+        matching={"sequence_length": int(sequence_length), "min_spikes": 1},
+        training={**cfg.as_dict(), "train_seconds": round(t_train, 3), "places": n},
+        source=source,
+    )
+    calibrate(m, c)
+    return m
+
+
+def sequence_scores(single: np.ndarray, length: int, matcher: str = "online") -> np.ndarray:
+    """Sequence-matched scores for a whole (Q, R) single-bin score matrix.
+
+    ``online``: the causal matcher the daemon runs, (Q, R), rows before L-1 warming up.
+    ``offline``: the paper's valid-region identity-kernel convolution, (Q-L+1, R-L+1).
+    """
+    if matcher == "online":
+        return matching.OnlineMatcher(single.shape[1], length).score_matrix(single)
+    if matcher == "offline":
+        return matching.sequence_match(single, length)
+    raise ValueError(f"matcher must be 'online' or 'offline', got {matcher!r}")
+
+
+def aligned_truth(truth: np.ndarray, length: int, matcher: str) -> tuple[slice, slice]:
+    """The (rows, cols) of the truth matrix that a sequence score matrix stands for.
+
+    Online: every reference, queries from L-1 on (the warm-up bins are reported apart).
+    Offline: the valid region, queries and references from L-1 on.
+    """
+    if matcher == "online":
+        return slice(length - 1, None), slice(None)
+    return slice(length - 1, None), slice(length - 1, None)

@@ -1,0 +1,566 @@
+"""What lensd says on the bus: key names, message schemas, msgpack encoding.
+
+Every payload is a msgpack map with a five-field header (``schema``, ``robot_id``,
+``seq``, ``stamp``, ``mono``) and the fields of its schema; docs/protocol.md is the
+reference for users. This module is both sides of it: builders that the daemon calls,
+and :func:`decode`, which a subscriber calls on bytes from the network.
+
+Why a validating decoder: the bus is shared, anyone can publish on ``lensd/**``, and a
+watch client or a fleet dashboard must survive a truncated, foreign or future message.
+So :func:`decode` never raises anything but :class:`ProtocolError`, and that error
+says which of a few specific things is wrong (``reason``) and where (``field``).
+
+Why validation on the sending side too: :func:`encode` checks every message against
+its schema before it leaves, so a daemon bug shows up as an exception in the daemon
+rather than as a broken message in every client. Unknown extra fields are allowed on
+both sides: that is how schemas grow without a version bump (see docs/protocol.md).
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import msgpack
+
+# --- names -----------------------------------------------------------------------------
+
+SCHEMA_PLACE = "lensd.place/1"
+SCHEMA_POSE = "lensd.pose/1"
+SCHEMA_POWER = "lensd.power/1"
+SCHEMA_STATUS = "lensd.status/1"
+SCHEMA_MAP = "lensd.map/1"
+SCHEMA_MAPINFO = "lensd.mapinfo/1"
+SCHEMA_ERROR = "lensd.error/1"
+
+MSGPACK = "application/msgpack"
+OCTET_STREAM = "application/octet-stream"
+
+# Key names below <prefix>/<robot_id>/
+KEY_PLACE = "place"
+KEY_POSE = "pose"
+KEY_POWER = "power"
+KEY_STATUS = "status"
+KEY_MAP = "map"
+KEY_MAP_EVENT = "map/event"
+KEY_MAP_LOAD = "map/load"
+KEY_ALIVE = "alive"
+
+MAX_MESSAGE_BYTES = 64 * 1024
+"""Largest msgpack message accepted. Real ones are well under 4 KiB (a place message
+with top_k = 50 is about 1 KiB); the limit stops a hostile publisher from making a
+subscriber allocate without bound. Raw map bytes (``map?format=bytes``) are not
+messages and are not subject to it."""
+
+PLACE_STATUS = ("ok", "no_estimate", "warming_up")
+POSE_STATUS = ("tracking", "lost", "initialising")
+DAEMON_STATE = ("starting", "running", "reloading", "stopping")
+MAP_EVENT = ("loaded", "rejected")
+SPECK_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
+
+
+def encoding_for(schema: str) -> str:
+    """The zenoh encoding string of a message: ``application/msgpack;<schema>``."""
+    return f"{MSGPACK};{schema}"
+
+
+def schema_from_encoding(encoding: str) -> str | None:
+    """The schema named in an encoding string, or None if it is not one of ours."""
+    base, sep, schema = str(encoding).partition(";")
+    return schema if base == MSGPACK and sep and schema else None
+
+
+def key(prefix: str, robot_id: str, name: str) -> str:
+    """``<prefix>/<robot_id>/<name>``, e.g. ``lensd/r1/place``."""
+    return f"{prefix}/{robot_id}/{name}"
+
+
+def parse_key(prefix: str, key_expr: str) -> tuple[str, str] | None:
+    """Split ``lensd/r1/map/event`` into ``("r1", "map/event")``; None if not below prefix."""
+    head = prefix + "/"
+    if not key_expr.startswith(head):
+        return None
+    rest = key_expr[len(head):]
+    robot, sep, name = rest.partition("/")
+    if not robot or not sep or not name:
+        return None
+    return robot, name
+
+
+# --- errors ----------------------------------------------------------------------------
+
+NOT_MSGPACK = "not_msgpack"
+NOT_MAP = "not_map"
+MISSING_FIELD = "missing_field"
+BAD_TYPE = "bad_type"
+BAD_VALUE = "bad_value"
+UNKNOWN_SCHEMA = "unknown_schema"
+SCHEMA_MISMATCH = "schema_mismatch"
+TOO_LARGE = "too_large"
+
+
+class ProtocolError(ValueError):
+    """A payload is not a valid lensd message. ``reason`` is one of the constants above
+    (``"not_msgpack"``, ``"missing_field"``, ...); ``field`` the dotted field, if any."""
+
+    def __init__(self, reason: str, detail: str, field: str | None = None) -> None:
+        where = f" at {field!r}" if field else ""
+        super().__init__(f"{reason}{where}: {detail}")
+        self.reason = reason
+        self.field = field
+        self.detail = detail
+
+
+# --- field specs -----------------------------------------------------------------------
+# A spec is a function (value, path) that raises ProtocolError or returns None.
+
+Spec = Callable[[Any, str], None]
+
+
+def _bad(path: str, want: str, value: Any) -> ProtocolError:
+    return ProtocolError(BAD_TYPE, f"expected {want}, got {type(value).__name__}", path)
+
+
+def _int(value: Any, path: str) -> None:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise _bad(path, "an integer", value)
+
+
+def _uint(value: Any, path: str) -> None:
+    _int(value, path)
+    if value < 0:
+        raise ProtocolError(BAD_VALUE, f"expected an integer >= 0, got {value}", path)
+
+
+def _float(value: Any, path: str) -> None:
+    # msgpack writers in other languages may send 3 for 3.0: accept ints for floats.
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise _bad(path, "a number", value)
+
+
+def _str(value: Any, path: str) -> None:
+    if not isinstance(value, str):
+        raise _bad(path, "a string", value)
+
+
+def _bool(value: Any, path: str) -> None:
+    if not isinstance(value, bool):
+        raise _bad(path, "a boolean", value)
+
+
+def _opt(spec: Spec) -> Spec:
+    def check(value: Any, path: str) -> None:
+        if value is not None:
+            spec(value, path)
+
+    return check
+
+
+def _one_of(options: Sequence[str]) -> Spec:
+    def check(value: Any, path: str) -> None:
+        _str(value, path)
+        if value not in options:
+            raise ProtocolError(BAD_VALUE, f"expected one of {', '.join(options)}; got {value!r}", path)
+
+    return check
+
+
+def _list_of(item: Spec, lengths: Iterable[int] | None = None) -> Spec:
+    allowed = tuple(lengths) if lengths is not None else None
+
+    def check(value: Any, path: str) -> None:
+        if not isinstance(value, (list, tuple)):
+            raise _bad(path, "an array", value)
+        if allowed is not None and len(value) not in allowed:
+            raise ProtocolError(BAD_VALUE, f"expected {' or '.join(map(str, allowed))} items, got {len(value)}", path)
+        for i, v in enumerate(value):
+            item(v, f"{path}[{i}]")
+
+    return check
+
+
+_xy = _list_of(_float, (2,))
+
+
+def _top_entry(value: Any, path: str) -> None:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ProtocolError(BAD_TYPE, "expected [place_index, score]", path)
+    _uint(value[0], path + "[0]")
+    _float(value[1], path + "[1]")
+
+
+def _dict_of(valspec: Spec) -> Spec:
+    def check(value: Any, path: str) -> None:
+        if not isinstance(value, Mapping):
+            raise _bad(path, "a map", value)
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ProtocolError(BAD_TYPE, "map keys must be strings", path)
+            valspec(v, f"{path}.{k}")
+
+    return check
+
+
+def _power_source(value: Any, path: str) -> None:
+    _str(value, path)
+    if value not in ("measured", "model") and not (value.startswith("replay:") and len(value) > 7):
+        raise ProtocolError(BAD_VALUE, f"expected measured, model or replay:<file>; got {value!r}", path)
+
+
+Fields = Mapping[str, "tuple[Spec, bool]"]  # name -> (spec, required)
+
+
+def _map(fields: Fields) -> Spec:
+    def check(value: Any, path: str) -> None:
+        if not isinstance(value, Mapping):
+            raise _bad(path, "a map", value)
+        _check_fields(value, fields, path + ".")
+
+    return check
+
+
+def _check_fields(msg: Mapping[str, Any], fields: Fields, prefix: str = "") -> None:
+    for name, (spec, required) in fields.items():
+        if name not in msg:
+            if required:
+                raise ProtocolError(MISSING_FIELD, "required field is missing", prefix + name)
+            continue
+        spec(msg[name], prefix + name)
+
+
+R, O = True, False  # required, optional
+
+HEADER: Fields = {
+    "schema": (_str, R),
+    "robot_id": (_str, R),
+    "seq": (_uint, R),
+    "stamp": (_float, R),
+    "mono": (_float, R),
+}
+
+MAP_SUMMARY: Fields = {
+    "map_id": (_str, R),
+    "places": (_uint, R),
+    "shape": (_list_of(_uint, (3,)), R),  # [inputs, features, places]
+    "source": (_str, R),
+    "bytes": (_uint, O),
+    "loaded_stamp": (_float, O),
+    "sequence_length": (_uint, O),
+}
+
+BODIES: dict[str, Fields] = {
+    SCHEMA_PLACE: {
+        "bin": (_uint, R),
+        "bin_start_us": (_int, R),
+        "bin_end_us": (_int, R),
+        "status": (_one_of(PLACE_STATUS), R),
+        "place": (_opt(_uint), R),
+        "name": (_opt(_str), R),
+        "position": (_opt(_xy), R),
+        "score": (_opt(_float), R),
+        "margin": (_opt(_float), R),
+        "top_k": (_list_of(_top_entry), R),
+        "warmup": (_bool, R),
+        "bins_seen": (_uint, R),
+        "sequence_length": (_uint, R),
+        "spikes": (_uint, R),
+        "map_id": (_opt(_str), R),
+        "input_events": (_uint, O),
+        "latency_ms": (_float, O),
+    },
+    SCHEMA_POSE: {
+        "status": (_one_of(POSE_STATUS), R),
+        "position": (_opt(_xy), R),
+        "velocity": (_opt(_xy), R),
+        "covariance": (_opt(_list_of(_float, (4, 16))), R),
+        "place": (_opt(_float), R),
+        "map_id": (_opt(_str), R),
+        "since_fix_s": (_opt(_float), O),
+    },
+    SCHEMA_POWER: {
+        "tracks": (_dict_of(_float), R),
+        "total_w": (_float, R),
+        "source": (_power_source, R),
+        "period_s": (_float, R),
+        "samples": (_uint, O),
+    },
+    SCHEMA_STATUS: {
+        "state": (_one_of(DAEMON_STATE), R),
+        "device": (_map({"backend": (_str, R), "name": (_str, R), "detail": (_opt(_str), R)}), R),
+        "map": (_opt(_map(MAP_SUMMARY)), R),
+        "rates": (
+            _map({
+                "bins_per_s": (_float, R),
+                "input_events_per_s": (_float, R),
+                "output_spikes_per_s": (_float, R),
+            }),
+            R,
+        ),
+        "counters": (
+            _map({
+                name: (_uint, R)
+                for name in ("bins", "estimates", "no_estimates", "maps_loaded", "maps_rejected", "errors")
+            }),
+            R,
+        ),
+        "last_error": (_opt(_str), R),
+        "uptime_s": (_float, R),
+        "version": (_str, R),
+        "bus": (_dict_of(_uint), O),
+    },
+    SCHEMA_MAP: {
+        "event": (_one_of(MAP_EVENT), R),
+        "map_id": (_opt(_str), R),
+        "origin": (_str, R),
+        "reason": (_opt(_str), R),
+        "swap_ms": (_opt(_float), R),
+        "map": (_opt(_map(MAP_SUMMARY)), O),
+    },
+    SCHEMA_MAPINFO: dict(MAP_SUMMARY),
+    SCHEMA_ERROR: {
+        "error": (_str, R),
+        "reason": (_str, R),
+        "key": (_str, R),
+    },
+}
+SCHEMAS = frozenset(BODIES)
+
+
+# --- encoding and decoding -------------------------------------------------------------
+
+
+def to_plain(obj: Any) -> Any:
+    """numpy scalars and arrays, tuples -> plain Python, so msgpack can pack them and
+    the validator sees the types it expects (the daemon's numbers are often numpy)."""
+    if isinstance(obj, Mapping):
+        return {k: to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, (str, bytes, bool, int, float)) or obj is None:
+        return obj
+    tolist = getattr(obj, "tolist", None)  # numpy scalar or array
+    if callable(tolist):
+        return to_plain(tolist())
+    return obj
+
+
+def validate(msg: Mapping[str, Any], expected_schema: str | None = None) -> None:
+    """Raise :class:`ProtocolError` unless ``msg`` is a valid message (header + body)."""
+    if not isinstance(msg, Mapping):
+        raise ProtocolError(NOT_MAP, f"expected a map, got {type(msg).__name__}")
+    for k in msg:
+        if not isinstance(k, str):
+            raise ProtocolError(BAD_TYPE, f"field names must be strings, got {type(k).__name__}")
+    _check_fields(msg, HEADER)
+    schema = msg["schema"]
+    if schema not in SCHEMAS:
+        known = sorted(s for s in SCHEMAS if s.split("/")[0] == schema.split("/")[0])
+        hint = f" (this version understands {known[0]})" if known else ""
+        raise ProtocolError(UNKNOWN_SCHEMA, f"unknown schema {schema!r}{hint}", "schema")
+    if expected_schema is not None and schema != expected_schema:
+        raise ProtocolError(SCHEMA_MISMATCH, f"expected {expected_schema!r}, got {schema!r}", "schema")
+    _check_fields(msg, BODIES[schema])
+
+
+def stamp(
+    body: Mapping[str, Any],
+    schema: str,
+    robot_id: str,
+    seq: int,
+    *,
+    wall: float | None = None,
+    mono: float | None = None,
+) -> dict[str, Any]:
+    """Header + body as one plain dict (header fields win over any in ``body``)."""
+    msg = to_plain(dict(body))
+    msg.update(
+        schema=schema,
+        robot_id=robot_id,
+        seq=int(seq),
+        stamp=time.time() if wall is None else float(wall),
+        mono=time.monotonic() if mono is None else float(mono),
+    )
+    return msg
+
+
+def encode(msg: Mapping[str, Any]) -> bytes:
+    """Validate and pack a full message (see :func:`stamp`)."""
+    plain = to_plain(msg)
+    validate(plain)
+    data = msgpack.packb(plain, use_bin_type=True)
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(TOO_LARGE, f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
+    return data
+
+
+def decode(payload: bytes, expected_schema: str | None = None, *, max_bytes: int = MAX_MESSAGE_BYTES) -> dict[str, Any]:
+    """Unpack and validate one message; raises only :class:`ProtocolError`."""
+    try:
+        size = len(payload)
+    except TypeError:
+        raise ProtocolError(NOT_MSGPACK, f"payload is {type(payload).__name__}, not bytes") from None
+    if size > max_bytes:
+        raise ProtocolError(TOO_LARGE, f"{size} bytes > {max_bytes}")
+    if size == 0:
+        raise ProtocolError(NOT_MSGPACK, "empty payload")
+    try:
+        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise ProtocolError(NOT_MSGPACK, f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(obj, dict):
+        raise ProtocolError(NOT_MAP, f"expected a map, got {type(obj).__name__}")
+    validate(obj, expected_schema)
+    return obj
+
+
+def error_body(error: str, reason: str, key_expr: str) -> dict[str, Any]:
+    """The body of a ``lensd.error/1`` query error reply."""
+    return {"error": error, "reason": reason, "key": key_expr}
+
+
+# --- builders --------------------------------------------------------------------------
+# Each returns a body (no header); the bus publisher stamps and encodes it. Keyword-only
+# so that a call reads like the message it builds.
+
+
+def place_body(
+    *,
+    bin: int,
+    bin_start_us: int,
+    bin_end_us: int,
+    status: str,
+    place: int | None = None,
+    name: str | None = None,
+    position: Sequence[float] | None = None,
+    score: float | None = None,
+    margin: float | None = None,
+    top_k: Sequence[Sequence[float]] = (),
+    warmup: bool = False,
+    bins_seen: int = 0,
+    sequence_length: int = 1,
+    spikes: int = 0,
+    map_id: str | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """A ``lensd.place/1`` body. ``top_k`` is ``[(index, score), ...]``, best first."""
+    body = {
+        "bin": bin,
+        "bin_start_us": bin_start_us,
+        "bin_end_us": bin_end_us,
+        "status": status,
+        "place": place,
+        "name": name,
+        "position": None if position is None else [float(position[0]), float(position[1])],
+        "score": score,
+        "margin": margin,
+        "top_k": [[int(i), float(s)] for i, s in top_k],
+        "warmup": warmup,
+        "bins_seen": bins_seen,
+        "sequence_length": sequence_length,
+        "spikes": spikes,
+        "map_id": map_id,
+        **extra,
+    }
+    _check_body(SCHEMA_PLACE, body)
+    return body
+
+
+def pose_body(
+    *,
+    status: str,
+    position: Sequence[float] | None = None,
+    velocity: Sequence[float] | None = None,
+    covariance: Sequence[float] | None = None,
+    place: float | None = None,
+    map_id: str | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """A ``lensd.pose/1`` body; ``covariance`` row-major, 2x2 (position) or 4x4
+    (position and velocity: x, y, vx, vy)."""
+    body = {
+        "status": status,
+        "position": None if position is None else [float(v) for v in position],
+        "velocity": None if velocity is None else [float(v) for v in velocity],
+        "covariance": None if covariance is None else [float(v) for v in _flatten(covariance)],
+        "place": None if place is None else float(place),
+        "map_id": map_id,
+        **extra,
+    }
+    _check_body(SCHEMA_POSE, body)
+    return body
+
+
+def power_body(*, tracks: Mapping[str, float], source: str, period_s: float, total_w: float | None = None, **extra: Any) -> dict[str, Any]:
+    """A ``lensd.power/1`` body; ``total_w`` defaults to the sum of the tracks."""
+    t = {str(k): float(v) for k, v in tracks.items()}
+    body = {"tracks": t, "total_w": float(sum(t.values()) if total_w is None else total_w), "source": source, "period_s": float(period_s), **extra}
+    _check_body(SCHEMA_POWER, body)
+    return body
+
+
+def map_summary(*, map_id: str, places: int, shape: Sequence[int], source: str, **extra: Any) -> dict[str, Any]:
+    """The map summary used in status, map events and the ``map`` query reply.
+    ``shape`` is (inputs, features, places); ``source`` the file path, "demo" or "remote"."""
+    return to_plain({"map_id": map_id, "places": places, "shape": list(shape), "source": source, **extra})
+
+
+def status_body(
+    *,
+    state: str,
+    device: Mapping[str, Any],
+    map: Mapping[str, Any] | None,
+    rates: Mapping[str, float],
+    counters: Mapping[str, int],
+    last_error: str | None,
+    uptime_s: float,
+    version: str,
+    **extra: Any,
+) -> dict[str, Any]:
+    """A ``lensd.status/1`` body. ``device`` is {backend, name, detail}."""
+    body = {
+        "state": state,
+        "device": dict(device),
+        "map": None if map is None else dict(map),
+        "rates": {k: float(v) for k, v in rates.items()},
+        "counters": dict(counters),
+        "last_error": last_error,
+        "uptime_s": float(uptime_s),
+        "version": version,
+        **extra,
+    }
+    _check_body(SCHEMA_STATUS, body)
+    return body
+
+
+def map_event_body(
+    *,
+    event: str,
+    origin: str,
+    map_id: str | None = None,
+    reason: str | None = None,
+    swap_ms: float | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """A ``lensd.map/1`` body: a map was loaded (and swapped in) or rejected."""
+    body = {"event": event, "map_id": map_id, "origin": origin, "reason": reason, "swap_ms": None if swap_ms is None else float(swap_ms), **extra}
+    _check_body(SCHEMA_MAP, body)
+    return body
+
+
+def _flatten(values: Any) -> list[Any]:
+    out: list[Any] = []
+    for v in to_plain(values):
+        if isinstance(v, list):
+            out.extend(_flatten(v))
+        else:
+            out.append(v)
+    return out
+
+
+def _check_body(schema: str, body: Mapping[str, Any]) -> None:
+    _check_fields(to_plain(body), BODIES[schema])
+
+
+def is_finite_number(value: Any) -> bool:
+    """True for an int or a finite float (not a bool); for renderers."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)

@@ -1,0 +1,66 @@
+"""Shared fixtures. Keep this small: each fixture here is reused across test modules."""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from lensd.chip import ChipNetwork
+from lensd.mapfile import Place, PlaceMap, Preprocessing
+from lensd.network import LensNetwork
+
+
+def _make_small_map(seed: int = 0) -> PlaceMap:
+    """9 inputs (3x3), 12 features, 5 places; chip arrays by plain rounding."""
+    rng = np.random.default_rng(seed)
+    inputs, features, places = 9, 12, 5
+    net = LensNetwork(
+        w_feat=rng.normal(0.0, 0.5, (features, inputs)).astype(np.float32),
+        w_out=rng.normal(0.0, 0.5, (places, features)).astype(np.float32),
+        thr_feat=rng.uniform(0.5, 2.0, features).astype(np.float32),
+        thr_out=rng.uniform(0.5, 2.0, places).astype(np.float32),
+        input_scale=1.0 / 255.0,
+    )
+    scale_feat = float(np.abs(net.w_feat).max()) / 127.0
+    scale_out = float(np.abs(net.w_out).max()) / 127.0
+    chip = ChipNetwork(
+        w_feat=np.round(net.w_feat / scale_feat).astype(np.int8),
+        w_out=np.round(net.w_out / scale_out).astype(np.int8),
+        thr_feat=np.round(net.thr_feat / scale_feat).astype(np.int16),
+        thr_out=np.round(net.thr_out / scale_out).astype(np.int16),
+        scale_feat=scale_feat,
+        scale_out=scale_out,
+    )
+    return PlaceMap(
+        network=net,
+        chip=chip,
+        preprocessing=Preprocessing(sensor_size=(3, 3), roi_origin=(0, 0), roi_cut=(2, 2), stride=1, pixel=(0, 0)),
+        places=[
+            Place(0, "dock", (0.0, 0.0)),
+            Place(1, "corridor", (2.5, -1.0)),
+            Place(2),
+            Place(3, "lab"),
+            Place(4, position=(7.25, 3.0)),
+        ],
+        matching={"sequence_length": 4, "min_spikes": 1},
+        calibration={
+            "place_mean": rng.uniform(1.0, 5.0, places).astype(np.float32),
+            "place_std": rng.uniform(0.5, 1.5, places).astype(np.float32),
+        },
+        training={"seed": seed, "epochs": 3, "train_seconds": 1.5},
+        source="test",
+        created="2024-01-01T00:00:00Z",
+    )
+
+
+@pytest.fixture(scope="session")
+def small_map_factory() -> Callable[..., PlaceMap]:
+    """``factory(seed=0)`` -> a fresh small PlaceMap (usable from wider-scoped fixtures)."""
+    return _make_small_map
+
+
+@pytest.fixture
+def small_map(small_map_factory: Callable[..., PlaceMap]) -> PlaceMap:
+    """A fresh small valid PlaceMap: 9 inputs, 12 features, 5 places."""
+    return small_map_factory()
