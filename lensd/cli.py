@@ -47,11 +47,12 @@ def cmd_train(a) -> int:
     pre = None
     scale = 1.0 / 255.0  # PNG event frames are 8-bit
     if frames.shape[1:] != (a.input_size, a.input_size) and frames.shape[1] > a.input_size:
-        stride = frames.shape[1] // a.input_size
+        stride = min(frames.shape[1], frames.shape[2]) // a.input_size
+        side = stride * a.input_size  # the ROI: the top-left square the selection covers
         pre = mapfile.Preprocessing(
             sensor_size=(frames.shape[2], frames.shape[1]),
             roi_origin=(0, 0),
-            roi_cut=(frames.shape[2] - 1, frames.shape[1] - 1),
+            roi_cut=(side - 1, side - 1),
             stride=stride,
             pixel=(stride // 2 - 1, stride // 2 - 1),
         )
@@ -283,11 +284,12 @@ def _register_optional(sub, map_sub) -> None:
 def main(argv=None) -> int:
     from lensd.dataset import DatasetError
     from lensd.mapfile import MapError
+    from lensd.pth import PthError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (MapError, DatasetError) as e:
+    except (MapError, DatasetError, PthError) as e:
         return _fail(str(e))
     except KeyboardInterrupt:
         return 130

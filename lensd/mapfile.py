@@ -306,10 +306,11 @@ def _canonical(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         raise MapError(f"network must be a LensNetwork, got {type(net).__name__}")
     if not isinstance(chip, ChipNetwork):
         raise MapError(f"chip must be a ChipNetwork, got {type(chip).__name__}")
-    if not isinstance(net.w_feat, np.ndarray) or net.w_feat.ndim != 2 or 0 in net.w_feat.shape:
-        raise MapError(f"network.w_feat must be a non-empty 2-D (features, inputs) array, got {getattr(net.w_feat, 'shape', net.w_feat)!r:.80}")
-    if not isinstance(net.w_out, np.ndarray) or net.w_out.ndim != 2 or net.w_out.shape[0] == 0:
-        raise MapError(f"network.w_out must be a non-empty 2-D (places, features) array, got {getattr(net.w_out, 'shape', net.w_out)!r:.80}")
+    for attr, axes in (("w_feat", "(features, inputs)"), ("w_out", "(places, features)")):
+        w = getattr(net, attr)
+        if not isinstance(w, np.ndarray) or w.ndim != 2 or 0 in w.shape:
+            got = w.shape if isinstance(w, np.ndarray) else type(w).__name__
+            raise MapError(f"network.{attr} must be a non-empty 2-D {axes} array, got {got}")
     feats, inputs = net.w_feat.shape
     places = net.w_out.shape[0]
     if net.w_out.shape[1] != feats:
@@ -618,7 +619,8 @@ def _from_header(header: Any, payload: memoryview) -> PlaceMap:
             raise MapError(f"header: {where} must be of type dict, got {type(entry).__name__}")
         _only(entry, ("index", "name", "position"), where)
         pos = _get(entry, "position", "list", where, optional=True)
-        if pos is not None and (len(pos) != 2 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in pos)):
+        numbers = pos is not None and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pos)
+        if pos is not None and (len(pos) != 2 or not numbers):
             raise MapError(f"header: {where}.position must be a pair of numbers, got {pos!r:.80}")
         places.append(
             Place(

@@ -97,7 +97,9 @@ class _Archive:
         raw = _read_member(self.zf, f"{self.prefix}/data/{key}", want + 1)
         if len(raw) != want:
             what = "truncated" if len(raw) < want else "oversized"
-            raise PthError(f"{what} storage {key!r}: expected {want} bytes ({numel} x {dtype.itemsize}), got {len(raw)}")
+            raise PthError(
+                f"{what} storage {key!r}: expected {want} bytes ({numel} x {dtype.itemsize}), got {len(raw)}"
+            )
         self.budget -= want
         st = _Storage(dtype.newbyteorder("="), np.frombuffer(raw, dtype=dtype).astype(dtype.newbyteorder("=")))
         self.storages[key] = st
@@ -127,7 +129,9 @@ def _rebuild_tensor(args: tuple, archive: _Archive) -> np.ndarray:
     if not (isinstance(size, tuple) and isinstance(stride, tuple) and len(size) == len(stride)):
         raise PthError(f"malformed tensor size/stride {size!r:.60} / {stride!r:.60}")
     if not all(_is_int(v) and v >= 0 for v in (offset, *size, *stride)):
-        raise PthError(f"tensor offset/size/stride must be non-negative integers: {offset!r}, {size!r:.60}, {stride!r:.60}")
+        raise PthError(
+            f"tensor offset/size/stride must be non-negative integers: {offset!r:.40}, {size!r:.60}, {stride!r:.60}"
+        )
     count = math.prod(size)
     if count * storage.dtype.itemsize > archive.budget:  # a stride-0 view can be huge
         raise PthError(f"tensor of shape {size} exceeds the size limit ({archive.budget} bytes left)")

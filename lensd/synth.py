@@ -372,59 +372,97 @@ class DvsSensor:
     def process(self, log_frames: np.ndarray, t0_us: int) -> np.ndarray:
         """Events for frames sampled at ``t0_us + k * step_us`` (k = 0..B-1), sorted.
 
-        The first frame ever seen only sets the references.  Times are interpolated at
-        the level crossings between consecutive samples.
+        Successive calls must continue the same sample clock.  The first frame ever seen
+        only sets the references.  Times are interpolated at the level crossings between
+        consecutive samples, so they fall in ``[t0_us - step_us, t0_us + (B-1)*step_us)``.
         """
+        t, pix, on = self.crossings(log_frames, t0_us)
+        return _assemble(t, pix, on, self.sensor_size[0], t0_us)
+
+    def crossings(self, log_frames: np.ndarray, t0_us: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Like :meth:`process` but unsorted columns (t int64, flat pixel, ON bool)."""
         b = log_frames.shape[0]
-        w, h = self.sensor_size
+        step = self.step_us
         x = log_frames.reshape(b, -1) * self.inv_c  # (B, P) threshold units
-        t_samples = t0_us + self.step_us * np.arange(b, dtype=np.int64)
+        n_pix = x.shape[1]
+        t_first = int(t0_us)
         if self._ref is None:
             self._ref = x[0].copy()
             self._last = x[0].copy()
-            self._t_last = int(t_samples[0])
-            x, t_samples = x[1:], t_samples[1:]
+            x = x[1:]
             b -= 1
+            t_first += step
         if b == 0:
-            return empty_events()
-        ref = np.empty((b + 1, x.shape[1]), np.float32)  # ref[k] = reference before sample k
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool)
+        ref = np.empty((b + 1, n_pix), np.float32)  # ref[k] = reference before sample k
         ref[0] = self._ref
-        n = np.empty((b, x.shape[1]), np.float32)
+        n = np.empty((b, n_pix), np.float32)
         for k in range(b):
             np.subtract(x[k], ref[k], out=n[k])
             np.trunc(n[k], out=n[k])
             np.add(ref[k], n[k], out=ref[k + 1])
-        prev = np.concatenate([self._last[None, :], x[:-1]], axis=0)
-        t_prev = np.concatenate([[self._t_last], t_samples[:-1]])
+        last = self._last
         self._ref = ref[b].copy()
         self._last = x[-1].copy()
-        self._t_last = int(t_samples[-1])
 
-        kk, pp = np.nonzero(n)
-        if kk.size == 0:
-            return empty_events()
-        nv = n[kk, pp]
+        flat = np.flatnonzero(n != 0)
+        if flat.size == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool)
+        kk = flat // n_pix
+        pp = flat - kk * n_pix
+        nv = n.ravel()[flat]
+        x1 = x.ravel()[flat]
+        x0 = np.where(kk > 0, x.ravel()[np.maximum(flat - n_pix, 0)], last[pp])
+        r0 = ref.ravel()[flat]
         count = np.abs(nv).astype(np.int64)
         emit = np.minimum(count, self.max_per_step)
         sign = np.sign(nv)
-        x0, x1, r0 = prev[kk, pp], x[kk, pp], ref[kk, pp]
-        # j-th emitted event (1-based) stands for level crossing q = ceil(j * count / emit).
-        rep = np.repeat(np.arange(kk.size), emit)
+        # The j-th emitted event (1-based) of a pixel-step stands for level crossing j, or
+        # ceil(j * count / emit) when the refractory cap thins a burst.
+        rep = np.repeat(np.arange(flat.size), emit)
         starts = np.cumsum(emit) - emit
-        j = np.arange(rep.size) - starts[rep] + 1
-        q = -((-j * count[rep]) // emit[rep])
-        level = r0[rep] + sign[rep] * q
-        frac = (level - x0[rep]) / (x1[rep] - x0[rep])
+        q = (np.arange(rep.size) - starts[rep] + 1).astype(np.float32)
+        capped = np.flatnonzero(emit[rep] < count[rep])
+        if capped.size:
+            jc = q[capped].astype(np.int64)
+            q[capped] = -((-jc * count[rep[capped]]) // emit[rep[capped]])
+        x0r = x0[rep]
+        frac = (r0[rep] + sign[rep] * q - x0r) / (x1[rep] - x0r)
         np.clip(frac, 0.0, 1.0, out=frac)
-        ta, tb = t_prev[kk][rep], t_samples[kk][rep]
-        t = ta + np.minimum((frac * (tb - ta)).astype(np.int64), tb - ta - 1)
-        ev = np.empty(rep.size, EVENT_DTYPE)
-        ev["t"] = t
-        pix = pp[rep]
-        ev["x"] = pix % w
-        ev["y"] = pix // w
-        ev["p"] = sign[rep] > 0
-        return ev[np.argsort(ev["t"], kind="stable")]
+        # Sample k of this call is at t_first + k*step; its crossings lie in the step before.
+        t = (t_first - step) + kk[rep] * step + np.minimum((frac * step).astype(np.int64), step - 1)
+        return t, pp[rep], sign[rep] > 0
+
+
+def _assemble(t: np.ndarray, pix: np.ndarray, on: np.ndarray, width: int, t_base: int) -> np.ndarray:
+    """Columns -> a time-sorted EVENT_DTYPE array (stable)."""
+    order = _time_order(t - (int(t.min()) if t.size else t_base))
+    ev = np.empty(t.size, EVENT_DTYPE)
+    ev["t"] = t[order]
+    pix = pix[order]
+    ev["x"] = pix % width
+    ev["y"] = pix // width
+    ev["p"] = on[order]
+    return ev
+
+
+def _time_order(t_rel: np.ndarray) -> np.ndarray:
+    """Stable argsort of non-negative times, as two 16-bit radix passes when they fit in 32
+    bits (a 1 s block does) - about 2.5x numpy's stable sort of int64."""
+    if t_rel.size == 0 or int(t_rel.max()) >= 2**32:
+        return np.argsort(t_rel, kind="stable")
+    lo = (t_rel & 0xFFFF).astype(np.uint16)
+    hi = (t_rel >> 16).astype(np.uint16)
+    o = np.argsort(lo, kind="stable")
+    return o[np.argsort(hi[o], kind="stable")]
+
+
+def _noise_columns(rng: np.random.Generator, t0_us: int, t1_us: int, pixel_rates_hz: np.ndarray):
+    """Poisson counts per pixel, uniform times, fair-coin polarity (unsorted columns)."""
+    counts = rng.poisson(pixel_rates_hz * ((t1_us - t0_us) * 1e-6))
+    pix = np.repeat(np.arange(pixel_rates_hz.size), counts)
+    n = pix.size
+    return rng.integers(t0_us, max(t1_us, t0_us + 1), n), pix, rng.random(n) < 0.5
 
 
 def noise_events(
@@ -435,20 +473,8 @@ def noise_events(
     sensor_size: tuple[int, int],
 ) -> np.ndarray:
     """Poisson background activity on [t0, t1): per-pixel rates (P,), random polarity."""
-    w, _ = sensor_size
-    total = float(pixel_rates_hz.sum()) * (t1_us - t0_us) * 1e-6
-    n = int(rng.poisson(total)) if total > 0 else 0
-    if n == 0:
-        return empty_events()
-    cdf = np.cumsum(pixel_rates_hz)
-    pix = np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right")
-    np.clip(pix, 0, cdf.size - 1, out=pix)
-    ev = np.empty(n, EVENT_DTYPE)
-    ev["t"] = rng.integers(t0_us, t1_us, n)
-    ev["x"] = pix % w
-    ev["y"] = pix // w
-    ev["p"] = rng.integers(0, 2, n)
-    return ev
+    t, pix, on = _noise_columns(rng, t0_us, t1_us, pixel_rates_hz)
+    return _assemble(t, pix, on, sensor_size[0], t0_us)
 
 
 # ----------------------------------------------------------------------------------------
@@ -544,24 +570,21 @@ def simulate(
     hot = rng.choice(n_pix, size=min(config.hot_pixels, n_pix), replace=False) if config.hot_pixels else []
     rates[hot] = config.hot_pixel_rate_hz
     n = motion.s.size
+    step = config.step_us
     chunks = []
-    # Blocks overlap by one sample so the sensor sees every consecutive pair once.
     for a in range(0, n, block_steps):
-        bsl = slice(a, min(n, a + block_steps))
-        frames = render(world, cam, motion.s[bsl], motion.d[bsl], motion.heading[bsl], motion.pitch[bsl])
-        dvs = sensor.process(frames, a * config.step_us)
-        # Noise over the same span the DVS events of this block cover: (t_prev, t_last].
-        t_lo = max(0, (a - 1) * config.step_us) if a else 0
-        t_hi = (bsl.stop - 1) * config.step_us
-        if bsl.stop == n:
-            t_hi = n * config.step_us
-        noise = noise_events(rng, t_lo, t_hi, rates, cam.sensor_size)
-        block = np.concatenate([dvs, noise])
-        chunks.append(block[np.argsort(block["t"], kind="stable")])
-    if not chunks:
-        return empty_events()
-    ev = np.concatenate(chunks)
-    return ev
+        stop = min(n, a + block_steps)
+        frames = render(world, cam, motion.s[a:stop], motion.d[a:stop], motion.heading[a:stop], motion.pitch[a:stop])
+        t, pix, on = sensor.crossings(frames, a * step)
+        # DVS events of this block lie in [(a-1)*step, (stop-1)*step); noise covers the
+        # same span, and the last block runs on to the end of the traverse.
+        t_lo = (a - 1) * step if a else 0
+        t_hi = n * step if stop == n else (stop - 1) * step
+        tn, pn, on_n = _noise_columns(rng, t_lo, t_hi, rates)
+        chunks.append(
+            _assemble(np.concatenate([t, tn]), np.concatenate([pix, pn]), np.concatenate([on, on_n]), w, t_lo)
+        )
+    return np.concatenate(chunks) if chunks else empty_events()
 
 
 def _centreline(config: RouteConfig, rng: np.random.Generator, length_m: float):

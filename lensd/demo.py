@@ -1,0 +1,84 @@
+"""The demo route: a synthetic mapping and localisation traverse and a map trained on it.
+
+So that a fresh install runs end to end with no files from anywhere: ``lensd demo-data
+OUTDIR`` writes everything to look at, and the daemon's default configuration builds (once,
+then caches) the same assets for its software Speck.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from lensd import mapfile, pipeline, synth
+from lensd.events import FrontEnd, read_events, write_events_npz
+from lensd.mapfile import Place, Preprocessing
+from lensd.network import TrainConfig
+
+DEMO_SECONDS = 90.0
+DEMO_SEED = 7
+DEMO_SEQUENCE_LENGTH = 4
+
+
+def cache_dir() -> Path:
+    """Where generated demo assets live: $LENSD_CACHE_DIR, systemd's $CACHE_DIRECTORY,
+    $XDG_CACHE_HOME/lensd or ~/.cache/lensd."""
+    for var in ("LENSD_CACHE_DIR", "CACHE_DIRECTORY"):
+        if os.environ.get(var):
+            return Path(os.environ[var].split(":")[0])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lensd"
+
+
+def route_config(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED) -> synth.RouteConfig:
+    return synth.RouteConfig(seed=seed, duration_s=seconds)
+
+
+def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: int = DEMO_SEQUENCE_LENGTH) -> mapfile.PlaceMap:
+    """A map of the route's reference traverse, with place positions."""
+    pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
+    front = FrontEnd.from_preprocessing(pre)
+    frames = synth.input_frames(pair.reference, pair.config, front)
+    counts = frames.reshape(len(frames), -1).astype(np.float64)
+    places = [Place(i, name=f"demo-{i:04d}", position=(float(x), float(y)))
+              for i, (x, y) in enumerate(pair.reference.place_positions[: len(counts)])]
+    return pipeline.make_map(counts, TrainConfig(seed=seed), preprocessing=pre, places=places,
+                             sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}")
+
+
+def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> tuple[Path, Path]:
+    """(map path, query events path) of the demo route, generated on first use."""
+    d = (directory or cache_dir()) / f"demo-{seed}-{int(seconds)}s"
+    mp, qp = d / "demo.lensmap", d / "query_events.npz"
+    if mp.is_file() and qp.is_file():
+        try:
+            mapfile.load(mp)
+            return mp, qp
+        except mapfile.MapError:
+            pass  # a damaged cache is rebuilt
+    d.mkdir(parents=True, exist_ok=True)
+    pair = synth.generate_route(route_config(seconds, seed))
+    write_events_npz(qp, pair.query.events)
+    mapfile.save(train_route_map(pair), mp)
+    return mp, qp
+
+
+def cmd_demo_data(a) -> int:
+    out = Path(a.outdir)
+    pair = synth.generate_route(route_config(a.seconds, a.seed))
+    synth.write_route(pair, out)
+    m = train_route_map(pair)
+    mapfile.save(m, out / "demo.lensmap")
+    print(f"wrote the demo route to {out}: {len(pair.reference.events)} + {len(pair.query.events)} events, "
+          f"{pair.ground_truth.shape[1]} reference / {pair.ground_truth.shape[0]} query places, map {m.map_id}")
+    return 0
+
+
+def add_arguments(sub) -> None:
+    p = sub.add_parser("demo-data", help="write a synthetic route pair, its ground truth and a trained map")
+    p.add_argument("outdir")
+    p.add_argument("--seconds", type=float, default=DEMO_SECONDS)
+    p.add_argument("--seed", type=int, default=DEMO_SEED)
+    p.set_defaults(func=cmd_demo_data)

@@ -1,0 +1,291 @@
+"""Devices: where output spikes come from. One small interface, several backends.
+
+``sim`` is the software Speck2f (:class:`lensd.chip.SoftSpeck`) fed from a synthetic
+route, a recorded event file or frames turned into events, paced in device time against
+the wall clock (``speed`` times real time). ``speck`` is the hardware devkit through
+samna (its own module, imported lazily). ``auto`` takes ``speck`` where a devkit is found
+on USB, else ``sim``. The daemon only ever sees :class:`Device`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_network_fit
+from lensd.events import FrontEnd
+from lensd.mapfile import PlaceMap
+
+SPECK2F_POWER_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
+
+
+class DeviceError(RuntimeError):
+    """The device cannot do what was asked (vanished, refused a map, bad source)."""
+
+
+@dataclass
+class PowerReading:
+    """Watts per power track over the last period, and where the figures come from."""
+
+    tracks: dict[str, float]
+    source: str  # "measured" | "replay:<file>" | "model"
+
+    @property
+    def total_w(self) -> float:
+        return float(sum(self.tracks.values()))
+
+
+class Device:
+    """The device interface. Times are device microseconds."""
+
+    backend = "none"
+
+    def load_map(self, m: PlaceMap) -> None:
+        """Configure the network of ``m``; state restarts from zero. Raise DeviceError if it
+        cannot run it (e.g. it does not fit the chip)."""
+        raise NotImplementedError
+
+    def read(self, timeout_s: float) -> tuple[np.ndarray, int]:
+        """Output spikes (``SPIKE_DTYPE``) that arrived, and the watermark: every spike up
+        to that device time has been delivered. Waits at most ``timeout_s``."""
+        raise NotImplementedError
+
+    def power(self) -> PowerReading | None:
+        return None
+
+    def info(self) -> dict:
+        return {"backend": self.backend, "name": self.backend, "detail": ""}
+
+    def stats(self) -> dict:
+        return {"input_events": 0, "output_spikes": 0}
+
+    def close(self) -> None:
+        pass
+
+
+# --- event sources for the software Speck -------------------------------------------------
+
+@dataclass
+class EventSource:
+    """Input events for the software Speck, either sensor events (through the front end)
+    or input-index events already at the network input (frames turned into events).
+
+    ``duration_us`` is one pass; with ``loop`` the source repeats, shifted in time.
+    """
+
+    t: np.ndarray  # int64 µs, sorted
+    x: np.ndarray | None = None  # sensor events: x, y (uint16)
+    y: np.ndarray | None = None
+    idx: np.ndarray | None = None  # or input indices directly
+    duration_us: int = 0
+    loop: bool = True
+    description: str = ""
+    n_inputs: int | None = None
+
+    def window(self, t0: int, t1: int):
+        """Events in [t0, t1) of the (looped) stream, with times in stream time."""
+        out_t, out_a, out_b = [], [], []
+        d = max(self.duration_us, 1)
+        start = t0
+        while start < t1:
+            lap, off0 = divmod(start, d)
+            if lap > 0 and not self.loop:
+                break
+            off1 = min(d, off0 + (t1 - start))
+            a, b = np.searchsorted(self.t, [off0, off1])
+            out_t.append(self.t[a:b] + lap * d)
+            if self.idx is not None:
+                out_a.append(self.idx[a:b])
+            else:
+                out_a.append(self.x[a:b])
+                out_b.append(self.y[a:b])
+            start += off1 - off0
+        t = np.concatenate(out_t) if out_t else np.zeros(0, np.int64)
+        if self.idx is not None:
+            return t, (np.concatenate(out_a) if out_a else np.zeros(0, np.int64)), None
+        return t, np.concatenate(out_a) if out_a else np.zeros(0, np.uint16), np.concatenate(out_b) if out_b else np.zeros(0, np.uint16)
+
+
+def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "") -> EventSource:
+    t0 = int(ev["t"][0]) if len(ev) else 0
+    t = ev["t"].astype(np.int64) - t0
+    dur = int(t[-1]) + 1 if len(t) else 1
+    dur = int(np.ceil(dur / 1_000_000) * 1_000_000)  # whole bins, so laps keep bins aligned
+    return EventSource(t=t, x=ev["x"], y=ev["y"], duration_us=dur, loop=loop, description=description)
+
+
+def rate_coded_events(frames01: np.ndarray, steps: int = 1000, bin_us: int = 1_000_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Frames (N, I) of intensities in [0, 1] -> input events by the paper's rate code.
+
+    In each of ``steps`` steps per bin (1 ms for 1000 steps in 1 s) every pixel spikes with
+    probability equal to its intensity. Returns (t µs, input index), time-sorted.
+    """
+    f = np.clip(np.asarray(frames01, dtype=np.float64), 0, 1)
+    n, i_ = f.shape
+    rng = np.random.default_rng(seed)
+    ts, idx = [], []
+    dt = bin_us // steps
+    for b in range(n):  # one bin at a time keeps memory at steps x inputs
+        hit = rng.random((steps, i_)) < f[b]
+        s, p = np.nonzero(hit)
+        ts.append(b * bin_us + s.astype(np.int64) * dt)
+        idx.append(p)
+    return np.concatenate(ts), np.concatenate(idx)
+
+
+# --- power -------------------------------------------------------------------------------
+
+class PowerTrace:
+    """Replays a recorded Speck2f power trace (tracks x samples x (t_us, watts)), looped."""
+
+    def __init__(self, path: str | Path):
+        a = np.load(path, allow_pickle=False)
+        if a.ndim != 3 or a.shape[0] != len(SPECK2F_POWER_TRACKS) or a.shape[2] != 2 or a.shape[1] < 1:
+            raise DeviceError(f"{path}: power trace must be (5 tracks, samples, (t_us, W)), got {a.shape}")
+        self.watts = a[:, :, 1].astype(np.float64)
+        self.name = Path(path).name
+        self._i = 0
+
+    def reading(self, period_s: float, rate_hz: float = 20.0) -> PowerReading:
+        n = max(1, int(round(period_s * rate_hz)))
+        cols = (self._i + np.arange(n)) % self.watts.shape[1]
+        self._i = int((self._i + n) % self.watts.shape[1])
+        means = self.watts[:, cols].mean(axis=1)
+        return PowerReading(dict(zip(SPECK2F_POWER_TRACKS, map(float, means))), f"replay:{self.name}")
+
+
+@dataclass
+class PowerModel:
+    """A simple power model of Speck2f running LENS, for when no trace is given.
+
+    Static power per track (the means of the recorded hexapod trace, ~2.6 mW in all) plus
+    a per-event energy on the logic track for synaptic operations. Approximate by design:
+    the message says ``source = "model"``.
+    """
+
+    static_w: dict[str, float] = field(default_factory=lambda: {
+        "io": 0.00038, "ram": 0.00029, "logic": 0.00070, "vddd": 0.00093, "vdda": 0.00035})
+    joules_per_sop: float = 1.2e-11
+
+    def reading(self, synops_per_s: float) -> PowerReading:
+        tracks = dict(self.static_w)
+        tracks["logic"] += self.joules_per_sop * synops_per_s
+        return PowerReading(tracks, "model")
+
+
+# --- the software Speck device --------------------------------------------------------------
+
+class SimDevice(Device):
+    """The software Speck2f, fed from an :class:`EventSource` and paced in device time.
+
+    Device time starts at 0 when the device opens and runs at ``speed`` x wall time; each
+    ``read`` processes the source's events up to the current device time (in slices of at
+    most ``chunk_us``), so output spikes arrive as they would from the chip.
+    """
+
+    backend = "sim"
+
+    def __init__(self, source: EventSource, *, speed: float = 1.0, chunk_us: int = 50_000,
+                 power_trace: str | Path | None = None, clock: Callable[[], float] = time.monotonic):
+        if speed <= 0:
+            raise DeviceError(f"speed must be > 0, got {speed}")
+        self.source = source
+        self.speed = float(speed)
+        self.chunk_us = int(chunk_us)
+        self._clock = clock
+        self._t_wall0 = clock()
+        self._t_dev = 0  # processed up to here
+        self._chip: SoftSpeck | None = None
+        self._front: FrontEnd | None = None
+        self._power = PowerTrace(power_trace) if power_trace else None
+        self._model = PowerModel()
+        self._synops = 0
+        self._synops_mark = (0, clock())
+        self._closed = False
+
+    def load_map(self, m: PlaceMap) -> None:
+        inputs = m.shape[0]
+        if self.source.idx is None:
+            front = FrontEnd.from_preprocessing(m.preprocessing)
+            if front.n_inputs != inputs:
+                raise DeviceError(f"map input grid {front.input_shape} gives {front.n_inputs} inputs, network has {inputs}")
+        else:
+            front = None
+            if self.source.n_inputs is not None and self.source.n_inputs != inputs:
+                raise DeviceError(f"the frame source has {self.source.n_inputs} inputs, the map's network {inputs}")
+        fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
+        if not fit.fits:
+            raise DeviceError("map does not fit on Speck2f: " + "; ".join(fit.problems))
+        self._front, self._chip = front, SoftSpeck(m.chip)
+        self._fanout = float(m.shape[1]) + float(m.shape[2]) * 0.0
+
+    def now_us(self) -> int:
+        return int((self._clock() - self._t_wall0) * self.speed * 1e6)
+
+    def read(self, timeout_s: float) -> tuple[np.ndarray, int]:
+        if self._closed:
+            raise DeviceError("device closed")
+        if self._chip is None:
+            raise DeviceError("no map loaded")
+        target = self.now_us()
+        if target <= self._t_dev:
+            wait = (self._t_dev + self.chunk_us - target) / (self.speed * 1e6)
+            time.sleep(max(0.0, min(timeout_s, wait)))
+            target = self.now_us()
+        if not self.source.loop and self._t_dev >= self.source.duration_us:
+            target = self._t_dev  # a finished recording: time stops
+        parts = []
+        while self._t_dev < target:
+            t1 = min(target, self._t_dev + self.chunk_us)
+            t, a, b = self.source.window(self._t_dev, t1)
+            if self._front is not None and len(t):
+                ev = np.empty(len(t), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+                ev["t"], ev["x"], ev["y"], ev["p"] = t, a, b, 0
+                t, idx = self._front(ev, duration_us=t1 - self._t_dev)
+            else:
+                idx = a
+            if len(t):
+                parts.append(self._chip.feed(t, idx))
+                self._synops += int(len(t)) * self._chip.chip.shape[1]
+            self._t_dev = t1
+        spikes = np.concatenate(parts) if parts else np.zeros(0, SPIKE_DTYPE)
+        self._synops += int(len(spikes))
+        return spikes, self._t_dev
+
+    @property
+    def finished(self) -> bool:
+        return not self.source.loop and self._t_dev >= self.source.duration_us
+
+    def power(self) -> PowerReading:
+        n0, t0 = self._synops_mark
+        now = self._clock()
+        rate = (self._synops - n0) / max(now - t0, 1e-6) / self.speed  # per device second
+        self._synops_mark = (self._synops, now)
+        if self._power is not None:
+            return self._power.reading(1.0)
+        return self._model.reading(rate)
+
+    def info(self) -> dict:
+        return {"backend": "sim", "name": "software Speck2f", "detail": f"{self.source.description}, speed x{self.speed:g}"}
+
+    def stats(self) -> dict:
+        c = self._chip
+        return {"input_events": c.input_events if c else 0, "output_spikes": c.output_spikes if c else 0}
+
+    def close(self) -> None:
+        self._closed = True
+
+
+def find_speck() -> list[dict]:
+    """Speck devkits on USB (via pyusb); [] where none is attached or USB is unreadable."""
+    try:
+        from lensd import speck
+    except ImportError:
+        return []
+    try:
+        return speck.find_devkits()
+    except Exception:  # noqa: BLE001 - discovery must never stop the daemon from starting
+        return []
