@@ -282,6 +282,14 @@ class Publisher:
             return self._last
 
     @property
+    def has_subscribers(self) -> bool:
+        """Whether any subscriber (here or remote) currently matches this key."""
+        try:
+            return bool(self._pub.matching_status.matching)
+        except zenoh.ZError:
+            return False
+
+    @property
     def next_seq(self) -> int:
         with self._lock:
             return self._seq
@@ -338,6 +346,24 @@ class Queryable:
             pass
         for q in self._worker.stop():
             q.drop()
+
+
+class Token:
+    """A liveliness token; :meth:`undeclare` is idempotent."""
+
+    def __init__(self, key: str, ztoken: Any) -> None:
+        self.key = key
+        self._ztoken = ztoken
+        self._lock = threading.Lock()
+
+    def undeclare(self) -> None:
+        with self._lock:
+            ztoken, self._ztoken = self._ztoken, None
+        if ztoken is not None:
+            try:
+                ztoken.undeclare()
+            except zenoh.ZError:
+                pass
 
 
 def zenoh_config(zcfg: ZenohConfig) -> zenoh.Config:
@@ -417,7 +443,8 @@ class Bus:
         except zenoh.ZError as exc:
             raise BusError(f"cannot open zenoh session ({zcfg.mode}): {_short(exc)}") from None
         bus = cls(session, robot_id, zcfg.key_prefix if prefix is None else prefix)
-        _log.debug("bus open", zid=bus.zid, mode=zcfg.mode, listen=list(zcfg.listen), connect=list(zcfg.connect))
+        listen = [] if zcfg.mode == "client" else list(zcfg.listen)
+        _log.debug("bus open", zid=bus.zid, mode=zcfg.mode, listen=listen, connect=list(zcfg.connect))
         return bus
 
     # -- state ---------------------------------------------------------------------
@@ -529,10 +556,13 @@ class Bus:
         except zenoh.ZError as exc:
             _log.debug("error reply not sent", key=key, error=str(exc))
 
-    def liveliness_token(self, name: str = protocol.KEY_ALIVE) -> Any:
-        """Declare ``<prefix>/<robot_id>/<name>``: present while this session lives."""
+    def liveliness_token(self, name: str = protocol.KEY_ALIVE) -> Token:
+        """Declare ``<prefix>/<robot_id>/<name>``: present while this session lives
+        (or until :meth:`Token.undeclare`). Watchers see it vanish when the daemon
+        exits, crashes or loses the network: zenoh tracks it per session."""
         self._check_open()
-        return self._track(self.session.liveliness().declare_token(self.key(name)))
+        key = self.key(name)
+        return self._track(Token(key, self.session.liveliness().declare_token(key)))
 
     # -- the client's side -------------------------------------------------------------
 

@@ -201,10 +201,6 @@ def cmd_map(a) -> int:
         print(f"imported {a.map} -> {out}: map {m.map_id}, {m.shape[0]}-{m.shape[1]}-{m.shape[2]}, "
               f"{'fits' if rep.fits else 'does NOT fit'} on Speck2f")
         return 0
-    if a.map_cmd == "push":
-        from lensd import daemon_client
-
-        return daemon_client.push_main(a)
     return _fail(f"unknown map command {a.map_cmd!r}")
 
 

@@ -157,6 +157,11 @@ def _robot_id(v: str) -> str | None:
     return None
 
 
+def robot_id_problem(v: str) -> str | None:
+    """Why ``v`` is not an acceptable robot id, or None."""
+    return _robot_id(v)
+
+
 def _key_prefix(v: str) -> str | None:
     chunks = v.split("/")
     if not v or not all(_PREFIX_CHUNK_RE.match(c) for c in chunks):

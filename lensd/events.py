@@ -303,6 +303,8 @@ def _read_csv(path: Path, sensor_size) -> np.ndarray:
         body_start = first + 1
     n_cols = max(order) + 1
     body = "\n".join(lines[body_start:])
+    if not any(ln.split("#", 1)[0].strip() for ln in lines[body_start:]):
+        return empty_events()
     try:
         with np.errstate(all="raise"):
             data = np.loadtxt(io.StringIO(body), delimiter=",", dtype=np.int64, ndmin=2, comments="#")

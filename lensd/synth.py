@@ -45,7 +45,7 @@ from lensd.frames import write_png_gray
 from lensd.mapfile import Preprocessing
 
 # Counts per selected input pixel per 1 s bin -> 8-bit grey: value = min(255, count * FRAME_SCALE).
-FRAME_SCALE = 4
+FRAME_SCALE = 8
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,7 @@ class RouteConfig:
     route_curvature: float = 0.004  # 1/m, std of the (smooth) curvature for place positions
     # sensor
     contrast: float = 0.2
+    scene_contrast: float = 0.6  # scales every log-intensity difference of the world
     contrast_sigma: float = 0.03
     refractory_us: int = 500
     noise_hz: float = 2.0
@@ -285,11 +286,22 @@ def render(world: World, cam: Camera, s, d, heading, pitch) -> np.ndarray:
     ``pitch`` (rad), each a (B,) array.
     """
     s, d, heading, pitch = (np.asarray(a, dtype=np.float64) for a in (s, d, heading, pitch))
-    tan_az = np.tan(cam.column_angles()[None, :] + heading[:, None])  # (B, W)
+    tan_az = np.tan(cam.column_angles()[None, :] + heading[:, None]).astype(np.float32)  # (B, W)
     el = (cam.row_elevations()[None, :] + pitch[:, None]).astype(np.float32)  # (B, H)
     b, w = tan_az.shape
     h = el.shape[1]
-    hc = cam.height_m
+    hc = np.float32(cam.height_m)
+    inv_du = np.float32(1.0 / world.du)
+    s_px = ((s - world.u0) / world.du).astype(np.float32)  # camera s in texture samples
+
+    def columns(depth: float) -> tuple[np.ndarray, np.ndarray]:
+        """Texture index per (step, column) and height per (step, row) on one layer;
+        heights below the ground become +inf so one comparison tests 0 <= v < H."""
+        dist = (depth - d).astype(np.float32)[:, None]
+        idx = (s_px[:, None] + (dist * inv_du) * tan_az).astype(np.int32)
+        v = hc + dist * el
+        v[v < 0] = np.inf
+        return idx, v
 
     # Background: sky above the horizon, ground below.  Rows that are below the horizon
     # in some steps only see the ground beyond 100 m there, which the skyline (at least
@@ -299,41 +311,35 @@ def render(world: World, cam: Camera, s, d, heading, pitch) -> np.ndarray:
     r0 = int(np.argmax(below)) if below.any() else h
     img[:, :r0, :] = (world.sky + 0.6 * el[:, :r0])[:, :, None]
     if r0 < h:
-        with np.errstate(divide="ignore"):
-            depth_g = np.minimum(hc / np.maximum(-el[:, r0:], 1e-6), _GROUND_MAX_M).astype(np.float32)
-        ug = depth_g[:, :, None] * tan_az.astype(np.float32)[:, None, :]
-        ug += s.astype(np.float32)[:, None, None]
+        depth_g = np.minimum(hc / np.maximum(-el[:, r0:], np.float32(1e-6)), np.float32(_GROUND_MAX_M))
+        ug = (depth_g * inv_du)[:, :, None] * tan_az[:, None, :]
+        ug += s_px[:, None, None]
         g = img[:, r0:, :]
-        np.take(world.ground_tone, world.index(ug), out=g)
+        np.take(world.ground_tone, ug.astype(np.int32), out=g, mode="clip")
         g += np.where(depth_g > (world.kerb_m - d[:, None]), 0.25, -0.15).astype(np.float32)[:, :, None]
 
     d_near, d_mid, d_far = world.depths
     # Far skyline.
-    dist = (d_far - d)[:, None]
-    i = world.index(s[:, None] + dist * tan_az)
-    v = (hc + dist * el).astype(np.float32)
-    occ = (v[:, :, None] >= 0) & (v[:, :, None] < world.far_height[i][:, None, :])
-    np.copyto(img, world.far_tone[i][:, None, :], where=occ)
+    i, v = columns(d_far)
+    occ = v[:, :, None] < world.far_height.take(i, mode="clip")[:, None, :]
+    np.copyto(img, world.far_tone.take(i, mode="clip")[:, None, :], where=occ)
 
     # Facades with windows: window columns (per u) x window bands of each floor (per v).
-    dist = (d_mid - d)[:, None]
-    i = world.index(s[:, None] + dist * tan_az)
-    v = (hc + dist * el).astype(np.float32)
-    fl = v / world.floor_m
-    floor_i = np.clip(fl.astype(np.int32), 0, world.floor_gain.size - 1)
+    i, v = columns(d_mid)
+    fl = np.where(np.isfinite(v), v, 0) / np.float32(world.floor_m)
+    floor_i = np.minimum(fl.astype(np.int32), world.floor_gain.size - 1)
     frac = fl - np.floor(fl)
     a0, a1 = world.window_band
-    band = ((frac > a0) & (frac < a1) & (v > 0.8)) * world.floor_gain[floor_i]  # (B, H)
-    face = world.mid_tone[i][:, None, :] + band[:, :, None] * world.mid_window[i][:, None, :]
-    occ = (v[:, :, None] >= 0) & (v[:, :, None] < world.mid_height[i][:, None, :])
+    band = ((frac > a0) & (frac < a1) & (v > 0.8) & np.isfinite(v)) * world.floor_gain[floor_i]  # (B, H)
+    face = band[:, :, None] * world.mid_window.take(i, mode="clip")[:, None, :]
+    face += world.mid_tone.take(i, mode="clip")[:, None, :]
+    occ = v[:, :, None] < world.mid_height.take(i, mode="clip")[:, None, :]
     np.copyto(img, face, where=occ)
 
     # Near objects.
-    dist = (d_near - d)[:, None]
-    i = world.index(s[:, None] + dist * tan_az)
-    v = (hc + dist * el).astype(np.float32)
-    occ = (v[:, :, None] >= 0) & (v[:, :, None] < world.near_height[i][:, None, :])
-    np.copyto(img, world.near_tone[i][:, None, :], where=occ)
+    i, v = columns(d_near)
+    occ = v[:, :, None] < world.near_height.take(i, mode="clip")[:, None, :]
+    np.copyto(img, world.near_tone.take(i, mode="clip")[:, None, :], where=occ)
     return img
 
 
@@ -358,16 +364,16 @@ class DvsSensor:
         contrast_sigma: float = 0.03,
         refractory_us: int = 500,
         step_us: int = 10_000,
+        gain: float = 1.0,
     ) -> None:
         self.sensor_size = tuple(sensor_size)
         w, h = self.sensor_size
         c = np.clip(rng.normal(contrast, contrast_sigma, w * h), 0.25 * contrast, None)
-        self.inv_c = (1.0 / c).astype(np.float32)
+        self.inv_c = (gain / c).astype(np.float32)  # gain: scene contrast, log I -> gain*log I
         self.step_us = int(step_us)
         self.max_per_step = max(1, self.step_us // max(int(refractory_us), 1))
         self._ref: np.ndarray | None = None  # (P,) reference, threshold units
         self._last: np.ndarray | None = None  # (P,) last sample, threshold units
-        self._t_last: int | None = None
 
     def process(self, log_frames: np.ndarray, t0_us: int) -> np.ndarray:
         """Events for frames sampled at ``t0_us + k * step_us`` (k = 0..B-1), sorted.
@@ -393,7 +399,7 @@ class DvsSensor:
             b -= 1
             t_first += step
         if b == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool)
+            return np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, bool)
         ref = np.empty((b + 1, n_pix), np.float32)  # ref[k] = reference before sample k
         ref[0] = self._ref
         n = np.empty((b, n_pix), np.float32)
@@ -407,31 +413,40 @@ class DvsSensor:
 
         flat = np.flatnonzero(n != 0)
         if flat.size == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool)
-        kk = flat // n_pix
-        pp = flat - kk * n_pix
+            return np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, bool)
         nv = n.ravel()[flat]
+        count = np.abs(nv)
+        multi = count > 1
+        if multi.any():
+            # A pixel-step crossing several levels emits one event per level, the j-th
+            # (1-based) at crossing j - or at ceil(j * count / emit) when the refractory
+            # cap thins the burst.  Expanding them first keeps the rest one-per-event.
+            emit = np.minimum(count, self.max_per_step).astype(np.int64)
+            rep = np.repeat(np.arange(flat.size), emit)
+            starts = np.cumsum(emit) - emit
+            q = (np.arange(rep.size) - starts[rep] + 1).astype(np.float32)
+            capped = np.flatnonzero(emit[rep] < count[rep])
+            if capped.size:
+                jc = q[capped].astype(np.int64)
+                cnt = count[rep[capped]].astype(np.int64)
+                q[capped] = -((-jc * cnt) // emit[rep[capped]])
+            flat, nv = flat[rep], nv[rep]
+        else:
+            q = np.float32(1.0)
+        kk = flat // n_pix
+        pp = (flat - kk * n_pix).astype(np.int32)
         x1 = x.ravel()[flat]
         x0 = np.where(kk > 0, x.ravel()[np.maximum(flat - n_pix, 0)], last[pp])
-        r0 = ref.ravel()[flat]
-        count = np.abs(nv).astype(np.int64)
-        emit = np.minimum(count, self.max_per_step)
-        sign = np.sign(nv)
-        # The j-th emitted event (1-based) of a pixel-step stands for level crossing j, or
-        # ceil(j * count / emit) when the refractory cap thins a burst.
-        rep = np.repeat(np.arange(flat.size), emit)
-        starts = np.cumsum(emit) - emit
-        q = (np.arange(rep.size) - starts[rep] + 1).astype(np.float32)
-        capped = np.flatnonzero(emit[rep] < count[rep])
-        if capped.size:
-            jc = q[capped].astype(np.int64)
-            q[capped] = -((-jc * count[rep[capped]]) // emit[rep[capped]])
-        x0r = x0[rep]
-        frac = (r0[rep] + sign[rep] * q - x0r) / (x1[rep] - x0r)
+        on = nv > 0
+        sign = np.where(on, np.float32(1.0), np.float32(-1.0))
+        frac = (ref.ravel()[flat] + sign * q - x0) / (x1 - x0)
         np.clip(frac, 0.0, 1.0, out=frac)
         # Sample k of this call is at t_first + k*step; its crossings lie in the step before.
-        t = (t_first - step) + kk[rep] * step + np.minimum((frac * step).astype(np.int64), step - 1)
-        return t, pp[rep], sign[rep] > 0
+        offset = np.minimum((frac * step).astype(np.int64), step - 1)
+        t = kk * step
+        t += offset
+        t += t_first - step
+        return t, pp, on
 
 
 def _assemble(t: np.ndarray, pix: np.ndarray, on: np.ndarray, width: int, t_base: int) -> np.ndarray:
@@ -439,9 +454,9 @@ def _assemble(t: np.ndarray, pix: np.ndarray, on: np.ndarray, width: int, t_base
     order = _time_order(t - (int(t.min()) if t.size else t_base))
     ev = np.empty(t.size, EVENT_DTYPE)
     ev["t"] = t[order]
-    pix = pix[order]
-    ev["x"] = pix % width
-    ev["y"] = pix // width
+    y, x = np.divmod(pix[order].astype(np.int32), np.int32(width))
+    ev["x"] = x
+    ev["y"] = y
     ev["p"] = on[order]
     return ev
 
@@ -460,7 +475,7 @@ def _time_order(t_rel: np.ndarray) -> np.ndarray:
 def _noise_columns(rng: np.random.Generator, t0_us: int, t1_us: int, pixel_rates_hz: np.ndarray):
     """Poisson counts per pixel, uniform times, fair-coin polarity (unsorted columns)."""
     counts = rng.poisson(pixel_rates_hz * ((t1_us - t0_us) * 1e-6))
-    pix = np.repeat(np.arange(pixel_rates_hz.size), counts)
+    pix = np.repeat(np.arange(pixel_rates_hz.size, dtype=np.int32), counts)
     n = pix.size
     return rng.integers(t0_us, max(t1_us, t0_us + 1), n), pix, rng.random(n) < 0.5
 
@@ -505,8 +520,14 @@ def _wobble(rng: np.random.Generator, n: int, dt: float, amp: float, periods=(7.
     return amp * out / math.sqrt(len(periods) / 2)
 
 
-def speed_profile(rng: np.random.Generator, n_steps: int, config: RouteConfig, n_stops: int) -> np.ndarray:
-    """Speeds (m/s) per step: random targets every ``speed_knot_s``, smoothed, with stops."""
+def speed_profile(
+    rng: np.random.Generator, n_steps: int, config: RouteConfig, n_stops: int, *, stops_within_m: float | None = None
+) -> np.ndarray:
+    """Speeds (m/s) per step: random targets every ``speed_knot_s``, smoothed, with stops.
+
+    Stops are spread over the middle of the drive - of the first ``stops_within_m``
+    metres if given (a query profile is generated longer than it will be driven).
+    """
     dt = config.step_us * 1e-6
     lo, hi = config.speed_range_mps
     knot = max(1, int(config.speed_knot_s / dt))
@@ -517,10 +538,14 @@ def speed_profile(rng: np.random.Generator, n_steps: int, config: RouteConfig, n
         ramp = max(1, int(1.5 / dt))
         hold = int(config.stop_s / dt)
         env = np.ones(n_steps)
-        # Stops spread over the middle of the drive, each at a random spot in its slot.
+        span = n_steps
+        if stops_within_m is not None:
+            span = min(n_steps, int(np.searchsorted(np.cumsum(v * dt), stops_within_m)) + 1)
+        # Stops spread over the middle of the drive, each at a random spot in its slot;
+        # slowing down only delays arrival, so every stop happens before the end.
         slots = np.linspace(0.1, 0.9, n_stops + 1)
         for a, b in zip(slots[:-1], slots[1:]):
-            c = int(rng.uniform(a, b) * n_steps)
+            c = int(rng.uniform(a, b) * span)
             prof = np.concatenate([np.linspace(1, 0, ramp), np.zeros(hold), np.linspace(0, 1, ramp)])
             lo_i = max(0, c - ramp)
             seg = prof[: max(0, min(n_steps, lo_i + prof.size) - lo_i)]
@@ -551,23 +576,31 @@ def simulate(
     config: RouteConfig,
     rng: np.random.Generator,
     *,
+    camera_rng: np.random.Generator | None = None,
     block_steps: int = 100,
 ) -> np.ndarray:
-    """Render the motion through the world and return the sorted DVS + noise events."""
+    """Render the motion through the world and return the sorted DVS + noise events.
+
+    ``camera_rng`` draws the sensor's fixed pattern (threshold mismatch, per-pixel noise
+    rates, hot pixels): pass generators from one seed to drive the same camera twice.
+    ``rng`` draws everything that differs from run to run (the noise events).
+    """
     cam = Camera(tuple(config.sensor_size), config.fov_deg, config.camera_height_m)
+    camera_rng = rng if camera_rng is None else camera_rng
     sensor = DvsSensor(
         cam.sensor_size,
-        rng,
+        camera_rng,
         contrast=config.contrast,
         contrast_sigma=config.contrast_sigma,
         refractory_us=config.refractory_us,
         step_us=config.step_us,
+        gain=config.scene_contrast,
     )
     w, h = cam.sensor_size
     n_pix = w * h
-    rates = config.noise_hz * rng.lognormal(0.0, 0.5, n_pix)
-    rates *= config.noise_hz * n_pix / rates.sum() if rates.sum() > 0 else 0.0
-    hot = rng.choice(n_pix, size=min(config.hot_pixels, n_pix), replace=False) if config.hot_pixels else []
+    rates = camera_rng.lognormal(0.0, 0.5, n_pix)
+    rates *= config.noise_hz * n_pix / rates.sum()  # mean rate = noise_hz
+    hot = camera_rng.choice(n_pix, size=min(config.hot_pixels, n_pix), replace=False)
     rates[hot] = config.hot_pixel_rate_hz
     n = motion.s.size
     step = config.step_us
@@ -630,7 +663,8 @@ def generate_route(config: RouteConfig = RouteConfig()) -> RoutePair:
     if config.bin_us % config.step_us:
         raise ValueError("bin_us must be a multiple of step_us")
     root = np.random.SeedSequence(config.seed)
-    r_world, r_ref, r_query, r_line, r_sens_ref, r_sens_q = (np.random.default_rng(s) for s in root.spawn(6))
+    s_world, s_ref, s_query, s_line, s_noise_ref, s_noise_q, s_camera = root.spawn(7)
+    r_world, r_ref, r_query, r_line = (np.random.default_rng(x) for x in (s_world, s_ref, s_query, s_line))
     dt = config.step_us * 1e-6
     steps_per_bin = config.bin_us // config.step_us
     n_ref_bins = max(1, int(round(config.duration_s * 1e6 / config.bin_us)))
@@ -642,7 +676,7 @@ def generate_route(config: RouteConfig = RouteConfig()) -> RoutePair:
     # The query drives the same length at its own pace (in whole bins).
     lo = max(config.speed_range_mps[0], 0.5)
     n_max = int((length / lo + config.query_stops * (config.stop_s + 3.0) + 2) / dt) + steps_per_bin
-    v_q = speed_profile(r_query, n_max, config, config.query_stops)
+    v_q = speed_profile(r_query, n_max, config, config.query_stops, stops_within_m=length)
     s_q = np.cumsum(v_q * dt)
     steps = int(np.searchsorted(s_q, length)) + 1  # steps until the route's end is reached
     n_q_bins = min(max(1, -(-steps // steps_per_bin)), n_max // steps_per_bin)
@@ -651,8 +685,9 @@ def generate_route(config: RouteConfig = RouteConfig()) -> RoutePair:
 
     world = make_world(max(length, float(m_q.s[-1])) + 10.0, config, r_world)
     line = _centreline(config, r_line, max(length, float(m_q.s[-1])) + 20.0)
-    ev_ref = simulate(world, m_ref, config, r_sens_ref)
-    ev_q = simulate(world, m_q, config, r_sens_q)
+    # One camera, two drives: the same fixed pattern, fresh noise.
+    ev_ref = simulate(world, m_ref, config, np.random.default_rng(s_noise_ref), camera_rng=np.random.default_rng(s_camera))
+    ev_q = simulate(world, m_q, config, np.random.default_rng(s_noise_q), camera_rng=np.random.default_rng(s_camera))
     ref = _traverse(ev_ref, m_ref, config, line, n_ref_bins)
     qry = _traverse(ev_q, m_q, config, line, n_q_bins)
     return RoutePair(ref, qry, ground_truth(qry.s_at_bin, ref.s_at_bin, config.gt_tolerance_m), config)

@@ -64,3 +64,33 @@ def small_map_factory() -> Callable[..., PlaceMap]:
 def small_map(small_map_factory: Callable[..., PlaceMap]) -> PlaceMap:
     """A fresh small valid PlaceMap: 9 inputs, 12 features, 5 places."""
     return small_map_factory()
+
+
+# ----- toy place data and a map trained on it (tests/test_network.py, tests/test_chip.py) -----
+
+TOY_PLACES, TOY_INPUTS = 40, 49
+
+
+def _toy_places(seed: int = 123) -> tuple[np.ndarray, np.ndarray]:
+    """40 distinctive random 8-bit 7x7 patterns (flat) and queries = pattern + noise (sd 30)."""
+    rng = np.random.default_rng(seed)
+    ref = rng.integers(0, 256, (TOY_PLACES, TOY_INPUTS)).astype(np.float64)
+    qry = np.clip(np.rint(ref + rng.normal(0.0, 30.0, ref.shape)), 0, 255)
+    return ref, qry
+
+
+@pytest.fixture(scope="session")
+def toy_places() -> tuple[np.ndarray, np.ndarray]:
+    """``(references, queries)``, each (40 places, 49 inputs) event counts 0..255; query i is
+    reference i plus noise. Read-only: copy before changing."""
+    return _toy_places()
+
+
+@pytest.fixture(scope="session")
+def toy_map(toy_places) -> PlaceMap:
+    """A map trained, quantised and calibrated on ``toy_places`` (seed 0, input_scale 1/255).
+    Shared by the session: do not mutate."""
+    from lensd import pipeline
+    from lensd.network import TrainConfig
+
+    return pipeline.make_map(toy_places[0], TrainConfig(seed=0), input_scale=1.0 / 255.0)

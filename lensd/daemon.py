@@ -1,0 +1,535 @@
+"""``lensd run``: the daemon. Owns the device, localises once per bin, tells the world.
+
+One thread runs the loop: read spikes from the device, close every bin whose end the
+device watermark has passed (count -> scores -> online matcher -> place message), swap a
+pending map between two bins, publish power and status on their periods. zenoh's threads
+only hand work to it through bounded queues (map loads) or read published state (status),
+so nothing on the bus can stall localisation, and nothing in localisation blocks the bus.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import structlog
+
+from lensd import __version__, mapfile, pipeline, protocol, sdnotify
+from lensd.chip import count_spikes
+from lensd.config import EX_CONFIG, Config, ConfigError, load_config
+from lensd.device import Device, DeviceError, SimDevice, find_speck, source_from_events
+from lensd.matching import OnlineMatcher
+
+log = structlog.get_logger("lensd.daemon")
+
+
+# --- devices from configuration ---------------------------------------------------------
+
+def open_device(cfg: Config) -> Device:
+    """The configured device: ``speck`` (hardware), ``sim``, or ``auto``."""
+    backend = cfg.device.backend
+    if backend == "auto":
+        backend = "speck" if find_speck() else "sim"
+    if backend == "speck":
+        try:
+            from lensd import speck
+        except ImportError as e:
+            raise DeviceError(f"the speck backend is not available in this install: {e}") from None
+        return speck.open_speck(cfg.device.speck)
+    sim = cfg.device.sim
+    trace = sim.power_trace or None
+    if sim.source == "synthetic":
+        from lensd import demo
+
+        _, qpath = demo.demo_assets()
+        from lensd.events import read_events
+
+        src = source_from_events(read_events(qpath), loop=True, description="synthetic demo route")
+    elif sim.source == "events":
+        from lensd.events import read_events
+
+        src = source_from_events(read_events(sim.path), loop=sim.loop, description=f"events {Path(sim.path).name}")
+    elif sim.source == "frames":
+        from lensd import dataset
+        from lensd.device import EventSource, rate_coded_events
+
+        frames = dataset.load_frames(sim.path)
+        flat = frames.reshape(len(frames), -1) / 255.0
+        t, idx = rate_coded_events(flat, seed=sim.seed)
+        src = EventSource(t=t, idx=idx, duration_us=len(frames) * 1_000_000, loop=sim.loop,
+                          description=f"frames {Path(sim.path).name}", n_inputs=flat.shape[1])
+    else:  # config validation already refuses this
+        raise DeviceError(f"unknown sim source {sim.source!r}")
+    return SimDevice(src, speed=sim.speed, power_trace=trace)
+
+
+# --- maps -----------------------------------------------------------------------------
+
+@dataclass
+class MapCandidate:
+    origin: str  # "file:<path>", "remote", "startup", "demo"
+    data: bytes | None = None
+    path: Path | None = None
+    reply: "queue.Queue | None" = None  # where map/load waits for the outcome
+
+
+class MapWatcher:
+    """Polls the map directory for new or changed ``*.lensmap`` files (no inotify needed).
+
+    A file is offered once per (size, mtime); files are written by rename, so a file seen
+    under its final name is complete. Hidden files (``.name.tmp``) are ignored.
+    """
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+        self._seen: dict[Path, tuple[int, int]] = {}
+
+    def prime(self) -> list[Path]:
+        """Note everything present now; return it newest first."""
+        found = self._scan()
+        self._seen.update(found)
+        return sorted(found, key=lambda p: found[p][1], reverse=True)
+
+    def _scan(self) -> dict[Path, tuple[int, int]]:
+        out = {}
+        try:
+            entries = list(self.directory.iterdir())
+        except OSError:
+            return out
+        for p in entries:
+            if p.suffix != ".lensmap" or p.name.startswith("."):
+                continue
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            out[p] = (st.st_size, st.st_mtime_ns)
+        return out
+
+    def changed(self) -> list[Path]:
+        found = self._scan()
+        new = [p for p, sig in found.items() if self._seen.get(p) != sig]
+        self._seen = found
+        return sorted(new, key=lambda p: found[p][1])
+
+
+class Daemon:
+    def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None):
+        self.cfg = cfg
+        self.config_path = config_path
+        self.overrides = overrides or {}
+        self.stop_requested = threading.Event()
+        self.reload_requested = threading.Event()
+        self.pending: queue.Queue[MapCandidate] = queue.Queue(maxsize=4)
+        self.state = "starting"
+        self.counters = dict(bins=0, estimates=0, no_estimates=0, maps_loaded=0, maps_rejected=0, errors=0)
+        self.last_error: str | None = None
+        self.t_start = time.monotonic()
+        self.map: mapfile.PlaceMap | None = None
+        self.map_bytes: bytes | None = None
+        self.map_summary: dict | None = None
+        self.swap_ms: list[float] = []
+        self.device: Device | None = None
+        self.bus = None
+
+    # -- map handling ---------------------------------------------------------------
+
+    def _validate(self, cand: MapCandidate) -> tuple[mapfile.PlaceMap, bytes]:
+        data = cand.data
+        if data is None:
+            p = cand.path
+            size = p.stat().st_size
+            if size > self.cfg.map.max_bytes:
+                raise mapfile.MapError(f"{p}: {size} bytes is over the limit of {self.cfg.map.max_bytes}")
+            data = p.read_bytes()
+        m = mapfile.loads(data, max_bytes=self.cfg.map.max_bytes)
+        return m, data
+
+    def _install(self, cand: MapCandidate) -> bool:
+        """Validate and swap in a map; on any failure keep the old one. Returns success."""
+        t0 = time.perf_counter()
+        where = str(cand.path) if cand.path else cand.origin
+        try:
+            m, data = self._validate(cand)
+            self.device.load_map(m)  # raises DeviceError if it cannot run it (e.g. no fit)
+        except (mapfile.MapError, DeviceError, OSError) as e:
+            reason = str(e)
+            self.counters["maps_rejected"] += 1
+            self.last_error = f"map rejected ({where}): {reason}"
+            log.warning("map rejected", origin=where, reason=reason)
+            self._publish_map_event("rejected", where, None, reason, None)
+            if cand.reply is not None:
+                cand.reply.put(("rejected", None, reason, None))
+            if self.map is not None:  # the device keeps (or gets back) the old network
+                try:
+                    self.device.load_map(self.map)
+                except DeviceError:
+                    pass
+            return False
+        self.map, self.map_bytes = m, data
+        length = self.cfg.matcher.sequence_length or int(m.matching.get("sequence_length", 4))
+        self.matcher = OnlineMatcher(m.shape[2], length, top_k=self.cfg.matcher.top_k)
+        self.map_summary = protocol.map_summary(map_id=m.map_id, places=m.shape[2], shape=m.shape,
+                                                source=m.source, sequence_length=length, origin=where)
+        ms = (time.perf_counter() - t0) * 1000
+        self.swap_ms.append(ms)
+        self.counters["maps_loaded"] += 1
+        log.info("map loaded", map_id=m.map_id, origin=where, shape=list(m.shape), swap_ms=round(ms, 2))
+        self._publish_map_event("loaded", where, m.map_id, None, ms)
+        if cand.reply is not None:
+            cand.reply.put(("loaded", m.map_id, None, ms))
+        self._status_dirty = True
+        return True
+
+    def _initial_map(self) -> None:
+        cands = []
+        if self.cfg.map.file:
+            cands.append(MapCandidate("startup", path=Path(self.cfg.map.file)))
+        d = Path(self.cfg.map.dir)
+        self.watcher = MapWatcher(d)
+        cands += [MapCandidate("startup", path=p) for p in self.watcher.prime()]
+        for c in cands:
+            if self._install(c):
+                return
+        if self.cfg.map.demo_if_empty:
+            from lensd import demo
+
+            mp, _ = demo.demo_assets()
+            if self._install(MapCandidate("demo", path=mp)):
+                return
+        raise DeviceError(f"no usable map: none given, none valid in {d}, and the demo map is off")
+
+    # -- publishing ------------------------------------------------------------------
+
+    def _publish_map_event(self, event, origin, map_id, reason, swap_ms) -> None:
+        if self.bus is not None:
+            self._safe_put(self.pub_map_event, protocol.map_event_body(
+                event=event, origin=origin, map_id=map_id, reason=reason, swap_ms=swap_ms))
+
+    def _safe_put(self, pub, body) -> None:
+        try:
+            pub.put(body)
+        except Exception as e:  # noqa: BLE001 - telemetry must never stop localisation
+            self.counters["errors"] += 1
+            self.last_error = f"publish {pub.name}: {e}"
+            log.error("publish failed", key=pub.name, error=str(e))
+
+    def _rates(self) -> dict:
+        st = self.device.stats() if self.device else {}
+        up = max(time.monotonic() - self.t_start, 1e-6)
+        return {
+            "bins_per_s": self.counters["bins"] / up,
+            "input_events_per_s": st.get("input_events", 0) / up,
+            "output_spikes_per_s": st.get("output_spikes", 0) / up,
+        }
+
+    def status_body(self) -> dict:
+        return protocol.status_body(
+            state=self.state,
+            device=self.device.info() if self.device else {"backend": "none", "name": "", "detail": ""},
+            map=self.map_summary,
+            rates=self._rates(),
+            counters=dict(self.counters),
+            last_error=self.last_error,
+            uptime_s=time.monotonic() - self.t_start,
+            version=__version__,
+        )
+
+    def _publish_status(self) -> None:
+        self._safe_put(self.pub_status, self.status_body())
+        self._status_dirty = False
+        self._t_status = time.monotonic()
+
+    def _open_bus(self) -> None:
+        from lensd.bus import Bus, QueryError
+
+        self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id)
+        b = self.bus
+        self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE)
+        self.pub_pose = b.publisher(protocol.KEY_POSE, protocol.SCHEMA_POSE)
+        self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
+        self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
+        self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
+
+        def on_status(params, payload):
+            msg = protocol.stamp(self.status_body(), schema=protocol.SCHEMA_STATUS, robot_id=self.cfg.robot_id,
+                                 seq=max(self.pub_status.next_seq - 1, 0))  # as fresh as the last status sent
+            return protocol.encode(msg), protocol.encoding_for(protocol.SCHEMA_STATUS)
+
+        def on_map(params, payload):
+            if self.map is None:
+                raise QueryError("no map loaded")
+            if params.get("format") == "bytes" or params.get("bytes") in ("1", "true"):
+                return self.map_bytes, protocol.OCTET_STREAM
+            msg = protocol.stamp(dict(self.map_summary, **mapfile.summary(self.map)), schema=protocol.SCHEMA_MAPINFO,
+                                 robot_id=self.cfg.robot_id, seq=0)
+            return protocol.encode(msg), protocol.encoding_for(protocol.SCHEMA_MAPINFO)
+
+        def on_map_load(params, payload):
+            if not payload:
+                raise QueryError("map/load needs the .lensmap bytes as the query payload")
+            reply: queue.Queue = queue.Queue(maxsize=1)
+            try:
+                self.pending.put_nowait(MapCandidate("remote", data=bytes(payload), reply=reply))
+            except queue.Full:
+                raise QueryError("busy: map loads are already pending") from None
+            try:
+                event, map_id, reason, ms = reply.get(timeout=10.0)
+            except queue.Empty:
+                raise QueryError("the daemon did not take the map within 10 s") from None
+            msg = protocol.stamp(protocol.map_event_body(event=event, origin="remote", map_id=map_id, reason=reason,
+                                                         swap_ms=ms), schema=protocol.SCHEMA_MAP,
+                                 robot_id=self.cfg.robot_id, seq=0)
+            return protocol.encode(msg), protocol.encoding_for(protocol.SCHEMA_MAP)
+
+        b.queryable(protocol.KEY_STATUS, on_status)
+        b.queryable(protocol.KEY_MAP, on_map)
+        if self.cfg.map.allow_remote_load:
+            b.queryable(protocol.KEY_MAP_LOAD, on_map_load)
+        self.token = b.liveliness_token()
+
+    # -- the loop ----------------------------------------------------------------------
+
+    def _close_bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
+        m = self.map
+        counts = count_spikes(spikes, m.shape[2], t0, bin_us, 1)[0]
+        total = int(counts.sum())
+        if total < self.cfg.matcher.min_spikes:
+            single = np.zeros(m.shape[2])  # votes for nobody, keeps the sequence aligned
+        else:
+            single = pipeline.scores(m, counts[None, :].astype(np.float64), "chip")[0]
+        match = self.matcher.push(single)
+        self.counters["bins"] += 1
+        if total < self.cfg.matcher.min_spikes:
+            status, place = "no_estimate", None
+            self.counters["no_estimates"] += 1
+        else:
+            status = "warming_up" if match.warming_up else "ok"
+            place = match.place
+            self.counters["estimates"] += 1
+        p = m.places[place] if place is not None else None
+        body = protocol.place_body(
+            bin=self.bin_index, bin_start_us=t0, bin_end_us=t0 + bin_us, status=status,
+            place=place, name=p.name if p else None, position=p.position if p else None,
+            score=match.score if place is not None else None, margin=match.margin if place is not None else None,
+            top_k=match.top_k if place is not None else (), warmup=match.warming_up, bins_seen=match.bins,
+            sequence_length=self.matcher.length, spikes=total, map_id=m.map_id,
+        )
+        self._safe_put(self.pub_place, body)
+        self.bin_index += 1
+
+    def _reload(self) -> None:
+        sdnotify.reloading("reloading configuration and maps")
+        self.state = "reloading"
+        try:
+            cfg = load_config(self.config_path, self.overrides)
+            self.cfg = cfg  # bus and device settings take effect on restart; the rest now
+            log.info("configuration reloaded", path=self.config_path)
+        except ConfigError as e:
+            self.last_error = f"reload refused: {e}"
+            log.error("configuration reload refused; keeping the old one", error=str(e))
+        self.watcher = MapWatcher(Path(self.cfg.map.dir))
+        for p in self.watcher.prime()[:1]:
+            self._install(MapCandidate("reload", path=p))
+        self.state = "running"
+        self._status_dirty = True
+        sdnotify.ready("running")
+
+    def run(self) -> int:
+        cfg = self.cfg
+        self.device = open_device(cfg)
+        self._status_dirty = True
+        self._open_bus()
+        try:
+            self._initial_map()
+            bin_us = int(round(cfg.matcher.bin_s * 1e6))
+            self.bin_index = 0
+            bin_start = 0
+            buf: list[np.ndarray] = []
+            self.state = "running"
+            self._publish_status()
+            sdnotify.ready("localising")
+            wd = sdnotify.watchdog_interval_s()
+            t_wd = t_poll = t_power = time.monotonic()
+            stopping_at: int | None = None
+            while True:
+                spikes, wm = self.device.read(0.05)
+                if len(spikes):
+                    buf.append(spikes)
+                while wm >= bin_start + bin_us:  # close every bin the watermark has passed
+                    allsp = np.concatenate(buf) if buf else spikes[:0]
+                    end = bin_start + bin_us
+                    self._close_bin(allsp[allsp["t"] < end], bin_start, bin_us)
+                    rest = allsp[allsp["t"] >= end]
+                    buf = [rest] if len(rest) else []
+                    bin_start = end
+                    if stopping_at is not None:
+                        break
+                    if not self.pending.empty():  # swap between two bins
+                        self._install(self.pending.get_nowait())
+                        buf = []  # spikes of the old network past the bin: not the new map's
+                if stopping_at is not None and bin_start > stopping_at:
+                    break
+                if self.stop_requested.is_set() and stopping_at is None:
+                    self.state = "stopping"
+                    sdnotify.stopping("finishing the current bin")
+                    stopping_at = bin_start
+                    if getattr(self.device, "finished", False):
+                        break
+                now = time.monotonic()
+                if self.reload_requested.is_set():
+                    self.reload_requested.clear()
+                    self._reload()
+                if now - t_poll >= cfg.map.poll_s:
+                    t_poll = now
+                    for p in self.watcher.changed():
+                        try:
+                            self.pending.put_nowait(MapCandidate(f"file:{p}", path=p))
+                        except queue.Full:
+                            pass
+                if now - t_power >= cfg.power.period_s:
+                    t_power = now
+                    pw = self.device.power()
+                    if pw is not None:
+                        self._safe_put(self.pub_power, protocol.power_body(
+                            tracks=pw.tracks, source=pw.source, period_s=cfg.power.period_s))
+                if self._status_dirty or now - self._t_status >= cfg.zenoh.status_period_s:
+                    self._publish_status()
+                if wd and now - t_wd >= wd:
+                    t_wd = now
+                    sdnotify.watchdog()
+                if getattr(self.device, "finished", False) and self.pending.empty():
+                    if wm < bin_start + bin_us:
+                        # a finished recording: close the last partial bin and stop
+                        self.stop_requested.set()
+                        stopping_at = bin_start - 1
+            self.state = "stopping"
+            self._publish_status()
+            return 0
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self.bus is not None:
+            try:
+                self.bus.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.bus = None
+        if self.device is not None:
+            self.device.close()
+
+
+# --- command line -----------------------------------------------------------------------
+
+def _overrides(a) -> dict:
+    o: dict = {}
+    if a.robot_id:
+        o["robot_id"] = a.robot_id
+    if a.map:
+        o["map.file"] = a.map
+    if a.map_dir:
+        o["map.dir"] = a.map_dir
+    if a.device:
+        o["device.backend"] = a.device
+    if a.listen:
+        o["zenoh.listen"] = list(a.listen)
+    if a.connect:
+        o["zenoh.connect"] = list(a.connect)
+    if a.no_scouting:
+        o["zenoh.scouting"] = False
+    if a.speed is not None:
+        o["device.sim.speed"] = a.speed
+    if a.source:
+        o["device.sim.source"] = a.source
+    if a.source_path:
+        o["device.sim.path"] = a.source_path
+    if a.allow_remote_load:
+        o["map.allow_remote_load"] = True
+    if a.loop:
+        o["device.sim.loop"] = True
+    return o
+
+
+def cmd_run(a) -> int:
+    from lensd.log import configure_logging
+
+    overrides = _overrides(a)
+    try:
+        cfg = load_config(a.config, overrides)
+    except ConfigError as e:
+        print(f"lensd: bad configuration: {e}", file=sys.stderr)
+        return EX_CONFIG
+    configure_logging(cfg.log.level, cfg.log.format)
+    d = Daemon(cfg, a.config, overrides)
+    signal.signal(signal.SIGTERM, lambda *_: d.stop_requested.set())
+    signal.signal(signal.SIGINT, lambda *_: d.stop_requested.set())
+    signal.signal(signal.SIGHUP, lambda *_: d.reload_requested.set())
+    try:
+        return d.run()
+    except DeviceError as e:
+        log.error("device error", error=str(e))
+        print(f"lensd: {e}", file=sys.stderr)
+        return 69  # EX_UNAVAILABLE
+    except Exception as e:  # noqa: BLE001
+        from lensd.bus import BusError
+
+        if isinstance(e, BusError):
+            print(f"lensd: {e}", file=sys.stderr)
+            return 69
+        raise
+
+
+def cmd_push(a) -> int:
+    """``lensd map push MAP ROBOT_ID``: send a map to a daemon's map/load queryable."""
+    from lensd import mapfile as mf
+    from lensd.bus import Bus
+    from lensd.config import ZenohConfig
+
+    data = Path(a.file).read_bytes()
+    mf.loads(data)  # refuse locally what the daemon would refuse
+    zc = ZenohConfig(mode="client" if a.connect else "peer", listen=(), connect=tuple(a.connect or ()), scouting=not a.connect)
+    with Bus.open(zc) as bus:
+        replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_LOAD), payload=data, timeout=a.timeout)
+    if not replies:
+        print(f"lensd: no reply from {a.robot_id} (is map.allow_remote_load on?)", file=sys.stderr)
+        return 1
+    for r in replies:
+        try:
+            msg = r.decode(protocol.SCHEMA_MAP)
+        except Exception:  # noqa: BLE001
+            print(f"lensd: {a.robot_id} refused: {r.error_reason() if hasattr(r, 'error_reason') else r}", file=sys.stderr)
+            return 1
+        print(f"{a.robot_id}: map {msg.get('map_id')} {msg.get('event')}" + (f": {msg.get('reason')}" if msg.get("reason") else ""))
+        return 0 if msg.get("event") == "loaded" else 1
+    return 1
+
+
+def add_arguments(sub, map_sub) -> None:
+    r = sub.add_parser("run", help="run the daemon (software Speck on the demo route by default)")
+    r.add_argument("--config", help="TOML configuration (default: none; every key has a default)")
+    r.add_argument("--robot-id")
+    r.add_argument("--map", help="a .lensmap to load first")
+    r.add_argument("--map-dir", help="directory of maps, watched for new ones")
+    r.add_argument("--device", choices=("auto", "sim", "speck"))
+    r.add_argument("--listen", action="append", metavar="ENDPOINT")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT")
+    r.add_argument("--no-scouting", action="store_true", help="multicast scouting off")
+    r.add_argument("--speed", type=float, help="sim: times real time")
+    r.add_argument("--source", choices=("synthetic", "events", "frames"), help="sim: event source")
+    r.add_argument("--source-path", help="sim: event file or frame directory")
+    r.add_argument("--loop", action="store_true", help="sim: replay the event source forever")
+    r.add_argument("--allow-remote-load", action="store_true", help="serve map/load")
+    r.set_defaults(func=cmd_run)
+    p = map_sub.add_parser("push", help="send a map to a running daemon (needs map.allow_remote_load)")
+    p.add_argument("file", metavar="MAP")
+    p.add_argument("robot_id")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT")
+    p.add_argument("--timeout", type=float, default=10.0)
+    p.set_defaults(func=cmd_push)

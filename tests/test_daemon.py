@@ -1,0 +1,178 @@
+"""End-to-end: the daemon as a subprocess on loopback, a zenoh subscriber in the test."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lensd import mapfile, protocol, synth
+from lensd.bus import Bus
+from lensd.config import ZenohConfig
+from lensd.demo import train_route_map
+from lensd.events import write_events_npz
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def route(tmp_path_factory):
+    """A short synthetic route: a trained map, a second map, and query events."""
+    d = tmp_path_factory.mktemp("route")
+    pair = synth.generate_route(synth.RouteConfig(seed=3, duration_s=20.0))
+    m = train_route_map(pair, sequence_length=3)
+    m2 = train_route_map(pair, seed=1, sequence_length=3)
+    mapfile.save(m, d / "a.lensmap")
+    mapfile.save(m2, d / "b.lensmap")
+    write_events_npz(d / "query.npz", pair.query.events)
+    return d, m.map_id, m2.map_id
+
+
+def start_daemon(route_dir: Path, tmp: Path, robot="r1", port=None, extra=(), speed=10.0):
+    port = port or free_port()
+    maps = tmp / f"maps-{robot}"
+    maps.mkdir(exist_ok=True)
+    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp / "cache"), PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "lensd", "run", "--robot-id", robot, "--listen", f"tcp/127.0.0.1:{port}",
+           "--no-scouting", "--map", str(route_dir / "a.lensmap"), "--map-dir", str(maps), "--device", "sim",
+           "--source", "events", "--source-path", str(route_dir / "query.npz"), "--speed", str(speed), "--loop", *extra]
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    return p, port, maps
+
+
+def client(port: int) -> Bus:
+    return Bus.open(ZenohConfig(mode="client", listen=(), connect=(f"tcp/127.0.0.1:{port}",), scouting=False))
+
+
+class Collector:
+    """One subscription, one list of (key, message); wait for conditions on it."""
+
+    def __init__(self, bus: Bus, key: str):
+        self.got: list = []
+        bus.subscribe(key, lambda r: self.got.append((r.key, r.decode())))
+
+    def wait(self, until, timeout: float = 30.0) -> bool:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if until(list(self.got)):
+                return True
+            time.sleep(0.05)
+        return False
+
+
+def collect(bus: Bus, key: str, until, timeout: float = 30.0):
+    c = Collector(bus, key)
+    c.wait(until, timeout)
+    return list(c.got)
+
+
+def connect_when_up(port: int, timeout: float = 30.0) -> Bus:
+    t0 = time.monotonic()
+    while True:
+        try:
+            return client(port)
+        except Exception:
+            if time.monotonic() - t0 > timeout:
+                raise
+            time.sleep(0.2)
+
+
+def stop(p: subprocess.Popen) -> tuple[int, float, str]:
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGTERM)
+    try:
+        out, _ = p.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, _ = p.communicate()
+    return p.returncode, time.monotonic() - t0, out.decode(errors="replace")
+
+
+def places(got):
+    return [m for k, m in got if k.endswith("/place")]
+
+
+def test_places_arrive_with_increasing_seq_and_sigterm_exits_cleanly(route, tmp_path):
+    d, map_a, _ = route
+    p, port, _ = start_daemon(d, tmp_path)
+    try:
+        with connect_when_up(port) as bus:
+            got = collect(bus, "lensd/r1/**", lambda g: len(places(g)) >= 8 and any(k.endswith("/power") for k, _ in g))
+            status = [r.decode(protocol.SCHEMA_STATUS) for r in bus.get("lensd/r1/status", timeout=3)]
+    finally:
+        rc, dt, out = stop(p)
+    pl = places(got)
+    assert len(pl) >= 8, out
+    seqs = [m["seq"] for m in pl]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert np.all(np.diff(seqs) == 1)
+    assert all(m["map_id"] == map_a and m["robot_id"] == "r1" for m in pl)
+    assert {m["status"] for m in pl} <= {"ok", "warming_up", "no_estimate"}
+    assert any(m["status"] == "ok" and m["place"] is not None for m in pl)
+    bins = [m["bin"] for m in pl]
+    assert np.all(np.diff(bins) == 1)
+    assert status and status[0]["state"] == "running" and status[0]["map"]["map_id"] == map_a
+    assert any(k.endswith("/power") for k, _ in got)
+    assert rc == 0, out
+    assert dt < 2.0, f"SIGTERM took {dt:.2f} s"
+
+
+def test_dropped_map_swaps_without_gap_and_corrupt_map_is_rejected(route, tmp_path):
+    d, map_a, map_b = route
+    p, port, maps = start_daemon(d, tmp_path)
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 3)
+            # a corrupt map: rejected, the old one keeps serving
+            data = bytearray((d / "b.lensmap").read_bytes())
+            data[200] ^= 0xFF
+            (maps / "broken.lensmap").write_bytes(bytes(data))
+            assert c.wait(lambda g: any(k.endswith("map/event") and m["event"] == "rejected" for k, m in g))
+            # a good one, written by rename as a map tool must
+            tmp = maps / ".b.tmp"
+            shutil.copy(d / "b.lensmap", tmp)
+            os.replace(tmp, maps / "b.lensmap")
+            assert c.wait(lambda g: sum(1 for k, m in g if k.endswith("/place") and m["map_id"] == map_b) >= 3)
+            got = list(c.got)
+    finally:
+        rc, _, out = stop(p)
+    events = [m for k, m in got if k.endswith("map/event")]
+    rejected = [e for e in events if e["event"] == "rejected"]
+    loaded = [e for e in events if e["event"] == "loaded"]
+    assert rejected and "broken.lensmap" in rejected[0]["origin"] and rejected[0]["reason"], events
+    assert loaded and loaded[-1]["map_id"] == map_b and loaded[-1]["swap_ms"] < 1000
+    pl = places(got)
+    seqs = [m["seq"] for m in pl]
+    assert np.all(np.diff(seqs) == 1), seqs  # no bin lost across the rejection or the swap
+    ids = [m["map_id"] for m in pl]
+    first_b = ids.index(map_b)
+    assert set(ids[:first_b]) == {map_a} and set(ids[first_b:]) == {map_b}
+    assert rc == 0, out
+
+
+def test_bad_config_exits_78(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[matcher]\ntop_k = 0\n")
+    r = subprocess.run([sys.executable, "-m", "lensd", "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 78
+    assert "matcher.top_k" in r.stderr
+
+
+def test_unknown_config_key_exits_78(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[matcher]\nsequence_lenght = 4\n")
+    r = subprocess.run([sys.executable, "-m", "lensd", "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 78
+    assert "sequence_lenght" in r.stderr
