@@ -40,8 +40,9 @@ each was reproduced on eclipse-zenoh 1.10.2 before being designed around:
    ``zenoh.try_init_log_from_env`` has been called (without either, zenoh 1.10's
    Rust side logs nothing, whatever ``RUST_LOG`` says). Under systemd stdout is our
    JSON log stream, so lensd never calls them. To debug zenoh itself, run lensd in a
-   terminal with ``LENSD_ZENOH_LOG=debug`` (any RUST_LOG filter): :func:`Bus.open`
-   then turns zenoh's logging on, knowing that its lines will be interleaved with ours.
+   terminal with ``LENSD_ZENOH_LOG=debug`` (a RUST_LOG-style filter; ``RUST_LOG``, if
+   also set, wins): :meth:`Bus.open` then turns zenoh's logging on, knowing that its
+   lines, on stdout, will be interleaved with ours.
 
 Late joiners: each :meth:`Bus.publisher` also declares a queryable on its own key that
 answers with the last message published, so ``get("lensd/*/place")`` returns every
@@ -237,7 +238,8 @@ class Publisher:
             raise ValueError(f"unknown schema {schema!r}")
         self.name = name
         self.schema = schema
-        self.key = bus.key(name)
+        self.key = bus.key(name)  # raises without a robot_id
+        self.robot_id: str = bus.robot_id or ""
         self.encoding = protocol.encoding_for(schema)
         self._bus = bus
         self._lock = threading.Lock()
@@ -262,7 +264,7 @@ class Publisher:
         must not stop estimating places because nobody can hear it.
         """
         with self._lock:
-            msg = protocol.stamp(body, self.schema, self._bus.robot_id, self._seq)
+            msg = protocol.stamp(body, self.schema, self.robot_id, self._seq)
             data = protocol.encode(msg)
             self._seq += 1
             self._last, self._last_bytes = msg, data
@@ -285,9 +287,12 @@ class Publisher:
     def has_subscribers(self) -> bool:
         """Whether any subscriber (here or remote) currently matches this key."""
         try:
-            return bool(self._pub.matching_status.matching)
+            status: Any = self._pub.matching_status
         except zenoh.ZError:
             return False
+        # zenoh-python 1.10 returns a MatchingStatus object (always truthy) although
+        # its stub says bool: read .matching when there is one.
+        return bool(getattr(status, "matching", status))
 
     @property
     def next_seq(self) -> int:
@@ -439,13 +444,10 @@ class Bus:
         """
         _maybe_enable_zenoh_log()
         try:
-            session = zenoh.open(zenoh_config(zcfg))
+            session = zenoh.open(zenoh_config(zcfg))  # zenoh_config can raise on a bad endpoint
         except zenoh.ZError as exc:
             raise BusError(f"cannot open zenoh session ({zcfg.mode}): {_short(exc)}") from None
-        bus = cls(session, robot_id, zcfg.key_prefix if prefix is None else prefix)
-        listen = [] if zcfg.mode == "client" else list(zcfg.listen)
-        _log.debug("bus open", zid=bus.zid, mode=zcfg.mode, listen=listen, connect=list(zcfg.connect))
-        return bus
+        return cls(session, robot_id, zcfg.key_prefix if prefix is None else prefix)
 
     # -- state ---------------------------------------------------------------------
 
@@ -499,7 +501,7 @@ class Bus:
 
         def serve(query: zenoh.Query) -> None:
             try:
-                params = {k: v for k, v in query.parameters}
+                params = _params(query.parameters)
                 payload = query.payload.to_bytes() if query.payload is not None else None
                 result = handler(params, payload)
                 if result is not None:
@@ -629,6 +631,8 @@ class Bus:
         No consolidation: with ``lensd/*/status`` each robot's reply comes back.
         """
         self._check_open()
+        if isinstance(params, Mapping):
+            params = {str(k): str(v) for k, v in params.items()}
         selector = zenoh.Selector(keyexpr, zenoh.Parameters(params)) if params else zenoh.Selector(keyexpr)
         kwargs: dict[str, Any] = {}
         if payload is not None:
@@ -672,7 +676,6 @@ class Bus:
             self.session.close()
         except zenoh.ZError as exc:
             _log.debug("session close failed", error=str(exc))
-        _log.debug("bus closed", zid=self.zid)
 
     def __enter__(self) -> Bus:
         return self
@@ -692,6 +695,11 @@ def _guarded(fn: Callable[[Any], None], stats: Stats, what: str) -> Callable[[An
             _log.exception("bus handler failed", key=what)
 
     return call
+
+
+def _params(parameters: Any) -> dict[str, str]:
+    """zenoh Parameters -> dict (a repeated name keeps its last value)."""
+    return {str(k): str(v) for k, v in iter(parameters)}
 
 
 def _short(exc: BaseException) -> str:

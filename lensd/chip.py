@@ -386,3 +386,21 @@ def check_network_fit(inputs: int, features: int, places: int, preprocessing=Non
             rw, rh = preprocessing.roi_size
             sel = (rw, rh, preprocessing.stride)
     return check_fit(lens_layers(inputs, features, places, shape, sel))
+
+
+def run_events(chip: ChipNetwork, t: np.ndarray, idx: np.ndarray, n_bins: int, bin_us: int = 1_000_000,
+               step_us: int = 10_000, chunk_bins: int = 16) -> np.ndarray:
+    """Drive a fresh :class:`SoftSpeck` with input events; output counts per bin (n_bins, P).
+
+    The event path counterpart of :func:`run_frames`: state carries across bins, as in the
+    daemon. Events are fed a few bins at a time to bound memory.
+    """
+    sp = SoftSpeck(chip, step_us=step_us)
+    out = np.zeros((n_bins, chip.shape[2]), np.int32)
+    t = np.asarray(t, dtype=np.int64)
+    for b0 in range(0, n_bins, chunk_bins):
+        a, b = np.searchsorted(t, [b0 * bin_us, (b0 + chunk_bins) * bin_us])
+        spikes = sp.feed(t[a:b], idx[a:b])
+        n = min(chunk_bins, n_bins - b0)
+        out[b0 : b0 + n] = count_spikes(spikes, chip.shape[2], b0 * bin_us, bin_us, n)
+    return out

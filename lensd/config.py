@@ -305,7 +305,7 @@ def all_keys(cls: type = Config, prefix: str = "") -> list[str]:
     hints = typing.get_type_hints(cls)
     for f in fields(cls):
         t = hints[f.name]
-        if is_dataclass(t):
+        if isinstance(t, type) and is_dataclass(t):
             out.extend(all_keys(t, prefix + f.name + "."))
         else:
             out.append(prefix + f.name)

@@ -137,6 +137,8 @@ class Daemon:
         self.swap_ms: list[float] = []
         self.device: Device | None = None
         self.bus = None
+        self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
+        self._closed_mono = 0.0
 
     # -- map handling ---------------------------------------------------------------
 
@@ -173,17 +175,18 @@ class Daemon:
                     pass
             return False
         self.map, self.map_bytes = m, data
+        self.map_id = m.map_id  # computed from the serialisation: once per map, not per bin
         length = self.cfg.matcher.sequence_length or int(m.matching.get("sequence_length", 4))
         self.matcher = OnlineMatcher(m.shape[2], length, top_k=self.cfg.matcher.top_k)
-        self.map_summary = protocol.map_summary(map_id=m.map_id, places=m.shape[2], shape=m.shape,
+        self.map_summary = protocol.map_summary(map_id=self.map_id, places=m.shape[2], shape=m.shape,
                                                 source=m.source, sequence_length=length, origin=where)
         ms = (time.perf_counter() - t0) * 1000
         self.swap_ms.append(ms)
         self.counters["maps_loaded"] += 1
-        log.info("map loaded", map_id=m.map_id, origin=where, shape=list(m.shape), swap_ms=round(ms, 2))
-        self._publish_map_event("loaded", where, m.map_id, None, ms)
+        log.info("map loaded", map_id=self.map_id, origin=where, shape=list(m.shape), swap_ms=round(ms, 2))
+        self._publish_map_event("loaded", where, self.map_id, None, ms)
         if cand.reply is not None:
-            cand.reply.put(("loaded", m.map_id, None, ms))
+            cand.reply.put(("loaded", self.map_id, None, ms))
         self._status_dirty = True
         return True
 
@@ -227,6 +230,9 @@ class Daemon:
             "bins_per_s": self.counters["bins"] / up,
             "input_events_per_s": st.get("input_events", 0) / up,
             "output_spikes_per_s": st.get("output_spikes", 0) / up,
+            # CPU share of one core: all of the process, and inside the device (sim chip)
+            "cpu_total": time.process_time() / up,
+            "cpu_device": self.cpu_device_s / up,
         }
 
     def status_body(self) -> dict:
@@ -239,6 +245,7 @@ class Daemon:
             last_error=self.last_error,
             uptime_s=time.monotonic() - self.t_start,
             version=__version__,
+            cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
         )
 
     def _publish_status(self) -> None:
@@ -251,7 +258,8 @@ class Daemon:
 
         self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id)
         b = self.bus
-        self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE)
+        # express: a place message goes out at once, not batched with what follows
+        self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
         self.pub_pose = b.publisher(protocol.KEY_POSE, protocol.SCHEMA_POSE)
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
         self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
@@ -298,6 +306,7 @@ class Daemon:
 
     def _close_bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
         m = self.map
+        self._closed_mono = time.monotonic()  # the moment the bin is known complete
         counts = count_spikes(spikes, m.shape[2], t0, bin_us, 1)[0]
         total = int(counts.sum())
         if total < self.cfg.matcher.min_spikes:
@@ -319,7 +328,8 @@ class Daemon:
             place=place, name=p.name if p else None, position=p.position if p else None,
             score=match.score if place is not None else None, margin=match.margin if place is not None else None,
             top_k=match.top_k if place is not None else (), warmup=match.warming_up, bins_seen=match.bins,
-            sequence_length=self.matcher.length, spikes=total, map_id=m.map_id,
+            sequence_length=self.matcher.length, spikes=total, map_id=self.map_id,
+            closed_mono=self._closed_mono,
         )
         self._safe_put(self.pub_place, body)
         self.bin_index += 1
@@ -359,7 +369,9 @@ class Daemon:
             t_wd = t_poll = t_power = time.monotonic()
             stopping_at: int | None = None
             while True:
+                c0 = time.thread_time()  # this thread only: the device runs in it
                 spikes, wm = self.device.read(0.05)
+                self.cpu_device_s += time.thread_time() - c0
                 if len(spikes):
                     buf.append(spikes)
                 while wm >= bin_start + bin_us:  # close every bin the watermark has passed

@@ -231,7 +231,9 @@ class SimDevice(Device):
         if self._chip is None:
             raise DeviceError("no map loaded")
         target = self.now_us()
-        if target <= self._t_dev:
+        if target < self._t_dev + self.chunk_us:
+            # less than a chunk is due: wait for one (or the timeout) instead of spinning on
+            # slivers of device time
             wait = (self._t_dev + self.chunk_us - target) / (self.speed * 1e6)
             time.sleep(max(0.0, min(timeout_s, wait)))
             target = self.now_us()

@@ -636,26 +636,36 @@ class FrontEnd:
         """Sensor events -> (t int64, idx int32) of the events reaching the network input.
 
         ``hot_mask`` overrides the per-call hot-pixel decision (e.g. from a
-        :class:`HotPixelTracker`); otherwise it is computed from ``ev`` itself.
+        :class:`HotPixelTracker`); otherwise it is computed from ``ev`` itself, as count /
+        ``duration_us`` (default: the span of ``ev``, at least 1 s).  Passing a short
+        chunk's own length (tens of ms) makes a busy edge look hot - feed live chunks
+        through a tracker instead.
         """
-        w = self.sensor_size[0]
-        flat = ev["y"].astype(np.int32)
-        flat *= w
-        flat += ev["x"]
-        if ev.size and (int(ev["x"].max()) >= w or int(ev["y"].max()) >= self.sensor_size[1]):
+        w, h = self.sensor_size
+        if ev.size and (int(ev["x"].max()) >= w or int(ev["y"].max()) >= h):
             raise EventError(f"events beyond sensor size {self.sensor_size}")
         lut = self._lut
+        if hot_mask is not None:
+            lut = np.where(np.asarray(hot_mask).ravel(), -1, lut).astype(np.int32)
+        flat = ev["y"].astype(np.intp)
+        flat *= w
+        flat += ev["x"]
+        idx = np.take(lut, flat)
+        sel = np.flatnonzero(idx >= 0)
+        t, idx = ev["t"][sel], idx[sel]
         if hot_mask is None and self.hot_pixel_hz is not None:
-            counts = np.bincount(flat, minlength=lut.size)
+            # Muting only matters for pixels that survive selection, and selection maps
+            # those one-to-one onto inputs, so counting per input gives the same decision
+            # as counting the whole sensor - at 1/164 of the cost.
             if duration_us is None:
                 span = int(ev["t"][-1] - ev["t"][0]) if ev.size else 0
                 duration_us = max(span, DEFAULT_HOT_WINDOW_US)
-            hot_mask = counts > self.hot_pixel_hz * (duration_us / 1e6)
-        if hot_mask is not None:
-            lut = np.where(np.asarray(hot_mask).ravel(), -1, lut).astype(np.int32)
-        idx = lut[flat]
-        keep = idx >= 0
-        return ev["t"][keep], idx[keep]
+            counts = np.bincount(idx, minlength=self.n_inputs)
+            hot = counts > self.hot_pixel_hz * (duration_us / 1e6)
+            if hot.any():
+                keep = ~hot[idx]
+                t, idx = t[keep], idx[keep]
+        return t, idx
 
     def frames(
         self,

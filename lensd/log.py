@@ -67,7 +67,7 @@ class JournalJSONRenderer:
 
     def __call__(self, logger: Any, method_name: str, event_dict: dict[str, Any]) -> str:
         level = str(event_dict.get("level", method_name)).lower()
-        head = {k: event_dict[k] for k in ("timestamp", "level", "logger", "event") if k in event_dict}
+        head: dict[str, Any] = {k: event_dict[k] for k in ("timestamp", "level", "logger", "event") if k in event_dict}
         ordered = {**head, **{k: v for k, v in event_dict.items() if k not in head}}
         line = json.dumps(ordered, default=repr, ensure_ascii=False)
         if self.priority_prefix:

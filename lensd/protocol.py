@@ -371,15 +371,18 @@ def stamp(
     wall: float | None = None,
     mono: float | None = None,
 ) -> dict[str, Any]:
-    """Header + body as one plain dict (header fields win over any in ``body``)."""
-    msg = to_plain(dict(body))
-    msg.update(
-        schema=schema,
-        robot_id=robot_id,
-        seq=int(seq),
-        stamp=time.time() if wall is None else float(wall),
-        mono=time.monotonic() if mono is None else float(mono),
-    )
+    """Header + body as one plain dict, header first (header fields win over any in
+    ``body``). ``wall``/``mono`` default to now."""
+    msg: dict[str, Any] = {
+        "schema": schema,
+        "robot_id": robot_id,
+        "seq": int(seq),
+        "stamp": time.time() if wall is None else float(wall),
+        "mono": time.monotonic() if mono is None else float(mono),
+    }
+    for k, v in to_plain(dict(body)).items():
+        if k not in msg:
+            msg[k] = v
     return msg
 
 
@@ -411,6 +414,12 @@ def decode(payload: bytes, expected_schema: str | None = None, *, max_bytes: int
         raise ProtocolError(NOT_MAP, f"expected a map, got {type(obj).__name__}")
     validate(obj, expected_schema)
     return obj
+
+
+def wants_map_bytes(params: Mapping[str, str]) -> bool:
+    """Whether a ``map`` query asks for the raw .lensmap file rather than the summary:
+    ``map?format=bytes`` or ``map?bytes=1`` (also ``bytes=true``, bare ``bytes``)."""
+    return params.get("format") == "bytes" or params.get("bytes", "0").lower() in ("1", "true", "yes", "")
 
 
 def error_body(error: str, reason: str, key_expr: str) -> dict[str, Any]:

@@ -14,14 +14,17 @@ which is what makes rendering a 16k-pixel image per time step cheap.  Image colu
 sees layer ``l`` at ``u = s + (D_l - d) * tan(theta_c + heading)`` (``d`` = lateral
 offset towards the facades), row ``r`` at height ``v = h + (D_l - d) * tan(elevation_r +
 pitch)``; the painter's algorithm (far to near, each layer only above the ground) gives
-occlusion and parallax.
+occlusion and parallax.  Rendering treats the street as straight; the place positions
+(``Traverse.place_positions``) follow a gently curving centreline so that maps get real
+looking (x, y) coordinates.
 
 Sensor.  The standard log-intensity DVS model: each pixel keeps a reference log
 intensity and emits one ON/OFF event per contrast threshold ``C_px`` crossed (several per
 step if need be, the reference moving by ``C_px`` each), ``C_px ~ N(contrast,
 contrast_sigma)`` per pixel; at most ``step_us // refractory_us`` events per pixel per
 step; plus Poisson background activity (per-pixel rates log-normally spread around
-``noise_hz``) and ``hot_pixels`` pixels firing at ``hot_pixel_rate_hz``.
+``noise_hz``) and ``hot_pixels`` pixels firing at ``hot_pixel_rate_hz``.  Both drives
+use one camera: the same threshold mismatch, noise rates and hot pixels, fresh noise.
 
 Time step trade-off.  Frames are rendered every ``step_us`` (default 10 ms) and event
 times are interpolated linearly between a pixel's two samples at the exact level
@@ -30,11 +33,16 @@ at 10 ms the nearest texture (ground at ~2.6 m, 8 m/s) moves ~3 px per step, so 
 ground texture is band-limited (smoothed) to keep it from aliasing, and the counts per
 1 s bin - what LENS maps from - are unaffected.  Sub-step timing is approximate; the
 refractory period is enforced only as a per-step cap.
+
+Difficulty (default config, seed 0): ~107k events/s; on the 10x10 input frames single-
+frame SAD finds the right place (+-2) for ~40% of queries (chance ~3%) - speed changes
+scale the counts, offsets shift the view - while a 10-frame sequence matcher gets ~78%.
 """
 from __future__ import annotations
 
 import json
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -44,7 +52,9 @@ from lensd.events import EVENT_DTYPE, FrontEnd, empty_events, write_events_npz
 from lensd.frames import write_png_gray
 from lensd.mapfile import Preprocessing
 
-# Counts per selected input pixel per 1 s bin -> 8-bit grey: value = min(255, count * FRAME_SCALE).
+# Counts per selected input pixel per 1 s bin -> 8-bit grey: min(255, count * FRAME_SCALE).
+# 8 puts the default route's 99th percentile (~29 events) near 232, like the Brisbane
+# frames' (~237); under 1% of pixels saturate.
 FRAME_SCALE = 8
 
 
@@ -94,7 +104,7 @@ class RouteConfig:
 class Traverse:
     """One drive along the route: its events and where the camera was at each 1 s bin."""
 
-    events: np.ndarray  # EVENT_DTYPE, sorted
+    events: np.ndarray = field(repr=False)  # EVENT_DTYPE, sorted
     place_positions: np.ndarray  # (n_places, 2) float64, camera (x, y) metres at bin centres
     s_at_bin: np.ndarray  # (n_places,) along-track position at bin centres
     duration_us: int
@@ -140,12 +150,6 @@ class World:
     window_band: tuple[float, float] = (0.3, 0.8)  # of each floor
     floor_gain: np.ndarray = field(default_factory=lambda: np.ones(16, np.float32))
     sky: float = 1.2
-
-    def index(self, u: np.ndarray) -> np.ndarray:
-        n = self.far_height.shape[0]
-        i = ((u - np.float32(self.u0)) * np.float32(1.0 / self.du)).astype(np.int32)
-        np.clip(i, 0, n - 1, out=i)
-        return i
 
 
 def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
@@ -658,8 +662,12 @@ def ground_truth(s_query: np.ndarray, s_ref: np.ndarray, tolerance_m: float = 0.
     return gt
 
 
-def generate_route(config: RouteConfig = RouteConfig()) -> RoutePair:
-    """A mapping and a localisation traverse of one synthetic street (deterministic)."""
+def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> RoutePair:
+    """A mapping and a localisation traverse of one synthetic street (deterministic).
+
+    ``workers`` > 1 simulates the two traverses in threads (numpy releases the GIL in
+    the heavy array work); each has its own generators, so the bytes do not depend on it.
+    """
     if config.bin_us % config.step_us:
         raise ValueError("bin_us must be a multiple of step_us")
     root = np.random.SeedSequence(config.seed)
@@ -686,8 +694,18 @@ def generate_route(config: RouteConfig = RouteConfig()) -> RoutePair:
     world = make_world(max(length, float(m_q.s[-1])) + 10.0, config, r_world)
     line = _centreline(config, r_line, max(length, float(m_q.s[-1])) + 20.0)
     # One camera, two drives: the same fixed pattern, fresh noise.
-    ev_ref = simulate(world, m_ref, config, np.random.default_rng(s_noise_ref), camera_rng=np.random.default_rng(s_camera))
-    ev_q = simulate(world, m_q, config, np.random.default_rng(s_noise_q), camera_rng=np.random.default_rng(s_camera))
+    jobs = [(m_ref, s_noise_ref), (m_q, s_noise_q)]
+
+    def run(job) -> np.ndarray:
+        motion, noise_seed = job
+        rng, cam_rng = np.random.default_rng(noise_seed), np.random.default_rng(s_camera)
+        return simulate(world, motion, config, rng, camera_rng=cam_rng)
+
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=min(workers, 2)) as pool:
+            ev_ref, ev_q = pool.map(run, jobs)
+    else:
+        ev_ref, ev_q = map(run, jobs)
     ref = _traverse(ev_ref, m_ref, config, line, n_ref_bins)
     qry = _traverse(ev_q, m_q, config, line, n_q_bins)
     return RoutePair(ref, qry, ground_truth(qry.s_at_bin, ref.s_at_bin, config.gt_tolerance_m), config)
@@ -700,7 +718,10 @@ def generate_route(config: RouteConfig = RouteConfig()) -> RoutePair:
 
 def input_frames(traverse: Traverse, config: RouteConfig, front_end: FrontEnd | None = None) -> np.ndarray:
     """(n_places, H_in, W_in) int32 counts on the front end's input grid, one per bin."""
-    fe = front_end or FrontEnd.from_preprocessing(Preprocessing(sensor_size=tuple(config.sensor_size), bin_us=config.bin_us))
+    if front_end is None:
+        p = Preprocessing(sensor_size=tuple(config.sensor_size), bin_us=config.bin_us)
+        front_end = FrontEnd.from_preprocessing(p)
+    fe = front_end
     return fe.frames(traverse.events, config.bin_us, t0=0, n_bins=traverse.n_places)
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import queue
 import sys
 import time
@@ -205,7 +206,7 @@ _WIDTH = {"ROBOT": 16, "STATE": 9, "PLACE": 24, "SCORE": 13, "POSE": 16, "MAP": 
 
 
 def table_rows(state: WatchState, now: float) -> list[tuple[str, ...]]:
-    rows = []
+    rows: list[tuple[str, ...]] = []
     for rid in sorted(state.robots):
         v = state.robots[rid]
         rows.append(
@@ -380,6 +381,9 @@ def watch_main(args: argparse.Namespace, out: TextIO | None = None, err: TextIO 
         return _watch_loop(args, events, out, err)
     except KeyboardInterrupt:
         return EXIT_OK
+    except BrokenPipeError:  # lensd watch --json | head
+        _silence(out)
+        return EXIT_OK
     finally:
         bus.close()
 
@@ -419,7 +423,7 @@ def _handle(ev: tuple[Any, ...], state: WatchState, args: argparse.Namespace, ou
         _, key, alive = ev
         state.on_liveliness(key, alive, now)
         if args.json:
-            print(json.dumps({"key": key, "alive": alive}), file=out, flush=True)
+            print(json.dumps({"key": key, "alive": alive}, separators=(",", ":")), file=out, flush=True)
         return
     item = ev[1]
     if getattr(item, "kind", "put") == "delete":
@@ -471,15 +475,30 @@ def status_main(args: argparse.Namespace, out: TextIO | None = None, err: TextIO
     if not statuses:
         print(f"lensd status: no status from {args.robot} within {args.timeout:g} s", file=err)
         return EXIT_NO_REPLY
-    for i, (key, msg) in enumerate(statuses):
-        if args.json:
-            print(json_line(key, msg), file=out)
-        else:
-            if i:
-                print(file=out)
-            print("\n".join(render_status(msg)), file=out)
-    out.flush()
+    try:
+        for i, (key, msg) in enumerate(statuses):
+            if args.json:
+                print(json_line(key, msg), file=out)
+            else:
+                if i:
+                    print(file=out)
+                print("\n".join(render_status(msg)), file=out)
+        out.flush()
+    except BrokenPipeError:
+        _silence(out)
     return EXIT_OK
+
+
+def _silence(out: TextIO) -> None:
+    """After EPIPE on stdout, point it at /dev/null so the interpreter's final flush
+    does not print a second traceback."""
+    if out is sys.stdout:
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        except OSError:
+            pass
 
 
 def _statuses(replies: Iterable[Any], err: TextIO) -> list[tuple[str, dict[str, Any]]]:

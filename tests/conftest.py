@@ -94,3 +94,8 @@ def toy_map(toy_places) -> PlaceMap:
     from lensd.network import TrainConfig
 
     return pipeline.make_map(toy_places[0], TrainConfig(seed=0), input_scale=1.0 / 255.0)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Registered here (appended, nothing above changed) so `-m "not slow"` works without a warning.
+    config.addinivalue_line("markers", "slow: a test that runs for many seconds on the real shared data")

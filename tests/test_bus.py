@@ -325,7 +325,7 @@ def test_context_manager_closes(buses: Buses) -> None:
 
 
 def test_a_bus_left_open_does_not_hang_interpreter_exit(buses: Buses) -> None:
-    """The raw zenoh equivalent (a Python callback subscriber, no close) hangs forever."""
+    """Raw zenoh with a Python-callback subscriber and no close hangs forever at exit."""
     _, ep = buses.listener("r1")
     script = textwrap.dedent(
         f"""
@@ -338,6 +338,9 @@ def test_a_bus_left_open_does_not_hang_interpreter_exit(buses: Buses) -> None:
         bus.queryable("q", lambda p, b: None)
         bus.liveliness_token()
         bus.publisher(P.KEY_PLACE, P.SCHEMA_PLACE)
+        # A raw zenoh Python-callback subscriber: its non-daemon "pyo3-closure" thread
+        # is what hangs exit; only the exit guard's early close releases it.
+        bus.session.declare_subscriber("lensd/raw/**", lambda sample: None)
         print("up", flush=True)
         """
     )
@@ -347,6 +350,7 @@ def test_a_bus_left_open_does_not_hang_interpreter_exit(buses: Buses) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert "up" in proc.stdout
+    assert "bus was not closed" in proc.stdout  # structlog's default output, unconfigured
     assert time.monotonic() - t0 < 10
 
 

@@ -1,0 +1,386 @@
+"""Speck2f numerics: quantisation, batched integer inference, the software Speck, chip fit."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lensd import pipeline
+from lensd.chip import (
+    INT8,
+    INT16,
+    SPECK2F_CORES,
+    SPIKE_DTYPE,
+    ChipNetwork,
+    LayerSpec,
+    SoftSpeck,
+    check_fit,
+    check_network_fit,
+    count_spikes,
+    quantize,
+    run_frames,
+    spread_counts,
+)
+from lensd.mapfile import Preprocessing
+from lensd.network import LensNetwork
+
+KI = 1024
+
+
+def tiny(w_feat, w_out, thr_feat, thr_out, vmin_feat=None, vmin_out=None, leak_feat=0, leak_out=0) -> ChipNetwork:
+    """A chip network from nested lists; vmin defaults to minus the threshold."""
+    tf = np.asarray(thr_feat, np.int16)
+    to = np.asarray(thr_out, np.int16)
+    return ChipNetwork(
+        w_feat=np.asarray(w_feat, np.int8),
+        w_out=np.asarray(w_out, np.int8),
+        thr_feat=tf,
+        thr_out=to,
+        vmin_feat=int(-tf.max()) if vmin_feat is None else vmin_feat,
+        vmin_out=int(-to.max()) if vmin_out is None else vmin_out,
+        leak_feat=leak_feat,
+        leak_out=leak_out,
+    )
+
+
+# ----- quantize ---------------------------------------------------------------------------
+
+
+def test_quantize_ranges_and_dtypes(toy_map, toy_places):
+    ch = quantize(toy_map.network, toy_places[0])
+    assert ch.w_feat.dtype == np.int8 and ch.w_out.dtype == np.int8
+    assert ch.thr_feat.dtype == np.int16 and ch.thr_out.dtype == np.int16
+    assert ch.shape == toy_map.network.shape
+    for w in (ch.w_feat, ch.w_out):
+        assert INT8[0] <= w.min() and w.max() <= INT8[1]
+        assert np.abs(w.astype(int)).max() == 127  # the scale uses the full 8 bits
+    for t in (ch.thr_feat, ch.thr_out):
+        assert (t >= 1).all() and (t.astype(int) <= INT16[1]).all()
+    assert INT16[0] <= ch.vmin_feat < 0 and INT16[0] <= ch.vmin_out < 0
+
+
+def test_quantize_scales_reproduce_the_float_weights(toy_map):
+    net = toy_map.network
+    ch = quantize(net)
+    for w, q, s in ((net.w_feat, ch.w_feat, ch.scale_feat), (net.w_out, ch.w_out, ch.scale_out)):
+        assert s > 0
+        assert np.abs(q.astype(np.float64) * s - w).max() <= s / 2 + 1e-9
+
+
+def test_quantize_hits_the_spike_target(toy_places, toy_map):
+    ch = quantize(toy_map.network, toy_places[0], target_feat_spikes=50, target_out_spikes=50)
+    top = run_frames(ch, toy_places[0].astype(np.int64)).max()
+    assert 20 <= top <= 80  # the busiest place neuron fires about 50 times per bin
+
+
+def test_float_and_chip_responses_are_strongly_correlated(toy_map, toy_places):
+    q = toy_places[1]
+    f = pipeline.responses(toy_map, q, "float")
+    c = pipeline.responses(toy_map, q, "chip")
+    assert f.shape == c.shape == (40, 40)
+    r = np.corrcoef(f.ravel(), c.ravel())[0, 1]
+    assert r > 0.9, f"Pearson r {r:.3f}"
+
+
+# ----- spread_counts ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("steps", [1, 7, 16, 256])
+def test_spread_counts_exact_and_at_most_one_per_step(steps):
+    c = np.arange(0, steps + 1)[None, :]  # every count 0..T
+    s = spread_counts(c, steps)
+    assert s.shape == (steps, 1, steps + 1)
+    np.testing.assert_array_equal(s.sum(axis=0), c)
+    assert s.min() >= 0 and s.max() <= 1
+
+
+def test_spread_counts_more_events_than_steps_pile_up():
+    c = np.array([[10, 25]])
+    s = spread_counts(c, 8)
+    np.testing.assert_array_equal(s.sum(axis=0), c)
+    assert (s[:, 0, 0] >= 1).all() and (s[:, 0, 0] <= 2).all()  # evenly: 1 or 2 per step
+    assert (s[:, 0, 1] >= 3).all() and (s[:, 0, 1] <= 4).all()
+
+
+def test_spread_counts_is_even():
+    s = spread_counts(np.array([[4]]), 8)[:, 0, 0]
+    np.testing.assert_array_equal(s, [0, 1, 0, 1, 0, 1, 0, 1])
+
+
+# ----- run_frames on hand-made networks ----------------------------------------------------------
+
+
+def test_run_frames_one_input_one_feature_one_place():
+    # 10 events x w 3 = 30 into a threshold of 5: 6 feature spikes (at most one per step,
+    # w <= thr so none is held back); 6 x w 4 = 24 into a threshold of 7: 3 place spikes.
+    ch = tiny([[3]], [[4]], [5], [7])
+    np.testing.assert_array_equal(run_frames(ch, np.array([[10]]), steps=20), [[3]])
+    # 20 events: 60 -> 12 feature spikes -> 48 -> 6 place spikes; 0 events: nothing
+    np.testing.assert_array_equal(run_frames(ch, np.array([[20], [0], [10]]), steps=20), [[6], [0], [3]])
+
+
+def test_run_frames_negative_weight_never_fires():
+    ch = tiny([[-3]], [[4]], [5], [7])
+    np.testing.assert_array_equal(run_frames(ch, np.array([[20]]), steps=20), [[0]])
+
+
+def test_run_frames_lower_bound_of_the_state():
+    # input 0 (w +5) on odd steps (4 events in 8), input 1 (w -3) every step (8 in 8);
+    # threshold 1. Even steps: -3, odd steps: +2.
+    #  vmin -1: -1, (-1+2=1 spike ->0), -1, spike, -1, spike, -1, spike -> 4 spikes
+    #  vmin -3: -3, -1, -3 (clamped from -4), -1, ... -> never reaches 1 -> 0 spikes
+    counts = np.array([[4, 8]])
+    loose = tiny([[5, -3]], [[1]], [1], [1], vmin_feat=-1)
+    tight = tiny([[5, -3]], [[1]], [1], [1], vmin_feat=-3)
+    np.testing.assert_array_equal(run_frames(loose, counts, steps=8), [[4]])
+    np.testing.assert_array_equal(run_frames(tight, counts, steps=8), [[0]])
+
+
+def test_run_frames_two_places():
+    # feature spikes 6 (as above); place 0: w 4, thr 7 -> 3; place 1: w -4 -> 0; place 2: w 7, thr 7 -> 6
+    ch = tiny([[3]], [[4], [-4], [7]], [5], [7, 7, 7])
+    np.testing.assert_array_equal(run_frames(ch, np.array([[10]]), steps=20), [[3, 0, 6]])
+
+
+def test_run_frames_bins_are_independent():
+    rng = np.random.default_rng(0)
+    ch = tiny(rng.integers(-60, 100, (6, 4)), rng.integers(-60, 100, (3, 6)), [90] * 6, [80] * 3)
+    counts = rng.integers(0, 200, (5, 4))
+    batch = run_frames(ch, counts)
+    for i in range(5):
+        np.testing.assert_array_equal(run_frames(ch, counts[i : i + 1]), batch[i : i + 1])
+    assert batch.sum() > 0  # the network is not silent, so the comparison means something
+
+
+def test_run_frames_rejects_the_wrong_input_count():
+    ch = tiny([[3, 1]], [[4]], [5], [7])
+    with pytest.raises(ValueError):
+        run_frames(ch, np.array([[1, 2, 3]]))
+
+
+# ----- SoftSpeck ----------------------------------------------------------------------------------
+
+
+def test_softspeck_hand_computed_spikes():
+    sp = SoftSpeck(tiny([[3]], [[4]], [5], [7]), step_us=10_000)
+    # 10 events inside the first 10 ms step: 30 -> 6 feature spikes at once (several per
+    # step), 24 -> 3 place spikes, output state 3 left over
+    out = sp.feed(np.arange(10), np.zeros(10, int))
+    assert out.dtype == SPIKE_DTYPE
+    np.testing.assert_array_equal(out["place"], [0, 0, 0])
+    np.testing.assert_array_equal(out["t"], [9_999] * 3)  # stamped at the end of the step
+    assert sp.input_events == 10 and sp.output_spikes == 3
+
+
+def test_softspeck_state_carries_across_feed_calls_and_reset_clears():
+    ch = tiny([[3]], [[4]], [5], [7])
+    sp = SoftSpeck(ch, step_us=10_000)
+    sp.feed(np.arange(10), np.zeros(10, int))  # leaves feature 0, output 3
+    assert len(sp.feed(np.array([20_000]), np.array([0]))) == 0  # feature 3
+    # feature 3 + 3 = 6 -> one spike (1 left); output 3 + 4 = 7 -> one place spike
+    out = sp.feed(np.array([30_000]), np.array([0]))
+    np.testing.assert_array_equal(out["place"], [0])
+    np.testing.assert_array_equal(out["t"], [39_999])
+    sp.reset()
+    assert sp.input_events == 0 and sp.output_spikes == 0
+    assert len(sp.feed(np.array([40_000]), np.array([0]))) == 0
+    assert len(sp.feed(np.array([50_000]), np.array([0]))) == 0  # 6 >= 5: one feature spike
+    # ... whose 4 on a fresh output state stays below 7: still no place spike
+
+
+def test_softspeck_leak_reduces_a_subthreshold_state():
+    # one event per call: +3 each into threshold 5. Without leak, the second one fires.
+    def second_fires(leak: int, gap_steps: int) -> bool:
+        ch = tiny([[3]], [[7]], [5], [7], leak_feat=leak)
+        sp = SoftSpeck(ch, step_us=10_000, tick_us=10_000)  # one leak tick per step
+        sp.feed(np.array([0]), np.array([0]))
+        return len(sp.feed(np.array([gap_steps * 10_000]), np.array([0]))) > 0
+
+    assert second_fires(leak=0, gap_steps=5)
+    assert second_fires(leak=1, gap_steps=1)  # 3 - 1 + 3 = 5: still fires
+    assert not second_fires(leak=1, gap_steps=2)  # 3 - 2 + 3 = 4: leaked below threshold
+    assert not second_fires(leak=1, gap_steps=50)  # leak stops at 0: 0 + 3
+
+
+def test_softspeck_leak_does_not_touch_negative_state():
+    # input 1 (w -2) takes the feature to -2; ten steps later two input-0 events (+6) give
+    # 4 < 5: no spike. A leak pulling the negative state towards 0 would give 6: a spike.
+    def fires(inhibit_first: bool) -> bool:
+        ch = tiny([[3, -2]], [[7]], [5], [7], vmin_feat=-5, leak_feat=1)
+        sp = SoftSpeck(ch, step_us=10_000, tick_us=10_000)
+        if inhibit_first:
+            sp.feed(np.array([0]), np.array([1]))
+        return len(sp.feed(np.array([100_000, 100_001]), np.array([0, 0]))) > 0
+
+    assert fires(inhibit_first=False)  # the control: 6 >= 5 fires
+    assert not fires(inhibit_first=True)
+
+
+def test_softspeck_rejects_bad_indices_and_handles_empty_input():
+    sp = SoftSpeck(tiny([[3]], [[4]], [5], [7]))
+    with pytest.raises(ValueError):
+        sp.feed(np.array([0]), np.array([1]))
+    with pytest.raises(ValueError):
+        sp.feed(np.array([0]), np.array([-1]))
+    empty = sp.feed(np.array([], np.int64), np.array([], np.int64))
+    assert empty.dtype == SPIKE_DTYPE and len(empty) == 0
+
+
+def test_count_spikes_bins():
+    s = np.zeros(7, SPIKE_DTYPE)
+    s["t"] = [500, 999, 1000, 1500, 2999, 3000, -1]
+    s["place"] = [0, 2, 2, 2, 1, 0, 0]
+    got = count_spikes(s, n_places=3, t0=0, bin_us=1000, n_bins=3)
+    assert got.dtype == np.int32 and got.shape == (3, 3)
+    np.testing.assert_array_equal(got, [[1, 0, 1], [0, 0, 2], [0, 1, 0]])  # t 3000 and -1 out
+    shifted = count_spikes(s, 3, t0=500, bin_us=1000, n_bins=3)
+    np.testing.assert_array_equal(shifted, [[1, 0, 2], [0, 0, 1], [1, 1, 0]])  # 3000 now in
+
+
+def test_count_spikes_drops_unknown_places():
+    s = np.zeros(2, SPIKE_DTYPE)
+    s["place"] = [1, 5]
+    np.testing.assert_array_equal(count_spikes(s, 2, 0, 1000, 1), [[0, 1]])
+
+
+def _bin_events(counts: np.ndarray, bin_us: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rate-coded events: input i's c events of bin b spread evenly over the bin."""
+    ts, ix = [], []
+    for b, row in enumerate(counts):
+        for i, c in enumerate(row):
+            if c:
+                ts.append(b * bin_us + ((np.arange(c) + 0.5) * bin_us / c).astype(np.int64))
+                ix.append(np.full(c, i))
+    t, i = np.concatenate(ts), np.concatenate(ix)
+    order = np.argsort(t, kind="stable")
+    return t[order], i[order]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_softspeck_counts_approximately_equal_run_frames(seed):
+    """Same per-bin inputs, two simulations of the chip: close, not identical.
+
+    They differ by design: SoftSpeck carries each neuron's residual charge into the next
+    bin (run_frames starts every bin from 0), groups 10 ms of events into one step (100
+    per bin, several spikes per step allowed, excitation and inhibition summed before the
+    lower clamp) where run_frames uses 256 steps with at most one spike per step. Each
+    moves a few feature spikes per bin, and an output neuron feels each through an int8
+    weight of up to 127 against a threshold of ~100-250. Over 100 random networks of
+    this kind the worst cases were: Pearson r 0.997, relative L1 difference 4.8 %, total
+    spike count 3.2 %, largest single difference 12.6 % of the full-scale count. The
+    tolerances below sit above those worst cases with room, and far below what any real
+    divergence (a lost layer, a wrong threshold, state not carried) produces.
+    """
+    rng = np.random.default_rng(seed)
+    inputs, features, places = 9, 12, 5
+    net = LensNetwork(
+        w_feat=rng.normal(0.1, 0.5, (features, inputs)).astype(np.float32),
+        w_out=rng.normal(0.1, 0.5, (places, features)).astype(np.float32),
+        thr_feat=np.ones(features, np.float32),
+        thr_out=np.ones(places, np.float32),
+    )
+    counts = rng.integers(0, 120, (40, inputs))
+    ch = quantize(net, counts)  # busiest place neuron ~200 spikes per bin
+    frames = run_frames(ch, counts)
+    bin_us = 1_000_000
+    t, idx = _bin_events(counts, bin_us)
+    soft = count_spikes(SoftSpeck(ch).feed(t, idx), places, 0, bin_us, len(counts))
+    assert frames.sum() > 1000  # not a silent network
+    d = soft.astype(np.int64) - frames
+    assert np.corrcoef(frames.ravel(), soft.ravel())[0, 1] >= 0.99
+    assert np.abs(d).sum() <= 0.08 * frames.sum()
+    assert abs(int(d.sum())) <= 0.05 * frames.sum()
+    assert np.abs(d).max() <= 0.15 * frames.max()
+
+
+def test_softspeck_feeding_bin_by_bin_equals_one_call():
+    rng = np.random.default_rng(1)
+    ch = tiny(rng.integers(-60, 100, (6, 4)), rng.integers(-60, 100, (3, 6)), [90] * 6, [80] * 3)
+    counts = rng.integers(0, 200, (6, 4))
+    t, idx = _bin_events(counts, 1_000_000)
+    whole = SoftSpeck(ch).feed(t, idx)
+    sp = SoftSpeck(ch)
+    cuts = np.searchsorted(t, np.arange(1, 6) * 1_000_000)
+    parts = [sp.feed(a, b) for a, b in zip(np.split(t, cuts), np.split(idx, cuts))]
+    np.testing.assert_array_equal(np.concatenate(parts), whole)
+    assert len(whole) > 0
+
+
+# ----- fits on the chip ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape", [(49, 63, 641), (100, 200, 256), (49, 64, 641), (100, 200, 100)])
+def test_networks_that_fit(shape):
+    rep = check_network_fit(*shape)
+    assert rep.fits, rep.describe()
+    assert rep.problems == []
+    assert sorted(rep.cores) == ["feature", "output"]
+    assert len(set(rep.cores.values())) == 2  # one core per layer
+    for layer in rep.layers:
+        km, nm = SPECK2F_CORES[rep.cores[layer.name]]
+        assert layer.kernel_memory <= km and layer.neuron_memory <= nm
+    assert "fits on Speck2f" in rep.describe()
+
+
+def test_100_200_641_does_not_fit_and_names_the_output_kernel_memory():
+    rep = check_network_fit(100, 200, 641)
+    assert not rep.fits
+    assert rep.cores == {}
+    msg = " ".join(rep.problems)
+    assert "'output'" in msg and "kernel memory" in msg
+    assert "'feature'" not in msg  # the feature layer is fine
+    assert str(200 * 2**10) in msg  # 204800 words
+    assert "does NOT fit" in rep.describe()
+
+
+def test_65_features_tip_the_output_layer_over_64ki():
+    assert check_network_fit(49, 64, 641).fits  # 64 x 2^10 = 65536: exactly the largest core
+    rep = check_network_fit(49, 65, 641)
+    assert not rep.fits
+    out = [l for l in rep.layers if l.name == "output"][0]
+    assert out.kernel_memory == 65 * 2**10 > 64 * KI
+    assert "'output'" in " ".join(rep.problems) and "kernel memory" in " ".join(rep.problems)
+
+
+def test_memory_formulas_on_hand_examples():
+    l = LayerSpec("x", c=2, kx=3, ky=3, f=5, fx=4, fy=3)
+    assert l.kernel_memory == 2 * 2 ** (4 + 3)  # ceil(log2 9) = 4, ceil(log2 5) = 3
+    assert l.neuron_memory == 5 * 2 ** (2 + 2)  # ceil(log2 3) = 2, ceil(log2 4) = 2
+    one = LayerSpec("one", c=1, kx=1, ky=1, f=1)
+    assert (one.kernel_memory, one.neuron_memory) == (1, 1)
+    feat = LayerSpec("feature", c=1, kx=7, ky=7, f=63)
+    assert feat.kernel_memory == 2 ** (6 + 6) and feat.neuron_memory == 63
+    outp = LayerSpec("output", c=63, kx=1, ky=1, f=641)
+    assert outp.kernel_memory == 63 * 1024 and outp.neuron_memory == 641
+    assert LayerSpec("p", c=1, kx=1, ky=1, f=64).kernel_memory == 64
+    assert LayerSpec("p", c=1, kx=1, ky=1, f=65).kernel_memory == 128
+
+
+def test_too_many_layers_for_the_cores():
+    layers = [LayerSpec(f"l{i}", 1, 1, 1, 1) for i in range(len(SPECK2F_CORES) + 1)]
+    rep = check_fit(layers)
+    assert not rep.fits
+    assert any(f"{len(layers)} layers" in p and f"{len(SPECK2F_CORES)} cores" in p for p in rep.problems)
+    assert check_fit(layers[:-1]).fits  # nine tiny layers: one per core
+
+
+def test_layers_that_fit_alone_but_not_together():
+    big = LayerSpec("big", c=64, kx=1, ky=1, f=1024)  # 64Ki kernel words: only cores 5 and 6
+    assert big.kernel_memory == 64 * KI
+    assert check_fit([big, big.__class__("big2", 64, 1, 1, 1024)]).fits
+    rep = check_fit([LayerSpec(f"big{i}", 64, 1, 1, 1024) for i in range(3)])
+    assert not rep.fits
+    assert any("not all at once" in p for p in rep.problems)
+
+
+def test_neuron_memory_too_large():
+    rep = check_fit([LayerSpec("wide", c=1, kx=1, ky=1, f=1, fx=512, fy=256)])
+    assert not rep.fits
+    assert "neuron memory" in rep.problems[0] and "'wide'" in rep.problems[0]
+
+
+def test_the_default_preprocessing_adds_a_selection_layer():
+    rep = check_network_fit(100, 200, 100, preprocessing=Preprocessing())
+    assert [l.name for l in rep.layers] == ["selection", "feature", "output"]
+    assert rep.fits
+    sel = rep.layers[0]
+    assert (sel.kx, sel.ky, sel.fx, sel.fy) == (8, 8, 10, 10)

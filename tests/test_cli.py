@@ -1,0 +1,203 @@
+"""The ``lensd`` command line end to end: train, map info / check, eval."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lensd import mapfile
+from lensd.cli import main
+from lensd.frames import write_png_gray
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+BRISBANE = DATA / "brisbane-event-vpr"
+
+R, Q = 20, 24  # query q was taken at reference q % 20 (the route loops back at the end)
+FAST = ["--features", "16", "--epochs-feat", "8", "--epochs-out", "16", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory) -> dict[str, Path]:
+    """A tiny synthetic traverse pair of 7x7 8-bit frames, a CSV, ground truth."""
+    root = tmp_path_factory.mktemp("frames")
+    rng = np.random.default_rng(0)
+    ref = rng.integers(0, 256, (R, 7, 7))
+    (root / "ref").mkdir()
+    (root / "qry").mkdir()
+    for i in range(R):
+        write_png_gray(root / "ref" / f"images_{i:05d}.png", ref[i].astype(np.uint8))
+    for q in range(Q):
+        img = np.clip(ref[q % R] + rng.normal(0, 20, (7, 7)), 0, 255).round().astype(np.uint8)
+        write_png_gray(root / "qry" / f"images_{q:05d}.png", img)
+    (root / "ref.csv").write_text("Image_name,index\n" + "".join(f"images_{i:05d}.png,{i}\n" for i in range(R)))
+    gt = np.zeros((Q, R))
+    gt[np.arange(Q), np.arange(Q) % R] = 1
+    np.save(root / "gt.npy", gt)
+    return {"root": root, "ref": root / "ref", "qry": root / "qry", "csv": root / "ref.csv", "gt": root / "gt.npy"}
+
+
+@pytest.fixture(scope="module")
+def trained(frames, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("map") / "tiny.lensmap"
+    assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), *FAST]) == 0
+    return out
+
+
+def _eval_args(frames, map_path, *extra):
+    return ["eval", "--map", str(map_path), "--query", str(frames["qry"]), "--reference", str(frames["ref"]),
+            "--ground-truth", str(frames["gt"]), *extra]
+
+
+def test_train_writes_a_loadable_map(trained):
+    m = mapfile.load(trained)
+    assert m.shape == (49, 16, R)
+    assert m.training["seed"] == 0 and m.training["features"] == 16
+    assert "place_mean" in m.calibration
+
+
+def test_train_prints_a_summary_line(frames, tmp_path, capsys):
+    out = tmp_path / "m.lensmap"
+    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), *FAST, "--seed", "3"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[0]
+    assert line.startswith("trained 49-16-20") and "fits on Speck2f" in line
+    assert mapfile.load(out).map_id in line
+
+
+def test_map_info_prints_json_with_the_map_id(trained, capsys):
+    assert main(["map", "info", str(trained)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["map_id"] == mapfile.load(trained).map_id
+    assert info["shape"] == [49, 16, R]
+
+
+def test_map_check_exit_0_for_a_fitting_map(trained, capsys):
+    assert main(["map", "check", str(trained)]) == 0
+    assert "fits on Speck2f" in capsys.readouterr().out
+
+
+def test_map_check_exit_1_for_a_map_that_does_not_fit(tmp_path, capsys):
+    from lensd.chip import quantize
+    from lensd.network import LensNetwork
+
+    rng = np.random.default_rng(0)
+    net = LensNetwork(
+        w_feat=rng.normal(size=(65, 49)).astype(np.float32),
+        w_out=rng.normal(size=(641, 65)).astype(np.float32),
+        thr_feat=np.ones(65, np.float32),
+        thr_out=np.ones(641, np.float32),
+    )
+    m = mapfile.PlaceMap(network=net, chip=quantize(net), preprocessing=mapfile.Preprocessing(
+        sensor_size=(7, 7), roi_origin=(0, 0), roi_cut=(6, 6), stride=1, pixel=(0, 0)),
+        places=[mapfile.Place(i) for i in range(641)])
+    mapfile.save(m, tmp_path / "big.lensmap")
+    assert main(["map", "check", str(tmp_path / "big.lensmap")]) == 1
+    out = capsys.readouterr().out
+    assert "does NOT fit" in out and "output" in out
+
+
+@pytest.mark.parametrize("matcher", ["online", "offline"])
+def test_eval_json_and_similarity(frames, trained, tmp_path, capsys, matcher):
+    L = 3
+    prefix = tmp_path / "sim"
+    code = main(_eval_args(frames, trained, "--sequence-length", str(L), "--matcher", matcher, "--json",
+                           "--save-similarity", str(prefix)))
+    assert code == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    obj = json.loads(out[-1])
+    for key in ("lens", "sad", "sequence_length", "tolerance", "matcher", "numerics", "queries", "references"):
+        assert key in obj, key
+    assert 0.0 <= obj["lens"]["recall"]["1"] <= 1.0
+    assert 0.0 <= obj["sad"]["recall"]["1"] <= 1.0
+    assert obj["sad"]["recall"]["1"] >= 0.9  # noise sd 20 on random patterns: SAD is easy
+    assert (obj["sequence_length"], obj["tolerance"], obj["matcher"], obj["numerics"]) == (L, 3, matcher, "chip")
+    assert (obj["queries"], obj["references"]) == (Q, R)
+    cols = R if matcher == "online" else R - L + 1
+    for name in ("lens", "sad"):
+        sim = np.load(f"{prefix}.{name}.npy")
+        assert sim.shape == (Q - L + 1, cols)
+        assert np.isfinite(sim).all()
+
+
+def test_eval_float_numerics_and_the_maps_sequence_length(frames, trained, capsys):
+    assert main(_eval_args(frames, trained, "--numerics", "float", "--json", "--tolerance", "0")) == 0
+    obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert obj["numerics"] == "float"
+    assert obj["sequence_length"] == 10  # train's default, stored in the map
+    assert obj["tolerance"] == 0
+
+
+def test_eval_without_reference_has_no_sad(frames, trained, capsys):
+    args = ["eval", "--map", str(trained), "--query", str(frames["qry"]), "--ground-truth", str(frames["gt"]),
+            "--sequence-length", "2", "--json"]
+    assert main(args) == 0
+    obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert "lens" in obj and "sad" not in obj
+
+
+def _assert_one_line_error(capsys, *needles):
+    cap = capsys.readouterr()
+    err = cap.err.strip()
+    assert "Traceback" not in cap.err and "Traceback" not in cap.out
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("lensd: ")
+    for n in needles:
+        assert n in err
+
+
+@pytest.mark.parametrize("damage", ["garbage", "flipped-byte", "truncated", "empty"])
+def test_corrupt_map_exit_2_one_line_no_traceback(frames, trained, tmp_path, capsys, damage):
+    data = trained.read_bytes()
+    bad = tmp_path / "bad.lensmap"
+    if damage == "garbage":
+        bad.write_bytes(b"this is not a map\n" * 10)
+    elif damage == "flipped-byte":
+        b = bytearray(data)
+        b[len(b) // 2] ^= 0x40
+        bad.write_bytes(bytes(b))
+    elif damage == "truncated":
+        bad.write_bytes(data[: len(data) // 2])
+    else:
+        bad.write_bytes(b"")
+    for argv in (["map", "info", str(bad)], ["map", "check", str(bad)], _eval_args(frames, bad, "--json")):
+        assert main(argv) == 2
+        _assert_one_line_error(capsys, "bad.lensmap")
+
+
+def test_missing_map_file_exit_2(tmp_path, capsys):
+    assert main(["map", "info", str(tmp_path / "nope.lensmap")]) == 2
+    _assert_one_line_error(capsys, "nope.lensmap")
+
+
+def test_eval_transposed_ground_truth_exit_2(frames, trained, tmp_path, capsys):
+    np.save(tmp_path / "gt_t.npy", np.load(frames["gt"]).T)
+    args = ["eval", "--map", str(trained), "--query", str(frames["qry"]), "--ground-truth", str(tmp_path / "gt_t.npy")]
+    assert main(args) == 2
+    _assert_one_line_error(capsys, "transpose")
+
+
+def test_train_missing_reference_dir_exit_2(tmp_path, capsys):
+    assert main(["train", "--reference", str(tmp_path / "none"), "--out", str(tmp_path / "m.lensmap"), "--quiet"]) == 2
+    _assert_one_line_error(capsys, "none")
+    assert not (tmp_path / "m.lensmap").exists()
+
+
+# ----- the real Brisbane run (shared data only) --------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not BRISBANE.is_dir(), reason=f"Brisbane Event VPR data not available ({BRISBANE} absent)")
+def test_brisbane_train_and_eval_reach_the_papers_recall(tmp_path, capsys):
+    """49-63-641 on sunset2 -> sunset1, L=30, ±3 strict, online matcher, chip numerics (~20 s)."""
+    out = tmp_path / "brisbane.lensmap"
+    assert main(["train", "--reference", str(BRISBANE / "sunset2"), "--csv", str(BRISBANE / "sunset2.csv"),
+                 "--out", str(out), "--quiet"]) == 0
+    assert mapfile.load(out).shape == (49, 63, 641)
+    capsys.readouterr()
+    assert main(["eval", "--map", str(out), "--query", str(BRISBANE / "sunset1"), "--csv", str(BRISBANE / "sunset1.csv"),
+                 "--ground-truth", str(BRISBANE / "ground_truth_sunset2_sunset1.npy"),
+                 "--sequence-length", "30", "--json"]) == 0
+    obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (obj["queries"], obj["references"], obj["tolerance_mode"]) == (724, 641, "strict")
+    assert obj["lens"]["recall"]["1"] >= 0.85, obj["lens"]
