@@ -150,14 +150,14 @@ class SoftSpeck:
     way. Output spikes come back as ``SPIKE_DTYPE`` records ``(t, place)``: what the chip's
     output stream gives, so the daemon counts them per bin in exactly one way.
 
-    Why time steps: events within one ``step_us`` (default 10 ms) are applied together.
+    Why time steps: events within one ``step_us`` (default 20 ms, 50 steps per 1 s bin) are applied together.
     On the chip they are applied one by one; grouping changes when, inside a step, a
     neuron crosses threshold, never how much charge it received. That is what makes the
     simulation fast enough (>= 100x real time) to be the daemon's default device. State
     carries over between calls and bins, as on the chip; :meth:`reset` clears it (a new map).
     """
 
-    def __init__(self, chip: ChipNetwork, step_us: int = 10_000, tick_us: int = 1000):
+    def __init__(self, chip: ChipNetwork, step_us: int = 20_000, tick_us: int = 1000):
         self.chip = chip
         self.step_us = int(step_us)
         self.tick_us = int(tick_us)
@@ -196,34 +196,46 @@ class SoftSpeck:
         # whole call; the Python loop below only thresholds. float32 keeps the matmuls in
         # BLAS and is exact for these integer sums (|x| < 2**24).
         drive = np.add.reduceat(self._w1f[idx], starts, axis=0)
+        # The 16-bit state saturates; applied to each step's input (where it could only
+        # ever bind), so the per-step loop needs no upper clamp.
+        np.clip(drive, -32768.0, 32767.0, out=drive)
         c = self.chip
-        out_t: list[np.ndarray] = []
-        out_p: list[np.ndarray] = []
         v1, v2, w2, t1, t2 = self._v1, self._v2, self._w2f, self._t1, self._t2
         leaky = bool(c.leak_feat or c.leak_out)
-        for k, a in enumerate(starts):
-            s = int(step[a])
-            if leaky and self._last_step is not None:
-                gap = s - self._last_step
-                self._leak(v1, c.leak_feat, gap)
-                self._leak(v2, c.leak_out, gap)
-            self._last_step = s
+        vmin1, vmin2 = float(c.vmin_feat), float(c.vmin_out)
+        fired = np.zeros((len(starts), v2.size), np.float32)  # output spikes per step
+        n1 = np.empty_like(v1)
+        tmp1 = np.empty_like(v1)
+        tmp2 = np.empty_like(v2)
+        for k in range(len(starts)):
+            if leaky:
+                s = int(step[starts[k]])
+                if self._last_step is not None:
+                    gap = s - self._last_step
+                    self._leak(v1, c.leak_feat, gap)
+                    self._leak(v2, c.leak_out, gap)
+                self._last_step = s
+            # ufuncs with out= only: np.clip and np.where allocate and cost ~10 µs a call
             v1 += drive[k]
-            np.clip(v1, c.vmin_feat, 32767, out=v1)
-            if not (v1 >= t1).any():
+            np.maximum(v1, vmin1, out=v1)
+            np.floor_divide(v1, t1, out=n1)
+            np.maximum(n1, 0.0, out=n1)  # v1 >= -thr, so only -1 needs lifting to 0
+            if not n1.any():
                 continue
-            n1 = np.where(v1 >= t1, np.floor(v1 / t1), 0).astype(np.float32)
-            v1 -= n1 * t1
+            np.multiply(n1, t1, out=tmp1)
+            v1 -= tmp1
             v2 += n1 @ w2
-            np.clip(v2, c.vmin_out, 32767, out=v2)
-            if not (v2 >= t2).any():
-                continue
-            n2 = np.where(v2 >= t2, np.floor(v2 / t2), 0)
-            v2 -= n2 * t2
-            fired = np.nonzero(n2)[0]
-            reps = n2[fired].astype(np.int64)
-            out_p.append(np.repeat(fired, reps))
-            out_t.append(np.full(int(reps.sum()), s * self.step_us + self.step_us - 1, np.int64))
+            np.maximum(v2, vmin2, out=v2)
+            n2 = fired[k]
+            np.floor_divide(v2, t2, out=n2)
+            np.maximum(n2, 0.0, out=n2)
+            np.multiply(n2, t2, out=tmp2)
+            v2 -= tmp2
+        ks, ps = np.nonzero(fired)
+        reps = fired[ks, ps].astype(np.int64)
+        t_step = step[starts[ks]] * self.step_us + self.step_us - 1
+        out_t = [np.repeat(t_step, reps)]
+        out_p = [np.repeat(ps, reps)]
         self._last_step = int(step[-1])
         self.input_events += len(t)
         spikes = np.zeros(sum(len(x) for x in out_p), SPIKE_DTYPE)
@@ -389,7 +401,7 @@ def check_network_fit(inputs: int, features: int, places: int, preprocessing=Non
 
 
 def run_events(chip: ChipNetwork, t: np.ndarray, idx: np.ndarray, n_bins: int, bin_us: int = 1_000_000,
-               step_us: int = 10_000, chunk_bins: int = 16) -> np.ndarray:
+               step_us: int = 20_000, chunk_bins: int = 16) -> np.ndarray:
     """Drive a fresh :class:`SoftSpeck` with input events; output counts per bin (n_bins, P).
 
     The event path counterpart of :func:`run_frames`: state carries across bins, as in the

@@ -171,20 +171,45 @@ def test_softspeck_hand_computed_spikes():
     assert sp.input_events == 10 and sp.output_spikes == 3
 
 
-def test_softspeck_state_carries_across_feed_calls_and_reset_clears():
-    ch = tiny([[3]], [[4]], [5], [7])
-    sp = SoftSpeck(ch, step_us=10_000)
+def test_softspeck_state_carries_across_feed_calls():
+    sp = SoftSpeck(tiny([[3]], [[4]], [5], [7]), step_us=10_000)
     sp.feed(np.arange(10), np.zeros(10, int))  # leaves feature 0, output 3
     assert len(sp.feed(np.array([20_000]), np.array([0]))) == 0  # feature 3
     # feature 3 + 3 = 6 -> one spike (1 left); output 3 + 4 = 7 -> one place spike
     out = sp.feed(np.array([30_000]), np.array([0]))
     np.testing.assert_array_equal(out["place"], [0])
     np.testing.assert_array_equal(out["t"], [39_999])
+    assert sp.input_events == 12 and sp.output_spikes == 4
+
+
+def test_softspeck_reset_clears():
+    def history(sp):
+        sp.feed(np.arange(10), np.zeros(10, int))  # feature 0, output 3
+        sp.feed(np.array([20_000]), np.array([0]))  # feature 3, output 3
+
+    ch = tiny([[3]], [[4]], [5], [7])
+    stale = SoftSpeck(ch, step_us=10_000)
+    history(stale)
+    # with that state, two events (+6): feature 9 -> a spike, output 3 + 4 = 7 -> a spike
+    assert len(stale.feed(np.array([40_000, 40_001]), np.array([0, 0]))) == 1
+    sp = SoftSpeck(ch, step_us=10_000)
+    history(sp)
     sp.reset()
     assert sp.input_events == 0 and sp.output_spikes == 0
-    assert len(sp.feed(np.array([40_000]), np.array([0]))) == 0
-    assert len(sp.feed(np.array([50_000]), np.array([0]))) == 0  # 6 >= 5: one feature spike
-    # ... whose 4 on a fresh output state stays below 7: still no place spike
+    # fresh: 6 -> one feature spike, output 4 < 7: nothing
+    assert len(sp.feed(np.array([40_000, 40_001]), np.array([0, 0]))) == 0
+
+
+def test_softspeck_after_reset_equals_a_new_one():
+    rng = np.random.default_rng(2)
+    ch = tiny(rng.integers(-60, 100, (6, 4)), rng.integers(-60, 100, (3, 6)), [90] * 6, [80] * 3)
+    t, idx = _bin_events(rng.integers(0, 200, (3, 4)), 1_000_000)
+    used = SoftSpeck(ch)
+    used.feed(t, idx)
+    used.reset()
+    again = used.feed(t, idx)
+    assert len(again) > 0
+    np.testing.assert_array_equal(again, SoftSpeck(ch).feed(t, idx))
 
 
 def test_softspeck_leak_reduces_a_subthreshold_state():
@@ -198,7 +223,12 @@ def test_softspeck_leak_reduces_a_subthreshold_state():
     assert second_fires(leak=0, gap_steps=5)
     assert second_fires(leak=1, gap_steps=1)  # 3 - 1 + 3 = 5: still fires
     assert not second_fires(leak=1, gap_steps=2)  # 3 - 2 + 3 = 4: leaked below threshold
-    assert not second_fires(leak=1, gap_steps=50)  # leak stops at 0: 0 + 3
+    assert not second_fires(leak=1, gap_steps=50)  # 3 leaked away: 0 + 3
+    # the leak stops at 0: after a long gap two events (+6) still fire
+    ch = tiny([[3]], [[7]], [5], [7], leak_feat=1)
+    sp = SoftSpeck(ch, step_us=10_000, tick_us=10_000)
+    sp.feed(np.array([0]), np.array([0]))
+    assert len(sp.feed(np.array([500_000, 500_001]), np.array([0, 0]))) == 1
 
 
 def test_softspeck_leak_does_not_touch_negative_state():
@@ -366,7 +396,7 @@ def test_too_many_layers_for_the_cores():
 def test_layers_that_fit_alone_but_not_together():
     big = LayerSpec("big", c=64, kx=1, ky=1, f=1024)  # 64Ki kernel words: only cores 5 and 6
     assert big.kernel_memory == 64 * KI
-    assert check_fit([big, big.__class__("big2", 64, 1, 1, 1024)]).fits
+    assert check_fit([big, LayerSpec("big2", 64, 1, 1, 1024)]).fits
     rep = check_fit([LayerSpec(f"big{i}", 64, 1, 1, 1024) for i in range(3)])
     assert not rep.fits
     assert any("not all at once" in p for p in rep.problems)

@@ -175,7 +175,7 @@ def test_load_ground_truth_unreadable(tmp_path):
 
 
 CROP_BUG = (
-    "lensd/dataset.py load_frames (line 97, `out.shape[1] >= h * stride and ...`): frames "
+    "lensd/dataset.py load_frames (line 93, `out.shape[1] >= h * stride and ...`): frames "
     "bigger than input size x stride are silently cropped to their top-left corner instead "
     "of the DatasetError whose own message says only WxH or (W*stride)x(H*stride) will do"
 )

@@ -32,11 +32,14 @@ def test_recall_at_n_hand_example():
 
 
 def test_recall_ties_go_to_the_lower_reference_index():
-    scores = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
-    truth = np.array([[0, 1, 0], [1, 0, 0]])  # query 0: the higher index of the tie is true
-    r = recall_at_n(scores, truth, ns=(1, 2))
-    assert r[1] == 0.5  # only query 1 (truth at the lower index) is a hit at rank 1
-    assert r[2] == 1.0
+    scores = np.array([[1.0, 1.0, 0.0], [0.0, 2.0, 2.0]])
+    high = np.array([[0, 1, 0], [0, 0, 1]])  # the true reference is the higher index of the tie
+    low = np.array([[1, 0, 0], [0, 1, 0]])
+    assert recall_at_n(scores, high, ns=(1, 2)) == {1: 0.0, 2: 1.0}
+    assert recall_at_n(scores, low, ns=(1,)) == {1: 1.0}
+    # the PR curve proposes the same best match
+    assert pr_curve(scores, high)[1][-1] == 0.0
+    assert pr_curve(scores, low)[1][-1] == 1.0
 
 
 def test_queries_without_truth_are_excluded():

@@ -107,10 +107,11 @@ def _feature_activity(net: LensNetwork, counts: np.ndarray) -> np.ndarray:
 
 
 ITP_BUG = (
-    "lensd/network.py train_feature_layer (line 134 thr update vs line 135 inhibitory "
-    "homeostasis): the homeostasis drives each feature's mean drive to ~0, where the "
-    "activity is below every ITP target, so the thresholds are pushed to their floor 0 "
-    "(max(thr, 0)) and stay there: the original's collapse, by another route"
+    "lensd/network.py train_feature_layer line 134, thr = max(thr + eta_ip*(post - target), 0): "
+    "with the balanced L1-normalised exc/inh init and the inhibitory homeostasis (line 135) "
+    "each feature's mean drive sits at ~0, where its activity clip(Wx - thr, 0, 1) is below "
+    "every target in [0.4, 0.6] even at thr = 0, so ITP pushes every threshold to its floor "
+    "0 and leaves it there (the original's collapse by another route)"
 )
 
 

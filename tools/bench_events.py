@@ -15,11 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# one core, as the targets are stated: no BLAS thread pool behind the small matmuls
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
@@ -31,11 +36,13 @@ CHIP_SHAPES = {"49-63-641": (49, 63, 641), "100-200-256": (100, 200, 256)}
 
 
 def _best_of(fn, repeat: int) -> float:
+    """Best CPU time of ``repeat`` runs (process time: on a shared machine, wall time
+    measures the neighbours too; the work here is single-threaded)."""
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best
 
 
@@ -82,52 +89,66 @@ def bench_route_generation(repeat: int = 1) -> dict:
     }
 
 
-def _random_chip_network(shape: tuple[int, int, int], seed: int = 0):
-    from lensd.chip import ChipNetwork
+def _trained_chip_network(shape: tuple[int, int, int], counts_per_bin: float, seed: int = 0):
+    """A chip network as lensd makes one: trained, then quantised for the input rate.
+
+    Random int8 weights with a fixed small threshold (a tempting shortcut) make every
+    neuron fire on every step, which no trained map does and which measures the cost of
+    emitting spikes, not of running the network. So: train the float network on random
+    place patterns at the stream's per-input event count, then :func:`quantize` it with
+    those counts, exactly as ``lensd train`` does.
+    """
+    from lensd.chip import quantize
+    from lensd.network import TrainConfig, train
 
     n_in, n_feat, n_out = shape
     rng = np.random.default_rng(seed)
-    return ChipNetwork(
-        w_feat=rng.integers(-8, 9, (n_feat, n_in)).astype(np.int8),
-        w_out=rng.integers(-8, 9, (n_out, n_feat)).astype(np.int8),
-        thr_feat=np.full(n_feat, 40, np.int16),
-        thr_out=np.full(n_out, 40, np.int16),
-    )
+    counts = rng.poisson(counts_per_bin * rng.gamma(2.0, 0.5, (n_out, n_in)))
+    net = train(counts, TrainConfig(features=n_feat, seed=seed, epochs_feat=8, epochs_out=16))
+    return quantize(net, counts)
 
 
-def _run_soft_speck(speck_cls, net, t: np.ndarray, idx: np.ndarray) -> None:
-    # ---- LEAD: the software Speck is written elsewhere; keep this in step with its API ----
-    # As of writing: SoftSpeck(chip_network) and .feed(t_us, input_index) -> output spikes,
-    # fed the whole input stream in one call (its default 10 ms step and 1 ms tick).
-    speck = speck_cls(net)
-    speck.feed(t, idx)
-    # -------------------------------------------------------------------------------------
+def _preprocessing_for(n_in: int) -> Preprocessing:
+    """The Speck front end for an input grid of n_in = s*s inputs: an 8s x 8s ROI, stride 8."""
+    side = int(round(n_in**0.5))
+    return Preprocessing(roi_origin=(23, 0), roi_cut=(23 + 8 * side - 1, 8 * side - 1), stride=8, pixel=(3, 3))
 
 
-def bench_chip(duration_s: float = 2.0, repeat: int = 3) -> dict:
+def bench_chip(duration_s: float = 4.0, repeat: int = 3) -> dict:
     """Software-Speck real-time factor (stream seconds per wall second) per network shape.
 
-    Null for every shape while ``lensd.chip`` has no ``SoftSpeck``.
+    The input is a 128x128 sensor stream at ``INPUT_EVENTS_PER_S`` going through the full
+    front end (hot-pixel filter, polarity merge, ROI, stride-8 selection) and the software
+    Speck, in 50 ms chunks as the daemon's sim device feeds it.
     """
-    try:
-        from lensd.chip import SoftSpeck  # type: ignore[attr-defined]
-    except ImportError:
-        return {"chip_realtime_factor": {k: None for k in CHIP_SHAPES}, "input_events_per_s": INPUT_EVENTS_PER_S}
-    factors: dict[str, float | None] = {}
-    rng = np.random.default_rng(1)
+    from lensd.chip import SoftSpeck
+
+    factors: dict[str, float] = {}
+    spikes: dict[str, float] = {}
     n = int(INPUT_EVENTS_PER_S * duration_s)
-    t = np.sort(rng.integers(0, int(duration_s * 1e6), n)).astype(np.int64)
+    ev = uniform_events(n, rate_per_s=INPUT_EVENTS_PER_S, seed=3)
     for name, shape in CHIP_SHAPES.items():
-        net = _random_chip_network(shape)
-        idx = rng.integers(0, shape[0], n).astype(np.int32)
-        try:
-            best = _best_of(lambda: _run_soft_speck(SoftSpeck, net, t, idx), repeat)
-        except Exception as e:  # API not what _run_soft_speck assumes: report, go on
-            print(f"software Speck {name}: {type(e).__name__}: {e} (adapt _run_soft_speck)", file=sys.stderr)
-            factors[name] = None
-            continue
+        fe = FrontEnd.from_preprocessing(_preprocessing_for(shape[0]))
+        fe_hot = FrontEnd.from_preprocessing(
+            Preprocessing(**{**_preprocessing_for(shape[0]).__dict__, "hot_pixel_hz": 2000.0}))
+        per_input = INPUT_EVENTS_PER_S / (128 * 128)  # events per selected pixel per second
+        net = _trained_chip_network(shape, per_input)
+        bounds = np.searchsorted(ev["t"], np.arange(0, int(duration_s * 1e6) + 50_000, 50_000))
+        out = {}
+
+        def run() -> None:
+            sp = SoftSpeck(net)
+            total = 0
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                t, idx = fe_hot(ev[a:b], duration_us=1_000_000)
+                total += len(sp.feed(t, idx))
+            out["spikes"] = total
+
+        best = _best_of(run, repeat)
         factors[name] = duration_s / best
-    return {"chip_realtime_factor": factors, "input_events_per_s": INPUT_EVENTS_PER_S}
+        spikes[name] = out["spikes"] / duration_s
+    return {"chip_realtime_factor": factors, "input_events_per_s": INPUT_EVENTS_PER_S,
+            "chip_output_spikes_per_s": spikes}
 
 
 def _table(results: dict) -> str:
