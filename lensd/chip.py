@@ -100,41 +100,29 @@ def spread_counts(counts: np.ndarray, steps: int) -> np.ndarray:
     return np.diff(cum, axis=0).astype(np.int32)
 
 
-def run_frames(chip: ChipNetwork, counts: np.ndarray, steps: int = 256) -> np.ndarray:
-    """Integer inference of many bins at once: output spike counts (N, P).
+def run_frames(chip: ChipNetwork, counts: np.ndarray, steps: int = 50, carry: bool = True) -> np.ndarray:
+    """Integer inference on per-bin event counts: output spike counts (N, P).
 
-    Each bin's input events are spread over ``steps`` steps (:func:`spread_counts`); per
-    step every layer adds its int8 weights times the arriving spikes to int32-held state
-    (clamped to int16 range, as the chip's 16-bit state saturates), every neuron at or above
-    threshold emits one spike and is reduced by the threshold, and state is clamped from
-    below. State starts at 0 for every bin, so bins are independent and batchable; the
-    event-driven :class:`SoftSpeck` carries state across bins as the chip does.
+    Each bin's events are spread evenly over ``steps`` time steps (:func:`spread_counts`;
+    50 steps = the software Speck's 20 ms steps in a 1 s bin) and run through exactly the
+    software Speck's dynamics (:func:`_step_layers`), so a map calibrated on frames
+    behaves the same when the daemon feeds it events. With ``carry`` the membrane state
+    carries over from bin to bin, as on the chip; without, every bin starts from zero.
     """
     c = np.asarray(counts)
-    n = len(c)
     i_, f_, p_ = chip.shape
     if c.ndim != 2 or c.shape[1] != i_:
         raise ValueError(f"expected counts of shape (N, {i_}), got {c.shape}")
-    w1 = chip.w_feat.astype(np.int32).T  # (I, F)
-    w2 = chip.w_out.astype(np.int32).T  # (F, P)
-    t1 = chip.thr_feat.astype(np.int32)
-    t2 = chip.thr_out.astype(np.int32)
-    v1 = np.zeros((n, f_), np.int32)
-    v2 = np.zeros((n, p_), np.int32)
-    out = np.zeros((n, p_), np.int32)
-    spikes_in = spread_counts(c, steps)
-    for s in spikes_in:
-        v1 += s @ w1
-        np.clip(v1, chip.vmin_feat, INT16[1], out=v1)
-        s1 = v1 >= t1
-        v1 -= s1 * t1
-        v2 += s1.astype(np.int32) @ w2
-        np.clip(v2, chip.vmin_out, INT16[1], out=v2)
-        s2 = v2 >= t2
-        v2 -= s2 * t2
-        out += s2
+    sp = SoftSpeck(chip)
+    out = np.zeros((len(c), p_), np.int32)
+    w1 = sp._w1f
+    per_step = spread_counts(c, steps).astype(np.float32)  # (steps, N, I)
+    drive = np.clip(per_step @ w1, -32768.0, 32767.0)  # (steps, N, F)
+    for b in range(len(c)):
+        if not carry:
+            sp.reset()
+        out[b] = _step_layers(sp, drive[:, b, :], np.arange(steps) + b * steps).sum(axis=0)
     return out
-
 
 SPIKE_DTYPE = np.dtype([("t", "<i8"), ("place", "<u2")])
 
@@ -183,7 +171,11 @@ class SoftSpeck:
             np.subtract(v, np.minimum(np.maximum(v, 0), leak * ticks), out=v)
 
     def feed(self, t: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """Run time-sorted input events (µs, input index) through; return output spikes."""
+        """Run time-sorted input events (µs, input index) through; return output spikes.
+
+        Steps are on a fixed grid (t // step_us), so feeding a stream in pieces gives the
+        same spikes as feeding it at once as long as no piece ends inside a step.
+        """
         t = np.asarray(t, dtype=np.int64)
         idx = np.asarray(idx, dtype=np.int64)
         if len(t) == 0:
@@ -199,38 +191,7 @@ class SoftSpeck:
         # The 16-bit state saturates; applied to each step's input (where it could only
         # ever bind), so the per-step loop needs no upper clamp.
         np.clip(drive, -32768.0, 32767.0, out=drive)
-        c = self.chip
-        v1, v2, w2, t1, t2 = self._v1, self._v2, self._w2f, self._t1, self._t2
-        leaky = bool(c.leak_feat or c.leak_out)
-        vmin1, vmin2 = float(c.vmin_feat), float(c.vmin_out)
-        fired = np.zeros((len(starts), v2.size), np.float32)  # output spikes per step
-        n1 = np.empty_like(v1)
-        tmp1 = np.empty_like(v1)
-        tmp2 = np.empty_like(v2)
-        for k in range(len(starts)):
-            if leaky:
-                s = int(step[starts[k]])
-                if self._last_step is not None:
-                    gap = s - self._last_step
-                    self._leak(v1, c.leak_feat, gap)
-                    self._leak(v2, c.leak_out, gap)
-                self._last_step = s
-            # ufuncs with out= only: np.clip and np.where allocate and cost ~10 µs a call
-            v1 += drive[k]
-            np.maximum(v1, vmin1, out=v1)
-            np.floor_divide(v1, t1, out=n1)
-            np.maximum(n1, 0.0, out=n1)  # v1 >= -thr, so only -1 needs lifting to 0
-            if not n1.any():
-                continue
-            np.multiply(n1, t1, out=tmp1)
-            v1 -= tmp1
-            v2 += n1 @ w2
-            np.maximum(v2, vmin2, out=v2)
-            n2 = fired[k]
-            np.floor_divide(v2, t2, out=n2)
-            np.maximum(n2, 0.0, out=n2)
-            np.multiply(n2, t2, out=tmp2)
-            v2 -= tmp2
+        fired = _step_layers(self, drive, step[starts])
         ks, ps = np.nonzero(fired)
         reps = fired[ks, ps].astype(np.int64)
         t_step = step[starts[ks]] * self.step_us + self.step_us - 1
@@ -244,6 +205,48 @@ class SoftSpeck:
             spikes["place"] = np.concatenate(out_p)
         self.output_spikes += len(spikes)
         return spikes
+
+
+def _step_layers(sp: "SoftSpeck", drive: np.ndarray, step_index: np.ndarray) -> np.ndarray:
+    """The chip's integer dynamics, one time step at a time; output spikes (steps, P).
+
+    ``drive`` (steps, F) is each step's summed input charge to the feature layer. Shared
+    by :class:`SoftSpeck` (events) and :func:`run_frames` (event counts), so the frame
+    path and the event path are one implementation of the chip's numerics.
+    """
+    c = sp.chip
+    v1, v2, w2, t1, t2 = sp._v1, sp._v2, sp._w2f, sp._t1, sp._t2
+    leaky = bool(c.leak_feat or c.leak_out)
+    vmin1, vmin2 = float(c.vmin_feat), float(c.vmin_out)
+    fired = np.zeros((len(drive), v2.size), np.float32)  # output spikes per step
+    n1 = np.empty_like(v1)
+    tmp1 = np.empty_like(v1)
+    tmp2 = np.empty_like(v2)
+    for k in range(len(drive)):
+        if leaky:
+            s = int(step_index[k])
+            if sp._last_step is not None:
+                gap = s - sp._last_step
+                sp._leak(v1, c.leak_feat, gap)
+                sp._leak(v2, c.leak_out, gap)
+            sp._last_step = s
+        # ufuncs with out= only: np.clip and np.where allocate and cost ~10 µs a call
+        v1 += drive[k]
+        np.maximum(v1, vmin1, out=v1)
+        np.floor_divide(v1, t1, out=n1)
+        np.maximum(n1, 0.0, out=n1)  # v1 >= -thr, so only -1 needs lifting to 0
+        if not n1.any():
+            continue
+        np.multiply(n1, t1, out=tmp1)
+        v1 -= tmp1
+        v2 += n1 @ w2
+        np.maximum(v2, vmin2, out=v2)
+        n2 = fired[k]
+        np.floor_divide(v2, t2, out=n2)
+        np.maximum(n2, 0.0, out=n2)
+        np.multiply(n2, t2, out=tmp2)
+        v2 -= tmp2
+    return fired
 
 
 def count_spikes(spikes: np.ndarray, n_places: int, t0: int, bin_us: int, n_bins: int) -> np.ndarray:

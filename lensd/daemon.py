@@ -47,7 +47,7 @@ def open_device(cfg: Config) -> Device:
     if sim.source == "synthetic":
         from lensd import demo
 
-        _, qpath = demo.demo_assets()
+        _, qpath = demo.demo_assets(seed=sim.seed)
         from lensd.events import read_events
 
         src = source_from_events(read_events(qpath), loop=True, description="synthetic demo route")
@@ -203,7 +203,7 @@ class Daemon:
         if self.cfg.map.demo_if_empty:
             from lensd import demo
 
-            mp, _ = demo.demo_assets()
+            mp, _ = demo.demo_assets(seed=self.cfg.device.sim.seed)
             if self._install(MapCandidate("demo", path=mp)):
                 return
         raise DeviceError(f"no usable map: none given, none valid in {d}, and the demo map is off")
@@ -224,15 +224,17 @@ class Daemon:
             log.error("publish failed", key=pub.name, error=str(e))
 
     def _rates(self) -> dict:
+        """Per-second rates over the time since the last status message."""
         st = self.device.stats() if self.device else {}
-        up = max(time.monotonic() - self.t_start, 1e-6)
+        now = time.monotonic()
+        snap = (now, self.counters["bins"], st.get("input_events", 0), st.get("output_spikes", 0))
+        prev = getattr(self, "_rate_snap", None) or (self.t_start, 0, 0, 0)
+        dt = max(now - prev[0], 1e-6)
+        self._rate_snap = snap
         return {
-            "bins_per_s": self.counters["bins"] / up,
-            "input_events_per_s": st.get("input_events", 0) / up,
-            "output_spikes_per_s": st.get("output_spikes", 0) / up,
-            # CPU share of one core: all of the process, and inside the device (sim chip)
-            "cpu_total": time.process_time() / up,
-            "cpu_device": self.cpu_device_s / up,
+            "bins_per_s": (snap[1] - prev[1]) / dt,
+            "input_events_per_s": (snap[2] - prev[2]) / dt,
+            "output_spikes_per_s": (snap[3] - prev[3]) / dt,
         }
 
     def status_body(self) -> dict:
@@ -246,6 +248,7 @@ class Daemon:
             uptime_s=time.monotonic() - self.t_start,
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
+            bus=self.bus.stats.as_dict() if self.bus is not None else {},
         )
 
     def _publish_status(self) -> None:
@@ -266,7 +269,11 @@ class Daemon:
         self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
 
         def on_status(params, payload):
-            msg = protocol.stamp(self.status_body(), schema=protocol.SCHEMA_STATUS, robot_id=self.cfg.robot_id,
+            last = self.pub_status.last
+            body = {k: v for k, v in last.items() if k not in ("schema", "robot_id", "seq", "stamp", "mono")} if last else self.status_body()
+            body.update(state=self.state, uptime_s=time.monotonic() - self.t_start, counters=dict(self.counters),
+                        last_error=self.last_error, map=self.map_summary)
+            msg = protocol.stamp(body, schema=protocol.SCHEMA_STATUS, robot_id=self.cfg.robot_id,
                                  seq=max(self.pub_status.next_seq - 1, 0))  # as fresh as the last status sent
             return protocol.encode(msg), protocol.encoding_for(protocol.SCHEMA_STATUS)
 
@@ -307,6 +314,9 @@ class Daemon:
     def _close_bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
         m = self.map
         self._closed_mono = time.monotonic()  # the moment the bin is known complete
+        n_in = self.device.stats().get("input_events", 0)
+        self._bin_inputs = n_in - getattr(self, "_inputs_mark", 0)  # up to the watermark: ~ this bin
+        self._inputs_mark = n_in
         counts = count_spikes(spikes, m.shape[2], t0, bin_us, 1)[0]
         total = int(counts.sum())
         if total < self.cfg.matcher.min_spikes:
@@ -330,6 +340,8 @@ class Daemon:
             top_k=match.top_k if place is not None else (), warmup=match.warming_up, bins_seen=match.bins,
             sequence_length=self.matcher.length, spikes=total, map_id=self.map_id,
             closed_mono=self._closed_mono,
+            input_events=max(int(self._bin_inputs), 0),
+            latency_ms=(time.monotonic() - self._closed_mono) * 1000.0,
         )
         self._safe_put(self.pub_place, body)
         self.bin_index += 1
@@ -377,7 +389,13 @@ class Daemon:
                 while wm >= bin_start + bin_us:  # close every bin the watermark has passed
                     allsp = np.concatenate(buf) if buf else spikes[:0]
                     end = bin_start + bin_us
-                    self._close_bin(allsp[allsp["t"] < end], bin_start, bin_us)
+                    try:
+                        self._close_bin(allsp[allsp["t"] < end], bin_start, bin_us)
+                    except Exception as e:  # noqa: BLE001 - one bad bin must not stop the daemon
+                        self.counters["errors"] += 1
+                        self.last_error = f"bin {self.bin_index}: {type(e).__name__}: {e}"
+                        log.exception("bin failed", bin=self.bin_index)
+                        self.bin_index += 1
                     rest = allsp[allsp["t"] >= end]
                     buf = [rest] if len(rest) else []
                     bin_start = end

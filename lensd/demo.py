@@ -18,7 +18,7 @@ from lensd.mapfile import Place, Preprocessing
 from lensd.network import TrainConfig
 
 DEMO_SECONDS = 90.0
-DEMO_SEED = 7
+DEMO_SEED = 0
 DEMO_SEQUENCE_LENGTH = 4
 
 

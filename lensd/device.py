@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_network_fit
-from lensd.events import FrontEnd
+from lensd.events import FrontEnd, HotPixelTracker
 from lensd.mapfile import PlaceMap
 
 SPECK2F_POWER_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
@@ -110,7 +110,8 @@ class EventSource:
 
 
 def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "") -> EventSource:
-    t0 = int(ev["t"][0]) if len(ev) else 0
+    # start device time at the recording's first whole second, so its bins stay its bins
+    t0 = (int(ev["t"][0]) // 1_000_000) * 1_000_000 if len(ev) else 0
     t = ev["t"].astype(np.int64) - t0
     dur = int(t[-1]) + 1 if len(t) else 1
     dur = int(np.ceil(dur / 1_000_000) * 1_000_000)  # whole bins, so laps keep bins aligned
@@ -188,13 +189,17 @@ class SimDevice(Device):
 
     backend = "sim"
 
-    def __init__(self, source: EventSource, *, speed: float = 1.0, chunk_us: int = 50_000,
+    def __init__(self, source: EventSource, *, speed: float = 1.0, chunk_us: int = 100_000,
                  power_trace: str | Path | None = None, clock: Callable[[], float] = time.monotonic):
         if speed <= 0:
             raise DeviceError(f"speed must be > 0, got {speed}")
         self.source = source
         self.speed = float(speed)
+        # chunks are whole software-Speck steps (20 ms): a step split across two feeds would
+        # be applied as two steps, and the device would then differ from one long feed
         self.chunk_us = int(chunk_us)
+        if self.chunk_us % 20_000:
+            raise DeviceError(f"chunk_us must be a multiple of the 20 ms chip step, got {chunk_us}")
         self._clock = clock
         self._t_wall0 = clock()
         self._t_dev = 0  # processed up to here
@@ -204,6 +209,8 @@ class SimDevice(Device):
         self._model = PowerModel()
         self._synops = 0
         self._synops_mark = (0, clock())
+        self._inputs = 0  # device-lifetime counters: they survive map swaps (chip resets)
+        self._outputs = 0
         self._closed = False
 
     def load_map(self, m: PlaceMap) -> None:
@@ -220,7 +227,10 @@ class SimDevice(Device):
         if not fit.fits:
             raise DeviceError("map does not fit on Speck2f: " + "; ".join(fit.problems))
         self._front, self._chip = front, SoftSpeck(m.chip)
-        self._fanout = float(m.shape[1]) + float(m.shape[2]) * 0.0
+        # hot pixels are judged on a running rate across chunks, not per 50 ms chunk (in
+        # which any busy edge would look hot)
+        hz = m.preprocessing.hot_pixel_hz
+        self._hot = HotPixelTracker(tuple(m.preprocessing.sensor_size), hz) if (front is not None and hz) else None
 
     def now_us(self) -> int:
         return int((self._clock() - self._t_wall0) * self.speed * 1e6)
@@ -246,15 +256,18 @@ class SimDevice(Device):
             if self._front is not None and len(t):
                 ev = np.empty(len(t), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
                 ev["t"], ev["x"], ev["y"], ev["p"] = t, a, b, 0
-                t, idx = self._front(ev, duration_us=t1 - self._t_dev)
+                mask = self._hot.update(ev, t_end=t1) if self._hot is not None else None
+                t, idx = self._front(ev, hot_mask=mask) if mask is not None else self._front(ev, duration_us=t1 - self._t_dev)
             else:
                 idx = a
             if len(t):
                 parts.append(self._chip.feed(t, idx))
                 self._synops += int(len(t)) * self._chip.chip.shape[1]
+                self._inputs += int(len(t))
             self._t_dev = t1
         spikes = np.concatenate(parts) if parts else np.zeros(0, SPIKE_DTYPE)
         self._synops += int(len(spikes))
+        self._outputs += int(len(spikes))
         return spikes, self._t_dev
 
     @property
@@ -274,8 +287,7 @@ class SimDevice(Device):
         return {"backend": "sim", "name": "software Speck2f", "detail": f"{self.source.description}, speed x{self.speed:g}"}
 
     def stats(self) -> dict:
-        c = self._chip
-        return {"input_events": c.input_events if c else 0, "output_spikes": c.output_spikes if c else 0}
+        return {"input_events": self._inputs, "output_spikes": self._outputs}
 
     def close(self) -> None:
         self._closed = True

@@ -110,12 +110,16 @@ def test_spread_counts_is_even():
 
 
 def test_run_frames_one_input_one_feature_one_place():
-    # 10 events x w 3 = 30 into a threshold of 5: 6 feature spikes (at most one per step,
-    # w <= thr so none is held back); 6 x w 4 = 24 into a threshold of 7: 3 place spikes.
+    # 10 events x w 3 = 30 into a threshold of 5: 6 feature spikes; 6 x w 4 = 24 into a
+    # threshold of 7: 3 place spikes (3 left over).
     ch = tiny([[3]], [[4]], [5], [7])
     np.testing.assert_array_equal(run_frames(ch, np.array([[10]]), steps=20), [[3]])
-    # 20 events: 60 -> 12 feature spikes -> 48 -> 6 place spikes; 0 events: nothing
-    np.testing.assert_array_equal(run_frames(ch, np.array([[20], [0], [10]]), steps=20), [[6], [0], [3]])
+    # three bins of 20, 0, 10 events: 60 -> 12 feature spikes -> 48 -> 6 place spikes
+    # (6 left over); nothing; 30 -> 6 -> 24 more: from 0, 3 place spikes ...
+    bins = np.array([[20], [0], [10]])
+    np.testing.assert_array_equal(run_frames(ch, bins, steps=20, carry=False), [[6], [0], [3]])
+    # ... or, with the state carried over as on the chip, 6 + 24 = 30 -> 4
+    np.testing.assert_array_equal(run_frames(ch, bins, steps=20), [[6], [0], [4]])
 
 
 def test_run_frames_negative_weight_never_fires():
@@ -141,14 +145,47 @@ def test_run_frames_two_places():
     np.testing.assert_array_equal(run_frames(ch, np.array([[10]]), steps=20), [[3, 0, 6]])
 
 
-def test_run_frames_bins_are_independent():
-    rng = np.random.default_rng(0)
+def _random_tiny(seed):
+    rng = np.random.default_rng(seed)
     ch = tiny(rng.integers(-60, 100, (6, 4)), rng.integers(-60, 100, (3, 6)), [90] * 6, [80] * 3)
-    counts = rng.integers(0, 200, (5, 4))
-    batch = run_frames(ch, counts)
+    return ch, rng.integers(0, 200, (5, 4))
+
+
+def test_run_frames_without_carry_bins_are_independent():
+    ch, counts = _random_tiny(0)
+    batch = run_frames(ch, counts, carry=False)
     for i in range(5):
         np.testing.assert_array_equal(run_frames(ch, counts[i : i + 1]), batch[i : i + 1])
     assert batch.sum() > 0  # the network is not silent, so the comparison means something
+    assert not np.array_equal(run_frames(ch, counts), batch)  # carrying the state matters
+
+
+def _grid_events(counts: np.ndarray, steps: int, bin_us: int) -> tuple[np.ndarray, np.ndarray]:
+    """The events run_frames imagines: spread_counts' spikes, each inside its time step."""
+    spikes = spread_counts(counts, steps)  # (steps, N, I)
+    step_us = bin_us // steps
+    ts, ix = [], []
+    for b in range(len(counts)):
+        for k in range(steps):
+            for i in np.nonzero(spikes[k, b])[0]:
+                n = int(spikes[k, b, i])
+                ts.append(np.full(n, b * bin_us + k * step_us + i))
+                ix.append(np.full(n, i))
+    t, i = np.concatenate(ts), np.concatenate(ix)
+    order = np.argsort(t, kind="stable")
+    return t[order], i[order]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_run_frames_equals_softspeck_fed_the_same_steps(seed):
+    """The frame path and the event path are one implementation of the chip's numerics."""
+    ch, counts = _random_tiny(seed)
+    steps, bin_us = 50, 1_000_000
+    frames = run_frames(ch, counts, steps=steps)
+    t, idx = _grid_events(counts, steps, bin_us)
+    soft = count_spikes(SoftSpeck(ch, step_us=bin_us // steps).feed(t, idx), 3, 0, bin_us, len(counts))
+    assert frames.sum() > 0
+    np.testing.assert_array_equal(soft, frames)
 
 
 def test_run_frames_rejects_the_wrong_input_count():
@@ -201,9 +238,8 @@ def test_softspeck_reset_clears():
 
 
 def test_softspeck_after_reset_equals_a_new_one():
-    rng = np.random.default_rng(2)
-    ch = tiny(rng.integers(-60, 100, (6, 4)), rng.integers(-60, 100, (3, 6)), [90] * 6, [80] * 3)
-    t, idx = _bin_events(rng.integers(0, 200, (3, 4)), 1_000_000)
+    ch, counts = _random_tiny(2)
+    t, idx = _bin_events(counts, 1_000_000)
     used = SoftSpeck(ch)
     used.feed(t, idx)
     used.reset()
@@ -285,20 +321,25 @@ def _bin_events(counts: np.ndarray, bin_us: int) -> tuple[np.ndarray, np.ndarray
     return t[order], i[order]
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_softspeck_counts_approximately_equal_run_frames(seed):
+@pytest.mark.parametrize("step_us", [10_000, None], ids=["10ms", "default-step"])
+@pytest.mark.parametrize("seed", range(3))
+def test_softspeck_counts_approximately_equal_run_frames(seed, step_us):
     """Same per-bin inputs, two simulations of the chip: close, not identical.
 
-    They differ by design: SoftSpeck carries each neuron's residual charge into the next
-    bin (run_frames starts every bin from 0), groups 10 ms of events into one step (100
-    per bin, several spikes per step allowed, excitation and inhibition summed before the
-    lower clamp) where run_frames uses 256 steps with at most one spike per step. Each
-    moves a few feature spikes per bin, and an output neuron feels each through an int8
-    weight of up to 127 against a threshold of ~100-250. Over 100 random networks of
-    this kind the worst cases were: Pearson r 0.997, relative L1 difference 4.8 %, total
-    spike count 3.2 %, largest single difference 12.6 % of the full-scale count. The
-    tolerances below sit above those worst cases with room, and far below what any real
-    divergence (a lost layer, a wrong threshold, state not carried) produces.
+    run_frames puts each bin's events on its own grid of steps (:func:`spread_counts`);
+    here the events arrive at their own times, c of them evenly through the bin, so many
+    fall into a neighbouring step and a step's charge crosses a threshold a step earlier
+    or later; near a bin edge that moves a spike into the next bin, and steps summing
+    excitation and inhibition before the lower clamp see different sums. (An earlier
+    run_frames also reset the state every bin and allowed one spike per step.) Each moves a
+    few feature spikes per bin, and an output neuron feels each through an int8 weight of
+    up to 127 against a threshold of ~100-250. Over 100 random networks of this kind the
+    worst cases seen were, with the current run_frames (10 ms / 20 ms SoftSpeck steps):
+    Pearson r 0.9992, relative L1 difference 3.1 %, total spike count 2.6 %, largest single
+    difference 5.6 % of the full-scale count; with the earlier one: 0.997, 4.8 %, 3.2 %,
+    12.6 %. The tolerances below sit above all of those, and below what a divergence
+    between the two paths produces (one of them limited to one spike per step fails); the
+    dynamics they share are pinned by the hand-computed tests above.
     """
     rng = np.random.default_rng(seed)
     inputs, features, places = 9, 12, 5
@@ -313,7 +354,8 @@ def test_softspeck_counts_approximately_equal_run_frames(seed):
     frames = run_frames(ch, counts)
     bin_us = 1_000_000
     t, idx = _bin_events(counts, bin_us)
-    soft = count_spikes(SoftSpeck(ch).feed(t, idx), places, 0, bin_us, len(counts))
+    sp = SoftSpeck(ch) if step_us is None else SoftSpeck(ch, step_us=step_us)
+    soft = count_spikes(sp.feed(t, idx), places, 0, bin_us, len(counts))
     assert frames.sum() > 1000  # not a silent network
     d = soft.astype(np.int64) - frames
     assert np.corrcoef(frames.ravel(), soft.ravel())[0, 1] >= 0.99
@@ -322,14 +364,35 @@ def test_softspeck_counts_approximately_equal_run_frames(seed):
     assert np.abs(d).max() <= 0.15 * frames.max()
 
 
+SATURATION_BUG = (
+    "lensd/chip.py _step_layers line 234 (v1 += drive[k]): the int16 upper clamp is applied "
+    "to each step's input drive only (SoftSpeck.feed line 193, run_frames line 120), not to "
+    "the state, so residual + drive can exceed 32767 and give one spike more than the "
+    "chip's saturating 16-bit state"
+)
+
+
+@pytest.mark.xfail(strict=True, reason=SATURATION_BUG)
+def test_softspeck_state_saturates_at_int16_max():
+    # w 127, thr 1000: 7 events leave 889; then 300 events in one step add 38100. A 16-bit
+    # state holds at most 32767 -> 32 spikes; without the clamp 889 + 32767 -> 33.
+    ch = tiny([[127]], [[1]], [1000], [1])
+    sp = SoftSpeck(ch, step_us=10_000)
+    assert len(sp.feed(np.arange(7), np.zeros(7, int))) == 0
+    assert len(sp.feed(10_000 + np.arange(300), np.zeros(300, int))) == 32
+
+
+def test_softspeck_fresh_state_saturates_at_int16_max():
+    ch = tiny([[127]], [[1]], [1000], [1])
+    assert len(SoftSpeck(ch, step_us=10_000).feed(np.arange(300), np.zeros(300, int))) == 32
+
+
 def test_softspeck_feeding_bin_by_bin_equals_one_call():
-    rng = np.random.default_rng(1)
-    ch = tiny(rng.integers(-60, 100, (6, 4)), rng.integers(-60, 100, (3, 6)), [90] * 6, [80] * 3)
-    counts = rng.integers(0, 200, (6, 4))
+    ch, counts = _random_tiny(1)
     t, idx = _bin_events(counts, 1_000_000)
     whole = SoftSpeck(ch).feed(t, idx)
     sp = SoftSpeck(ch)
-    cuts = np.searchsorted(t, np.arange(1, 6) * 1_000_000)
+    cuts = np.searchsorted(t, np.arange(1, len(counts)) * 1_000_000)
     parts = [sp.feed(a, b) for a, b in zip(np.split(t, cuts), np.split(idx, cuts))]
     np.testing.assert_array_equal(np.concatenate(parts), whole)
     assert len(whole) > 0

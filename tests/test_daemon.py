@@ -176,3 +176,140 @@ def test_unknown_config_key_exits_78(tmp_path):
     r = subprocess.run([sys.executable, "-m", "lensd", "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 78
     assert "sequence_lenght" in r.stderr
+
+
+def test_fleet_through_a_router_seen_by_watch_all(route, tmp_path):
+    """Two daemons (two robot ids) on one router; `lensd watch all --connect` sees both,
+    and each robot's liveliness going away when it stops."""
+    import json
+
+    d, _, _ = route
+    rport = free_port()
+    router = Bus.open(ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{rport}",), connect=(), scouting=False))
+    procs = []
+    try:
+        for robot in ("alpha", "beta"):
+            procs.append(start_daemon(d, tmp_path, robot=robot, extra=("--connect", f"tcp/127.0.0.1:{rport}"))[0])
+        env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"))
+        watch = subprocess.Popen([sys.executable, "-m", "lensd", "watch", "all", "--connect", f"tcp/127.0.0.1:{rport}",
+                                  "--json", "--duration", "25"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        lines: list[dict] = []
+        import threading
+
+        def reader():
+            for raw in watch.stdout:
+                try:
+                    lines.append(json.loads(raw))
+                except ValueError:
+                    pass
+
+        th = threading.Thread(target=reader, daemon=True)
+        th.start()
+
+        def seen(robot):
+            return any(x.get("key", "").startswith(f"lensd/{robot}/place") for x in lines)
+
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 20 and not (seen("alpha") and seen("beta")):
+            time.sleep(0.1)
+        assert seen("alpha") and seen("beta"), lines[-5:]
+        rc, _, out = stop(procs[1])  # beta stops
+        assert rc == 0, out
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 10 and not any(
+                x.get("key") == "lensd/beta/alive" and x.get("alive") is False for x in lines):
+            time.sleep(0.1)
+        assert any(x.get("key") == "lensd/beta/alive" and x.get("alive") is False for x in lines)
+        assert not any(x.get("key") == "lensd/alpha/alive" and x.get("alive") is False for x in lines)
+        watch.terminate()
+        watch.wait(timeout=10)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                stop(p)
+        router.close()
+
+
+def test_map_push_and_sighup(route, tmp_path):
+    d, map_a, map_b = route
+    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-remote-load",))
+    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"))
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 2)
+            # a corrupt map over the wire is refused locally, before sending
+            bad = tmp_path / "bad.lensmap"
+            bad.write_bytes(b"LENSMAP\x00garbage")
+            r = subprocess.run([sys.executable, "-m", "lensd", "map", "push", str(bad), "r1", "--connect",
+                                f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, env=env, timeout=60)
+            assert r.returncode != 0 and "lensd:" in r.stderr
+            r = subprocess.run([sys.executable, "-m", "lensd", "map", "push", str(d / "b.lensmap"), "r1", "--connect",
+                                f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, env=env, timeout=60)
+            assert r.returncode == 0, r.stdout + r.stderr
+            assert map_b in r.stdout and "loaded" in r.stdout
+            assert c.wait(lambda g: any(k.endswith("/place") and m["map_id"] == map_b for k, m in g))
+            # SIGHUP: maps re-read from the directory (here: a copy of map a) without a restart
+            shutil.copy(d / "a.lensmap", maps / "a.lensmap")
+            n_before = len(places(c.got))
+            p.send_signal(signal.SIGHUP)
+            assert c.wait(lambda g: any(k.endswith("/place") and m["map_id"] == map_a for k, m in g[n_before:]))
+            assert p.poll() is None
+            seqs = [m["seq"] for m in places(c.got)]
+            assert np.all(np.diff(seqs) == 1)
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out
+
+
+def test_remote_map_load_is_off_unless_enabled(route, tmp_path):
+    d, _, _ = route
+    p, port, _ = start_daemon(d, tmp_path)
+    try:
+        with connect_when_up(port) as bus:
+            Collector(bus, "lensd/r1/place").wait(lambda g: len(g) >= 1)
+            replies = bus.get("lensd/r1/map/load", payload=(d / "b.lensmap").read_bytes(), timeout=2)
+            assert replies == []  # nobody serves map/load
+            info = bus.get("lensd/r1/map", timeout=3)
+            assert info and info[0].decode()["map_id"]
+            raw = bus.get("lensd/r1/map", params={"format": "bytes"}, timeout=3)
+            assert raw and mapfile.loads(raw[0].payload).map_id == info[0].decode()["map_id"]
+    finally:
+        stop(p)
+
+
+def test_systemd_notify_protocol(route, tmp_path):
+    """READY=1 once localising, WATCHDOG=1 at half of WATCHDOG_USEC, STOPPING=1 on SIGTERM."""
+    d, _, _ = route
+    sock_path = tmp_path / "notify.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(str(sock_path))
+    srv.settimeout(0.2)
+    os.environ["NOTIFY_SOCKET"] = str(sock_path)
+    os.environ["WATCHDOG_USEC"] = "400000"
+    try:
+        p, port, _ = start_daemon(d, tmp_path)
+    finally:
+        del os.environ["NOTIFY_SOCKET"], os.environ["WATCHDOG_USEC"]
+    msgs: list[str] = []
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 30 and sum("WATCHDOG=1" in m for m in msgs) < 3:
+            try:
+                msgs.append(srv.recv(4096).decode())
+            except socket.timeout:
+                pass
+        rc, _, out = stop(p)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2:
+            try:
+                msgs.append(srv.recv(4096).decode())
+            except socket.timeout:
+                break
+    finally:
+        srv.close()
+    joined = "\n".join(msgs)
+    assert "READY=1" in joined
+    assert sum("WATCHDOG=1" in m for m in msgs) >= 3
+    assert "STOPPING=1" in joined
+    assert rc == 0, out

@@ -294,7 +294,8 @@ EXTRA_ROWS: list[Callable[[Context], list[Row]]] = []
 
 
 def seed_study(data: Brisbane, n: int, ctx: Context, first_map=None) -> dict:
-    """Recall@1 at L=30, online matcher, chip numerics, for seeds 0..n-1: per mode mean/std."""
+    """Recall@1 at L=30, online matcher, chip numerics, for seeds 0..n-1: per mode mean and
+    sample standard deviation (ddof=1)."""
     vals: dict[str, list[float]] = {mode: [] for mode in TOLERANCE_MODES}
     for seed in range(n):
         m = first_map if (seed == 0 and first_map is not None) else train_map(data, seed)[0]
@@ -302,7 +303,8 @@ def seed_study(data: Brisbane, n: int, ctx: Context, first_map=None) -> dict:
         for mode in TOLERANCE_MODES:
             vals[mode].append(evaluate_sequence(single, ctx.truth(mode), 30, "online").recall[1])
     return {
-        mode: {"values": [round(v, 4) for v in vs], "mean": round(float(np.mean(vs)), 4), "std": round(float(np.std(vs)), 4)}
+        mode: {"values": [round(v, 4) for v in vs], "mean": round(float(np.mean(vs)), 4),
+               "std": round(float(np.std(vs, ddof=1)) if len(vs) > 1 else 0.0, 4)}  # sample std
         for mode, vs in vals.items()
     }
 
@@ -362,7 +364,8 @@ def run(data_dir: Path, seeds: int = 1, out=print) -> dict:
         st = seed_study(data, seeds, ctx, first_map=m)
         result["seeds"] = {"n": seeds, "metric": "Recall@1 L=30 online chip", **st}
         for mode in TOLERANCE_MODES:
-            out(f"{seeds} seeds, Recall@1 L=30 online chip ({mode}): {st[mode]['mean']:.3f} ± {st[mode]['std']:.3f}  {st[mode]['values']}")
+            out(f"{seeds} seeds, Recall@1 L=30 online chip ({mode}): {st[mode]['mean']:.3f} ± {st[mode]['std']:.3f} "
+                f"(mean ± sample std) {st[mode]['values']}")
     times["total_s"] = round(time.perf_counter() - t_start, 3)
     out(
         f"times: train {times['train_s']:.2f} s (make_map incl. quantise + calibrate {times['make_map_s']:.2f} s); "

@@ -119,7 +119,7 @@ def bench_chip(duration_s: float = 4.0, repeat: int = 3) -> dict:
 
     The input is a 128x128 sensor stream at ``INPUT_EVENTS_PER_S`` going through the full
     front end (hot-pixel filter, polarity merge, ROI, stride-8 selection) and the software
-    Speck, in 50 ms chunks as the daemon's sim device feeds it.
+    Speck, in 100 ms chunks as the daemon's sim device feeds it.
     """
     from lensd.chip import SoftSpeck
 
@@ -133,7 +133,7 @@ def bench_chip(duration_s: float = 4.0, repeat: int = 3) -> dict:
             Preprocessing(**{**_preprocessing_for(shape[0]).__dict__, "hot_pixel_hz": 2000.0}))
         per_input = INPUT_EVENTS_PER_S / (128 * 128)  # events per selected pixel per second
         net = _trained_chip_network(shape, per_input)
-        bounds = np.searchsorted(ev["t"], np.arange(0, int(duration_s * 1e6) + 50_000, 50_000))
+        bounds = np.searchsorted(ev["t"], np.arange(0, int(duration_s * 1e6) + 100_000, 100_000))
         out = {}
 
         def run() -> None:

@@ -1,0 +1,146 @@
+"""The device layer: the software Speck device, its event sources, pacing and power."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lensd import mapfile, pipeline
+from lensd.chip import SoftSpeck, count_spikes
+from lensd.device import (
+    DeviceError, EventSource, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
+)
+from lensd.events import EVENT_DTYPE
+from lensd.mapfile import Preprocessing
+from lensd.network import TrainConfig
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def sensor_map(seed=0, places=6):
+    """A 100-input map for the default Speck front end (80x80 ROI, stride 8)."""
+    rng = np.random.default_rng(seed)
+    counts = rng.poisson(20 * rng.gamma(2.0, 0.5, (places, 100))).astype(float)
+    return pipeline.make_map(counts, TrainConfig(), preprocessing=Preprocessing()), counts
+
+
+def events_for(counts_per_bin: np.ndarray, pre: Preprocessing, seed=0) -> np.ndarray:
+    """Sensor events at exactly the selected pixels, counts_per_bin[b, input] per 1 s bin."""
+    rng = np.random.default_rng(seed)
+    w, _ = pre.input_shape
+    out = []
+    for b, row in enumerate(counts_per_bin.astype(int)):
+        idx = np.repeat(np.arange(len(row)), row)
+        ev = np.zeros(len(idx), EVENT_DTYPE)
+        ev["t"] = b * 1_000_000 + rng.integers(0, 1_000_000, len(idx))
+        ev["x"] = pre.roi_origin[0] + (idx % w) * pre.stride + pre.pixel[0]
+        ev["y"] = pre.roi_origin[1] + (idx // w) * pre.stride + pre.pixel[1]
+        out.append(ev)
+    ev = np.concatenate(out)
+    return ev[np.argsort(ev["t"], kind="stable")]
+
+
+def test_sim_device_paces_in_device_time_and_matches_the_soft_speck():
+    m, counts = sensor_map()
+    ev = events_for(counts, m.preprocessing)
+    clock = FakeClock()
+    dev = SimDevice(source_from_events(ev, loop=False), speed=2.0, clock=clock)
+    dev.load_map(m)
+    spikes, wm = dev.read(0.0)
+    assert wm == 0 and len(spikes) == 0  # no wall time has passed: no device time either
+    clock.t += 1.0  # one wall second at 2x = two device seconds
+    got, wm = [], 0
+    spikes, wm = dev.read(0.0)
+    assert wm == 2_000_000
+    assert len(spikes) == 0 or spikes["t"].max() < wm
+    got.append(spikes)
+    clock.t += 10.0
+    while not dev.finished:
+        s, wm = dev.read(0.0)
+        got.append(s)
+    allsp = np.concatenate(got)
+    # the same events through a bare SoftSpeck give the same counts per bin
+    ref = SoftSpeck(m.chip)
+    from lensd.events import FrontEnd
+
+    t, idx = FrontEnd.from_preprocessing(m.preprocessing)(ev)
+    want = count_spikes(ref.feed(t, idx), m.shape[2], 0, 1_000_000, len(counts))
+    have = count_spikes(allsp, m.shape[2], 0, 1_000_000, len(counts))
+    assert have.sum() > 0
+    np.testing.assert_array_equal(have, want)
+    assert dev.stats()["input_events"] == len(t)
+
+
+def test_sim_device_localises_its_own_reference():
+    m, counts = sensor_map(places=8)
+    ev = events_for(counts, m.preprocessing, seed=1)
+    clock = FakeClock()
+    dev = SimDevice(source_from_events(ev, loop=False), speed=1.0, clock=clock)
+    dev.load_map(m)
+    clock.t += 100.0
+    sp = []
+    while not dev.finished:
+        sp.append(dev.read(0.0)[0])
+    c = count_spikes(np.concatenate(sp), m.shape[2], 0, 1_000_000, len(counts))
+    best = pipeline.scores(m, c.astype(float)).argmax(axis=1)
+    assert (best == np.arange(len(counts))).mean() >= 0.75
+
+
+def test_looped_source_repeats_with_shifted_times():
+    t = np.array([0, 500_000, 999_999], np.int64)
+    src = EventSource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=True)
+    tt, ii, _ = src.window(0, 3_000_000)
+    assert list(tt) == [0, 500_000, 999_999, 1_000_000, 1_500_000, 1_999_999, 2_000_000, 2_500_000, 2_999_999]
+    assert list(ii) == [0, 1, 2] * 3
+    once = EventSource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=False)
+    assert len(once.window(0, 3_000_000)[0]) == 3
+
+
+def test_load_map_refuses_a_map_that_does_not_fit_or_does_not_match():
+    m, counts = sensor_map()
+    dev = SimDevice(EventSource(t=np.zeros(0, np.int64), idx=np.zeros(0, int), duration_us=1, n_inputs=49), clock=FakeClock())
+    with pytest.raises(DeviceError, match="49 inputs"):
+        dev.load_map(m)  # a 7x7 frame source and a 100-input map
+    with pytest.raises(DeviceError, match="no map loaded"):
+        SimDevice(source_from_events(events_for(counts, m.preprocessing)), clock=FakeClock()).read(0.0)
+
+
+def test_rate_code_spikes_with_the_pixel_probability():
+    f = np.array([[0.0, 0.25, 1.0]] * 4)
+    t, idx = rate_coded_events(f, steps=1000, seed=3)
+    per = np.bincount(idx, minlength=3) / 4
+    assert per[0] == 0 and per[2] == 1000
+    assert abs(per[1] - 250) < 40
+    assert np.all(np.diff(t) >= 0) and t.max() < 4_000_000
+
+
+def test_power_model_says_it_is_a_model():
+    r = PowerModel().reading(1e6)
+    assert r.source == "model" and set(r.tracks) == {"io", "ram", "logic", "vddd", "vdda"}
+    assert 0.001 < r.total_w < 0.01
+    assert PowerModel().reading(1e8).total_w > r.total_w
+
+
+@pytest.mark.skipif(not (SHARED / "speck-power").is_dir(), reason="../shared/data/speck-power not present")
+def test_power_trace_replays_the_recorded_speck2f_trace():
+    tr = PowerTrace(SHARED / "speck-power" / "speck2f_lens_localization_power.npy")
+    rs = [tr.reading(1.0) for _ in range(122)]
+    assert all(r.source.startswith("replay:speck2f") for r in rs)
+    mean_mw = np.mean([r.total_w for r in rs]) * 1000
+    assert 2.5 < mean_mw < 2.9  # the recording's ~2.67 mW
+
+
+def test_power_trace_rejects_a_wrong_shape(tmp_path):
+    p = tmp_path / "bad.npy"
+    np.save(p, np.zeros((3, 10, 2)))
+    with pytest.raises(DeviceError, match="5 tracks"):
+        PowerTrace(p)
