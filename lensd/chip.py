@@ -188,9 +188,7 @@ class SoftSpeck:
         # whole call; the Python loop below only thresholds. float32 keeps the matmuls in
         # BLAS and is exact for these integer sums (|x| < 2**24).
         drive = np.add.reduceat(self._w1f[idx], starts, axis=0)
-        # The 16-bit state saturates; applied to each step's input (where it could only
-        # ever bind), so the per-step loop needs no upper clamp.
-        np.clip(drive, -32768.0, 32767.0, out=drive)
+        np.clip(drive, -32768.0, 32767.0, out=drive)  # one step's input is int16 too
         fired = _step_layers(self, drive, step[starts])
         ks, ps = np.nonzero(fired)
         reps = fired[ks, ps].astype(np.int64)
@@ -233,6 +231,7 @@ def _step_layers(sp: "SoftSpeck", drive: np.ndarray, step_index: np.ndarray) -> 
         # ufuncs with out= only: np.clip and np.where allocate and cost ~10 µs a call
         v1 += drive[k]
         np.maximum(v1, vmin1, out=v1)
+        np.minimum(v1, 32767.0, out=v1)  # the 16-bit state saturates
         np.floor_divide(v1, t1, out=n1)
         np.maximum(n1, 0.0, out=n1)  # v1 >= -thr, so only -1 needs lifting to 0
         if not n1.any():
@@ -241,6 +240,7 @@ def _step_layers(sp: "SoftSpeck", drive: np.ndarray, step_index: np.ndarray) -> 
         v1 -= tmp1
         v2 += n1 @ w2
         np.maximum(v2, vmin2, out=v2)
+        np.minimum(v2, 32767.0, out=v2)
         n2 = fired[k]
         np.floor_divide(v2, t2, out=n2)
         np.maximum(n2, 0.0, out=n2)

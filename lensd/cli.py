@@ -83,8 +83,7 @@ def _fit(m):
 def _input_counts(m, directory, csv_path):
     from lensd import dataset
 
-    w, h = m.preprocessing.input_shape
-    frames = dataset.load_frames(directory, csv_path, input_shape=(w, h), stride=max(m.preprocessing.stride, 1))
+    frames = dataset.load_frames(directory, csv_path, preprocessing=m.preprocessing)
     return frames.reshape(len(frames), -1)
 
 

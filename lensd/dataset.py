@@ -67,11 +67,15 @@ def select_pixels(frames: np.ndarray, stride: int, pixel: tuple[int, int] | None
     return f[:, py : h * stride : stride, px : w * stride : stride]
 
 
-def load_frames(directory, csv_path=None, input_shape: tuple[int, int] | None = None, stride: int = 8) -> np.ndarray:
+def load_frames(directory, csv_path=None, input_shape: tuple[int, int] | None = None, stride: int = 8,
+                *, preprocessing=None) -> np.ndarray:
     """Load a frame directory as (N, H, W) float64 event counts (8-bit values as they are).
 
-    With ``input_shape`` (w, h) given, larger frames are reduced by centre-pixel selection
-    with ``stride`` to that shape; frames of another size are an error naming the file.
+    With ``preprocessing`` (a map's :class:`~lensd.mapfile.Preprocessing`) frames may come
+    at the input grid size (used as they are), at the ROI size (centre-pixel selection),
+    or at the full sensor size (ROI crop, then selection). With ``input_shape`` (w, h) and
+    ``stride`` frames must be w x h or (w*stride) x (h*stride). Any other size is an error
+    naming the file: silently cropping a corner would give plausible-looking nonsense.
     """
     files = frame_files(directory, csv_path)
     frames = []
@@ -87,13 +91,28 @@ def load_frames(directory, csv_path=None, input_shape: tuple[int, int] | None = 
     if len(shapes) != 1:
         raise DatasetError(f"{directory}: frames of different sizes {sorted(shapes)}")
     out = np.stack(frames).astype(np.float64)
+    hw = out.shape[1:]
+    if preprocessing is not None:
+        p = preprocessing
+        w, h = p.input_shape
+        rw, rh = p.roi_size
+        sw, sh = p.sensor_size
+        if hw == (h, w):
+            return out
+        if hw == (rh, rw):
+            return select_pixels(out, p.stride, tuple(p.pixel))[:, :h, :w]
+        if hw == (sh, sw):
+            roi = (tuple(p.roi_origin), tuple(p.roi_cut))
+            return select_pixels(out, p.stride, tuple(p.pixel), roi=roi)[:, :h, :w]
+        raise DatasetError(f"{files[0]}: frames are {hw[1]}x{hw[0]}; this map takes {w}x{h} (input), "
+                           f"{rw}x{rh} (ROI) or {sw}x{sh} (sensor)")
     if input_shape is not None:
         w, h = input_shape
-        if out.shape[1:] != (h, w):
-            if out.shape[1] >= h * stride and out.shape[2] >= w * stride:
-                out = select_pixels(out, stride)[:, :h, :w]
-            else:
-                raise DatasetError(f"{directory}: frames are {out.shape[2]}x{out.shape[1]}, need {w}x{h} or {w * stride}x{h * stride}")
+        if hw == (h, w):
+            return out
+        if stride > 1 and hw == (h * stride, w * stride):
+            return select_pixels(out, stride)
+        raise DatasetError(f"{files[0]}: frames are {hw[1]}x{hw[0]}, need {w}x{h} or {w * stride}x{h * stride}")
     return out
 
 

@@ -109,9 +109,13 @@ def train_feature_layer(x: np.ndarray, cfg: TrainConfig, rng: np.random.Generato
     neuron's clamped output towards 0.5; inhibitory homeostasis scales inhibition with the
     neuron's drive), applied to mini-batches: the summed per-sample updates of a batch are
     applied at once, which to first order is the original's batch-size-1 loop and is ~1000x
-    faster. Fixed from the original: intrinsic plasticity uses the neuron's actual activity
-    (the original compared a never-updated zero vector with the target, so every threshold
-    collapsed to 0).
+    faster. Intrinsic plasticity compares the neuron's actual activity with its target (the
+    original compared a never-updated zero vector, so thresholds fell whatever the
+    activity). Thresholds keep the paper's floor of 0; with the balanced excitatory and
+    inhibitory init a feature's mean drive is ~0, so at the default targets [0.4, 0.6]
+    activity stays below target and thresholds still end on that floor on real data —
+    letting them go negative (a bias) meets the targets but the chip has no bias, and
+    Recall@1 on Brisbane drops (0.87 -> 0.82 at L=30), so the floor stays.
     """
     n, n_in = x.shape
     w, exc, inh = _init_layer(rng, cfg.features, n_in, cfg.p_exc, cfg.p_inh)

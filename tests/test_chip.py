@@ -364,15 +364,6 @@ def test_softspeck_counts_approximately_equal_run_frames(seed, step_us):
     assert np.abs(d).max() <= 0.15 * frames.max()
 
 
-SATURATION_BUG = (
-    "lensd/chip.py _step_layers line 234 (v1 += drive[k]): the int16 upper clamp is applied "
-    "to each step's input drive only (SoftSpeck.feed line 193, run_frames line 120), not to "
-    "the state, so residual + drive can exceed 32767 and give one spike more than the "
-    "chip's saturating 16-bit state"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=SATURATION_BUG)
 def test_softspeck_state_saturates_at_int16_max():
     # w 127, thr 1000: 7 events leave 889; then 300 events in one step add 38100. A 16-bit
     # state holds at most 32767 -> 32 spikes; without the clamp 889 + 32767 -> 33.

@@ -174,14 +174,6 @@ def test_load_ground_truth_unreadable(tmp_path):
         load_ground_truth(tmp_path / "obj.npy")
 
 
-CROP_BUG = (
-    "lensd/dataset.py load_frames (line 93, `out.shape[1] >= h * stride and ...`): frames "
-    "bigger than input size x stride are silently cropped to their top-left corner instead "
-    "of the DatasetError whose own message says only WxH or (W*stride)x(H*stride) will do"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=CROP_BUG)
 @pytest.mark.parametrize(
     "shape,input_shape,stride",
     [((80, 80), (7, 7), 1), ((128, 128), (10, 10), 8)],
@@ -193,3 +185,28 @@ def test_load_frames_rejects_frames_it_can_only_crop(tmp_path, shape, input_shap
     _write(tmp_path, ["a.png"], shape=shape)
     with pytest.raises(DatasetError, match="a.png|need"):
         load_frames(tmp_path, input_shape=input_shape, stride=stride)
+
+
+def test_load_frames_with_a_map_preprocessing_takes_sensor_roi_or_input_frames(tmp_path):
+    from lensd.mapfile import Preprocessing
+
+    pre = Preprocessing()  # 128x128 sensor, ROI (23,0)-(102,79), stride 8, pixel (3,3)
+    img = np.zeros((128, 128), np.uint8)
+    for j in range(10):
+        for i in range(10):
+            img[0 + 8 * j + 3, 23 + 8 * i + 3] = 10 * j + i  # the selected pixel of each block
+    img[0, 0] = 255  # outside the ROI: must not leak in
+    from lensd.frames import write_png_gray
+
+    for name, frame in (("sensor", img), ("roi", img[0:80, 23:103]), ("input", img[3:80:8, 26:103:8])):
+        d = tmp_path / name
+        d.mkdir()
+        write_png_gray(d / "a.png", frame)
+        out = load_frames(d, preprocessing=pre)
+        assert out.shape == (1, 10, 10)
+        np.testing.assert_array_equal(out[0], np.arange(100).reshape(10, 10))
+    d = tmp_path / "odd"
+    d.mkdir()
+    write_png_gray(d / "a.png", np.zeros((90, 90), np.uint8))
+    with pytest.raises(DatasetError, match="90x90"):
+        load_frames(d, preprocessing=pre)
