@@ -288,8 +288,45 @@ def original_rows(ctx: Context, times: dict, extra: dict) -> list[Row]:
     return rows
 
 
-#: Hook for more rows (e.g. the software Speck): callables ``f(ctx: Context) -> list[Row]``,
-#: run after the built-in rows, each row appearing in the table and the JSON like the others.
+def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
+    """The event path: the software Speck driven by the paper's rate code of the frames.
+
+    Each pixel spikes with probability = its intensity / 255 in each 1 ms step, 1000 steps
+    per place, so a place brings ~1000/255 times its frame count in events. The trained
+    network is quantised for that input rate and calibrated on the *reference* traverse's
+    events through the same software Speck (what a map made on the robot would hold), then
+    the query traverse's events are run (state carried across bins, as on the chip) and
+    the per-bin output counts go through the online matcher.
+    """
+    import copy
+
+    from lensd import chip
+    from lensd.device import rate_coded_events
+
+    m = copy.copy(ctx.trained_map)
+    scale = 1000.0 / 255.0
+    m.chip = chip.quantize(m.network, ctx.data.reference * scale)
+    t0 = time.perf_counter()
+    tr, ir = rate_coded_events(ctx.data.reference / 255.0, steps=1000, seed=1)
+    tq, iq = rate_coded_events(ctx.data.query / 255.0, steps=1000, seed=2)
+    times["rate_code_s"] = round(time.perf_counter() - t0, 3)
+    t0 = time.perf_counter()
+    out_r = chip.run_events(m.chip, tr, ir, len(ctx.data.reference)).astype(np.float64)
+    out_q = chip.run_events(m.chip, tq, iq, len(ctx.data.query)).astype(np.float64)
+    dt = time.perf_counter() - t0
+    times["softspeck_s"] = round(dt, 3)
+    times["softspeck_realtime_factor"] = round((len(out_r) + len(out_q)) / dt, 1)
+    times["softspeck_input_events"] = int(len(tr) + len(tq))
+    m.calibration = {"place_mean": out_r.mean(axis=0).astype(np.float32),
+                     "place_std": np.maximum(out_r.std(axis=0), 1e-3).astype(np.float32)}
+    from lensd import pipeline
+
+    single = pipeline.scores(m, out_q, "chip")
+    return [evaluate_single("LENS software Speck, events", "chip", "online", single, ctx)]
+
+
+#: Hook for more rows: callables ``f(ctx: Context) -> list[Row]``, run after the built-in
+#: rows, each row appearing in the table and the JSON like the others.
 EXTRA_ROWS: list[Callable[[Context], list[Row]]] = []
 
 
@@ -341,6 +378,7 @@ def run(data_dir: Path, seeds: int = 1, out=print) -> dict:
     times["make_map_s"] = round(t_make, 3)  # train + quantise + calibrate (chip and float)
     ctx = Context(data, m)
     rows = trained_rows(ctx, times) + sad_rows(ctx, times) + original_rows(ctx, times, extra)
+    rows += softspeck_rows(ctx, times)
     for fn in EXTRA_ROWS:
         rows += fn(ctx)
     out(format_table(rows))
