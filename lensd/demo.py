@@ -44,8 +44,12 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
     counts = frames.reshape(len(frames), -1).astype(np.float64)
     places = [Place(i, name=f"demo-{i:04d}", position=(float(x), float(y)))
               for i, (x, y) in enumerate(pair.reference.place_positions[: len(counts)])]
-    return pipeline.make_map(counts, TrainConfig(seed=seed), preprocessing=pre, places=places,
-                             sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}")
+    m = pipeline.make_map(counts, TrainConfig(seed=seed), preprocessing=pre, places=places,
+                          sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}")
+    t, idx = front(pair.reference.events)  # the daemon sees events: calibrate on them
+    t0 = (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000 if len(t) else 0
+    pipeline.calibrate_events(m, t - t0, idx, len(counts))
+    return m
 
 
 def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> tuple[Path, Path]:

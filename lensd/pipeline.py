@@ -39,6 +39,20 @@ def calibrate(m: PlaceMap, reference_counts: np.ndarray) -> None:
         m.calibration[prefix + "place_std"] = np.maximum(r.std(axis=0), 1e-3).astype(np.float32)
 
 
+def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, bin_us: int = 1_000_000) -> np.ndarray:
+    """Calibrate the chip numerics on the mapping traverse's own input events.
+
+    For a map made from an event recording this is what the device will see: the same
+    software Speck dynamics on the same event timing (bursts as the camera passes an edge
+    drive integrate-and-fire neurons differently from counts spread evenly over the bin),
+    so the calibration matches the daemon's counts exactly. Returns the counts (n_bins, P).
+    """
+    out = chipmod.run_events(m.chip, t, idx, n_bins, bin_us).astype(np.float64)
+    m.calibration["place_mean"] = out.mean(axis=0).astype(np.float32)
+    m.calibration["place_std"] = np.maximum(out.std(axis=0), 1e-3).astype(np.float32)
+    return out
+
+
 def scores(m: PlaceMap, resp: np.ndarray, numerics: str = "chip") -> np.ndarray:
     """Single-bin match scores from responses, with the map's calibration if present."""
     prefix = "" if numerics == "chip" else "float_"
