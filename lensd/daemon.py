@@ -8,7 +8,6 @@ so nothing on the bus can stall localisation, and nothing in localisation blocks
 """
 from __future__ import annotations
 
-import os
 import queue
 import signal
 import sys
@@ -458,32 +457,26 @@ class Daemon:
 
 # --- command line -----------------------------------------------------------------------
 
+#: command-line option -> configuration key (None values: option not given)
+_OVERRIDES = {
+    "robot_id": "robot_id", "map": "map.file", "map_dir": "map.dir", "device": "device.backend",
+    "listen": "zenoh.listen", "connect": "zenoh.connect", "speed": "device.sim.speed",
+    "source": "device.sim.source", "source_path": "device.sim.path",
+}
+#: flags that set a configuration key to a fixed value when given
+_FLAGS = {"no_scouting": ("zenoh.scouting", False), "allow_remote_load": ("map.allow_remote_load", True),
+          "loop": ("device.sim.loop", True)}
+
+
 def _overrides(a) -> dict:
     o: dict = {}
-    if a.robot_id:
-        o["robot_id"] = a.robot_id
-    if a.map:
-        o["map.file"] = a.map
-    if a.map_dir:
-        o["map.dir"] = a.map_dir
-    if a.device:
-        o["device.backend"] = a.device
-    if a.listen:
-        o["zenoh.listen"] = list(a.listen)
-    if a.connect:
-        o["zenoh.connect"] = list(a.connect)
-    if a.no_scouting:
-        o["zenoh.scouting"] = False
-    if a.speed is not None:
-        o["device.sim.speed"] = a.speed
-    if a.source:
-        o["device.sim.source"] = a.source
-    if a.source_path:
-        o["device.sim.path"] = a.source_path
-    if a.allow_remote_load:
-        o["map.allow_remote_load"] = True
-    if a.loop:
-        o["device.sim.loop"] = True
+    for opt, key in _OVERRIDES.items():
+        v = getattr(a, opt)
+        if v is not None and v != []:
+            o[key] = list(v) if isinstance(v, list) else v
+    for opt, (key, value) in _FLAGS.items():
+        if getattr(a, opt):
+            o[key] = value
     return o
 
 

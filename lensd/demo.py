@@ -6,14 +6,13 @@ then caches) the same assets for its software Speck.
 """
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
 from lensd import mapfile, pipeline, synth
-from lensd.events import FrontEnd, read_events, write_events_npz
+from lensd.events import FrontEnd, write_events_npz
 from lensd.mapfile import Place, Preprocessing
 from lensd.network import TrainConfig
 

@@ -22,7 +22,6 @@ import csv
 import io
 import math
 import os
-import tempfile
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -383,25 +382,7 @@ def read_events(path: PathLike, *, sensor_size: tuple[int, int] | None = None) -
     return reader(p, sensor_size)
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Write through a temp file in the same directory, then rename over ``path``.
-
-    A reader (or the daemon hot-loading a map) never sees a half-written file.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+from lensd.fileio import atomic_write as _atomic_write  # noqa: E402  (one writer for all files)
 
 
 def write_events_npz(path: PathLike, ev: np.ndarray) -> None:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 import zlib
 from pathlib import Path
 
@@ -43,19 +42,9 @@ def encode_png_gray(image: np.ndarray) -> bytes:
 
 def write_png_gray(path: str | os.PathLike[str], image: np.ndarray) -> None:
     """Write a 2-D uint8 array as an 8-bit grayscale PNG (atomic: temp file + rename)."""
-    data = encode_png_gray(image)
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    from lensd.fileio import atomic_write
+
+    atomic_write(path, encode_png_gray(image))
 
 
 def _paeth_row(raw: np.ndarray, prior: np.ndarray, bpp: int) -> np.ndarray:

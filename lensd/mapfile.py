@@ -1,14 +1,12 @@
 """The place map file (``.lensmap``): the unit the daemon loads and hot-swaps."""
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
 import os
 import stat
 import struct
-import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
@@ -430,27 +428,9 @@ def save(m: PlaceMap, path: str | os.PathLike[str]) -> None:
     renamed over ``path``. A reader sees the old file or the new one, never half of one,
     and a crash leaves at worst a stray ``.*.tmp``.
     """
-    data = dumps(m)  # refuse an invalid map before touching the disk
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):  # make the rename itself durable where possible
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+    from lensd.fileio import atomic_write
+
+    atomic_write(path, dumps(m))  # dumps refuses an invalid map before the disk is touched
 
 
 # ----- reading ------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import numpy as np
 from lensd import chip as chipmod
 from lensd import matching
 from lensd.mapfile import Place, PlaceMap, Preprocessing
-from lensd.network import LensNetwork, TrainConfig, infer, train
+from lensd.network import TrainConfig, infer, train
 
 NUMERICS = ("float", "chip")
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd import mapfile, pipeline
+from lensd import pipeline
 from lensd.chip import SoftSpeck, count_spikes
 from lensd.device import (
     DeviceError, EventSource, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,

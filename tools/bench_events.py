@@ -128,7 +128,6 @@ def bench_chip(duration_s: float = 4.0, repeat: int = 3) -> dict:
     n = int(INPUT_EVENTS_PER_S * duration_s)
     ev = uniform_events(n, rate_per_s=INPUT_EVENTS_PER_S, seed=3)
     for name, shape in CHIP_SHAPES.items():
-        fe = FrontEnd.from_preprocessing(_preprocessing_for(shape[0]))
         fe_hot = FrontEnd.from_preprocessing(
             Preprocessing(**{**_preprocessing_for(shape[0]).__dict__, "hot_pixel_hz": 2000.0}))
         per_input = INPUT_EVENTS_PER_S / (128 * 128)  # events per selected pixel per second
