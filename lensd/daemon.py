@@ -262,7 +262,8 @@ class Daemon:
         b = self.bus
         # express: a place message goes out at once, not batched with what follows
         self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
-        self.pub_pose = b.publisher(protocol.KEY_POSE, protocol.SCHEMA_POSE)
+        # the pose track (track.enabled) publishes on .../pose; declared only when it is on
+        self.pub_pose = b.publisher(protocol.KEY_POSE, protocol.SCHEMA_POSE) if self.cfg.track.enabled else None
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
         self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
         self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
@@ -362,6 +363,41 @@ class Daemon:
         self._status_dirty = True
         sdnotify.ready("running")
 
+    def _recover_device(self, err: Exception) -> bool:
+        """The device vanished: say so, keep the bus serving, reopen it when it is back.
+
+        Status and queries keep answering (with ``last_error`` set); no place is invented
+        meanwhile. Returns False if a stop was asked for before the device came back.
+        """
+        self.counters["errors"] += 1
+        self.last_error = f"device lost: {err}"
+        log.error("device lost; retrying", error=str(err))
+        try:
+            self.device.close()
+        except Exception:  # noqa: BLE001
+            pass
+        self._publish_status()
+        wd = sdnotify.watchdog_interval_s()
+        while not self.stop_requested.is_set():
+            self.stop_requested.wait(1.0)
+            if wd:
+                sdnotify.watchdog()  # we are alive and handling it: not a hang
+            try:
+                dev = open_device(self.cfg)
+                dev.load_map(self.map)
+            except (DeviceError, OSError) as e:
+                self.last_error = f"device lost: {err}; reopening: {e}"
+                if time.monotonic() - self._t_status >= self.cfg.zenoh.status_period_s:
+                    self._publish_status()
+                continue
+            self.device = dev
+            self.matcher.reset()
+            log.info("device back", device=dev.info())
+            self.last_error = f"device was lost ({err}); reopened"
+            self._publish_status()
+            return True
+        return False
+
     def run(self) -> int:
         cfg = self.cfg
         self.device = open_device(cfg)
@@ -381,7 +417,13 @@ class Daemon:
             stopping_at: int | None = None
             while True:
                 c0 = time.thread_time()  # this thread only: the device runs in it
-                spikes, wm = self.device.read(0.05)
+                try:
+                    spikes, wm = self.device.read(0.05)
+                except DeviceError as e:
+                    if not self._recover_device(e):
+                        break  # asked to stop while the device was gone
+                    bin_start, buf = 0, []  # a reopened device starts its clock again
+                    continue
                 self.cpu_device_s += time.thread_time() - c0
                 if len(spikes):
                     buf.append(spikes)

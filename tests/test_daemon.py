@@ -313,3 +313,56 @@ def test_systemd_notify_protocol(route, tmp_path):
     assert sum("WATCHDOG=1" in m for m in msgs) >= 3
     assert "STOPPING=1" in joined
     assert rc == 0, out
+
+
+def test_a_vanished_device_is_reported_and_reopened(route, tmp_path, monkeypatch):
+    """In process: a device that dies mid-run. The daemon keeps the bus up, says so in its
+    status, reopens the device and goes on localising; nothing crashes."""
+    import threading
+
+    from lensd import daemon
+    from lensd.config import load_config
+    from lensd.device import DeviceError, SimDevice, source_from_events
+    from lensd.events import read_events
+
+    d, map_a, _ = route
+    ev = read_events(d / "query.npz")
+    opened = []
+
+    class Flaky(SimDevice):
+        def read(self, timeout_s):
+            if len(opened) == 1 and self._t_dev >= 3_000_000:
+                raise DeviceError("USB device vanished")
+            return super().read(timeout_s)
+
+    def fake_open(cfg):
+        if len(opened) == 1 and not getattr(fake_open, "allowed", False):
+            fake_open.allowed = True  # the first reopen attempt fails, the next works
+            raise DeviceError("not back yet")
+        dev = Flaky(source_from_events(ev, loop=True, description="flaky"), speed=10.0)
+        opened.append(dev)
+        return dev
+
+    monkeypatch.setattr(daemon, "open_device", fake_open)
+    port = free_port()
+    cfg = load_config(None, {"robot_id": "flaky", "zenoh.listen": [f"tcp/127.0.0.1:{port}"], "map.file": str(d / "a.lensmap"),
+                             "map.dir": str(tmp_path / "maps"), "zenoh.status_period_s": 0.5})
+    dmn = daemon.Daemon(cfg)
+    th = threading.Thread(target=dmn.run, daemon=True)
+    th.start()
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/flaky/**")
+            assert c.wait(lambda g: any(k.endswith("/status") and (m.get("last_error") or "").startswith("device lost")
+                                        for k, m in g), timeout=30)
+            assert c.wait(lambda g: any(k.endswith("/status") and "reopened" in (m.get("last_error") or "") for k, m in g),
+                          timeout=30)
+            n = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n + 3, timeout=30)  # localising again
+            st = [r.decode() for r in bus.get("lensd/flaky/status", timeout=3)]
+            assert st and st[0]["counters"]["errors"] >= 1
+    finally:
+        dmn.stop_requested.set()
+        th.join(timeout=10)
+    assert not th.is_alive()
+    assert len(opened) == 2
