@@ -400,6 +400,8 @@ class Daemon:
 
     def run(self) -> int:
         cfg = self.cfg
+        if cfg.track.enabled:
+            log.warning("track.enabled is set, but this lensd has no pose track yet: no pose messages")
         self.device = open_device(cfg)
         self._status_dirty = True
         self._open_bus()
