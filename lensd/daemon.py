@@ -484,6 +484,7 @@ class Daemon:
                         stopping_at = bin_start - 1
             self.state = "stopping"
             self._publish_status()
+            log.info("stopped", **self.counters)
             return 0
         finally:
             self.close()
