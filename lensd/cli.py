@@ -194,6 +194,10 @@ def cmd_map(a) -> int:
         from lensd.pth import import_lens_pth
 
         m = import_lens_pth(a.map, sequence_length=a.sequence_length)
+        if a.reference:  # calibrate on the mapping traverse, as lensd's own maps are
+            from lensd import pipeline
+
+            pipeline.calibrate(m, _input_counts(m, a.reference, a.csv))
         out = a.out or str(Path(a.map).with_suffix(".lensmap").name)
         mapfile.save(m, out)
         rep = _fit(m)
@@ -249,6 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("map", metavar="PTH")
     x.add_argument("--out", metavar="MAP")
     x.add_argument("--sequence-length", type=int, default=None)
+    x.add_argument("--reference", metavar="DIR", help="the model's reference frames, to calibrate the place responses")
+    x.add_argument("--csv", metavar="FILE", help="frame order of --reference")
     mp.set_defaults(func=cmd_map)
     _register_optional(sub, ms)
     return p

@@ -201,3 +201,16 @@ def test_brisbane_train_and_eval_reach_the_papers_recall(tmp_path, capsys):
     obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (obj["queries"], obj["references"], obj["tolerance_mode"]) == (724, 641, "strict")
     assert obj["lens"]["recall"]["1"] >= 0.85, obj["lens"]
+
+
+@pytest.mark.skipif(not (DATA / "lens-models").is_dir() or not BRISBANE.is_dir(),
+                    reason=f"LENS models / Brisbane data not available ({DATA} absent)")
+def test_map_import_with_reference_frames_calibrates_the_imported_map(tmp_path, capsys):
+    out = tmp_path / "s2.lensmap"
+    rc = main(["map", "import", str(DATA / "lens-models" / "sunset2_LENS_IN49_FN63_DB641.pth"), "--out", str(out),
+               "--reference", str(BRISBANE / "sunset2"), "--csv", str(BRISBANE / "sunset2.csv")])
+    assert rc == 0
+    m = mapfile.load(out)
+    assert m.shape == (49, 63, 641)
+    assert m.calibration["place_mean"].shape == (641,) and float(m.calibration["place_std"].min()) > 0
+    assert "fits on Speck2f" in capsys.readouterr().out
