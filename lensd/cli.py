@@ -261,25 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _register_optional(sub, map_sub) -> None:
-    """Subcommands whose modules may not be importable in a stripped install."""
-    try:
-        from lensd import demo
+    """Subcommands that live beside their code (demo route, daemon, client)."""
+    from lensd import daemon, demo, watch
 
-        demo.add_arguments(sub)
-    except ImportError:
-        pass
-    try:
-        from lensd import daemon
-
-        daemon.add_arguments(sub, map_sub)
-    except ImportError:
-        pass
-    try:
-        from lensd import watch
-
-        watch.add_arguments(sub)
-    except ImportError:
-        pass
+    demo.add_arguments(sub)
+    daemon.add_arguments(sub, map_sub)
+    watch.add_arguments(sub)
 
 
 def main(argv=None) -> int:
