@@ -419,3 +419,20 @@ def run_events(chip: ChipNetwork, t: np.ndarray, idx: np.ndarray, n_bins: int, b
         n = min(chunk_bins, n_bins - b0)
         out[b0 : b0 + n] = count_spikes(spikes, chip.shape[2], b0 * bin_us, bin_us, n)
     return out
+
+
+def max_features(inputs: int, places: int, preprocessing=None, cap: int = 200) -> int:
+    """The most feature neurons (up to ``cap``) with which the network still fits Speck2f.
+
+    More features carry more of the input to the place layer (on the synthetic route,
+    200 instead of 63 features doubles single-bin Recall@1), but the place layer's kernel
+    memory grows as features x 2^ceil(log2 places): 641 places allow 64, 256 allow 256.
+    The cap keeps training time and chip spike traffic modest.
+    """
+    best = 0
+    for f in range(1, cap + 1):
+        if check_network_fit(inputs, f, places, preprocessing).fits:
+            best = f
+    if best == 0:
+        raise ValueError(f"no feature count fits Speck2f for {inputs} inputs and {places} places")
+    return best

@@ -58,7 +58,13 @@ def cmd_train(a) -> int:
         )
         frames = dataset.select_pixels(frames, stride)[:, : a.input_size, : a.input_size]
     counts = frames.reshape(len(frames), -1)
-    cfg = TrainConfig(features=a.features, seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
+    if a.features == "auto":
+        from lensd.chip import max_features
+
+        features = max_features(counts.shape[1], len(counts), pre)
+    else:
+        features = int(a.features)
+    cfg = TrainConfig(features=features, seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
     m = pipeline.make_map(
         counts, cfg, preprocessing=pre, input_scale=scale, sequence_length=a.sequence_length,
         source=f"lensd train {Path(a.reference).name}", progress=Progress(None if not a.quiet else False),
@@ -217,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a place map from a directory of event frames")
     t.add_argument("--reference", required=True, metavar="DIR")
     t.add_argument("--csv", metavar="FILE", help="frame order (Image_name,index); default: name order")
-    t.add_argument("--features", type=int, default=63)
+    t.add_argument("--features", default="auto",
+                   help="feature neurons; 'auto' (default): as many as fit on Speck2f, up to 200 (641 places: 64)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--epochs-feat", type=int, default=64)
     t.add_argument("--epochs-out", type=int, default=128)

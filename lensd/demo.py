@@ -43,7 +43,10 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
     counts = frames.reshape(len(frames), -1).astype(np.float64)
     places = [Place(i, name=f"demo-{i:04d}", position=(float(x), float(y)))
               for i, (x, y) in enumerate(pair.reference.place_positions[: len(counts)])]
-    m = pipeline.make_map(counts, TrainConfig(seed=seed), preprocessing=pre, places=places,
+    from lensd.chip import max_features
+
+    cfg = TrainConfig(seed=seed, features=max_features(counts.shape[1], len(counts), pre))
+    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=places,
                           sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}")
     t, idx = front(pair.reference.events)  # the daemon sees events: calibrate on them
     t0 = (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000 if len(t) else 0
@@ -53,7 +56,7 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
 
 def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> tuple[Path, Path]:
     """(map path, query events path) of the demo route, generated on first use."""
-    d = (directory or cache_dir()) / f"demo-{seed}-{int(seconds)}s"
+    d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"  # v2: features as many as fit
     mp, qp = d / "demo.lensmap", d / "query_events.npz"
     if mp.is_file() and qp.is_file():
         try:

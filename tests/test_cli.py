@@ -192,7 +192,7 @@ def test_brisbane_train_and_eval_reach_the_papers_recall(tmp_path, capsys):
     """49-63-641 on sunset2 -> sunset1, L=30, ±3 strict, online matcher, chip numerics (~20 s)."""
     out = tmp_path / "brisbane.lensmap"
     assert main(["train", "--reference", str(BRISBANE / "sunset2"), "--csv", str(BRISBANE / "sunset2.csv"),
-                 "--out", str(out), "--quiet"]) == 0
+                 "--features", "63", "--out", str(out), "--quiet"]) == 0
     assert mapfile.load(out).shape == (49, 63, 641)
     capsys.readouterr()
     assert main(["eval", "--map", str(out), "--query", str(BRISBANE / "sunset1"), "--csv", str(BRISBANE / "sunset1.csv"),
@@ -214,3 +214,12 @@ def test_map_import_with_reference_frames_calibrates_the_imported_map(tmp_path, 
     assert m.shape == (49, 63, 641)
     assert m.calibration["place_mean"].shape == (641,) and float(m.calibration["place_std"].min()) > 0
     assert "fits on Speck2f" in capsys.readouterr().out
+
+
+def test_train_with_auto_features_takes_as_many_as_fit(frames, tmp_path, capsys):
+    out = tmp_path / "auto.lensmap"
+    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), "--epochs-feat", "4",
+                 "--epochs-out", "8", "--quiet"]) == 0
+    m = mapfile.load(out)
+    assert m.shape[1] == 200  # few places: the 200-feature cap binds, not the chip
+    assert main(["map", "check", str(out)]) == 0

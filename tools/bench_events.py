@@ -67,6 +67,31 @@ def bench_frontend(n_events: int = 20_000_000, repeat: int = 3) -> dict:
     return {"frontend_events_per_s": n_events / best, "frontend_events": n_events, "frontend_s": best}
 
 
+def route_localisation(pair, tolerance: int = 2, lengths=(1, 4, 10)) -> dict:
+    """Recall@1 on a synthetic route: LENS on the software Speck (the daemon's path:
+    query events -> front end -> chip -> counts per bin -> online matcher) and SAD on the
+    same bins' 10x10 event-count frames, tolerance +/- ``tolerance`` places."""
+    from lensd import chip, matching, metrics, pipeline, synth
+    from lensd.demo import train_route_map
+    from lensd.mapfile import Preprocessing
+
+    m = train_route_map(pair)
+    fe = FrontEnd.from_preprocessing(Preprocessing())
+    q = synth.input_frames(pair.query, pair.config, fe).reshape(-1, 100).astype(float)
+    r = synth.input_frames(pair.reference, pair.config, fe).reshape(-1, 100).astype(float)
+    truth = metrics.tolerance_truth(pair.ground_truth[: len(q), : len(r)], tolerance)
+    t, idx = fe(pair.query.events)
+    t0 = (int(pair.query.events["t"][0]) // 1_000_000) * 1_000_000
+    counts = chip.run_events(m.chip, t - t0, idx, len(q)).astype(float)
+    singles = {"lens": pipeline.scores(m, counts), "sad": matching.standardise_rows(-matching.sad_distance(q, r))}
+    out = {"route_recall1_tolerance": tolerance, "route_chance_recall1": (2 * tolerance + 1) / len(r)}
+    for name, single in singles.items():
+        out[f"route_recall1_{name}"] = {
+            str(L): metrics.recall_at_n(pipeline.sequence_scores(single, L)[L - 1 :], truth[L - 1 :], (1,))[1]
+            for L in lengths}
+    return out
+
+
 def bench_route_generation(repeat: int = 1) -> dict:
     """The default synthetic route (both traverses), and what it produced."""
     from lensd.synth import RouteConfig, generate_route
@@ -80,6 +105,7 @@ def bench_route_generation(repeat: int = 1) -> dict:
     pair = out["pair"]
     ref, qry = pair.reference, pair.query
     return {
+        **route_localisation(pair),
         "route_generation_s": best,
         "route_reference_places": ref.n_places,
         "route_query_places": qry.n_places,
@@ -163,6 +189,11 @@ def _table(results: dict) -> str:
                      f"{results['route_reference_places']}+{results['route_query_places']} places, "
                      f"{results['route_reference_events_per_s'] / 1e3:.0f}k/"
                      f"{results['route_query_events_per_s'] / 1e3:.0f}k events/s"))
+    if results.get("route_recall1_lens") is not None:
+        for name in ("lens", "sad"):
+            rr = results[f"route_recall1_{name}"]
+            rows.append((f"route Recall@1 {name.upper()}", "  ".join(f"L{k} {v:.3f}" for k, v in rr.items()),
+                         f"tolerance ±{results['route_recall1_tolerance']}, chance {results['route_chance_recall1']:.3f}"))
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{a:<{width}}  {b:<22}  {c}" for a, b, c in rows)
 
@@ -184,8 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         results.update(bench_route_generation())
     print(_table(results))
     if args.json:
-        keys = ("frontend_events_per_s", "chip_realtime_factor", "input_events_per_s", "route_generation_s")
-        print(json.dumps({k: results[k] for k in keys}))
+        keys = ("frontend_events_per_s", "chip_realtime_factor", "input_events_per_s", "route_generation_s",
+                "route_recall1_lens", "route_recall1_sad", "route_chance_recall1")
+        print(json.dumps({k: results[k] for k in keys if k in results}))
     return 0
 
 
