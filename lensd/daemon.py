@@ -70,6 +70,13 @@ def open_device(cfg: Config) -> Device:
 
 # --- maps -----------------------------------------------------------------------------
 
+EX_DATAERR = 65  # sysexits.h: the input data (here: every map offered) was unusable
+
+
+class NoMapError(RuntimeError):
+    """Nothing to localise with at start: every map offered was refused, or none was."""
+
+
 @dataclass
 class MapCandidate:
     origin: str  # "file:<path>", "remote", "startup", "demo"
@@ -156,8 +163,10 @@ class Daemon:
         """Validate and swap in a map; on any failure keep the old one. Returns success."""
         t0 = time.perf_counter()
         where = str(cand.path) if cand.path else cand.origin
+        touched = False  # whether the device may hold part of the refused map
         try:
             m, data = self._validate(cand)
+            touched = True
             self.device.load_map(m)  # raises DeviceError if it cannot run it (e.g. no fit)
         except (mapfile.MapError, DeviceError, OSError) as e:
             reason = str(e)
@@ -167,7 +176,7 @@ class Daemon:
             self._publish_map_event("rejected", where, None, reason, None)
             if cand.reply is not None:
                 cand.reply.put(("rejected", None, reason, None))
-            if self.map is not None:  # the device keeps (or gets back) the old network
+            if touched and self.map is not None:  # a device that refused part-way gets the old map back
                 try:
                     self.device.load_map(self.map)
                 except DeviceError:
@@ -199,13 +208,18 @@ class Daemon:
         for c in cands:
             if self._install(c):
                 return
-        if self.cfg.map.demo_if_empty:
+        # The demo map only stands in when no map was asked for at all: a robot given a
+        # map that turns out bad must not quietly localise on a synthetic route instead.
+        if cands:
+            raise NoMapError(f"no usable map: {len(cands)} tried ({self.last_error})")
+        if self.cfg.map.demo_if_empty and self.device.backend == "sim":
             from lensd import demo
 
             mp, _ = demo.demo_assets(seed=self.cfg.device.sim.seed)
             if self._install(MapCandidate("demo", path=mp)):
                 return
-        raise DeviceError(f"no usable map: none given, none valid in {d}, and the demo map is off")
+        raise NoMapError(f"no usable map: none given, none in {d}"
+                         + ("" if self.cfg.map.demo_if_empty else ", and map.demo_if_empty is off"))
 
     # -- publishing ------------------------------------------------------------------
 
@@ -541,6 +555,10 @@ def cmd_run(a) -> int:
     signal.signal(signal.SIGHUP, lambda *_: d.reload_requested.set())
     try:
         return d.run()
+    except NoMapError as e:
+        log.error("no map", error=str(e))
+        print(f"lensd: {e}", file=sys.stderr)
+        return EX_DATAERR
     except DeviceError as e:
         log.error("device error", error=str(e))
         print(f"lensd: {e}", file=sys.stderr)

@@ -366,3 +366,23 @@ def test_a_vanished_device_is_reported_and_reopened(route, tmp_path, monkeypatch
         th.join(timeout=10)
     assert not th.is_alive()
     assert len(opened) == 2
+
+
+def test_a_bad_map_at_start_is_an_error_not_the_demo(tmp_path):
+    """An explicitly given map that is corrupt stops the start (exit 65, EX_DATAERR) with
+    the reason, rather than the daemon quietly localising on the demo map."""
+    from lensd.events import EVENT_DTYPE
+
+    bad = tmp_path / "bad.lensmap"
+    bad.write_bytes(b"LENSMAP\x00" + b"\x00" * 40)
+    ev = np.zeros(10, EVENT_DTYPE)
+    ev["t"] = np.arange(10) * 1000
+    write_events_npz(tmp_path / "ev.npz", ev)
+    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"))
+    r = subprocess.run([sys.executable, "-m", "lensd", "run", "--map", str(bad), "--map-dir", str(tmp_path / "none"),
+                        "--listen", f"tcp/127.0.0.1:{free_port()}", "--device", "sim", "--source", "events",
+                        "--source-path", str(tmp_path / "ev.npz")],
+                       capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 65, r.stderr
+    assert "bad.lensmap" in r.stderr and "no usable map" in r.stderr
+    assert not (tmp_path / "cache").exists()  # no demo map was built in its place
