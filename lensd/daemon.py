@@ -365,14 +365,18 @@ class Daemon:
         self.state = "reloading"
         try:
             cfg = load_config(self.config_path, self.overrides)
-            self.cfg = cfg  # bus and device settings take effect on restart; the rest now
-            log.info("configuration reloaded", path=self.config_path)
+            restart = [s for s in ("zenoh", "device", "log") if getattr(cfg, s) != getattr(self.cfg, s)]
+            self.cfg = cfg  # matcher, map, power settings now; bus, device, log on restart
+            log.info("configuration reloaded", path=self.config_path,
+                     needs_restart=restart or None)
         except ConfigError as e:
             self.last_error = f"reload refused: {e}"
             log.error("configuration reload refused; keeping the old one", error=str(e))
         self.watcher = MapWatcher(Path(self.cfg.map.dir))
-        for p in self.watcher.prime()[:1]:
-            self._install(MapCandidate("reload", path=p))
+        swapped = any(self._install(MapCandidate("reload", path=p)) for p in self.watcher.prime()[:1])
+        if not swapped and self.map is not None:  # same map: the matcher settings may have changed
+            length = self.cfg.matcher.sequence_length or int(self.map.matching.get("sequence_length", 4))
+            self.matcher = OnlineMatcher(self.map.shape[2], length, top_k=self.cfg.matcher.top_k)
         self.state = "running"
         self._status_dirty = True
         sdnotify.ready("running")

@@ -386,3 +386,27 @@ def test_a_bad_map_at_start_is_an_error_not_the_demo(tmp_path):
     assert r.returncode == 65, r.stderr
     assert "bad.lensmap" in r.stderr and "no usable map" in r.stderr
     assert not (tmp_path / "cache").exists()  # no demo map was built in its place
+
+
+def test_sighup_applies_a_changed_config_and_survives_a_bad_one(route, tmp_path):
+    d, _, _ = route
+    cfg = tmp_path / "lensd.toml"
+    cfg.write_text("[matcher]\nsequence_length = 3\n")
+    p, port, _ = start_daemon(d, tmp_path, extra=("--config", str(cfg)))
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: any(k.endswith("/place") and m["sequence_length"] == 3 for k, m in g))
+            cfg.write_text("[matcher]\nsequence_length = 5\n")
+            p.send_signal(signal.SIGHUP)
+            assert c.wait(lambda g: any(k.endswith("/place") and m["sequence_length"] == 5 for k, m in g))
+            cfg.write_text("[matcher]\nsequence_length = -1\n")  # invalid: refused, old config kept
+            p.send_signal(signal.SIGHUP)
+            assert c.wait(lambda g: any(k.endswith("/status") and "reload refused" in (m.get("last_error") or "")
+                                        for k, m in g))
+            n = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n + 2)
+            assert places(c.got)[-1]["sequence_length"] == 5
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out
