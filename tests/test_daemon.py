@@ -410,3 +410,26 @@ def test_sighup_applies_a_changed_config_and_survives_a_bad_one(route, tmp_path)
     finally:
         rc, _, out = stop(p)
     assert rc == 0, out
+
+
+def test_remote_map_load_refuses_garbage_with_the_reason(route, tmp_path):
+    d, map_a, _ = route
+    p, port, _ = start_daemon(d, tmp_path, extra=("--allow-remote-load",))
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 2)
+            replies = bus.get("lensd/r1/map/load", payload=b"LENSMAP\x00" + bytes(range(256)) * 4, timeout=5)
+            assert len(replies) == 1
+            r = replies[0]
+            msg = r.decode(protocol.SCHEMA_MAP) if r.ok else None
+            reason = msg["reason"] if msg else r.error_reason()
+            assert (msg is None or msg["event"] == "rejected") and reason
+            empty = bus.get("lensd/r1/map/load", timeout=5)  # no payload at all
+            assert len(empty) == 1 and not empty[0].ok and "payload" in empty[0].error_reason()
+            n = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n + 2)
+            assert all(m["map_id"] == map_a for m in places(c.got))
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out
