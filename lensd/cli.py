@@ -99,17 +99,13 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
     from lensd import matching, metrics, pipeline
 
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
-    rows, cols = pipeline.aligned_truth(truth, length, matcher)
     out = {}
     resp = pipeline.responses(m, q_counts, numerics)
     singles = {"lens": pipeline.scores(m, resp, numerics)}
     if r_counts is not None:
         singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
     for name, single in singles.items():
-        seq = pipeline.sequence_scores(single, length, matcher)
-        if matcher == "online":
-            seq = seq[length - 1 :]
-        out[name] = (metrics.evaluate(seq, truth[rows, cols]), seq)
+        out[name] = pipeline.evaluate_sequence(single, truth, length, matcher)
     return out
 
 
@@ -127,24 +123,24 @@ def cmd_eval(a) -> int:
     print(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
           f"L={L}, tolerance ±{a.tolerance} ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics")
     print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}")
-    for name, (ev, _) in res.items():
+    for name, (ev, _, _) in res.items():
         print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}")
     if r is None:
         print("(SAD needs the reference frames: --reference DIR)")
     if a.save_similarity:
-        for name, (_, seq) in res.items():
+        for name, (_, seq, _) in res.items():
             np.save(f"{a.save_similarity}.{name}.npy", seq)
     if a.plots:
-        _plots(a.plots, res, gt, L, a)
+        _plots(a.plots, res, L)
     if a.json:
-        obj = {name: ev.as_json() for name, (ev, _) in res.items()}
+        obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
         obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
                    numerics=a.numerics, queries=len(q), references=m.shape[2])
         print(json.dumps(obj))
     return 0
 
 
-def _plots(outdir, res, gt, L, a) -> None:
+def _plots(outdir, res, L) -> None:
     try:
         import matplotlib
 
@@ -153,11 +149,11 @@ def _plots(outdir, res, gt, L, a) -> None:
     except ImportError:
         print("lensd: --plots needs matplotlib: pip install 'lensd[tools]'", file=sys.stderr)
         return
-    from lensd.metrics import recall_at_n, tolerance_truth
+    from lensd.metrics import recall_at_n
 
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    for name, (ev, seq) in res.items():
+    for name, (_, seq, _) in res.items():
         fig, ax = plt.subplots(figsize=(7, 6))
         ax.imshow(seq.T, aspect="auto", cmap="viridis", origin="lower")
         best = seq.argmax(axis=1)
@@ -166,16 +162,14 @@ def _plots(outdir, res, gt, L, a) -> None:
         ax.set_title(f"{name.upper()} sequence scores, L={L}")
         fig.savefig(out / f"similarity_{name}.png", dpi=120), plt.close(fig)
     fig, ax = plt.subplots()
-    for name, (ev, _) in res.items():
+    for name, (ev, _, _) in res.items():
         ax.plot(ev.recall_curve, ev.precision_curve, label=f"{name.upper()} (AUC {ev.pr_auc:.2f})")
     ax.set_xlabel("recall"), ax.set_ylabel("precision"), ax.legend(), ax.set_title("Precision-recall")
     fig.savefig(out / "pr_curve.png", dpi=120), plt.close(fig)
     fig, ax = plt.subplots()
     ns = list(range(1, 26))
-    for name, (ev, seq) in res.items():
-        truth = tolerance_truth(gt, a.tolerance, a.tolerance_mode)
-        t = truth[L - 1 :] if a.matcher == "online" else truth[L - 1 :, L - 1 :]
-        r = recall_at_n(seq, t, ns)
+    for name, (_, seq, aligned) in res.items():
+        r = recall_at_n(seq, aligned, ns)
         ax.plot(ns, [r[n] for n in ns], marker=".", label=name.upper())
     ax.set_xlabel("N"), ax.set_ylabel("Recall@N"), ax.legend(), ax.set_title("Recall@N")
     fig.savefig(out / "recall_at_n.png", dpi=120), plt.close(fig)

@@ -43,16 +43,14 @@ def open_device(cfg: Config) -> Device:
         return speck.open_speck(cfg.device.speck)
     sim = cfg.device.sim
     trace = sim.power_trace or None
+    from lensd.events import read_events
+
     if sim.source == "synthetic":
         from lensd import demo
 
         _, qpath = demo.demo_assets(seed=sim.seed)
-        from lensd.events import read_events
-
         src = source_from_events(read_events(qpath), loop=True, description="synthetic demo route")
     elif sim.source == "events":
-        from lensd.events import read_events
-
         src = source_from_events(read_events(sim.path), loop=sim.loop, description=f"events {Path(sim.path).name}")
     elif sim.source == "frames":
         from lensd import dataset
@@ -140,11 +138,12 @@ class Daemon:
         self.map: mapfile.PlaceMap | None = None
         self.map_bytes: bytes | None = None
         self.map_summary: dict | None = None
-        self.swap_ms: list[float] = []
         self.device: Device | None = None
         self.bus = None
         self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
         self._closed_mono = 0.0
+        self._inputs_mark = 0  # device input events counted up to the last closed bin
+        self._rate_snap = (self.t_start, 0, 0, 0)  # (time, bins, inputs, spikes) at the last status
 
     # -- map handling ---------------------------------------------------------------
 
@@ -184,12 +183,10 @@ class Daemon:
             return False
         self.map, self.map_bytes = m, data
         self.map_id = m.map_id  # computed from the serialisation: once per map, not per bin
-        length = self.cfg.matcher.sequence_length or int(m.matching.get("sequence_length", 4))
-        self.matcher = OnlineMatcher(m.shape[2], length, top_k=self.cfg.matcher.top_k)
+        self.matcher = self._new_matcher(m)
         self.map_summary = protocol.map_summary(map_id=self.map_id, places=m.shape[2], shape=m.shape,
-                                                source=m.source, sequence_length=length, origin=where)
+                                                source=m.source, sequence_length=self.matcher.length, origin=where)
         ms = (time.perf_counter() - t0) * 1000
-        self.swap_ms.append(ms)
         self.counters["maps_loaded"] += 1
         log.info("map loaded", map_id=self.map_id, origin=where, shape=list(m.shape), swap_ms=round(ms, 2))
         self._publish_map_event("loaded", where, self.map_id, None, ms)
@@ -197,6 +194,11 @@ class Daemon:
             cand.reply.put(("loaded", self.map_id, None, ms))
         self._status_dirty = True
         return True
+
+    def _new_matcher(self, m: mapfile.PlaceMap) -> OnlineMatcher:
+        """The online matcher for ``m``: sequence length from the config, else the map's."""
+        length = self.cfg.matcher.sequence_length or int(m.matching.get("sequence_length", 4))
+        return OnlineMatcher(m.shape[2], length, top_k=self.cfg.matcher.top_k)
 
     def _initial_map(self) -> None:
         cands = []
@@ -241,7 +243,7 @@ class Daemon:
         st = self.device.stats() if self.device else {}
         now = time.monotonic()
         snap = (now, self.counters["bins"], st.get("input_events", 0), st.get("output_spikes", 0))
-        prev = getattr(self, "_rate_snap", None) or (self.t_start, 0, 0, 0)
+        prev = self._rate_snap
         dt = max(now - prev[0], 1e-6)
         self._rate_snap = snap
         return {
@@ -294,7 +296,7 @@ class Daemon:
         def on_map(params, payload):
             if self.map is None:
                 raise QueryError("no map loaded")
-            if params.get("format") == "bytes" or params.get("bytes") in ("1", "true"):
+            if protocol.wants_map_bytes(params):
                 return self.map_bytes, protocol.OCTET_STREAM
             msg = protocol.stamp(dict(self.map_summary, **mapfile.summary(self.map)), schema=protocol.SCHEMA_MAPINFO,
                                  robot_id=self.cfg.robot_id, seq=0)
@@ -329,23 +331,22 @@ class Daemon:
         m = self.map
         self._closed_mono = time.monotonic()  # the moment the bin is known complete
         n_in = self.device.stats().get("input_events", 0)
-        self._bin_inputs = n_in - getattr(self, "_inputs_mark", 0)  # up to the watermark: ~ this bin
+        bin_inputs = max(n_in - self._inputs_mark, 0)  # up to the watermark: ~ this bin
         self._inputs_mark = n_in
         counts = count_spikes(spikes, m.shape[2], t0, bin_us, 1)[0]
         total = int(counts.sum())
-        if total < self.cfg.matcher.min_spikes:
-            single = np.zeros(m.shape[2])  # votes for nobody, keeps the sequence aligned
-        else:
+        estimate = total >= self.cfg.matcher.min_spikes
+        if estimate:
             single = pipeline.scores(m, counts[None, :].astype(np.float64), "chip")[0]
+        else:
+            single = np.zeros(m.shape[2])  # votes for nobody, keeps the sequence aligned
         match = self.matcher.push(single)
         self.counters["bins"] += 1
-        if total < self.cfg.matcher.min_spikes:
-            status, place = "no_estimate", None
-            self.counters["no_estimates"] += 1
+        self.counters["estimates" if estimate else "no_estimates"] += 1
+        if estimate:
+            status, place = ("warming_up" if match.warming_up else "ok"), match.place
         else:
-            status = "warming_up" if match.warming_up else "ok"
-            place = match.place
-            self.counters["estimates"] += 1
+            status, place = "no_estimate", None
         p = m.places[place] if place is not None else None
         body = protocol.place_body(
             bin=self.bin_index, bin_start_us=t0, bin_end_us=t0 + bin_us, status=status,
@@ -354,7 +355,7 @@ class Daemon:
             top_k=match.top_k if place is not None else (), warmup=match.warming_up, bins_seen=match.bins,
             sequence_length=self.matcher.length, spikes=total, map_id=self.map_id,
             closed_mono=self._closed_mono,
-            input_events=max(int(self._bin_inputs), 0),
+            input_events=int(bin_inputs),
             latency_ms=(time.monotonic() - self._closed_mono) * 1000.0,
         )
         self._safe_put(self.pub_place, body)
@@ -375,8 +376,7 @@ class Daemon:
         self.watcher = MapWatcher(Path(self.cfg.map.dir))
         swapped = any(self._install(MapCandidate("reload", path=p)) for p in self.watcher.prime()[:1])
         if not swapped and self.map is not None:  # same map: the matcher settings may have changed
-            length = self.cfg.matcher.sequence_length or int(self.map.matching.get("sequence_length", 4))
-            self.matcher = OnlineMatcher(self.map.shape[2], length, top_k=self.cfg.matcher.top_k)
+            self.matcher = self._new_matcher(self.map)
         self.state = "running"
         self._status_dirty = True
         sdnotify.ready("running")
@@ -471,7 +471,7 @@ class Daemon:
                     self.state = "stopping"
                     sdnotify.stopping("finishing the current bin")
                     stopping_at = bin_start
-                    if getattr(self.device, "finished", False):
+                    if self.device.finished:
                         break
                 now = time.monotonic()
                 if self.reload_requested.is_set():
@@ -495,7 +495,7 @@ class Daemon:
                 if wd and now - t_wd >= wd:
                     t_wd = now
                     sdnotify.watchdog()
-                if getattr(self.device, "finished", False) and self.pending.empty():
+                if self.device.finished and self.pending.empty():
                     if wm < bin_start + bin_us:
                         # a finished recording: close the last partial bin and stop
                         self.stop_requested.set()

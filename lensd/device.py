@@ -53,6 +53,11 @@ class Device:
         to that device time has been delivered. Waits at most ``timeout_s``."""
         raise NotImplementedError
 
+    @property
+    def finished(self) -> bool:
+        """A recording that has played to its end (never true for a live chip)."""
+        return False
+
     def power(self) -> PowerReading | None:
         return None
 

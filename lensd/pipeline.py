@@ -106,12 +106,20 @@ def sequence_scores(single: np.ndarray, length: int, matcher: str = "online") ->
     raise ValueError(f"matcher must be 'online' or 'offline', got {matcher!r}")
 
 
-def aligned_truth(truth: np.ndarray, length: int, matcher: str) -> tuple[slice, slice]:
-    """The (rows, cols) of the truth matrix that a sequence score matrix stands for.
+def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher: str = "online",
+                      ns=None):
+    """Sequence-match a (Q, R) single-bin score matrix and evaluate it against ``truth``.
 
-    Online: every reference, queries from L-1 on (the warm-up bins are reported apart).
-    Offline: the valid region, queries and references from L-1 on.
+    Online: the warm-up rows (the first L-1 queries) are left out, every reference kept.
+    Offline: the valid region, queries and references from L-1 on. Returns
+    ``(evaluation, sequence scores, the truth rows/columns they stand for)``.
     """
+    from lensd import metrics
+
+    seq = sequence_scores(single, length, matcher)
     if matcher == "online":
-        return slice(length - 1, None), slice(None)
-    return slice(length - 1, None), slice(length - 1, None)
+        seq, aligned = seq[length - 1 :], truth[length - 1 :]
+    else:
+        aligned = truth[length - 1 :, length - 1 :]
+    ev = metrics.evaluate(seq, aligned) if ns is None else metrics.evaluate(seq, aligned, ns=ns)
+    return ev, seq, aligned

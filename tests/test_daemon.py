@@ -162,20 +162,16 @@ def test_dropped_map_swaps_without_gap_and_corrupt_map_is_rejected(route, tmp_pa
     assert rc == 0, out
 
 
-def test_bad_config_exits_78(tmp_path):
+@pytest.mark.parametrize("text,named", [
+    ("[matcher]\ntop_k = 0\n", "matcher.top_k"),  # out of range
+    ("[matcher]\nsequence_lenght = 4\n", "sequence_lenght"),  # unknown key
+], ids=["bad-value", "unknown-key"])
+def test_bad_config_exits_78(tmp_path, text, named):
     cfg = tmp_path / "bad.toml"
-    cfg.write_text("[matcher]\ntop_k = 0\n")
+    cfg.write_text(text)
     r = subprocess.run([sys.executable, "-m", "lensd", "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 78
-    assert "matcher.top_k" in r.stderr
-
-
-def test_unknown_config_key_exits_78(tmp_path):
-    cfg = tmp_path / "bad.toml"
-    cfg.write_text("[matcher]\nsequence_lenght = 4\n")
-    r = subprocess.run([sys.executable, "-m", "lensd", "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 78
-    assert "sequence_lenght" in r.stderr
+    assert named in r.stderr
 
 
 def test_fleet_through_a_router_seen_by_watch_all(route, tmp_path):

@@ -185,18 +185,11 @@ class Context:
 
 
 def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher: str):
-    """Sequence-match one single-bin score matrix and evaluate it: a metrics.Evaluation.
+    """Sequence-match one single-bin score matrix and evaluate it (Recall@1 only): the
+    same alignment as ``lensd eval`` (:func:`lensd.pipeline.evaluate_sequence`)."""
+    from lensd import pipeline
 
-    Online: the warm-up rows (the first L-1 queries) are dropped, every reference kept.
-    Offline: the valid region, queries and references from L-1 on.
-    """
-    from lensd import metrics, pipeline
-
-    seq = pipeline.sequence_scores(single, length, matcher)
-    if matcher == "online":
-        seq = seq[length - 1 :]
-    rows, cols = pipeline.aligned_truth(truth, length, matcher)
-    return metrics.evaluate(seq, truth[rows, cols], ns=(1,))
+    return pipeline.evaluate_sequence(single, truth, length, matcher, ns=(1,))[0]
 
 
 def evaluate_single(method: str, numerics: str, matcher: str, single: np.ndarray, ctx: Context) -> Row:

@@ -87,8 +87,7 @@ def route_localisation(pair, tolerance: int = 2, lengths=(1, 4, 10)) -> dict:
     out = {"route_recall1_tolerance": tolerance, "route_chance_recall1": (2 * tolerance + 1) / len(r)}
     for name, single in singles.items():
         out[f"route_recall1_{name}"] = {
-            str(L): metrics.recall_at_n(pipeline.sequence_scores(single, L)[L - 1 :], truth[L - 1 :], (1,))[1]
-            for L in lengths}
+            str(L): pipeline.evaluate_sequence(single, truth, L, "online", ns=(1,))[0].recall[1] for L in lengths}
     return out
 
 
