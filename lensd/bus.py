@@ -53,6 +53,8 @@ third-party client in any other zenoh binding could not use it.
 """
 from __future__ import annotations
 
+from lensd.errors import UnavailableError
+
 import atexit
 import collections
 import json
@@ -76,7 +78,7 @@ QueryHandler = Callable[[dict[str, str], "bytes | None"], "tuple[bytes, str] | N
 """handler(params, payload) -> (payload bytes, encoding string), or None for no reply."""
 
 
-class BusError(RuntimeError):
+class BusError(UnavailableError):
     """The session could not be opened, or was used after close."""
 
 

@@ -33,6 +33,30 @@ class ChipNetwork:
         """(inputs, features, places)."""
         return (int(self.w_feat.shape[1]), int(self.w_feat.shape[0]), int(self.w_out.shape[0]))
 
+    @property
+    def layers(self) -> tuple["ChipLayer", ...]:
+        """The network as a chain of dense integer layers, input side first. Every consumer
+        that must not care how many layers a map kind has (the chip configuration, the fit
+        check's layer names) reads this."""
+        return (
+            ChipLayer("feature", self.w_feat, self.thr_feat, self.vmin_feat, self.leak_feat, self.scale_feat),
+            ChipLayer("output", self.w_out, self.thr_out, self.vmin_out, self.leak_out, self.scale_out),
+        )
+
+
+@dataclass(frozen=True)
+class ChipLayer:
+    """One dense integer layer: ``w`` int8 (out, in), ``thr`` int16 (out,), the membrane's
+    lower bound ``vmin``, the leak per slow-clock tick, and the float value of one weight step.
+    ``name`` matches the fit check's layer name (:func:`lens_layers`)."""
+
+    name: str
+    w: np.ndarray
+    thr: np.ndarray
+    vmin: int
+    leak: int
+    scale: float
+
 
 INT8 = (-128, 127)
 INT16 = (-32768, 32767)

@@ -16,6 +16,8 @@ documentation in ``config/lensd.toml`` cannot drift apart without a test failing
 """
 from __future__ import annotations
 
+from lensd.errors import EX_CONFIG, LensdError
+
 import difflib
 import math
 import os
@@ -32,8 +34,6 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
-EX_CONFIG = 78
-"""Exit status for a configuration error (sysexits.h ``EX_CONFIG``)."""
 
 DEFAULT_CONFIG_PATH = Path("/etc/lensd/lensd.toml")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -48,7 +48,7 @@ RESERVED_ROBOT_IDS = frozenset({"all"})
 """``lensd watch all`` means every robot, so no robot may be called that."""
 
 
-class ConfigError(ValueError):
+class ConfigError(LensdError, ValueError):
     """A configuration value (or the file itself) is not acceptable.
 
     ``key`` is the dotted key (``"matcher.top_k"``) or ``None`` for a file-level error,

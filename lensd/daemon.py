@@ -15,6 +15,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import structlog
@@ -22,48 +23,10 @@ import structlog
 from lensd import __version__, mapfile, pipeline, protocol, sdnotify
 from lensd.chip import count_spikes
 from lensd.config import EX_CONFIG, Config, ConfigError, load_config
-from lensd.device import Device, DeviceError, SimDevice, find_speck, source_from_events
+from lensd.devices import Device, DeviceError, open_device
 from lensd.matching import OnlineMatcher
 
 log = structlog.get_logger("lensd.daemon")
-
-
-# --- devices from configuration ---------------------------------------------------------
-
-def open_device(cfg: Config) -> Device:
-    """The configured device: ``speck`` (hardware), ``sim``, or ``auto``."""
-    backend = cfg.device.backend
-    if backend == "auto":
-        backend = "speck" if find_speck() else "sim"
-    if backend == "speck":
-        try:
-            from lensd import speck
-        except ImportError as e:
-            raise DeviceError(f"the speck backend is not available in this install: {e}") from None
-        return speck.open_speck(cfg.device.speck)
-    sim = cfg.device.sim
-    trace = sim.power_trace or None
-    from lensd.events import read_events
-
-    if sim.source == "synthetic":
-        from lensd import demo
-
-        _, qpath = demo.demo_assets(seed=sim.seed)
-        src = source_from_events(read_events(qpath), loop=True, description="synthetic demo route")
-    elif sim.source == "events":
-        src = source_from_events(read_events(sim.path), loop=sim.loop, description=f"events {Path(sim.path).name}")
-    elif sim.source == "frames":
-        from lensd import dataset
-        from lensd.device import EventSource, rate_coded_events
-
-        frames = dataset.load_frames(sim.path)
-        flat = frames.reshape(len(frames), -1) / 255.0
-        t, idx = rate_coded_events(flat, seed=sim.seed)
-        src = EventSource(t=t, idx=idx, duration_us=len(frames) * 1_000_000, loop=sim.loop,
-                          description=f"frames {Path(sim.path).name}", n_inputs=flat.shape[1])
-    else:  # config validation already refuses this
-        raise DeviceError(f"unknown sim source {sim.source!r}")
-    return SimDevice(src, speed=sim.speed, power_trace=trace)
 
 
 # --- maps -----------------------------------------------------------------------------
@@ -124,8 +87,10 @@ class MapWatcher:
 
 
 class Daemon:
-    def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None):
+    def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None,
+                 device_factory: Callable[[Config], Device] = open_device):
         self.cfg = cfg
+        self.device_factory = device_factory
         self.config_path = config_path
         self.overrides = overrides or {}
         self.stop_requested = threading.Event()
@@ -401,7 +366,7 @@ class Daemon:
             if wd:
                 sdnotify.watchdog()  # we are alive and handling it: not a hang
             try:
-                dev = open_device(self.cfg)
+                dev = self.device_factory(self.cfg)
                 dev.load_map(self.map)
             except (DeviceError, OSError) as e:
                 self.last_error = f"device lost: {err}; reopening: {e}"
@@ -420,7 +385,7 @@ class Daemon:
         cfg = self.cfg
         if cfg.track.enabled:
             log.warning("track.enabled is set, but this lensd has no pose track yet: no pose messages")
-        self.device = open_device(cfg)
+        self.device = self.device_factory(cfg)
         self._status_dirty = True
         self._open_bus()
         try:

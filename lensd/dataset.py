@@ -7,6 +7,8 @@ they are.
 """
 from __future__ import annotations
 
+from lensd.errors import DataError
+
 import csv
 from pathlib import Path
 
@@ -15,7 +17,7 @@ import numpy as np
 from lensd.frames import read_png
 
 
-class DatasetError(ValueError):
+class DatasetError(DataError):
     """A frame directory, CSV or ground-truth file that cannot be used, and why."""
 
 

@@ -17,6 +17,8 @@ Conventions
 """
 from __future__ import annotations
 
+from lensd.errors import DataError
+
 import bisect
 import csv
 import io
@@ -50,7 +52,7 @@ _T_MAX = np.iinfo(np.int64).max
 PathLike = str | os.PathLike[str]
 
 
-class EventError(ValueError):
+class EventError(DataError):
     """Events that cannot be used: a bad file, a bad array, or events off the sensor."""
 
 

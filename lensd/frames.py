@@ -6,6 +6,8 @@ those tools produce, so the daemon carries no imaging dependency at run time.
 """
 from __future__ import annotations
 
+from lensd.errors import DataError
+
 import os
 import struct
 import zlib
@@ -18,7 +20,7 @@ _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _CHANNELS = {0: 1, 4: 2, 2: 3, 6: 4}
 
 
-class PngError(ValueError):
+class PngError(DataError):
     """A PNG this reader does not handle, or a damaged one."""
 
 

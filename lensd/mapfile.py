@@ -1,6 +1,8 @@
 """The place map file (``.lensmap``): the unit the daemon loads and hot-swaps."""
 from __future__ import annotations
 
+from lensd.errors import DataError
+
 import hashlib
 import json
 import math
@@ -108,7 +110,7 @@ _CHIP_INTS = ("vmin_feat", "vmin_out", "leak_feat", "leak_out")
 _CHIP_FLOATS = ("scale_feat", "scale_out")
 
 
-class MapError(ValueError):
+class MapError(DataError):
     """A place map that cannot be trusted: unreadable, inconsistent or unsupported.
 
     The daemon hot-swaps maps from a watched directory, so a bad file must cost one log

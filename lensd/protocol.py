@@ -17,6 +17,8 @@ both sides: that is how schemas grow without a version bump (see docs/protocol.m
 """
 from __future__ import annotations
 
+from lensd.errors import DataError
+
 import math
 import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -99,7 +101,7 @@ SCHEMA_MISMATCH = "schema_mismatch"
 TOO_LARGE = "too_large"
 
 
-class ProtocolError(ValueError):
+class ProtocolError(DataError):
     """A payload is not a valid lensd message. ``reason`` is one of the constants above
     (``"not_msgpack"``, ``"missing_field"``, ...); ``field`` the dotted field, if any."""
 

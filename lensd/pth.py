@@ -11,6 +11,8 @@ anything could be resolved or called.
 """
 from __future__ import annotations
 
+from lensd.errors import DataError
+
 import math
 import os
 import pickletools
@@ -30,7 +32,7 @@ MAX_PICKLE_BYTES = 16 * 2**20
 _STORAGE_DTYPES: dict[str, str] = {"FloatStorage": "f4", "DoubleStorage": "f8", "LongStorage": "i8"}
 
 
-class PthError(ValueError):
+class PthError(DataError):
     """A .pth file that is corrupt, not a plain state dict, or asks to run code."""
 
 

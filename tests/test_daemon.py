@@ -311,14 +311,14 @@ def test_systemd_notify_protocol(route, tmp_path):
     assert rc == 0, out
 
 
-def test_a_vanished_device_is_reported_and_reopened(route, tmp_path, monkeypatch):
+def test_a_vanished_device_is_reported_and_reopened(route, tmp_path):
     """In process: a device that dies mid-run. The daemon keeps the bus up, says so in its
     status, reopens the device and goes on localising; nothing crashes."""
     import threading
 
     from lensd import daemon
     from lensd.config import load_config
-    from lensd.device import DeviceError, SimDevice, source_from_events
+    from lensd.devices.sim import DeviceError, SimDevice, source_from_events
     from lensd.events import read_events
 
     d, map_a, _ = route
@@ -339,11 +339,10 @@ def test_a_vanished_device_is_reported_and_reopened(route, tmp_path, monkeypatch
         opened.append(dev)
         return dev
 
-    monkeypatch.setattr(daemon, "open_device", fake_open)
     port = free_port()
     cfg = load_config(None, {"robot_id": "flaky", "zenoh.listen": [f"tcp/127.0.0.1:{port}"], "map.file": str(d / "a.lensmap"),
                              "map.dir": str(tmp_path / "maps"), "zenoh.status_period_s": 0.5})
-    dmn = daemon.Daemon(cfg)
+    dmn = daemon.Daemon(cfg, device_factory=fake_open)  # handed in, not patched
     th = threading.Thread(target=dmn.run, daemon=True)
     th.start()
     try:

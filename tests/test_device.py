@@ -8,7 +8,7 @@ import pytest
 
 from lensd import pipeline
 from lensd.chip import SoftSpeck, count_spikes
-from lensd.device import (
+from lensd.devices.sim import (
     DeviceError, EventSource, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
 )
 from lensd.events import EVENT_DTYPE

@@ -294,7 +294,7 @@ def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
     import copy
 
     from lensd import chip
-    from lensd.device import rate_coded_events
+    from lensd.devices.sim import rate_coded_events
 
     m = copy.copy(ctx.trained_map)
     scale = 1000.0 / 255.0

@@ -1,74 +1,21 @@
-"""Devices: where output spikes come from. One small interface, several backends.
-
-``sim`` is the software Speck2f (:class:`lensd.chip.SoftSpeck`) fed from a synthetic
-route, a recorded event file or frames turned into events, paced in device time against
-the wall clock (``speed`` times real time). ``speck`` is the hardware devkit through
-samna (its own module, imported lazily). ``auto`` takes ``speck`` where a devkit is found
-on USB, else ``sim``. The daemon only ever sees :class:`Device`.
-"""
+"""The ``sim`` backend: the software Speck2f fed from a synthetic route, an event file or
+frames, paced in device time against the wall clock (``speed`` times real time)."""
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_network_fit
+from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
 from lensd.events import FrontEnd, HotPixelTracker
-from lensd.mapfile import PlaceMap
 
-SPECK2F_POWER_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
-
-
-class DeviceError(RuntimeError):
-    """The device cannot do what was asked (vanished, refused a map, bad source)."""
-
-
-@dataclass
-class PowerReading:
-    """Watts per power track over the last period, and where the figures come from."""
-
-    tracks: dict[str, float]
-    source: str  # "measured" | "replay:<file>" | "model"
-
-    @property
-    def total_w(self) -> float:
-        return float(sum(self.tracks.values()))
-
-
-class Device:
-    """The device interface. Times are device microseconds."""
-
-    backend = "none"
-
-    def load_map(self, m: PlaceMap) -> None:
-        """Configure the network of ``m``; state restarts from zero. Raise DeviceError if it
-        cannot run it (e.g. it does not fit the chip)."""
-        raise NotImplementedError
-
-    def read(self, timeout_s: float) -> tuple[np.ndarray, int]:
-        """Output spikes (``SPIKE_DTYPE``) that arrived, and the watermark: every spike up
-        to that device time has been delivered. Waits at most ``timeout_s``."""
-        raise NotImplementedError
-
-    @property
-    def finished(self) -> bool:
-        """A recording that has played to its end (never true for a live chip)."""
-        return False
-
-    def power(self) -> PowerReading | None:
-        return None
-
-    def info(self) -> dict:
-        return {"backend": self.backend, "name": self.backend, "detail": ""}
-
-    def stats(self) -> dict:
-        return {"input_events": 0, "output_spikes": 0}
-
-    def close(self) -> None:
-        pass
+if TYPE_CHECKING:
+    from lensd.config import Config
+    from lensd.mapfile import PlaceMap
 
 
 # --- event sources for the software Speck -------------------------------------------------
@@ -218,19 +165,44 @@ class SimDevice(Device):
         self._outputs = 0
         self._closed = False
 
-    def load_map(self, m: PlaceMap) -> None:
+    @classmethod
+    def open(cls, cfg: "Config") -> "SimDevice":
+        """The software Speck on the configured source (``device.sim``)."""
+        from lensd.events import read_events
+
+        sim = cfg.device.sim
+        if sim.source == "synthetic":
+            from lensd import demo
+
+            _, qpath = demo.demo_assets(seed=sim.seed)
+            src = source_from_events(read_events(qpath), loop=True, description="synthetic demo route")
+        elif sim.source == "events":
+            src = source_from_events(read_events(sim.path), loop=sim.loop, description=f"events {Path(sim.path).name}")
+        elif sim.source == "frames":
+            from lensd import dataset
+
+            frames = dataset.load_frames(sim.path)
+            flat = frames.reshape(len(frames), -1) / 255.0
+            t, idx = rate_coded_events(flat, seed=sim.seed)
+            src = EventSource(t=t, idx=idx, duration_us=len(frames) * 1_000_000, loop=sim.loop,
+                              description=f"frames {Path(sim.path).name}", n_inputs=flat.shape[1])
+        else:  # config validation already refuses this
+            raise DeviceError(f"unknown sim source {sim.source!r}")
+        return cls(src, speed=sim.speed, power_trace=sim.power_trace or None)
+
+    def load_map(self, m: "PlaceMap") -> None:
         inputs = m.shape[0]
         if self.source.idx is None:
             front = FrontEnd.from_preprocessing(m.preprocessing)
             if front.n_inputs != inputs:
-                raise DeviceError(f"map input grid {front.input_shape} gives {front.n_inputs} inputs, network has {inputs}")
+                raise DeviceMapError(f"map input grid {front.input_shape} gives {front.n_inputs} inputs, network has {inputs}")
         else:
             front = None
             if self.source.n_inputs is not None and self.source.n_inputs != inputs:
-                raise DeviceError(f"the frame source has {self.source.n_inputs} inputs, the map's network {inputs}")
+                raise DeviceMapError(f"the frame source has {self.source.n_inputs} inputs, the map's network {inputs}")
         fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
         if not fit.fits:
-            raise DeviceError("map does not fit on Speck2f: " + "; ".join(fit.problems))
+            raise DeviceMapError("map does not fit on Speck2f: " + "; ".join(fit.problems))
         self._front, self._chip = front, SoftSpeck(m.chip)
         # hot pixels are judged on a running rate across chunks, not per 50 ms chunk (in
         # which any busy edge would look hot)
@@ -242,7 +214,7 @@ class SimDevice(Device):
 
     def read(self, timeout_s: float) -> tuple[np.ndarray, int]:
         if self._closed:
-            raise DeviceError("device closed")
+            raise DeviceLostError("device closed")
         if self._chip is None:
             raise DeviceError("no map loaded")
         target = self.now_us()
@@ -296,15 +268,3 @@ class SimDevice(Device):
 
     def close(self) -> None:
         self._closed = True
-
-
-def find_speck() -> list[dict]:
-    """Speck devkits on USB (via pyusb); [] where none is attached or USB is unreadable."""
-    try:
-        from lensd import speck
-    except ImportError:
-        return []
-    try:
-        return speck.find_devkits()
-    except Exception:  # noqa: BLE001 - discovery must never stop the daemon from starting
-        return []
