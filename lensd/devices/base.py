@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -90,6 +90,13 @@ class Device(abc.ABC):
     def stats(self) -> dict[str, int]:
         """Device-lifetime counters: ``input_events``, ``output_spikes``."""
         return {"input_events": 0, "output_spikes": 0}
+
+    def set_event_tap(self, tap: Callable[[np.ndarray], None] | None) -> None:
+        """Hand every DVS sensor event the device sees (``lensd.events.EVENT_DTYPE``, device
+        time, before the front end) to ``tap`` as it arrives, from the loop thread; ``None``
+        stops. This is what recording a route (teach) uses. Backends that cannot see raw
+        events keep this default."""
+        raise DeviceError(f"the {self.backend} device cannot hand out its sensor events")
 
     def close(self) -> None:
         """Release the device; idempotent."""
