@@ -123,3 +123,88 @@ def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matche
         aligned = truth[length - 1 :, length - 1 :]
     ev = metrics.evaluate(seq, aligned) if ns is None else metrics.evaluate(seq, aligned, ns=ns)
     return ev, seq, aligned
+
+
+def online_matches(single: np.ndarray, length: int, top_k: int = 5) -> list:
+    """The online matcher's answer (:class:`lensd.matching.Match`) for every query row."""
+    om = matching.OnlineMatcher(single.shape[1], length, top_k=top_k)
+    return [om.push(row) for row in np.asarray(single)]
+
+
+def along_route_errors(route, places: np.ndarray, coords: np.ndarray, truth: np.ndarray):
+    """Per-query error to the nearest true reference place: (places, route units), NaN where
+    the estimate is missing (NaN) or the query has no truth. On a loop, distances wrap."""
+    n = route.n_places
+    idx = np.arange(n)
+    e_p = np.full(len(places), np.nan)
+    e_u = np.full(len(places), np.nan)
+    for q, (p, s) in enumerate(zip(places, coords)):
+        true = idx[np.asarray(truth[q]) > 0]
+        if not len(true) or not np.isfinite(p):
+            continue
+        dp = np.abs(true - p)
+        du = np.abs(route.s[true] - s)
+        if route.loop:
+            dp = np.minimum(dp, n - dp)
+            du = np.minimum(du, route.length - du)
+        e_p[q], e_u[q] = dp.min(), du.min()
+    return e_p, e_u
+
+
+def evaluate_track(m: PlaceMap, single: np.ndarray, spikes: np.ndarray, gt: np.ndarray, length: int, *,
+                   tolerance: int = 3, settings=None, kalman_factory=None, bin_s: float = 1.0,
+                   min_spikes: int = 1, top_k: int = 5) -> dict:
+    """Recall@1 and along-route error with and without the pose track, over the queries
+    after the matcher's warm-up (as :func:`evaluate_sequence` online), and the fraction of
+    those spent not tracking.
+
+    Recall@1 with the track counts a query right when the track's place (rounded) lies within
+    ``tolerance`` places of a true reference; a query where the track has no position (lost or
+    initialising) counts as wrong — what a robot reading the pose gets. Errors are over the
+    queries that have one: every query for the raw matcher, the tracked ones for the track
+    (``raw_on_tracked`` gives the raw matcher's error on those same queries).
+    """
+    from lensd import track
+
+    route = track.Route.from_map(m)
+    matches = online_matches(single, length, top_k)
+    run = track.run_sequence(route, matches, spikes, bin_s=bin_s, settings=settings or track.TrackSettings(),
+                             kalman_factory=kalman_factory, min_spikes=min_spikes)
+    keep = slice(length - 1, None)
+    g = np.asarray(gt)[keep]
+    has = (g > 0).any(axis=1)
+    raw_p = np.array([float(mt.place) if n >= min_spikes else np.nan for mt, n in zip(matches, spikes)])[keep]
+    raw_s = np.array([route.s[int(p)] if np.isfinite(p) else np.nan for p in raw_p])
+    trk_p, trk_s = run.places[keep], run.coords[keep]
+    tracking = run.tracking[keep]
+    sig = run.sigmas[keep]
+    e_raw_p, e_raw_u = along_route_errors(route, raw_p, raw_s, g)
+    e_trk_p, e_trk_u = along_route_errors(route, np.round(trk_p), trk_s, g)
+    _, e_trk_cont = along_route_errors(route, trk_p, trk_s, g)
+
+    def stats(e):
+        e = e[np.isfinite(e)]
+        return {"mean": round(float(e.mean()), 3), "p95": round(float(np.percentile(e, 95)), 3)} if len(e) else {"mean": None, "p95": None}
+
+    def recall(e):
+        return round(float(np.mean(np.where(np.isfinite(e[has]), e[has], np.inf) <= tolerance)), 4) if has.any() else 0.0
+
+    on = tracking & has
+    inside = np.abs(e_trk_cont[on]) <= 2 * sig[on]  # is the reported sigma honest?
+    out = {
+        "raw": {"recall_at_1": recall(e_raw_p), "error_places": stats(e_raw_p)},
+        "track": {
+            "recall_at_1": recall(e_trk_p),
+            "recall_at_1_tracking": round(float(np.mean(e_trk_p[on] <= tolerance)), 4) if on.any() else None,
+            "error_places": stats(e_trk_p),
+            "lost_fraction": round(float(np.mean(~tracking[has])), 4) if has.any() else 1.0,
+            "raw_on_tracked": {"error_places": stats(np.where(tracking, e_raw_p, np.nan))},
+            "within_2_sigma": round(float(inside.mean()), 4) if on.any() else None,
+            "units": route.units,
+        },
+    }
+    if route.units == "m":
+        out["raw"]["error_m"] = stats(e_raw_u)
+        out["track"]["error_m"] = stats(e_trk_u)
+        out["track"]["raw_on_tracked"]["error_m"] = stats(np.where(tracking, e_raw_u, np.nan))
+    return out

@@ -1,0 +1,107 @@
+#!/usr/bin/env python3
+"""Fit the pose track's measurement noise model (lensd.track.NOISE_MODEL) on synthetic routes.
+
+    python tools/fit_track_noise.py [--seeds 1 2] [--seconds 180] [--lengths 1 2 4 8 16 30]
+
+For each seed: a synthetic route pair (lensd.synth, the demo route's generator), a map trained
+on its mapping traverse exactly as the demo map is (lensd.demo.train_route_map), the query
+traverse's frames through the chip numerics, and the online matcher at each sequence length.
+Every estimate (warm-up included, as the daemon sees them) gives one sample: its quality
+features as the tracker computes them (lensd.track.QualityNormaliser: margin and output
+spikes relative to their running medians in that run; the bins in the sequence) and whether
+it is right (within ``--inlier`` places of the true place). Fitted:
+
+- ``pi``: P(right | features), a logistic regression (Newton's method, numpy only);
+- ``sigma``: the rms error, in places, of the right estimates.
+
+The evaluation routes (Brisbane Event VPR, synthetic seed 0) are not used, so the figures
+in the README measure how the model carries over. Prints the NoiseModel to paste into
+lensd/track.py, and how well it is calibrated on the fitting data.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def samples(single: np.ndarray, spikes: np.ndarray, truth_place: np.ndarray, lengths, min_spikes: int = 1):
+    """Rows (log margin ratio, log spike ratio, log bins, |error| places) for every estimate."""
+    from lensd import pipeline, track
+
+    rows = []
+    for L in lengths:
+        norm = track.QualityNormaliser()
+        for mt, n, tp in zip(pipeline.online_matches(single, L), spikes, truth_place):
+            if n < min_spikes:
+                continue
+            mr, sr = norm.ratios(mt.margin, n)
+            if tp < 0:
+                continue
+            rows.append((np.log(max(mr, 1e-3)), np.log(max(sr, 1e-3)), np.log(max(mt.bins, 1)), abs(mt.place - tp)))
+    return np.array(rows)
+
+
+def logistic_fit(X: np.ndarray, y: np.ndarray, ridge: float = 1e-3, iters: int = 50) -> np.ndarray:
+    """Weights (bias first) maximising the log-likelihood of y ~ Bernoulli(logistic(X w))."""
+    A = np.column_stack([np.ones(len(X)), X])
+    w = np.zeros(A.shape[1])
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-np.clip(A @ w, -30, 30)))
+        g = A.T @ (p - y) + ridge * w
+        H = (A * (p * (1 - p))[:, None]).T @ A + ridge * np.eye(len(w))
+        step = np.linalg.solve(H, g)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w
+
+
+def route_samples(seed: int, seconds: float, lengths) -> np.ndarray:
+    from lensd import demo, pipeline, synth
+
+    pair = synth.generate_route(demo.route_config(seconds, seed))
+    m = demo.train_route_map(pair)
+    frames = synth.input_frames(pair.query, pair.config)
+    resp = pipeline.responses(m, frames.reshape(len(frames), -1).astype(np.float64), "chip")
+    single = pipeline.scores(m, resp, "chip")
+    gt = pair.ground_truth
+    truth_place = np.where(gt.any(axis=1), np.argmax(gt, axis=1), -1)
+    return samples(single, resp.sum(axis=1), truth_place, lengths)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--seconds", type=float, default=180.0)
+    ap.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4, 8, 16, 30])
+    ap.add_argument("--inlier", type=float, default=3.0, help="an estimate within this many places is right")
+    a = ap.parse_args(argv)
+    data = np.vstack([route_samples(s, a.seconds, a.lengths) for s in a.seeds])
+    X, err = data[:, :3], data[:, 3]
+    y = (err <= a.inlier).astype(np.float64)
+    w = logistic_fit(X, y)
+    sigma = float(np.sqrt(np.mean(err[y > 0] ** 2)))
+    p = 1.0 / (1.0 + np.exp(-(np.column_stack([np.ones(len(X)), X]) @ w)))
+    print(f"{len(y)} estimates from seeds {a.seeds} ({a.seconds:.0f} s routes), L = {a.lengths}; "
+          f"right (|error| <= {a.inlier:g} places): {y.mean():.3f}")
+    print("calibration (predicted P(right) decile -> observed):")
+    edges = np.quantile(p, np.linspace(0, 1, 6))
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        s = (p >= lo) & (p <= hi)
+        print(f"  {lo:.2f}-{hi:.2f}: predicted {p[s].mean():.3f}, observed {y[s].mean():.3f} ({s.sum()})")
+    seeds = " and ".join(map(str, a.seeds))
+    print(f'NOISE_MODEL = NoiseModel(bias={w[0]:.3f}, w_margin={w[1]:.3f}, w_spikes={w[2]:.3f}, '
+          f'w_length={w[3]:.3f}, sigma={sigma:.3f}, inlier_places={a.inlier:g},\n'
+          f'                         fitted_on="synthetic seeds {seeds}, {a.seconds:.0f} s, L {",".join(map(str, a.lengths))}")')
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
