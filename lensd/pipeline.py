@@ -153,58 +153,74 @@ def along_route_errors(route, places: np.ndarray, coords: np.ndarray, truth: np.
 
 def evaluate_track(m: PlaceMap, single: np.ndarray, spikes: np.ndarray, gt: np.ndarray, length: int, *,
                    tolerance: int = 3, settings=None, kalman_factory=None, bin_s: float = 1.0,
-                   min_spikes: int = 1, top_k: int = 5) -> dict:
+                   min_spikes: int = 1, top_k: int = 5, noise_model=None) -> dict:
     """Recall@1 and along-route error with and without the pose track, over the queries
-    after the matcher's warm-up (as :func:`evaluate_sequence` online), and the fraction of
-    those spent not tracking.
+    after the matcher's warm-up (as :func:`evaluate_sequence` online).
 
-    Recall@1 with the track counts a query right when the track's place (rounded) lies within
-    ``tolerance`` places of a true reference; a query where the track has no position (lost or
-    initialising) counts as wrong — what a robot reading the pose gets. Errors are over the
-    queries that have one: every query for the raw matcher, the tracked ones for the track
-    (``raw_on_tracked`` gives the raw matcher's error on those same queries).
+    What a robot reading ``lensd.pose/1`` gets: the track's place (rounded) while tracking,
+    and the bin's own place estimate (the message's ``measurement.place``) while the track is
+    lost or initialising — so ``track.recall_at_1`` and ``track.error_places`` are over the
+    same queries as the raw matcher's. ``lost_fraction``: the queries without a track
+    (lost or initialising). ``tracked``: the figures over the tracked queries only, beside
+    the raw matcher's on those same queries, and how often the true place lies within 2
+    sigma of the track (is the reported uncertainty honest?). ``strict_recall_at_1``: a
+    query without a track counts as wrong. Errors: to the nearest true reference place, in
+    places, and in metres where the map has positions.
     """
     from lensd import track
 
     route = track.Route.from_map(m)
     matches = online_matches(single, length, top_k)
     run = track.run_sequence(route, matches, spikes, bin_s=bin_s, settings=settings or track.TrackSettings(),
-                             kalman_factory=kalman_factory, min_spikes=min_spikes)
+                             kalman_factory=kalman_factory, min_spikes=min_spikes,
+                             **({} if noise_model is None else {"noise_model": noise_model}))
     keep = slice(length - 1, None)
     g = np.asarray(gt)[keep]
     has = (g > 0).any(axis=1)
     raw_p = np.array([float(mt.place) if n >= min_spikes else np.nan for mt, n in zip(matches, spikes)])[keep]
-    raw_s = np.array([route.s[int(p)] if np.isfinite(p) else np.nan for p in raw_p])
-    trk_p, trk_s = run.places[keep], run.coords[keep]
     tracking = run.tracking[keep]
+    trk_p = np.where(tracking, np.round(run.places[keep]), raw_p)  # the track, else the bin's estimate
+
+    def coord(p):
+        return np.array([route.s[int(x)] if np.isfinite(x) else np.nan for x in p])
+
+    e_raw_p, e_raw_u = along_route_errors(route, raw_p, coord(raw_p), g)
+    trk_s = np.where(tracking, run.coords[keep], coord(raw_p))
+    e_trk_p, e_trk_u = along_route_errors(route, trk_p, trk_s, g)
+    _, e_cont = along_route_errors(route, run.places[keep], run.coords[keep], g)  # unrounded, route units
     sig = run.sigmas[keep]
-    e_raw_p, e_raw_u = along_route_errors(route, raw_p, raw_s, g)
-    e_trk_p, e_trk_u = along_route_errors(route, np.round(trk_p), trk_s, g)
-    _, e_trk_cont = along_route_errors(route, trk_p, trk_s, g)
 
     def stats(e):
         e = e[np.isfinite(e)]
         return {"mean": round(float(e.mean()), 3), "p95": round(float(np.percentile(e, 95)), 3)} if len(e) else {"mean": None, "p95": None}
 
-    def recall(e):
-        return round(float(np.mean(np.where(np.isfinite(e[has]), e[has], np.inf) <= tolerance)), 4) if has.any() else 0.0
+    def recall(e, where):
+        w = where & has
+        return round(float(np.mean(np.nan_to_num(e[w], nan=np.inf) <= tolerance)), 4) if w.any() else None
 
     on = tracking & has
-    inside = np.abs(e_trk_cont[on]) <= 2 * sig[on]  # is the reported sigma honest?
+    everywhere = np.ones_like(has)
     out = {
-        "raw": {"recall_at_1": recall(e_raw_p), "error_places": stats(e_raw_p)},
+        "raw": {"recall_at_1": recall(e_raw_p, everywhere), "error_places": stats(e_raw_p)},
         "track": {
-            "recall_at_1": recall(e_trk_p),
-            "recall_at_1_tracking": round(float(np.mean(e_trk_p[on] <= tolerance)), 4) if on.any() else None,
+            "recall_at_1": recall(e_trk_p, everywhere),
             "error_places": stats(e_trk_p),
             "lost_fraction": round(float(np.mean(~tracking[has])), 4) if has.any() else 1.0,
-            "raw_on_tracked": {"error_places": stats(np.where(tracking, e_raw_p, np.nan))},
-            "within_2_sigma": round(float(inside.mean()), 4) if on.any() else None,
+            "strict_recall_at_1": recall(np.where(tracking, e_trk_p, np.nan), everywhere),
+            "tracked": {
+                "queries": int(on.sum()),
+                "recall_at_1": recall(e_trk_p, tracking),
+                "error_places": stats(np.where(on, e_trk_p, np.nan)),
+                "raw_recall_at_1": recall(e_raw_p, tracking),
+                "raw_error_places": stats(np.where(on, e_raw_p, np.nan)),
+                "within_2_sigma": round(float(np.mean(e_cont[on] <= 2 * sig[on])), 4) if on.any() else None,
+            },
             "units": route.units,
         },
     }
     if route.units == "m":
         out["raw"]["error_m"] = stats(e_raw_u)
         out["track"]["error_m"] = stats(e_trk_u)
-        out["track"]["raw_on_tracked"]["error_m"] = stats(np.where(tracking, e_raw_u, np.nan))
+        out["track"]["tracked"]["error_m"] = stats(np.where(on, e_trk_u, np.nan))
+        out["track"]["tracked"]["raw_error_m"] = stats(np.where(on, e_raw_u, np.nan))
     return out

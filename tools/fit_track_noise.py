@@ -63,7 +63,8 @@ def logistic_fit(X: np.ndarray, y: np.ndarray, ridge: float = 1e-3, iters: int =
     return w
 
 
-def route_samples(seed: int, seconds: float, lengths) -> np.ndarray:
+def route_data(seed: int, seconds: float):
+    """(map, single-bin scores, output spikes per bin, ground truth) of one synthetic route."""
     from lensd import demo, pipeline, synth
 
     pair = synth.generate_route(demo.route_config(seconds, seed))
@@ -71,9 +72,24 @@ def route_samples(seed: int, seconds: float, lengths) -> np.ndarray:
     frames = synth.input_frames(pair.query, pair.config)
     resp = pipeline.responses(m, frames.reshape(len(frames), -1).astype(np.float64), "chip")
     single = pipeline.scores(m, resp, "chip")
-    gt = pair.ground_truth
-    truth_place = np.where(gt.any(axis=1), np.argmax(gt, axis=1), -1)
-    return samples(single, resp.sum(axis=1), truth_place, lengths)
+    return m, single, resp.sum(axis=1), pair.ground_truth
+
+
+def truth_places(gt: np.ndarray) -> np.ndarray:
+    return np.where(gt.any(axis=1), np.argmax(gt, axis=1), -1)
+
+
+def process_noise_sweep(routes, model, values, lengths=(1, 4, 10, 30)) -> dict[float, float]:
+    """Mean Recall@1 of the track (tolerance 3) over the routes and lengths, per process noise."""
+    from lensd import pipeline, track
+
+    out = {}
+    for q in values:
+        st = track.TrackSettings(process_noise=q, measurement_noise=model.sigma)
+        r = [pipeline.evaluate_track(m, single, spk, gt, L, settings=st, noise_model=model)["track"]["recall_at_1"]
+             for m, single, spk, gt in routes for L in lengths]
+        out[q] = float(np.mean(r))
+    return out
 
 
 def main(argv=None) -> int:
@@ -82,8 +98,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=180.0)
     ap.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4, 8, 16, 30])
     ap.add_argument("--inlier", type=float, default=3.0, help="an estimate within this many places is right")
+    ap.add_argument("--process-noise", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.5, 1.0])
     a = ap.parse_args(argv)
-    data = np.vstack([route_samples(s, a.seconds, a.lengths) for s in a.seeds])
+    from lensd import track
+
+    routes = [route_data(s, a.seconds) for s in a.seeds]
+    data = np.vstack([samples(single, spk, truth_places(gt), a.lengths) for _, single, spk, gt in routes])
     X, err = data[:, :3], data[:, 3]
     y = (err <= a.inlier).astype(np.float64)
     w = logistic_fit(X, y)
@@ -97,6 +117,12 @@ def main(argv=None) -> int:
         s = (p >= lo) & (p <= hi)
         print(f"  {lo:.2f}-{hi:.2f}: predicted {p[s].mean():.3f}, observed {y[s].mean():.3f} ({s.sum()})")
     seeds = " and ".join(map(str, a.seeds))
+    model = track.NoiseModel(float(w[0]), float(w[1]), float(w[2]), float(w[3]), sigma, a.inlier)
+    sweep = process_noise_sweep(routes, model, a.process_noise)
+    print("process noise (places/s^2) -> mean track Recall@1 over the seeds and L = 1, 4, 10, 30:")
+    for q, r in sweep.items():
+        print(f"  {q:6.3f}: {r:.4f}")
+    print(f"best process_noise: {max(sweep, key=sweep.get):g}")
     print(f'NOISE_MODEL = NoiseModel(bias={w[0]:.3f}, w_margin={w[1]:.3f}, w_spikes={w[2]:.3f}, '
           f'w_length={w[3]:.3f}, sigma={sigma:.3f}, inlier_places={a.inlier:g},\n'
           f'                         fitted_on="synthetic seeds {seeds}, {a.seconds:.0f} s, L {",".join(map(str, a.lengths))}")')
