@@ -228,7 +228,7 @@ class Route:
 class TrackSettings:
     """The filter's settings (see ``[track]`` in config/lensd.toml)."""
 
-    process_noise: float = 0.3  # acceleration std, places / s²
+    process_noise: float = 0.05  # acceleration std, places / s² (tools/fit_track_noise.py)
     measurement_noise: float = 0.0  # sigma of a right estimate, places; 0 = the fitted model's
     lost_after_s: float = 5.0
     gate_sigma: float = 3.0

@@ -79,16 +79,19 @@ def truth_places(gt: np.ndarray) -> np.ndarray:
     return np.where(gt.any(axis=1), np.argmax(gt, axis=1), -1)
 
 
-def process_noise_sweep(routes, model, values, lengths=(1, 4, 10, 30)) -> dict[float, float]:
-    """Mean Recall@1 of the track (tolerance 3) over the routes and lengths, per process noise."""
+def process_noise_sweep(routes, model, values, lengths=(1, 4, 10, 30)) -> dict[float, tuple[float, float]]:
+    """Per process noise: (the worst gain in Recall@1 of the track over the raw matcher, the
+    mean gain) over the routes and lengths, tolerance 3 — the issue's criterion first: the
+    track must not lower Recall@1 anywhere."""
     from lensd import pipeline, track
 
     out = {}
     for q in values:
         st = track.TrackSettings(process_noise=q, measurement_noise=model.sigma)
-        r = [pipeline.evaluate_track(m, single, spk, gt, L, settings=st, noise_model=model)["track"]["recall_at_1"]
-             for m, single, spk, gt in routes for L in lengths]
-        out[q] = float(np.mean(r))
+        ev = [pipeline.evaluate_track(m, single, spk, gt, L, settings=st, noise_model=model)
+              for m, single, spk, gt in routes for L in lengths]
+        gain = [e["track"]["recall_at_1"] - e["raw"]["recall_at_1"] for e in ev]
+        out[q] = (float(np.min(gain)), float(np.mean(gain)))
     return out
 
 
@@ -119,9 +122,9 @@ def main(argv=None) -> int:
     seeds = " and ".join(map(str, a.seeds))
     model = track.NoiseModel(float(w[0]), float(w[1]), float(w[2]), float(w[3]), sigma, a.inlier)
     sweep = process_noise_sweep(routes, model, a.process_noise)
-    print("process noise (places/s^2) -> mean track Recall@1 over the seeds and L = 1, 4, 10, 30:")
-    for q, r in sweep.items():
-        print(f"  {q:6.3f}: {r:.4f}")
+    print("process noise (places/s^2) -> Recall@1 gain of the track over the raw matcher, seeds x L = 1, 4, 10, 30:")
+    for q, (lo, mean) in sweep.items():
+        print(f"  {q:6.3f}: worst {lo:+.4f}, mean {mean:+.4f}")
     print(f"best process_noise: {max(sweep, key=sweep.get):g}")
     print(f'NOISE_MODEL = NoiseModel(bias={w[0]:.3f}, w_margin={w[1]:.3f}, w_spikes={w[2]:.3f}, '
           f'w_length={w[3]:.3f}, sigma={sigma:.3f}, inlier_places={a.inlier:g},\n'
