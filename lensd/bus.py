@@ -489,14 +489,22 @@ class Bus:
         self._check_open()
         return self._track(Publisher(self, name, schema, serve_latest, express))
 
-    def queryable(self, name: str, handler: QueryHandler, *, maxsize: int = 16) -> Queryable:
+    def encode(self, schema: str, body: Mapping[str, Any], seq: int = 0) -> tuple[bytes, str]:
+        """A query reply from a message body: stamped with this bus's robot id, validated
+        and encoded — the one place replies are stamped, as :meth:`Publisher.put` is for
+        samples. Returns ``(payload, encoding)``, what a queryable handler returns."""
+        return protocol.encode(protocol.stamp(body, schema, self.robot_id or "", seq)), protocol.encoding_for(schema)
+
+    def queryable(self, name: str, handler: QueryHandler, *, maxsize: int = 16,
+                  max_payload: int | None = None) -> Queryable:
         """Serve ``<prefix>/<robot_id>/<name>`` with ``handler(params, payload)``.
 
         The handler runs on a worker thread, never on zenoh's. It returns
         ``(payload_bytes, encoding)`` to reply, None to send no reply, or raises:
         :class:`QueryError` for a refusal, anything else for a bug (logged with a
         traceback); either way the querier gets a ``lensd.error/1`` error reply.
-        Queries beyond ``maxsize`` waiting are refused oldest first with "busy".
+        Queries beyond ``maxsize`` waiting are refused oldest first with "busy". A query
+        payload over ``max_payload`` bytes is refused ("too_large") before it is copied.
         """
         self._check_open()
         key = self.key(name)
@@ -504,7 +512,10 @@ class Bus:
         def serve(query: zenoh.Query) -> None:
             try:
                 params = _params(query.parameters)
-                payload = query.payload.to_bytes() if query.payload is not None else None
+                zp = query.payload
+                if zp is not None and max_payload is not None and len(zp) > max_payload:
+                    raise QueryError(f"payload of {len(zp)} bytes is over the limit of {max_payload}", "too_large")
+                payload = zp.to_bytes() if zp is not None else None
                 result = handler(params, payload)
                 if result is not None:
                     data, encoding = result

@@ -207,6 +207,108 @@ def cmd_map(a) -> int:
     return _fail(f"unknown map command {a.map_cmd!r}")
 
 
+# --- run and map push (the daemon and its admin client) ---------------------------------------
+
+#: command-line option -> configuration key (None values: option not given)
+_RUN_OVERRIDES = {
+    "robot_id": "robot_id", "map": "map.file", "map_dir": "map.dir", "device": "device.backend",
+    "listen": "zenoh.listen", "connect": "zenoh.connect", "speed": "device.sim.speed",
+    "source": "device.sim.source", "source_path": "device.sim.path",
+}
+#: flags that set a configuration key to a fixed value when given
+_RUN_FLAGS = {"no_scouting": ("zenoh.scouting", False), "allow_remote_load": ("map.allow_remote_load", True),
+              "loop": ("device.sim.loop", True)}
+
+
+def _run_overrides(a) -> dict:
+    o: dict = {}
+    for opt, key in _RUN_OVERRIDES.items():
+        v = getattr(a, opt)
+        if v is not None and v != []:
+            o[key] = list(v) if isinstance(v, list) else v
+    for opt, (key, value) in _RUN_FLAGS.items():
+        if getattr(a, opt):
+            o[key] = value
+    return o
+
+
+def cmd_run(a) -> int:
+    import signal
+
+    from lensd.config import load_config
+    from lensd.daemon import Daemon
+    from lensd.log import configure_logging
+
+    overrides = _run_overrides(a)
+    cfg = load_config(a.config, overrides)  # ConfigError -> 78 in main()
+    configure_logging(cfg.log.level, cfg.log.format)
+    d = Daemon(cfg, a.config, overrides)
+    signal.signal(signal.SIGTERM, lambda *_: d.stop_requested.set())
+    signal.signal(signal.SIGINT, lambda *_: d.stop_requested.set())
+    signal.signal(signal.SIGHUP, lambda *_: d.reload_requested.set())
+    return d.run()
+
+
+def client_zenoh(connect: list[str] | None):
+    """The zenoh settings of lensd's clients (push, watch, status): the same endpoint the
+    daemon listens on by default, no multicast scouting — so a client finds a daemon
+    started with defaults, and never a stranger on the LAN."""
+    from lensd.config import DEFAULT_LISTEN, ZenohConfig
+
+    return ZenohConfig(mode="client", listen=(), connect=tuple(connect or (DEFAULT_LISTEN,)), scouting=False)
+
+
+def cmd_push(a) -> int:
+    """``lensd map push MAP ROBOT_ID``: send a map to a daemon's map/load queryable."""
+    from lensd import mapfile as mf
+    from lensd import protocol
+    from lensd.bus import Bus
+    from lensd.errors import EX_FAILURE, EX_UNAVAILABLE
+
+    try:
+        data = Path(a.file).read_bytes()
+    except OSError as e:
+        raise mf.MapError(f"{a.file}: {e.strerror or e}") from None
+    mf.loads(data)  # refuse locally what the daemon would refuse
+    zc = client_zenoh(a.connect)
+    where = ", ".join(zc.connect)
+    with Bus.open(zc) as bus:
+        replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_LOAD), payload=data, timeout=a.timeout)
+    if not replies:
+        return _fail(f"no daemon {a.robot_id!r} answered map/load at {where} "
+                     "(is it running there, with map.allow_remote_load on?)", EX_UNAVAILABLE)
+    r = replies[0]
+    if not r.ok:
+        return _fail(f"{a.robot_id} refused: {r.error_reason()}", EX_FAILURE)
+    msg = r.decode(protocol.SCHEMA_MAP)
+    print(f"{a.robot_id}: map {msg.get('map_id')} {msg.get('event')}" + (f": {msg.get('reason')}" if msg.get("reason") else ""))
+    return 0 if msg.get("event") == "loaded" else EX_FAILURE
+
+
+def _add_run_arguments(sub, map_sub) -> None:
+    r = sub.add_parser("run", help="run the daemon (software Speck on the demo route by default)")
+    r.add_argument("--config", help="TOML configuration (default: none; every key has a default)")
+    r.add_argument("--robot-id")
+    r.add_argument("--map", help="a .lensmap to load first")
+    r.add_argument("--map-dir", help="directory of maps, watched for new ones")
+    r.add_argument("--device", choices=("auto", "sim", "speck"))
+    r.add_argument("--listen", action="append", metavar="ENDPOINT")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT")
+    r.add_argument("--no-scouting", action="store_true", help="multicast scouting off")
+    r.add_argument("--speed", type=float, help="sim: times real time")
+    r.add_argument("--source", choices=("synthetic", "events", "frames"), help="sim: event source")
+    r.add_argument("--source-path", help="sim: event file or frame directory")
+    r.add_argument("--loop", action="store_true", help="sim: replay the event source forever")
+    r.add_argument("--allow-remote-load", action="store_true", help="serve map/load")
+    r.set_defaults(func=cmd_run)
+    p = map_sub.add_parser("push", help="send a map to a running daemon (needs map.allow_remote_load)")
+    p.add_argument("file", metavar="MAP")
+    p.add_argument("robot_id")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT")
+    p.add_argument("--timeout", type=float, default=10.0)
+    p.set_defaults(func=cmd_push)
+
+
 # --- parser -------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -263,25 +365,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _register_optional(sub, map_sub) -> None:
     """Subcommands that live beside their code (demo route, daemon, client)."""
-    from lensd import daemon, demo, watch
+    from lensd import demo, watch
 
     demo.add_arguments(sub)
-    daemon.add_arguments(sub, map_sub)
+    _add_run_arguments(sub, map_sub)
     watch.add_arguments(sub)
 
 
 def main(argv=None) -> int:
-    from lensd.dataset import DatasetError
-    from lensd.mapfile import MapError
-    from lensd.pth import PthError
+    """Run one command; every error lensd raises on purpose becomes one line and its exit
+    code (:mod:`lensd.errors`); anything else is a bug: one line, exit 70 (with the
+    traceback only under ``LENSD_DEBUG=1``)."""
+    import os
+
+    from lensd.errors import EX_INTERRUPTED, EX_SOFTWARE, LensdError, describe
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (MapError, DatasetError, PthError) as e:
-        return _fail(str(e))
+    except LensdError as e:
+        return _fail(describe(e, 2000), e.exit_code)
     except KeyboardInterrupt:
-        return 130
+        return EX_INTERRUPTED
+    except Exception as e:  # noqa: BLE001 - the one place a bug meets the user
+        if os.environ.get("LENSD_DEBUG"):
+            raise
+        return _fail(f"internal error: {type(e).__name__}: {describe(e, 500)} (LENSD_DEBUG=1 shows the traceback)",
+                     EX_SOFTWARE)
 
 
 if __name__ == "__main__":

@@ -56,6 +56,8 @@ class ConfigError(LensdError, ValueError):
     ``origin`` the file path or ``"command line"`` where the value came from.
     """
 
+    exit_code = EX_CONFIG
+
     def __init__(
         self,
         message: str,

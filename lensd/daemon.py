@@ -1,56 +1,135 @@
 """``lensd run``: the daemon. Owns the device, localises once per bin, tells the world.
 
-One thread runs the loop: read spikes from the device, close every bin whose end the
-device watermark has passed (count -> scores -> online matcher -> place message), swap a
-pending map between two bins, publish power and status on their periods. zenoh's threads
-only hand work to it through bounded queues (map loads) or read published state (status),
-so nothing on the bus can stall localisation, and nothing in localisation blocks the bus.
+Three kinds of thread, each with one job:
+
+- the **loop** (the caller of :meth:`Daemon.run`): reads spikes from the device, closes
+  every bin whose end the device watermark has passed (:class:`~lensd.localiser.Localiser`
+  -> an estimate -> the place message), swaps in a prepared map between two bins,
+  publishes power and status on their periods. Nothing it does waits on the network or
+  on a file.
+- the **map loader** (:class:`MapLoader`): polls the map directory, reads candidate files
+  (regular files only, with a bound, never blocking on a FIFO), parses and validates
+  them, and hands the loop either a ready :class:`~lensd.localiser.LoadedMap` or a
+  refusal with its reason. Every file that appears is loaded or rejected with an event.
+- zenoh's threads: they only hand work to the loader through bounded queues (map loads)
+  or read state the loop publishes by single assignments (status, the loaded map).
 """
 from __future__ import annotations
 
+import os
 import queue
-import signal
-import sys
+import stat
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import structlog
 
-from lensd import __version__, mapfile, pipeline, protocol, sdnotify
-from lensd.chip import count_spikes
-from lensd.config import EX_CONFIG, Config, ConfigError, load_config
+from lensd import __version__, protocol, sdnotify
+from lensd.config import Config, ConfigError, load_config
 from lensd.devices import Device, DeviceError, open_device
-from lensd.matching import OnlineMatcher
+from lensd.errors import DataError, LensdError, describe
+from lensd.localiser import Estimate, LoadedMap, Localiser, prepare_map, with_matcher_settings
+from lensd.mapfile import MapError
 
 log = structlog.get_logger("lensd.daemon")
 
+#: remote map loads that may wait at once; more are refused as busy
+MAX_PENDING_REMOTE = 4
+#: how long a map/load query waits for the loop to try the map
+REMOTE_LOAD_TIMEOUT_S = 10.0
 
-# --- maps -----------------------------------------------------------------------------
 
-EX_DATAERR = 65  # sysexits.h: the input data (here: every map offered) was unusable
-
-
-class NoMapError(RuntimeError):
+class NoMapError(DataError):
     """Nothing to localise with at start: every map offered was refused, or none was."""
 
 
+class Output:
+    """Something the daemon feeds every bin, status and map change (the pose track, ROS).
+
+    Subclasses override what they need. Each call runs on the loop thread and must be
+    quick; an exception is logged and counted, never stops localisation.
+    """
+
+    name = "output"
+
+    def on_map(self, loaded: LoadedMap) -> None:
+        """A map was swapped in (also the first one)."""
+
+    def on_estimate(self, est: Estimate, loaded: LoadedMap) -> None:
+        """One bin's estimate has been published."""
+
+    def on_status(self, status: dict[str, Any]) -> None:
+        """A status body has been published."""
+
+    def on_config(self, cfg: Config) -> None:
+        """The configuration was reloaded (SIGHUP)."""
+
+    def close(self) -> None:
+        """The daemon stops."""
+
+
+# --- map candidates ---------------------------------------------------------------------------
+
 @dataclass
 class MapCandidate:
-    origin: str  # "file:<path>", "remote", "startup", "demo"
+    origin: str  # what the map event's origin says: a file path, "remote", "demo"
     data: bytes | None = None
     path: Path | None = None
     reply: "queue.Queue | None" = None  # where map/load waits for the outcome
 
 
-class MapWatcher:
-    """Polls the map directory for new or changed ``*.lensmap`` files (no inotify needed).
+@dataclass
+class Outcome:
+    """What the loader made of a candidate: a map ready to swap in, or why not."""
 
-    A file is offered once per (size, mtime); files are written by rename, so a file seen
-    under its final name is complete. Hidden files (``.name.tmp``) are ignored.
+    candidate: MapCandidate
+    loaded: LoadedMap | None = None
+    reason: str | None = None
+
+
+def read_map_file(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a map file: a regular file (symlinks followed) of at most ``max_bytes``.
+
+    Opened non-blocking, so a FIFO named ``*.lensmap`` is refused at once instead of
+    stalling; the type is checked on the open descriptor, and at most ``max_bytes + 1``
+    bytes are ever read, so ``/dev/zero`` behind a symlink costs nothing.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as e:
+        raise MapError(f"{path}: cannot open: {e.strerror or e}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise MapError(f"{path}: not a regular file")
+        if st.st_size > max_bytes:
+            raise MapError(f"{path}: {st.st_size} bytes is over the limit of {max_bytes} (map.max_bytes)")
+        chunks, got = [], 0
+        while got <= max_bytes:
+            b = os.read(fd, min(1 << 20, max_bytes + 1 - got))
+            if not b:
+                break
+            chunks.append(b)
+            got += len(b)
+        if got > max_bytes:
+            raise MapError(f"{path}: grew past the limit of {max_bytes} bytes while being read")
+        return b"".join(chunks)
+    except OSError as e:
+        raise MapError(f"{path}: cannot read: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+
+
+class MapWatcher:
+    """Polls the map directory for new or changed ``*.lensmap`` entries (no inotify needed).
+
+    An entry is offered once per (size, mtime); files are written by rename, so a file seen
+    under its final name is complete. Hidden files (``.name.tmp``) are ignored. Entries
+    that are not regular files are offered too, so that they are rejected with a reason.
     """
 
     def __init__(self, directory: Path):
@@ -75,7 +154,10 @@ class MapWatcher:
             try:
                 st = p.stat()
             except OSError:
-                continue
+                try:
+                    st = p.lstat()  # a dangling symlink: offer it, to say so
+                except OSError:
+                    continue
             out[p] = (st.st_size, st.st_mtime_ns)
         return out
 
@@ -86,122 +168,154 @@ class MapWatcher:
         return sorted(new, key=lambda p: found[p][1])
 
 
+class MapLoader:
+    """Reads and validates map candidates on its own thread; the loop only swaps.
+
+    Candidates come from the watched directory (every new file, none dropped: the
+    loader waits for the loop rather than discarding), from ``map/load`` (at most
+    :data:`MAX_PENDING_REMOTE` waiting) and from SIGHUP (the directory re-read).
+    """
+
+    def __init__(self, daemon: "Daemon", watcher: MapWatcher):
+        self._daemon = daemon
+        self.watcher = watcher
+        self.inbox: queue.Queue[MapCandidate | tuple[str, Path]] = queue.Queue()
+        self.ready: queue.Queue[Outcome] = queue.Queue(maxsize=2)
+        self._remote = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="lensd-map-loader", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def offer_remote(self, data: bytes, reply: queue.Queue) -> bool:
+        """Queue a remote map; False if too many are waiting already."""
+        with self._lock:
+            if self._remote >= MAX_PENDING_REMOTE:
+                return False
+            self._remote += 1
+        self.inbox.put(MapCandidate("remote", data=data, reply=reply))
+        return True
+
+    def rescan(self, directory: Path) -> None:
+        """SIGHUP: watch ``directory`` (perhaps new) and offer its newest map again."""
+        self.inbox.put(("rescan", directory))
+
+    def prepare(self, cand: MapCandidate) -> Outcome:
+        """Read and validate one candidate (also used at start, before the thread runs)."""
+        cfg = self._daemon.cfg
+        try:
+            data = cand.data if cand.data is not None else read_map_file(cand.path, cfg.map.max_bytes)
+            loaded = prepare_map(data, cand.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
+        except LensdError as e:
+            return Outcome(cand, reason=describe(e))
+        except Exception as e:  # noqa: BLE001 - a bug in validation must not kill the loader
+            log.exception("map validation failed unexpectedly", origin=cand.origin)
+            return Outcome(cand, reason=f"internal error while validating: {type(e).__name__}: {describe(e, 200)}")
+        return Outcome(cand, loaded=loaded)
+
+    def _run(self) -> None:
+        t_poll = 0.0
+        while not self._stop.is_set():
+            poll_s = self._daemon.cfg.map.poll_s
+            try:
+                item = self.inbox.get(timeout=max(0.01, min(0.2, t_poll + poll_s - time.monotonic())))
+            except queue.Empty:
+                item = None
+            if isinstance(item, tuple):  # ("rescan", directory)
+                self.watcher = MapWatcher(item[1])
+                for p in self.watcher.prime()[:1]:
+                    self._handle(MapCandidate(str(p), path=p))
+            elif item is not None:
+                if item.origin == "remote":
+                    with self._lock:
+                        self._remote -= 1
+                self._handle(item)
+            if time.monotonic() - t_poll >= poll_s:
+                t_poll = time.monotonic()
+                for p in self.watcher.changed():
+                    if self._stop.is_set():
+                        return
+                    self._handle(MapCandidate(str(p), path=p))
+
+    def _handle(self, cand: MapCandidate) -> None:
+        out = self.prepare(cand)
+        while not self._stop.is_set():  # wait for the loop: nothing is dropped
+            try:
+                self.ready.put(out, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+
+
+# --- the daemon ---------------------------------------------------------------------------------
+
 class Daemon:
     def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None,
-                 device_factory: Callable[[Config], Device] = open_device):
+                 device_factory: Callable[[Config], Device] = open_device,
+                 outputs: list[Output] | None = None):
         self.cfg = cfg
-        self.device_factory = device_factory
         self.config_path = config_path
         self.overrides = overrides or {}
+        self.device_factory = device_factory
+        self.outputs: list[Output] = list(outputs or [])
         self.stop_requested = threading.Event()
         self.reload_requested = threading.Event()
-        self.pending: queue.Queue[MapCandidate] = queue.Queue(maxsize=4)
         self.state = "starting"
         self.counters = dict(bins=0, estimates=0, no_estimates=0, maps_loaded=0, maps_rejected=0, errors=0)
         self.last_error: str | None = None
         self.t_start = time.monotonic()
-        self.map: mapfile.PlaceMap | None = None
-        self.map_bytes: bytes | None = None
-        self.map_summary: dict | None = None
+        self.localiser = Localiser(cfg.matcher)
         self.device: Device | None = None
+        self.device_state = "none"  # "ok" | "lost" once a device was opened
         self.bus = None
+        self.loader = MapLoader(self, MapWatcher(Path(cfg.map.dir)))
         self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
-        self._closed_mono = 0.0
+        self.bin_index = 0
+        self._rollback: LoadedMap | None = None  # the map before the last swap, until a bin succeeds
+        self._status_dirty = True
+        self._t_status = 0.0
         self._inputs_mark = 0  # device input events counted up to the last closed bin
         self._rate_snap = (self.t_start, 0, 0, 0)  # (time, bins, inputs, spikes) at the last status
 
-    # -- map handling ---------------------------------------------------------------
+    @property
+    def loaded(self) -> LoadedMap | None:
+        return self.localiser.loaded
 
-    def _validate(self, cand: MapCandidate) -> tuple[mapfile.PlaceMap, bytes]:
-        data = cand.data
-        if data is None:
-            p = cand.path
-            size = p.stat().st_size
-            if size > self.cfg.map.max_bytes:
-                raise mapfile.MapError(f"{p}: {size} bytes is over the limit of {self.cfg.map.max_bytes}")
-            data = p.read_bytes()
-        m = mapfile.loads(data, max_bytes=self.cfg.map.max_bytes)
-        return m, data
+    # -- errors and publishing ---------------------------------------------------------
 
-    def _install(self, cand: MapCandidate) -> bool:
-        """Validate and swap in a map; on any failure keep the old one. Returns success."""
-        t0 = time.perf_counter()
-        where = str(cand.path) if cand.path else cand.origin
-        touched = False  # whether the device may hold part of the refused map
-        try:
-            m, data = self._validate(cand)
-            touched = True
-            self.device.load_map(m)  # raises DeviceError if it cannot run it (e.g. no fit)
-        except (mapfile.MapError, DeviceError, OSError) as e:
-            reason = str(e)
-            self.counters["maps_rejected"] += 1
-            self.last_error = f"map rejected ({where}): {reason}"
-            log.warning("map rejected", origin=where, reason=reason)
-            self._publish_map_event("rejected", where, None, reason, None)
-            if cand.reply is not None:
-                cand.reply.put(("rejected", None, reason, None))
-            if touched and self.map is not None:  # a device that refused part-way gets the old map back
-                try:
-                    self.device.load_map(self.map)
-                except DeviceError:
-                    pass
-            return False
-        self.map, self.map_bytes = m, data
-        self.map_id = m.map_id  # computed from the serialisation: once per map, not per bin
-        self.matcher = self._new_matcher(m)
-        self.map_summary = protocol.map_summary(map_id=self.map_id, places=m.shape[2], shape=m.shape,
-                                                source=m.source, sequence_length=self.matcher.length, origin=where)
-        ms = (time.perf_counter() - t0) * 1000
-        self.counters["maps_loaded"] += 1
-        log.info("map loaded", map_id=self.map_id, origin=where, shape=list(m.shape), swap_ms=round(ms, 2))
-        self._publish_map_event("loaded", where, self.map_id, None, ms)
-        if cand.reply is not None:
-            cand.reply.put(("loaded", self.map_id, None, ms))
-        self._status_dirty = True
-        return True
-
-    def _new_matcher(self, m: mapfile.PlaceMap) -> OnlineMatcher:
-        """The online matcher for ``m``: sequence length from the config, else the map's."""
-        length = self.cfg.matcher.sequence_length or int(m.matching.get("sequence_length", 4))
-        return OnlineMatcher(m.shape[2], length, top_k=self.cfg.matcher.top_k)
-
-    def _initial_map(self) -> None:
-        cands = []
-        if self.cfg.map.file:
-            cands.append(MapCandidate("startup", path=Path(self.cfg.map.file)))
-        d = Path(self.cfg.map.dir)
-        self.watcher = MapWatcher(d)
-        cands += [MapCandidate("startup", path=p) for p in self.watcher.prime()]
-        for c in cands:
-            if self._install(c):
-                return
-        # The demo map only stands in when no map was asked for at all: a robot given a
-        # map that turns out bad must not quietly localise on a synthetic route instead.
-        if cands:
-            raise NoMapError(f"no usable map: {len(cands)} tried ({self.last_error})")
-        if self.cfg.map.demo_if_empty and self.device.backend == "sim":
-            from lensd import demo
-
-            mp, _ = demo.demo_assets(seed=self.cfg.device.sim.seed)
-            if self._install(MapCandidate("demo", path=mp)):
-                return
-        raise NoMapError(f"no usable map: none given, none in {d}"
-                         + ("" if self.cfg.map.demo_if_empty else ", and map.demo_if_empty is off"))
-
-    # -- publishing ------------------------------------------------------------------
-
-    def _publish_map_event(self, event, origin, map_id, reason, swap_ms) -> None:
-        if self.bus is not None:
-            self._safe_put(self.pub_map_event, protocol.map_event_body(
-                event=event, origin=origin, map_id=map_id, reason=reason, swap_ms=swap_ms))
+    def _error(self, message: str, **kw: Any) -> None:
+        self.counters["errors"] += 1
+        self.last_error = message
+        log.error(message, **kw)
 
     def _safe_put(self, pub, body) -> None:
+        if pub is None:
+            return
         try:
             pub.put(body)
         except Exception as e:  # noqa: BLE001 - telemetry must never stop localisation
-            self.counters["errors"] += 1
-            self.last_error = f"publish {pub.name}: {e}"
-            log.error("publish failed", key=pub.name, error=str(e))
+            self._error(f"publish {pub.name}: {describe(e, 200)}", key=pub.name)
+
+    def _each_output(self, method: str, *args: Any) -> None:
+        for out in self.outputs:
+            try:
+                getattr(out, method)(*args)
+            except Exception as e:  # noqa: BLE001 - an output must never stop localisation
+                self._error(f"output {out.name}: {type(e).__name__}: {describe(e, 200)}", output=out.name)
+
+    def _publish_map_event(self, event: str, origin: str, map_id: str | None, reason: str | None,
+                           swap_ms: float | None, summary: dict | None = None) -> dict:
+        body = protocol.map_event_body(event=event, origin=origin, map_id=map_id, reason=reason, swap_ms=swap_ms,
+                                       **({"map": summary} if summary else {}))
+        self._safe_put(getattr(self, "pub_map_event", None), body)
+        return body
 
     def _rates(self) -> dict:
         """Per-second rates over the time since the last status message."""
@@ -217,12 +331,20 @@ class Daemon:
             "output_spikes_per_s": (snap[3] - prev[3]) / dt,
         }
 
-    def status_body(self) -> dict:
+    def device_info(self) -> dict:
+        if self.device is None:
+            return {"backend": "none", "name": "", "detail": "opening" if self.state == "starting" else "", "state": "none"}
+        info = dict(self.device.info())
+        info["state"] = self.device_state
+        return info
+
+    def status_body(self, rates: dict | None = None) -> dict:
+        lm = self.loaded
         return protocol.status_body(
             state=self.state,
-            device=self.device.info() if self.device else {"backend": "none", "name": "", "detail": ""},
-            map=self.map_summary,
-            rates=self._rates(),
+            device=self.device_info(),
+            map=None if lm is None else dict(lm.summary, loaded_stamp=lm.loaded_stamp),
+            rates=rates if rates is not None else self._rates(),
             counters=dict(self.counters),
             last_error=self.last_error,
             uptime_s=time.monotonic() - self.t_start,
@@ -232,9 +354,17 @@ class Daemon:
         )
 
     def _publish_status(self) -> None:
-        self._safe_put(self.pub_status, self.status_body())
+        body = self.status_body()
+        self._safe_put(getattr(self, "pub_status", None), body)
         self._status_dirty = False
         self._t_status = time.monotonic()
+        self._each_output("on_status", body)
+
+    def _set_state(self, state: str, note: str | None = None) -> None:
+        self.state = state
+        self._status_dirty = True
+        if self.bus is not None:
+            self._publish_status()
 
     def _open_bus(self) -> None:
         from lensd.bus import Bus, QueryError
@@ -243,118 +373,177 @@ class Daemon:
         b = self.bus
         # express: a place message goes out at once, not batched with what follows
         self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
-        # the pose track (track.enabled) publishes on .../pose; declared only when it is on
-        self.pub_pose = b.publisher(protocol.KEY_POSE, protocol.SCHEMA_POSE) if self.cfg.track.enabled else None
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
         self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
         self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
 
         def on_status(params, payload):
+            # built fresh, but without touching the rate snapshot the published status keeps
             last = self.pub_status.last
-            body = {k: v for k, v in last.items() if k not in ("schema", "robot_id", "seq", "stamp", "mono")} if last else self.status_body()
-            body.update(state=self.state, uptime_s=time.monotonic() - self.t_start, counters=dict(self.counters),
-                        last_error=self.last_error, map=self.map_summary)
-            msg = protocol.stamp(body, schema=protocol.SCHEMA_STATUS, robot_id=self.cfg.robot_id,
-                                 seq=max(self.pub_status.next_seq - 1, 0))  # as fresh as the last status sent
-            return protocol.encode(msg), protocol.encoding_for(protocol.SCHEMA_STATUS)
+            rates = last["rates"] if last else {"bins_per_s": 0.0, "input_events_per_s": 0.0, "output_spikes_per_s": 0.0}
+            return b.encode(protocol.SCHEMA_STATUS, self.status_body(rates=rates), seq=max(self.pub_status.next_seq - 1, 0))
 
         def on_map(params, payload):
-            if self.map is None:
+            lm = self.loaded  # one read: this map or the next, never a mix
+            if lm is None:
                 raise QueryError("no map loaded")
             if protocol.wants_map_bytes(params):
-                return self.map_bytes, protocol.OCTET_STREAM
-            msg = protocol.stamp(dict(self.map_summary, **mapfile.summary(self.map)), schema=protocol.SCHEMA_MAPINFO,
-                                 robot_id=self.cfg.robot_id, seq=0)
-            return protocol.encode(msg), protocol.encoding_for(protocol.SCHEMA_MAPINFO)
+                return lm.data, protocol.OCTET_STREAM
+            return b.encode(protocol.SCHEMA_MAPINFO, lm.info)
 
         def on_map_load(params, payload):
             if not payload:
                 raise QueryError("map/load needs the .lensmap bytes as the query payload")
             reply: queue.Queue = queue.Queue(maxsize=1)
+            if not self.loader.offer_remote(bytes(payload), reply):
+                raise QueryError("busy: map loads are already pending", error="busy")
             try:
-                self.pending.put_nowait(MapCandidate("remote", data=bytes(payload), reply=reply))
-            except queue.Full:
-                raise QueryError("busy: map loads are already pending") from None
-            try:
-                event, map_id, reason, ms = reply.get(timeout=10.0)
+                body = reply.get(timeout=REMOTE_LOAD_TIMEOUT_S)
             except queue.Empty:
-                raise QueryError("the daemon did not take the map within 10 s") from None
-            msg = protocol.stamp(protocol.map_event_body(event=event, origin="remote", map_id=map_id, reason=reason,
-                                                         swap_ms=ms), schema=protocol.SCHEMA_MAP,
-                                 robot_id=self.cfg.robot_id, seq=0)
-            return protocol.encode(msg), protocol.encoding_for(protocol.SCHEMA_MAP)
+                raise QueryError(f"the daemon did not try the map within {REMOTE_LOAD_TIMEOUT_S:g} s") from None
+            return b.encode(protocol.SCHEMA_MAP, body)
 
         b.queryable(protocol.KEY_STATUS, on_status)
         b.queryable(protocol.KEY_MAP, on_map)
         if self.cfg.map.allow_remote_load:
-            b.queryable(protocol.KEY_MAP_LOAD, on_map_load)
+            b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
         self.token = b.liveliness_token()
 
-    # -- the loop ----------------------------------------------------------------------
+    # -- maps ------------------------------------------------------------------------------
+
+    def _reject(self, cand: MapCandidate, reason: str) -> None:
+        self.counters["maps_rejected"] += 1
+        self.last_error = f"map rejected ({cand.origin}): {reason}"
+        log.warning("map rejected", origin=cand.origin, reason=reason)
+        body = self._publish_map_event("rejected", cand.origin, None, reason, None)
+        if cand.reply is not None:
+            cand.reply.put(body)
+        self._status_dirty = True
+
+    def _apply(self, out: Outcome) -> bool:
+        """Swap in a prepared map (on the loop thread, between two bins) or report why not."""
+        cand = out.candidate
+        if out.loaded is None:
+            self._reject(cand, out.reason or "unusable")
+            return False
+        lm = out.loaded
+        t0 = time.perf_counter()
+        try:
+            self.device.load_map(lm.map)  # DeviceMapError if it cannot run it (size, fit)
+        except DeviceError as e:
+            previous = self.loaded
+            if previous is not None:  # a device that refused part-way gets the old map back
+                try:
+                    self.device.load_map(previous.map)
+                except DeviceError:
+                    pass
+            self._reject(cand, describe(e))
+            return False
+        previous = self.localiser.swap(lm)
+        self._rollback = previous
+        ms = (time.perf_counter() - t0) * 1000
+        self.counters["maps_loaded"] += 1
+        log.info("map loaded", map_id=lm.map_id, origin=cand.origin, shape=list(lm.map.shape), swap_ms=round(ms, 2))
+        body = self._publish_map_event("loaded", cand.origin, lm.map_id, None, ms, lm.summary)
+        if cand.reply is not None:
+            cand.reply.put(body)
+        self._status_dirty = True
+        self._each_output("on_map", lm)
+        return True
+
+    def _roll_back(self, err: BaseException) -> bool:
+        """The first bin after a swap failed: put the previous map back. True if done."""
+        bad, prev = self.loaded, self._rollback
+        self._rollback = None
+        if prev is None or bad is None:
+            return False
+        reason = f"failed in use, rolled back to {prev.map_id}: {type(err).__name__}: {describe(err, 200)}"
+        try:
+            self.device.load_map(prev.map)
+        except DeviceError as e:
+            self._error(f"rollback to {prev.map_id} failed: {describe(e, 200)}")
+            return False
+        self.localiser.swap(prev)
+        self.counters["maps_rejected"] += 1
+        self.last_error = f"map {bad.map_id} ({bad.origin}) {reason}"
+        log.error("map failed in use; rolled back", map_id=bad.map_id, previous=prev.map_id, error=describe(err))
+        self._publish_map_event("rejected", bad.origin, bad.map_id, reason, None)
+        self._each_output("on_map", prev)
+        return True
+
+    def _initial_map(self) -> None:
+        cands = []
+        if self.cfg.map.file:
+            cands.append(MapCandidate(self.cfg.map.file, path=Path(self.cfg.map.file)))
+        cands += [MapCandidate(str(p), path=p) for p in self.loader.watcher.prime()]
+        for c in cands:
+            if self._apply(self.loader.prepare(c)):
+                return
+        # The demo map only stands in when no map was asked for at all: a robot given a
+        # map that turns out bad must not quietly localise on a synthetic route instead.
+        if cands:
+            raise NoMapError(f"no usable map: {len(cands)} tried ({self.last_error})")
+        if self.cfg.map.demo_if_empty and self.device.backend == "sim":
+            from lensd import demo
+
+            mp, _ = demo.demo_assets(seed=self.cfg.device.sim.seed)
+            if self._apply(self.loader.prepare(MapCandidate("demo", path=mp))):
+                return
+        raise NoMapError(f"no usable map: none given, none in {self.cfg.map.dir}"
+                         + ("" if self.cfg.map.demo_if_empty else ", and map.demo_if_empty is off"))
+
+    # -- the loop ---------------------------------------------------------------------------
 
     def _close_bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
-        m = self.map
-        self._closed_mono = time.monotonic()  # the moment the bin is known complete
+        closed = time.monotonic()  # the moment the bin is known complete
         n_in = self.device.stats().get("input_events", 0)
         bin_inputs = max(n_in - self._inputs_mark, 0)  # up to the watermark: ~ this bin
         self._inputs_mark = n_in
-        counts = count_spikes(spikes, m.shape[2], t0, bin_us, 1)[0]
-        total = int(counts.sum())
-        estimate = total >= self.cfg.matcher.min_spikes
-        if estimate:
-            single = pipeline.scores(m, counts[None, :].astype(np.float64), "chip")[0]
-        else:
-            single = np.zeros(m.shape[2])  # votes for nobody, keeps the sequence aligned
-        match = self.matcher.push(single)
+        lm = self.loaded
+        est = self.localiser.close_bin(spikes, t0, bin_us, bin_index=self.bin_index, input_events=bin_inputs)
         self.counters["bins"] += 1
-        self.counters["estimates" if estimate else "no_estimates"] += 1
-        if estimate:
-            status, place = ("warming_up" if match.warming_up else "ok"), match.place
-        else:
-            status, place = "no_estimate", None
-        p = m.places[place] if place is not None else None
-        body = protocol.place_body(
-            bin=self.bin_index, bin_start_us=t0, bin_end_us=t0 + bin_us, status=status,
-            place=place, name=p.name if p else None, position=p.position if p else None,
-            score=match.score if place is not None else None, margin=match.margin if place is not None else None,
-            top_k=match.top_k if place is not None else (), warmup=match.warming_up, bins_seen=match.bins,
-            sequence_length=self.matcher.length, spikes=total, map_id=self.map_id,
-            closed_mono=self._closed_mono,
-            input_events=int(bin_inputs),
-            latency_ms=(time.monotonic() - self._closed_mono) * 1000.0,
-        )
-        self._safe_put(self.pub_place, body)
+        self.counters["no_estimates" if est.status == "no_estimate" else "estimates"] += 1
+        self._rollback = None  # the map works: no way back needed
+        self._safe_put(self.pub_place, est.body(closed_mono=closed, latency_ms=(time.monotonic() - closed) * 1000.0))
+        self._each_output("on_estimate", est, lm)
+
+    def _bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
+        """Close one bin; a failure is counted, and right after a swap it rolls the map back."""
+        try:
+            self._close_bin(spikes, t0, bin_us)
+        except Exception as e:  # noqa: BLE001 - one bad bin must not stop the daemon
+            self._error(f"bin {self.bin_index}: {type(e).__name__}: {describe(e, 300)}", bin=self.bin_index)
+            self._roll_back(e)
         self.bin_index += 1
 
     def _reload(self) -> None:
         sdnotify.reloading("reloading configuration and maps")
-        self.state = "reloading"
+        self._set_state("reloading")
         try:
             cfg = load_config(self.config_path, self.overrides)
             restart = [s for s in ("zenoh", "device", "log") if getattr(cfg, s) != getattr(self.cfg, s)]
             self.cfg = cfg  # matcher, map, power settings now; bus, device, log on restart
-            log.info("configuration reloaded", path=self.config_path,
-                     needs_restart=restart or None)
+            self.localiser.cfg = cfg.matcher
+            if self.loaded is not None:  # the matcher settings may have changed
+                self.localiser.swap(with_matcher_settings(self.loaded, cfg.matcher))
+            log.info("configuration reloaded", path=self.config_path, needs_restart=restart or None)
+            self._each_output("on_config", cfg)
         except ConfigError as e:
-            self.last_error = f"reload refused: {e}"
-            log.error("configuration reload refused; keeping the old one", error=str(e))
-        self.watcher = MapWatcher(Path(self.cfg.map.dir))
-        swapped = any(self._install(MapCandidate("reload", path=p)) for p in self.watcher.prime()[:1])
-        if not swapped and self.map is not None:  # same map: the matcher settings may have changed
-            self.matcher = self._new_matcher(self.map)
-        self.state = "running"
-        self._status_dirty = True
+            self.last_error = f"reload refused: {describe(e)}"
+            log.error("configuration reload refused; keeping the old one", error=describe(e))
+        self.loader.rescan(Path(self.cfg.map.dir))
+        self._set_state("running")
         sdnotify.ready("running")
 
     def _recover_device(self, err: Exception) -> bool:
         """The device vanished: say so, keep the bus serving, reopen it when it is back.
 
-        Status and queries keep answering (with ``last_error`` set); no place is invented
-        meanwhile. Returns False if a stop was asked for before the device came back.
+        Status and queries keep answering (device state ``lost``, ``last_error`` set); no
+        place is invented meanwhile. Returns False if a stop was asked for before the
+        device came back.
         """
-        self.counters["errors"] += 1
-        self.last_error = f"device lost: {err}"
-        log.error("device lost; retrying", error=str(err))
+        self.device_state = "lost"
+        self._error(f"device lost: {describe(err)}")
         try:
             self.device.close()
         except Exception:  # noqa: BLE001
@@ -367,112 +556,121 @@ class Daemon:
                 sdnotify.watchdog()  # we are alive and handling it: not a hang
             try:
                 dev = self.device_factory(self.cfg)
-                dev.load_map(self.map)
-            except (DeviceError, OSError) as e:
-                self.last_error = f"device lost: {err}; reopening: {e}"
+                dev.load_map(self.loaded.map)
+            except LensdError as e:
+                self.last_error = f"device lost: {describe(err, 200)}; reopening: {describe(e, 200)}"
                 if time.monotonic() - self._t_status >= self.cfg.zenoh.status_period_s:
                     self._publish_status()
                 continue
             self.device = dev
-            self.matcher.reset()
+            self.device_state = "ok"
+            self._inputs_mark = 0
+            self.localiser.reset()
             log.info("device back", device=dev.info())
-            self.last_error = f"device was lost ({err}); reopened"
+            self.last_error = f"device was lost ({describe(err, 200)}); reopened"
             self._publish_status()
             return True
         return False
 
     def run(self) -> int:
         cfg = self.cfg
-        if cfg.track.enabled:
-            log.warning("track.enabled is set, but this lensd has no pose track yet: no pose messages")
-        self.device = self.device_factory(cfg)
-        self._status_dirty = True
-        self._open_bus()
+        z = cfg.zenoh
+        self._open_bus()  # on the bus, state "starting", before anything slow
+        log.info("lensd starting", robot_id=cfg.robot_id, mode=z.mode, listen=list(z.listen) or None,
+                 connect=list(z.connect) or None, key_prefix=z.key_prefix, version=__version__)
+        self._publish_status()
         try:
+            self.device = self.device_factory(cfg)
+            self.device_state = "ok"
+            log.info("device open", **self.device.info())
             self._initial_map()
-            bin_us = int(round(cfg.matcher.bin_s * 1e6))
-            self.bin_index = 0
-            bin_start = 0
-            buf: list[np.ndarray] = []
-            self.state = "running"
-            self._publish_status()
-            sdnotify.ready("localising")
-            wd = sdnotify.watchdog_interval_s()
-            t_wd = t_poll = t_power = time.monotonic()
-            stopping_at: int | None = None
-            while True:
-                c0 = time.thread_time()  # this thread only: the device runs in it
-                try:
-                    spikes, wm = self.device.read(0.05)
-                except DeviceError as e:
-                    if not self._recover_device(e):
-                        break  # asked to stop while the device was gone
-                    bin_start, buf = 0, []  # a reopened device starts its clock again
-                    continue
-                self.cpu_device_s += time.thread_time() - c0
-                if len(spikes):
-                    buf.append(spikes)
-                while wm >= bin_start + bin_us:  # close every bin the watermark has passed
-                    allsp = np.concatenate(buf) if buf else spikes[:0]
-                    end = bin_start + bin_us
-                    try:
-                        self._close_bin(allsp[allsp["t"] < end], bin_start, bin_us)
-                    except Exception as e:  # noqa: BLE001 - one bad bin must not stop the daemon
-                        self.counters["errors"] += 1
-                        self.last_error = f"bin {self.bin_index}: {type(e).__name__}: {e}"
-                        log.exception("bin failed", bin=self.bin_index)
-                        self.bin_index += 1
-                    rest = allsp[allsp["t"] >= end]
-                    buf = [rest] if len(rest) else []
-                    bin_start = end
-                    if stopping_at is not None:
-                        break
-                    if not self.pending.empty():  # swap between two bins
-                        self._install(self.pending.get_nowait())
-                        buf = []  # spikes of the old network past the bin: not the new map's
-                if stopping_at is not None and bin_start > stopping_at:
-                    break
-                if self.stop_requested.is_set() and stopping_at is None:
-                    self.state = "stopping"
-                    sdnotify.stopping("finishing the current bin")
-                    stopping_at = bin_start
-                    if self.device.finished:
-                        break
-                now = time.monotonic()
-                if self.reload_requested.is_set():
-                    self.reload_requested.clear()
-                    self._reload()
-                if now - t_poll >= cfg.map.poll_s:
-                    t_poll = now
-                    for p in self.watcher.changed():
-                        try:
-                            self.pending.put_nowait(MapCandidate(f"file:{p}", path=p))
-                        except queue.Full:
-                            pass
-                if now - t_power >= cfg.power.period_s:
-                    t_power = now
-                    pw = self.device.power()
-                    if pw is not None:
-                        self._safe_put(self.pub_power, protocol.power_body(
-                            tracks=pw.tracks, source=pw.source, period_s=cfg.power.period_s))
-                if self._status_dirty or now - self._t_status >= cfg.zenoh.status_period_s:
-                    self._publish_status()
-                if wd and now - t_wd >= wd:
-                    t_wd = now
-                    sdnotify.watchdog()
-                if self.device.finished and self.pending.empty():
-                    if wm < bin_start + bin_us:
-                        # a finished recording: close the last partial bin and stop
-                        self.stop_requested.set()
-                        stopping_at = bin_start - 1
-            self.state = "stopping"
-            self._publish_status()
+            self.loader.start()
+            self._loop()
+            self._set_state("stopping")
             log.info("stopped", **self.counters)
             return 0
         finally:
             self.close()
 
+    def _loop(self) -> None:
+        cfg = self.cfg
+        bin_us = int(round(cfg.matcher.bin_s * 1e6))
+        bin_start = 0
+        buf: list[np.ndarray] = []
+        self._set_state("running")
+        sdnotify.ready("localising")
+        wd = sdnotify.watchdog_interval_s()
+        t_wd = t_power = time.monotonic()
+        stopping_at: int | None = None
+        while True:
+            c0 = time.thread_time()  # this thread only: the device runs in it
+            try:
+                spikes, wm = self.device.read(0.05)
+            except DeviceError as e:
+                if not self._recover_device(e):
+                    return  # asked to stop while the device was gone
+                bin_start, buf = 0, []  # a reopened device starts its clock again
+                continue
+            self.cpu_device_s += time.thread_time() - c0
+            if len(spikes):
+                buf.append(spikes)
+            while wm >= bin_start + bin_us:  # close every bin the watermark has passed
+                allsp = np.concatenate(buf) if buf else spikes[:0]
+                end = bin_start + bin_us
+                self._bin(allsp[allsp["t"] < end], bin_start, bin_us)
+                rest = allsp[allsp["t"] >= end]
+                buf = [rest] if len(rest) else []
+                bin_start = end
+                if stopping_at is not None:
+                    return
+                try:
+                    out = self.loader.ready.get_nowait()  # swap between two bins
+                except queue.Empty:
+                    pass
+                else:
+                    if self._apply(out):
+                        buf = []  # spikes of the old network past the bin: not the new map's
+            if stopping_at is not None and bin_start > stopping_at:
+                return
+            if self.stop_requested.is_set() and stopping_at is None:
+                self._set_state("stopping")
+                sdnotify.stopping("finishing the current bin")
+                stopping_at = bin_start
+                if self.device.finished:
+                    return
+            now = time.monotonic()
+            if self.reload_requested.is_set():
+                self.reload_requested.clear()
+                self._reload()
+            if now - t_power >= self.cfg.power.period_s:
+                t_power = now
+                try:
+                    pw = self.device.power()
+                except DeviceError as e:
+                    self._error(f"power reading failed: {describe(e, 200)}")
+                    pw = None
+                if pw is not None:
+                    self._safe_put(self.pub_power, protocol.power_body(
+                        tracks=pw.tracks, source=pw.source, period_s=self.cfg.power.period_s))
+            if self._status_dirty or now - self._t_status >= self.cfg.zenoh.status_period_s:
+                self._publish_status()
+            if wd and now - t_wd >= wd:
+                t_wd = now
+                sdnotify.watchdog()
+            if self.device.finished and self.loader.ready.empty() and stopping_at is None:
+                if wm < bin_start + bin_us:
+                    # a finished recording: close the last partial bin and stop
+                    log.info("the event source has ended (no --loop): stopping", bins=self.counters["bins"])
+                    self.stop_requested.set()
+                    stopping_at = bin_start - 1
+
     def close(self) -> None:
+        self.loader.stop()
+        for out in self.outputs:
+            try:
+                out.close()
+            except Exception:  # noqa: BLE001
+                pass
         if self.bus is not None:
             try:
                 self.bus.close()
@@ -480,111 +678,7 @@ class Daemon:
                 pass
             self.bus = None
         if self.device is not None:
-            self.device.close()
-
-
-# --- command line -----------------------------------------------------------------------
-
-#: command-line option -> configuration key (None values: option not given)
-_OVERRIDES = {
-    "robot_id": "robot_id", "map": "map.file", "map_dir": "map.dir", "device": "device.backend",
-    "listen": "zenoh.listen", "connect": "zenoh.connect", "speed": "device.sim.speed",
-    "source": "device.sim.source", "source_path": "device.sim.path",
-}
-#: flags that set a configuration key to a fixed value when given
-_FLAGS = {"no_scouting": ("zenoh.scouting", False), "allow_remote_load": ("map.allow_remote_load", True),
-          "loop": ("device.sim.loop", True)}
-
-
-def _overrides(a) -> dict:
-    o: dict = {}
-    for opt, key in _OVERRIDES.items():
-        v = getattr(a, opt)
-        if v is not None and v != []:
-            o[key] = list(v) if isinstance(v, list) else v
-    for opt, (key, value) in _FLAGS.items():
-        if getattr(a, opt):
-            o[key] = value
-    return o
-
-
-def cmd_run(a) -> int:
-    from lensd.log import configure_logging
-
-    overrides = _overrides(a)
-    try:
-        cfg = load_config(a.config, overrides)
-    except ConfigError as e:
-        print(f"lensd: bad configuration: {e}", file=sys.stderr)
-        return EX_CONFIG
-    configure_logging(cfg.log.level, cfg.log.format)
-    d = Daemon(cfg, a.config, overrides)
-    signal.signal(signal.SIGTERM, lambda *_: d.stop_requested.set())
-    signal.signal(signal.SIGINT, lambda *_: d.stop_requested.set())
-    signal.signal(signal.SIGHUP, lambda *_: d.reload_requested.set())
-    try:
-        return d.run()
-    except NoMapError as e:
-        log.error("no map", error=str(e))
-        print(f"lensd: {e}", file=sys.stderr)
-        return EX_DATAERR
-    except DeviceError as e:
-        log.error("device error", error=str(e))
-        print(f"lensd: {e}", file=sys.stderr)
-        return 69  # EX_UNAVAILABLE
-    except Exception as e:  # noqa: BLE001
-        from lensd.bus import BusError
-
-        if isinstance(e, BusError):
-            print(f"lensd: {e}", file=sys.stderr)
-            return 69
-        raise
-
-
-def cmd_push(a) -> int:
-    """``lensd map push MAP ROBOT_ID``: send a map to a daemon's map/load queryable."""
-    from lensd import mapfile as mf
-    from lensd.bus import Bus
-    from lensd.config import ZenohConfig
-
-    data = Path(a.file).read_bytes()
-    mf.loads(data)  # refuse locally what the daemon would refuse
-    zc = ZenohConfig(mode="client" if a.connect else "peer", listen=(), connect=tuple(a.connect or ()), scouting=not a.connect)
-    with Bus.open(zc) as bus:
-        replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_LOAD), payload=data, timeout=a.timeout)
-    if not replies:
-        print(f"lensd: no reply from {a.robot_id} (is map.allow_remote_load on?)", file=sys.stderr)
-        return 1
-    for r in replies:
-        try:
-            msg = r.decode(protocol.SCHEMA_MAP)
-        except Exception:  # noqa: BLE001
-            print(f"lensd: {a.robot_id} refused: {r.error_reason() if hasattr(r, 'error_reason') else r}", file=sys.stderr)
-            return 1
-        print(f"{a.robot_id}: map {msg.get('map_id')} {msg.get('event')}" + (f": {msg.get('reason')}" if msg.get("reason") else ""))
-        return 0 if msg.get("event") == "loaded" else 1
-    return 1
-
-
-def add_arguments(sub, map_sub) -> None:
-    r = sub.add_parser("run", help="run the daemon (software Speck on the demo route by default)")
-    r.add_argument("--config", help="TOML configuration (default: none; every key has a default)")
-    r.add_argument("--robot-id")
-    r.add_argument("--map", help="a .lensmap to load first")
-    r.add_argument("--map-dir", help="directory of maps, watched for new ones")
-    r.add_argument("--device", choices=("auto", "sim", "speck"))
-    r.add_argument("--listen", action="append", metavar="ENDPOINT")
-    r.add_argument("--connect", action="append", metavar="ENDPOINT")
-    r.add_argument("--no-scouting", action="store_true", help="multicast scouting off")
-    r.add_argument("--speed", type=float, help="sim: times real time")
-    r.add_argument("--source", choices=("synthetic", "events", "frames"), help="sim: event source")
-    r.add_argument("--source-path", help="sim: event file or frame directory")
-    r.add_argument("--loop", action="store_true", help="sim: replay the event source forever")
-    r.add_argument("--allow-remote-load", action="store_true", help="serve map/load")
-    r.set_defaults(func=cmd_run)
-    p = map_sub.add_parser("push", help="send a map to a running daemon (needs map.allow_remote_load)")
-    p.add_argument("file", metavar="MAP")
-    p.add_argument("robot_id")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT")
-    p.add_argument("--timeout", type=float, default=10.0)
-    p.set_defaults(func=cmd_push)
+            try:
+                self.device.close()
+            except Exception:  # noqa: BLE001
+                pass

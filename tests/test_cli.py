@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lensd.errors import EX_DATAERR
 from lensd import mapfile
 from lensd.cli import main
 from lensd.frames import write_png_gray
@@ -147,7 +148,7 @@ def _assert_one_line_error(capsys, *needles):
 
 
 @pytest.mark.parametrize("damage", ["garbage", "flipped-byte", "truncated", "empty"])
-def test_corrupt_map_exit_2_one_line_no_traceback(frames, trained, tmp_path, capsys, damage):
+def test_corrupt_map_exit_65_one_line_no_traceback(frames, trained, tmp_path, capsys, damage):
     data = trained.read_bytes()
     bad = tmp_path / "bad.lensmap"
     if damage == "garbage":
@@ -161,24 +162,24 @@ def test_corrupt_map_exit_2_one_line_no_traceback(frames, trained, tmp_path, cap
     else:
         bad.write_bytes(b"")
     for argv in (["map", "info", str(bad)], ["map", "check", str(bad)], _eval_args(frames, bad, "--json")):
-        assert main(argv) == 2
+        assert main(argv) == EX_DATAERR
         _assert_one_line_error(capsys, "bad.lensmap")
 
 
-def test_missing_map_file_exit_2(tmp_path, capsys):
-    assert main(["map", "info", str(tmp_path / "nope.lensmap")]) == 2
+def test_missing_map_file_exit_65(tmp_path, capsys):
+    assert main(["map", "info", str(tmp_path / "nope.lensmap")]) == EX_DATAERR
     _assert_one_line_error(capsys, "nope.lensmap")
 
 
-def test_eval_transposed_ground_truth_exit_2(frames, trained, tmp_path, capsys):
+def test_eval_transposed_ground_truth_exit_65(frames, trained, tmp_path, capsys):
     np.save(tmp_path / "gt_t.npy", np.load(frames["gt"]).T)
     args = ["eval", "--map", str(trained), "--query", str(frames["qry"]), "--ground-truth", str(tmp_path / "gt_t.npy")]
-    assert main(args) == 2
+    assert main(args) == EX_DATAERR
     _assert_one_line_error(capsys, "transpose")
 
 
-def test_train_missing_reference_dir_exit_2(tmp_path, capsys):
-    assert main(["train", "--reference", str(tmp_path / "none"), "--out", str(tmp_path / "m.lensmap"), "--quiet"]) == 2
+def test_train_missing_reference_dir_exit_65(tmp_path, capsys):
+    assert main(["train", "--reference", str(tmp_path / "none"), "--out", str(tmp_path / "m.lensmap"), "--quiet"]) == EX_DATAERR
     _assert_one_line_error(capsys, "none")
     assert not (tmp_path / "m.lensmap").exists()
 

@@ -61,5 +61,9 @@ def choose_backend(cfg: "Config") -> tuple[str, str]:
 
 def open_device(cfg: "Config") -> Device:
     """Open the configured device (the daemon's default device factory)."""
-    name, _ = choose_backend(cfg)
+    name, why = choose_backend(cfg)
+    import structlog
+
+    structlog.get_logger("lensd.devices").info("device backend chosen", backend=name, configured=cfg.device.backend,
+                                               reason=why)
     return backend_class(name).open(cfg)
