@@ -132,12 +132,45 @@ def cmd_eval(a) -> int:
             np.save(f"{a.save_similarity}.{name}.npy", seq)
     if a.plots:
         _plots(a.plots, res, L)
+    trk = _eval_track(a, m, q, gt, L) if a.track else None
     if a.json:
         obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
         obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
                    numerics=a.numerics, queries=len(q), references=m.shape[2])
+        if trk is not None:
+            obj["lens"].update({k: v for k, v in trk["raw"].items() if k.startswith("error")})
+            obj["track"] = trk["track"]
         print(json.dumps(obj))
     return 0
+
+
+def _eval_track(a, m, q_counts, gt, L) -> dict:
+    """``lensd eval --track``: the pose track over the query sequence (online matcher, as
+    the daemon runs it), beside the raw matcher; prints a table, returns the figures."""
+    from lensd import pipeline, track
+
+    track.filterpy_factory()  # MissingPackageError (exit 69) with the install line, before the work
+    resp = pipeline.responses(m, q_counts, a.numerics)
+    single = pipeline.scores(m, resp, a.numerics)
+    spikes = resp.sum(axis=1) if a.numerics == "chip" else np.full(len(resp), np.inf)
+    r = pipeline.evaluate_track(m, single, spikes, gt, L, tolerance=a.tolerance)
+    raw, t = r["raw"], r["track"]
+    metres = "error_m" in t
+
+    def err(d, key):
+        e = d.get(key) or {}
+        return f"{e.get('mean') if e.get('mean') is not None else '-':>8}{e.get('p95') if e.get('p95') is not None else '-':>8}"
+
+    print(f"pose track (online matcher, L={L}, tolerance ±{a.tolerance}; lost/initialising queries use the bin's estimate)")
+    print(f"{'':8s}{'R@1':>8s}{'mean':>8s}{'p95':>8s}" + (f"{'mean m':>8s}{'p95 m':>8s}" if metres else "") + f"{'lost':>8s}")
+    print(f"{'raw':8s}{raw['recall_at_1']:8.3f}{err(raw, 'error_places')}" + (err(raw, "error_m") if metres else "") + f"{'':>8s}")
+    print(f"{'track':8s}{t['recall_at_1']:8.3f}{err(t, 'error_places')}" + (err(t, "error_m") if metres else "")
+          + f"{t['lost_fraction']:8.3f}")
+    tk = t["tracked"]
+    print(f"while tracking ({tk['queries']} queries): R@1 {tk['recall_at_1']} (raw {tk['raw_recall_at_1']}), "
+          f"p95 {tk['error_places']['p95']} places (raw {tk['raw_error_places']['p95']}), "
+          f"true place within 2 sigma {tk['within_2_sigma']}")
+    return r
 
 
 def _plots(outdir, res, L) -> None:
@@ -345,6 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.add_argument("--plots", metavar="OUTDIR")
     e.add_argument("--save-similarity", metavar="PREFIX")
+    e.add_argument("--track", action="store_true",
+                   help="also run the pose track (needs lensd[track]): Recall@1, along-route error, lost fraction")
     e.set_defaults(func=cmd_eval)
 
     mp = sub.add_parser("map", help="inspect, import, check or push place maps")

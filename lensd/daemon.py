@@ -68,6 +68,13 @@ class Output:
     def on_config(self, cfg: Config) -> None:
         """The configuration was reloaded (SIGHUP)."""
 
+    def on_bus(self, bus) -> None:
+        """The bus is open: declare publishers on it."""
+
+    def status(self) -> dict[str, Any] | None:
+        """A field for the status message, under the output's ``name`` (None: none)."""
+        return None
+
     def close(self) -> None:
         """The daemon stops."""
 
@@ -265,6 +272,10 @@ class Daemon:
         self.overrides = overrides or {}
         self.device_factory = device_factory
         self.outputs: list[Output] = list(outputs or [])
+        if cfg.track.enabled and not any(o.name == "track" for o in self.outputs):
+            from lensd.pose import PoseOutput
+
+            self.outputs.append(PoseOutput(cfg))
         self.stop_requested = threading.Event()
         self.reload_requested = threading.Event()
         self.state = "starting"
@@ -351,7 +362,19 @@ class Daemon:
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
             bus=self.bus.stats.as_dict() if self.bus is not None else {},
+            **self._output_status(),
         )
+
+    def _output_status(self) -> dict[str, Any]:
+        out = {}
+        for o in self.outputs:
+            try:
+                st = o.status()
+            except Exception:  # noqa: BLE001 - status must go out whatever an output does
+                st = None
+            if st is not None:
+                out[o.name] = st
+        return out
 
     def _publish_status(self) -> None:
         body = self.status_body()
@@ -376,6 +399,7 @@ class Daemon:
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
         self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
         self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
+        self._each_output("on_bus", b)  # outputs declare their own publishers (the pose track)
 
         def on_status(params, payload):
             # built fresh, but without touching the rate snapshot the published status keeps

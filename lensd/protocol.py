@@ -56,6 +56,9 @@ messages and are not subject to it."""
 
 PLACE_STATUS = ("ok", "no_estimate", "warming_up")
 POSE_STATUS = ("tracking", "lost", "initialising")
+POSE_UNITS = ("m", "places")
+#: what became of the bin's place estimate in the pose track (``measurement.reason``)
+POSE_REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised")
 DAEMON_STATE = ("starting", "running", "reloading", "stopping")
 MAP_EVENT = ("loaded", "rejected")
 SPECK_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
@@ -275,9 +278,22 @@ BODIES: dict[str, Fields] = {
         "position": (_opt(_xy), R),
         "velocity": (_opt(_xy), R),
         "covariance": (_opt(_list_of(_float, (4, 16))), R),
+        "heading": (_opt(_float), O),
         "place": (_opt(_float), R),
+        "units": (_one_of(POSE_UNITS), O),
+        "along": (_opt(_float), O),
+        "along_velocity": (_opt(_float), O),
+        "along_covariance": (_opt(_list_of(_float, (4,))), O),
+        "measurement": (_opt(_map({
+            "place": (_opt(_uint), R),
+            "reason": (_one_of(POSE_REASONS), R),
+            "mahalanobis": (_opt(_float), R),
+            "sigma": (_opt(_float), R),
+            "inlier_probability": (_opt(_float), O),
+        })), O),
         "map_id": (_opt(_str), R),
         "since_fix_s": (_opt(_float), O),
+        "bin": (_uint, O),
     },
     SCHEMA_POWER: {
         "tracks": (_dict_of(_float), R),
@@ -309,6 +325,7 @@ BODIES: dict[str, Fields] = {
         "uptime_s": (_float, R),
         "version": (_str, R),
         "bus": (_dict_of(_uint), O),
+        "track": (_map({"enabled": (_bool, R), "status": (_opt(_str), R), "reason": (_opt(_str), R)}), O),
     },
     SCHEMA_MAP: {
         "event": (_one_of(MAP_EVENT), R),
@@ -484,17 +501,34 @@ def pose_body(
     covariance: Sequence[float] | None = None,
     place: float | None = None,
     map_id: str | None = None,
+    heading: float | None = None,
+    units: str = "places",
+    along: float | None = None,
+    along_velocity: float | None = None,
+    along_covariance: Sequence[float] | None = None,
+    measurement: Mapping[str, Any] | None = None,
+    since_fix_s: float | None = None,
     **extra: Any,
 ) -> dict[str, Any]:
     """A ``lensd.pose/1`` body; ``covariance`` row-major, 2x2 (position) or 4x4
-    (position and velocity: x, y, vx, vy)."""
+    (position and velocity: x, y, vx, vy); ``along_covariance`` the 2x2 of (along,
+    along_velocity). ``measurement``: the bin's place estimate and what the track did with
+    it (``{"place", "reason", "mahalanobis", "sigma"}``)."""
     body = {
         "status": status,
         "position": None if position is None else [float(v) for v in position],
         "velocity": None if velocity is None else [float(v) for v in velocity],
         "covariance": None if covariance is None else [float(v) for v in _flatten(covariance)],
+        "heading": None if heading is None else float(heading),
         "place": None if place is None else float(place),
+        "units": units,
+        "along": None if along is None else float(along),
+        "along_velocity": None if along_velocity is None else float(along_velocity),
+        "along_covariance": None if along_covariance is None else [float(v) for v in _flatten(along_covariance)],
+        "measurement": dict(measurement) if measurement is not None else
+        {"place": None, "reason": "no_estimate", "mahalanobis": None, "sigma": None},
         "map_id": map_id,
+        "since_fix_s": None if since_fix_s is None else float(since_fix_s),
         **extra,
     }
     _check_body(SCHEMA_POSE, body)

@@ -517,7 +517,7 @@ def run_sequence(route: Route, matches: Sequence[Any], spikes: Sequence[float], 
     out = TrackRun()
     for i, (m, n) in enumerate(zip(matches, spikes)):
         t = (i + 1) * bin_s
-        if m is None or n < min_spikes:
+        if m is None or n < min_spikes or m.warming_up:  # as the daemon: no estimate while warming up
             out.poses.append(tr.update(t, None, spikes=n))
         else:
             out.poses.append(tr.update(t, m.place, score=m.score, margin=m.margin, spikes=n, bins=m.bins,
