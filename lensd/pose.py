@@ -79,4 +79,7 @@ class PoseOutput(Output):
 
     def status(self) -> dict[str, Any]:
         """The status message's ``track`` field."""
-        return {"enabled": True, "status": None if self.last is None else self.last.status, "reason": self.reason}
+        st = self.settings
+        return {"enabled": True, "status": None if self.last is None else self.last.status, "reason": self.reason,
+                "process_noise": st.process_noise, "measurement_noise": st.measurement_noise,
+                "gate_sigma": st.gate_sigma, "lost_after_s": st.lost_after_s}

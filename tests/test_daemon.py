@@ -428,3 +428,47 @@ def test_remote_map_load_refuses_garbage_with_the_reason(route, tmp_path):
     finally:
         rc, _, out = stop(p)
     assert rc == 0, out
+
+
+def test_pose_track_on_the_bus_reset_by_a_swap_and_retuned_by_sighup(route, tmp_path):
+    """track.enabled: one lensd.pose/1 per bin that the protocol decoder accepts, the
+    latest-value query answers it, a map swap starts the track again, SIGHUP retunes it."""
+    pytest.importorskip("filterpy", reason="the pose track needs filterpy (pip install 'lensd[track]')")
+    d, map_a, map_b = route
+    cfg = tmp_path / "lensd.toml"
+    cfg.write_text("[matcher]\nsequence_length = 3\n[track]\nenabled = true\n")
+    p, port, maps = start_daemon(d, tmp_path, extra=("--config", str(cfg)))
+
+    def poses(g):
+        return [m for k, m in g if k.endswith("/pose")]
+
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")  # Collector decodes: every message passed the decoder
+            assert c.wait(lambda g: any(m["status"] == "tracking" for m in poses(g)), timeout=60)
+            latest = [r.decode(protocol.SCHEMA_POSE) for r in bus.get("lensd/r1/pose", timeout=3)]
+            status = [r.decode(protocol.SCHEMA_STATUS) for r in bus.get("lensd/r1/status", timeout=3)]
+            shutil.copy(d / "b.lensmap", maps / ".b.tmp")
+            os.replace(maps / ".b.tmp", maps / "b.lensmap")
+            assert c.wait(lambda g: sum(m["map_id"] == map_b for m in poses(g)) >= 2)
+            cfg.write_text("[matcher]\nsequence_length = 3\n[track]\nenabled = true\nprocess_noise = 0.4\n")
+            p.send_signal(signal.SIGHUP)
+            assert c.wait(lambda g: any(k.endswith("/status") and (m.get("track") or {}).get("process_noise") == 0.4
+                                        for k, m in g))
+            got = list(c.got)
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out
+    ps = poses(got)
+    assert all(m["schema"] == protocol.SCHEMA_POSE for m in ps)
+    assert np.all(np.diff([m["seq"] for m in ps]) == 1)
+    bins_place = [m["bin"] for k, m in got if k.endswith("/place")]
+    bins_pose = [m["bin"] for m in ps]
+    assert set(bins_pose) <= set(bins_place) and len(bins_place) - len(bins_pose) <= 1  # one per bin
+    tracking = [m for m in ps if m["status"] == "tracking"]
+    assert tracking[0]["units"] == "m" and len(tracking[0]["position"]) == 2 and len(tracking[0]["covariance"]) == 4
+    assert tracking[0]["place"] is not None and tracking[0]["measurement"]["reason"] in ("accepted", "gated", "initialised")
+    assert latest and latest[0]["map_id"] == map_a
+    assert status and status[0]["track"]["enabled"] is True and status[0]["track"]["reason"] is None
+    first_b = next(m for m in ps if m["map_id"] == map_b)
+    assert first_b["status"] == "initialising" and first_b["position"] is None

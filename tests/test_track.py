@@ -1,0 +1,275 @@
+"""The pose track (lensd.track) with arrays: filter maths, gating, states, routes, the publisher."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lensd import protocol, track
+from lensd.config import Config, TrackConfig
+from lensd.errors import missing_package
+
+pytest.importorskip("filterpy", reason="the pose track needs filterpy (pip install 'lensd[track]')")
+
+
+def tracker(n=200, positions=None, loop=False, **settings) -> track.Tracker:
+    route = track.Route.from_places(positions if positions is not None else [None] * n, loop=loop)
+    return track.Tracker(route, track.TrackSettings(**settings))
+
+
+def feed(tr: track.Tracker, estimates, margin=1.0, spikes=100, t0=0.0, bins=4):
+    """One bin per second; an estimate of None is a bin without one."""
+    out = []
+    for i, p in enumerate(estimates):
+        t = t0 + i + 1.0
+        out.append(tr.update(t, None if p is None else int(p), score=1.0, margin=margin, spikes=spikes, bins=bins))
+    return out
+
+
+def test_one_scalar_measurement_equals_a_hand_written_kalman_update():
+    """filterpy 2.0.0 does not reshape z when H is given: the track's update must still be
+    the textbook one, and the state must stay a (2, 1) column."""
+    tr = tracker(positions=None, process_noise=0.2)
+    poses = feed(tr, [10, 11, 12])
+    assert poses[-1].status == "tracking"
+    x0 = tr.kf.x.copy()
+    P0 = tr.kf.P.copy()
+    pose = feed(tr, [14], t0=3.0)[0]  # one bin later, a measurement 1 place ahead of the line
+    assert pose.reason == "accepted"
+    var = pose.measurement_sigma ** 2
+    # by hand: predict 1 s with constant velocity and white acceleration, then update
+    F = np.array([[1.0, 1.0], [0.0, 1.0]])
+    q = 0.2 * tr.route.spacing
+    Q = q * q * np.array([[0.25, 0.5], [0.5, 1.0]])
+    x = F @ x0
+    P = F @ P0 @ F.T + Q
+    H = np.array([[1.0, 0.0]])
+    S = (H @ P @ H.T)[0, 0] + var
+    K = P @ H.T / S
+    x = x + K * (14.0 - (H @ x)[0, 0])
+    P = (np.eye(2) - K @ H) @ P
+    assert tr.kf.x.shape == (2, 1) and tr.kf.P.shape == (2, 2)
+    np.testing.assert_allclose(tr.kf.x, x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(tr.kf.P, P, rtol=1e-9, atol=1e-12)
+    assert pose.s == pytest.approx(float(x[0, 0])) and pose.var_s == pytest.approx(float(P[0, 0]))
+
+
+def test_constant_velocity_with_aliased_jumps_is_tracked_through_them():
+    rng = np.random.default_rng(0)
+    n, v, bins = 400, 0.8, 120
+    truth = 20.0 + v * np.arange(1, bins + 1)
+    est = np.rint(truth + rng.normal(0, 0.7, bins)).astype(int)
+    jumps = np.arange(10, bins, 7)
+    for j in jumps:  # confident, far-away aliases: as sure of themselves as the right ones
+        est[j] = (est[j] + rng.integers(40, n - 40)) % n
+    tr = tracker(n)
+    poses = feed(tr, est)
+    start = next(i for i, p in enumerate(poses) if p.status == "tracking")
+    assert start <= 5
+    after = poses[start:]
+    assert all(p.status == "tracking" for p in after)
+    err = np.abs(np.array([p.place for p in after]) - truth[start:])
+    assert err.max() < 2.5, err.max()
+    for j in jumps:
+        assert poses[j].reason == "gated" and poses[j].measured_place == est[j]
+        assert poses[j].mahalanobis > tr.settings.gate_sigma
+    raw_err = np.abs(est[start:] - truth[start:])
+    assert np.percentile(err, 95) < np.percentile(raw_err, 95)
+    assert after[-1].v == pytest.approx(v, abs=0.1)
+    # the reported uncertainty covers the truth
+    sig = np.sqrt([p.var_s for p in after])
+    assert np.mean(err <= 2 * sig) > 0.9
+
+
+def test_no_estimates_for_lost_after_s_goes_lost_then_recovers():
+    tr = tracker(300, lost_after_s=4.0)
+    est = [10 + i for i in range(10)] + [None] * 12 + [100 + i for i in range(10)]
+    poses = feed(tr, est)
+    assert poses[9].status == "tracking"
+    gap = poses[10:22]
+    lost_at = next(i for i, p in enumerate(gap) if p.status == "lost")
+    assert all(p.status == "tracking" for p in gap[:lost_at])
+    assert lost_at == 4  # no accepted estimate for more than 4 s: the 5th empty bin
+    assert all(p.status == "lost" and p.place is None and p.s is None for p in gap[lost_at:])
+    assert gap[-1].since_fix_s == pytest.approx(12.0)
+    back = poses[22:]
+    assert back[0].status == "lost" and back[0].reason == "collecting"
+    first = next(i for i, p in enumerate(back) if p.status == "tracking")
+    assert back[first].reason == "initialised" and first == tr.settings.init_bins - 1
+    assert back[-1].place == pytest.approx(109, abs=1.0)
+
+
+def test_repeated_gating_goes_lost_and_a_new_consistent_run_restarts_it():
+    """The robot was carried elsewhere: every estimate is far from the prediction."""
+    tr = tracker(300, lost_after_s=3.0)
+    poses = feed(tr, [10 + i for i in range(8)] + [200 + i for i in range(12)])
+    assert poses[7].status == "tracking"
+    assert [p.reason for p in poses[8:11]] == ["gated"] * 3
+    assert poses[11].status == "lost"
+    assert poses[-1].status == "tracking" and poses[-1].place == pytest.approx(211, abs=1.0)
+
+
+def test_inconsistent_estimates_do_not_start_a_track():
+    tr = tracker(300)
+    poses = feed(tr, [10, 150, 40, 270, 90, 5, 200, 120])
+    assert all(p.status == "initialising" and p.reason == "collecting" for p in poses)
+
+
+def test_low_quality_estimates_weigh_less():
+    """Same innovation, smaller margin: a smaller step towards the measurement."""
+    steps = {}
+    for margin in (1.0, 0.1):
+        tr = tracker(200)
+        feed(tr, [10, 11, 12, 13, 14, 15], margin=1.0)
+        before = float(tr.kf.x[0, 0]) + float(tr.kf.x[1, 0])  # predicted at the next bin
+        p = feed(tr, [18], margin=margin, t0=6.0)[0]
+        assert p.reason == "accepted"
+        steps[margin] = p.s - before
+    assert 0 < steps[0.1] < steps[1.0]
+
+
+def test_positions_give_xy_heading_and_a_2x2_covariance():
+    # an L-shaped route: east 10 places 2 m apart, then north
+    pos = [(2.0 * i, 0.0) for i in range(10)] + [(18.0, 2.0 * j) for j in range(1, 11)]
+    tr = tracker(positions=pos)
+    assert tr.route.units == "m" and tr.route.length == pytest.approx(38.0)
+    poses = feed(tr, list(range(0, 8)))
+    p = poses[-1]
+    assert p.status == "tracking" and p.units == "m"
+    assert p.place == pytest.approx(7, abs=0.5) and p.s == pytest.approx(14.0, abs=1.0)
+    assert p.xy[1] == pytest.approx(0.0) and p.heading == pytest.approx(0.0)
+    assert p.v == pytest.approx(2.0, abs=0.2) and p.velocity_xy[0] == pytest.approx(p.v)
+    c = np.array(p.cov_xy).reshape(2, 2)
+    np.testing.assert_allclose(c, c.T)
+    assert np.all(np.linalg.eigvalsh(c) > 0)
+    assert c[0, 0] == pytest.approx(p.var_s)  # along the route = along x here
+    poses = feed(tr, list(range(8, 16)), t0=8.0)
+    p = poses[-1]
+    assert p.xy[0] == pytest.approx(18.0, abs=0.5) and p.heading == pytest.approx(math.pi / 2, abs=0.01)
+    c = np.array(p.cov_xy).reshape(2, 2)
+    assert c[1, 1] == pytest.approx(p.var_s)  # now along y
+
+
+def test_a_loop_route_is_tracked_across_its_end():
+    n = 60
+    ang = 2 * math.pi * np.arange(n) / n
+    pos = [(10 * math.cos(a), 10 * math.sin(a)) for a in ang]
+    tr = tracker(positions=pos, loop=True)
+    assert tr.route.loop and tr.route.length == pytest.approx(n * 2 * 10 * math.sin(math.pi / n))
+    est = [(50 + i) % n for i in range(25)]  # 50 .. 59, 0 .. 14
+    poses = feed(tr, est)
+    assert all(p.status == "tracking" for p in poses[3:])
+    assert all(p.reason in ("accepted", "initialised", "collecting") for p in poses)
+    places = [p.place for p in poses[3:]]
+    unwrapped = np.unwrap(np.array(places) * 2 * np.pi / n) * n / (2 * np.pi)
+    assert np.all(np.diff(unwrapped) > 0.5)  # steadily forward through the join
+    assert poses[-1].place == pytest.approx(14, abs=1.0)
+    # the same estimates on an open route: the jump 59 -> 0 is an alias, gated
+    open_tr = tracker(positions=pos, loop=False)
+    assert any(p.reason == "gated" for p in feed(open_tr, est))
+
+
+def test_route_from_map_places_and_the_loop_flag():
+    r = track.Route.from_places([(0, 0), None, (2, 0)])
+    assert r.units == "places"  # not every place has a position
+    r = track.Route.from_places([(0, 0), (0, 0), (0, 0), (3, 4)])  # a stop while mapping
+    assert r.s.tolist() == [0, 0, 0, 5] and r.place_at(0.0) == pytest.approx(1.0)
+    assert r.local_spacing(1) > 0
+
+
+def test_pose_body_passes_the_protocol_decoder():
+    tr = tracker(positions=[(float(i), 0.0) for i in range(30)])
+    for p in feed(tr, [3, 4, None, 5, 6, 7, 20, 8]):
+        body = protocol.pose_body(**p.body(), map_id="abc", bin=1)
+        msg = protocol.decode(protocol.encode(protocol.stamp(body, protocol.SCHEMA_POSE, "r1", 1)), protocol.SCHEMA_POSE)
+        assert msg["status"] == p.status and msg["measurement"]["reason"] == p.reason
+        if p.status == "tracking":
+            assert len(msg["covariance"]) == 4 and len(msg["along_covariance"]) == 4 and msg["units"] == "m"
+        else:
+            assert msg["position"] is None and msg["place"] is None
+
+
+class FakePublisher:
+    def __init__(self, name):
+        self.name, self.bodies = name, []
+
+    def put(self, body):
+        self.bodies.append(body)
+
+
+class FakeBus:
+    def __init__(self):
+        self.pubs = {}
+
+    def publisher(self, name, schema, **kw):
+        self.pubs[name] = FakePublisher(name)
+        return self.pubs[name]
+
+
+def _loaded(map_id, positions):
+    from types import SimpleNamespace
+
+    places = [SimpleNamespace(position=p) for p in positions]
+    return SimpleNamespace(map_id=map_id, map=SimpleNamespace(places=places, matching={}))
+
+
+def _est(i, place):
+    from lensd.localiser import Estimate
+
+    ok = place is not None
+    return Estimate(bin=i, bin_start_us=i * 10**6, bin_end_us=(i + 1) * 10**6, status="ok" if ok else "no_estimate",
+                    place=place, name=None, position=None, score=1.0 if ok else None, margin=1.0 if ok else None,
+                    top_k=((place, 1.0),) if ok else (), warmup=False, bins_seen=4, sequence_length=4, spikes=50,
+                    map_id="m")
+
+
+def test_pose_output_resets_on_a_map_swap_and_takes_new_noise_settings():
+    from lensd.pose import PoseOutput
+
+    cfg = Config(track=TrackConfig(enabled=True))
+    out = PoseOutput(cfg)
+    bus = FakeBus()
+    out.on_bus(bus)
+    a = _loaded("A", [(float(i), 0.0) for i in range(50)])
+    out.on_map(a)
+    for i in range(6):
+        out.on_estimate(_est(i, 10 + i), a)
+    pub = bus.pubs[protocol.KEY_POSE]
+    assert pub.bodies[-1]["status"] == "tracking" and pub.bodies[-1]["map_id"] == "A"
+    b = _loaded("B", [None] * 40)
+    out.on_map(b)
+    out.on_estimate(_est(6, 3), b)
+    assert pub.bodies[-1]["status"] == "initialising" and pub.bodies[-1]["map_id"] == "B"
+    assert pub.bodies[-1]["units"] == "places"
+    assert out.status()["status"] == "initialising" and out.status()["reason"] is None
+    out.on_config(Config(track=TrackConfig(enabled=True, process_noise=0.7, gate_sigma=5.0)))
+    assert out.tracker.settings.process_noise == 0.7 and out.tracker.settings.gate_sigma == 5.0
+    assert out.status()["process_noise"] == 0.7
+
+
+def test_without_filterpy_the_pose_is_off_and_status_says_why():
+    from lensd.daemon import Daemon
+    from lensd.pose import PoseOutput
+
+    def absent():
+        raise missing_package("the pose track", "filterpy", "track")
+
+    cfg = Config(track=TrackConfig(enabled=True))
+    out = PoseOutput(cfg, load_filter=absent)
+    bus = FakeBus()
+    out.on_bus(bus)
+    out.on_map(_loaded("A", [None] * 20))
+    out.on_estimate(_est(0, 3), None)
+    assert bus.pubs == {}  # nothing declared, nothing sent
+    d = Daemon(cfg, outputs=[out])
+    st = d.status_body()
+    protocol.validate(protocol.stamp(st, protocol.SCHEMA_STATUS, "r1", 0))
+    assert st["track"]["enabled"] is True and "pip install 'lensd[track]'" in st["track"]["reason"]
+
+
+def test_daemon_adds_the_pose_output_only_with_the_track_on():
+    from lensd.daemon import Daemon
+
+    assert not any(o.name == "track" for o in Daemon(Config()).outputs)
+    assert [o.name for o in Daemon(Config(track=TrackConfig(enabled=True))).outputs] == ["track"]
