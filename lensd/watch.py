@@ -180,12 +180,27 @@ def score_text(place: Mapping[str, Any] | None) -> str:
 
 
 def pose_text(pose: Mapping[str, Any] | None) -> str:
+    """The pose and its state: ``12.4,-3.1 ±0.5`` (metres) or ``p42.3 ±1.2`` (places) while
+    tracking, ``init`` while initialising, ``lost 12s`` (since the last fix) when lost."""
     if not pose:
         return "-"
     status = str(pose.get("status", "?"))
-    pos = pose.get("position")
-    if status == "tracking" and isinstance(pos, (list, tuple)) and len(pos) == 2:
-        return f"({_num(pos[0], '.1f')}, {_num(pos[1], '.1f')})"
+    if status == "tracking":
+        pos, place = pose.get("position"), pose.get("place")
+        cov = pose.get("along_covariance")
+        sd = ""
+        if isinstance(cov, (list, tuple)) and cov and protocol.is_finite_number(cov[0]) and cov[0] >= 0:
+            sd = f" ±{math.sqrt(cov[0]):.1f}"
+        if isinstance(pos, (list, tuple)) and len(pos) == 2:
+            return f"{_num(pos[0], '.1f')},{_num(pos[1], '.1f')}{sd}"
+        if protocol.is_finite_number(place):
+            return f"p{place:.1f}{sd}"
+        return "tracking"
+    if status == "initialising":
+        return "init"
+    since = pose.get("since_fix_s")
+    if status == "lost" and protocol.is_finite_number(since):
+        return f"lost {since:.0f}s"
     return status
 
 

@@ -273,3 +273,17 @@ def test_daemon_adds_the_pose_output_only_with_the_track_on():
 
     assert not any(o.name == "track" for o in Daemon(Config()).outputs)
     assert [o.name for o in Daemon(Config(track=TrackConfig(enabled=True))).outputs] == ["track"]
+
+
+def test_watch_shows_the_pose_and_its_state():
+    from lensd.watch import pose_text
+
+    tr = tracker(positions=[(float(i), 0.0) for i in range(30)])
+    p = feed(tr, [3, 4, 5, 6])[-1]
+    body = protocol.pose_body(**p.body(), map_id="abc")
+    text = pose_text(body)
+    assert text.startswith(f"{p.xy[0]:.1f},0.0 ±") and float(text.split("±")[1]) == pytest.approx(math.sqrt(p.var_s), abs=0.06)
+    places = protocol.pose_body(status="tracking", place=42.26, along_covariance=[4.0, 0, 0, 1], units="places")
+    assert pose_text(places) == "p42.3 ±2.0"
+    assert pose_text(protocol.pose_body(status="initialising")) == "init"
+    assert pose_text(protocol.pose_body(status="lost", since_fix_s=12.2)) == "lost 12s"
