@@ -75,6 +75,7 @@ class NoiseModel:
     w_length: float
     sigma: float
     inlier_places: float  # what "right" meant in the fit: |error| <= this many places
+    overlap: float = 0.0  # an estimate over b bins counts its noise b**overlap times in the covariance
     fitted_on: str = ""
 
     def inlier_probability(self, margin_ratio: float, spike_ratio: float, bins: int) -> float:
@@ -87,7 +88,7 @@ class NoiseModel:
 #: sequence lengths 1, 2, 4, 8, 16, 30; online matcher, chip numerics). The evaluation
 #: routes (Brisbane, synthetic seed 0) were not used. Re-run the tool to refit.
 NOISE_MODEL = NoiseModel(bias=-0.502, w_margin=0.685, w_spikes=0.054, w_length=0.462, sigma=1.180, inlier_places=3,
-                         fitted_on="synthetic seeds 1 and 2, 180 s, L 1,2,4,8,16,30")
+                         overlap=0.5, fitted_on="synthetic seeds 1 and 2, 180 s, L 1,2,4,8,16,30")
 
 PI_FLOOR = 0.02  # a measurement never counts for less than 2 % of a right one's weight
 
@@ -228,7 +229,7 @@ class Route:
 class TrackSettings:
     """The filter's settings (see ``[track]`` in config/lensd.toml)."""
 
-    process_noise: float = 0.05  # acceleration std, places / s² (tools/fit_track_noise.py)
+    process_noise: float = 0.2  # acceleration std, places / s² (chosen by tools/fit_track_noise.py)
     measurement_noise: float = 0.0  # sigma of a right estimate, places; 0 = the fitted model's
     lost_after_s: float = 5.0
     gate_sigma: float = 3.0
@@ -350,12 +351,22 @@ class Tracker:
             self.kf.x[0, 0] = self.route.normalise(float(self.kf.x[0, 0]))
         self._t = t
 
-    def _kalman_update(self, z: float, var: float) -> None:
-        """One scalar measurement of position: ``z`` a (1, 1) column, ``H`` and ``R`` explicit."""
+    def _kalman_update(self, z: float, var: float, shared: float = 1.0) -> None:
+        """One scalar measurement of position: ``z`` a (1, 1) column, ``H`` and ``R`` explicit.
+
+        ``shared``: how many times the estimate's evidence is counted again by the ones
+        around it (a sequence matcher's answers over L bins overlap in L-1 bins; the noise
+        model's ``overlap`` exponent, fitted, says how much of that shows in the errors).
+        The gain is the filter's own, from ``var``; the covariance is that of this gain
+        applied to a noise of ``var x shared`` (the Joseph form with the inflated noise), so
+        that evidence counted in L answers does not shrink the reported uncertainty L times."""
         s_pred = float(self.kf.x[0, 0])
         z_col = np.array([[s_pred + self.route.wrap(z - s_pred)]])  # the innovation wraps on a loop
         self.kf.update(z_col, R=np.array([[var]]), H=np.array([[1.0, 0.0]]))
         self.kf.x[0, 0] = self.route.normalise(float(self.kf.x[0, 0]))
+        if shared > 1.0:
+            K = np.asarray(self.kf.K, dtype=np.float64).reshape(2, 1)
+            self.kf.P = self.kf.P + (shared - 1) * var * (K @ K.T)
 
     def _mahalanobis(self, z: float, var: float) -> float:
         y = self.route.wrap(z - float(self.kf.x[0, 0]))
@@ -392,8 +403,8 @@ class Tracker:
                 return self._finish(t, p, "gated", d0, math.sqrt(self._var(p, pi)), pi)
             c, d = best
             pi_c = pi if c == p else PI_FLOOR  # a runner-up: as doubtful as an estimate can be
-            var = self._var(c, pi_c)  # and the weight says how likely it is to be right
-            self._kalman_update(float(self.route.s[c]), var)
+            var = self._var(c, pi_c)  # the weight says how likely it is to be right
+            self._kalman_update(float(self.route.s[c]), var, shared=max(int(bins), 1) ** self.noise_model.overlap)
             self._t_fix = t
             return self._finish(t, c, "accepted", d, math.sqrt(var), pi_c)
         # initialising or lost: collect a consistent run

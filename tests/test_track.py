@@ -35,7 +35,7 @@ def test_one_scalar_measurement_equals_a_hand_written_kalman_update():
     assert poses[-1].status == "tracking"
     x0 = tr.kf.x.copy()
     P0 = tr.kf.P.copy()
-    pose = feed(tr, [14], t0=3.0)[0]  # one bin later, a measurement 1 place ahead of the line
+    pose = feed(tr, [14], t0=3.0, bins=1)[0]  # one bin later, a measurement 1 place ahead of the line
     assert pose.reason == "accepted"
     var = pose.measurement_sigma ** 2
     # by hand: predict 1 s with constant velocity and white acceleration, then update
@@ -53,6 +53,20 @@ def test_one_scalar_measurement_equals_a_hand_written_kalman_update():
     np.testing.assert_allclose(tr.kf.x, x, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(tr.kf.P, P, rtol=1e-9, atol=1e-12)
     assert pose.s == pytest.approx(float(x[0, 0])) and pose.var_s == pytest.approx(float(P[0, 0]))
+    # an estimate over 4 bins: the same gain, and the covariance of that gain against a noise
+    # counted 4**overlap times (the Joseph form)
+    x0, P0 = tr.kf.x.copy(), tr.kf.P.copy()
+    pose = feed(tr, [15], t0=4.0, bins=4)[0]
+    assert pose.reason == "accepted"
+    var = pose.measurement_sigma ** 2
+    shared = 4 ** tr.noise_model.overlap
+    x, P = F @ x0, F @ P0 @ F.T + Q
+    K = P @ H.T / ((H @ P @ H.T)[0, 0] + var)
+    x = x + K * (15.0 - (H @ x)[0, 0])
+    I_KH = np.eye(2) - K @ H
+    P = I_KH @ P @ I_KH.T + K @ K.T * var * shared
+    np.testing.assert_allclose(tr.kf.x, x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(tr.kf.P, P, rtol=1e-9, atol=1e-12)
 
 
 def test_constant_velocity_with_aliased_jumps_is_tracked_through_them():
@@ -76,7 +90,7 @@ def test_constant_velocity_with_aliased_jumps_is_tracked_through_them():
         assert poses[j].mahalanobis > tr.settings.gate_sigma
     raw_err = np.abs(est[start:] - truth[start:])
     assert np.percentile(err, 95) < np.percentile(raw_err, 95)
-    assert after[-1].v == pytest.approx(v, abs=0.1)
+    assert abs(after[-1].v - v) <= 3 * math.sqrt(after[-1].cov_sv[3])  # within its own uncertainty
     # the reported uncertainty covers the truth
     sig = np.sqrt([p.var_s for p in after])
     assert np.mean(err <= 2 * sig) > 0.9
@@ -287,3 +301,18 @@ def test_watch_shows_the_pose_and_its_state():
     assert pose_text(places) == "p42.3 ±2.0"
     assert pose_text(protocol.pose_body(status="initialising")) == "init"
     assert pose_text(protocol.pose_body(status="lost", since_fix_s=12.2)) == "lost 12s"
+
+
+def test_the_documented_pose_example_is_what_the_decoder_accepts():
+    import json
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    section = doc[doc.index("## lensd.pose/1"):doc.index("## lensd.power/1")]
+    example = json.loads(re.search(r"Example:\s*```\s*(\{.*?\})\s*```", section, re.S).group(1))
+    assert protocol.decode(protocol.encode(example), protocol.SCHEMA_POSE)["status"] == "tracking"
+    documented = set(re.findall(r"^\| `(\w+)` \|", section, re.M))
+    tr = tracker(positions=[(float(i), 0.0) for i in range(30)])
+    sent = set(protocol.pose_body(**feed(tr, [3, 4, 5, 6])[-1].body(), map_id="m", bin=3))
+    assert sent == documented == set(example) - {"schema", "robot_id", "seq", "stamp", "mono"}

@@ -14,6 +14,10 @@ it is right (within ``--inlier`` places of the true place). Fitted:
 - ``pi``: P(right | features), a logistic regression (Newton's method, numpy only);
 - ``sigma``: the rms error, in places, of the right estimates.
 
+Then, with that model, the filter's two remaining choices are swept on the same routes: the
+process noise, and how much of a sequence estimate's overlap with its neighbours (L-1 shared
+bins) shows in its errors (``overlap``: the covariance counts an estimate's noise
+``bins**overlap`` times), chosen by the issue's criterion (the best worst-case Recall@1 gain).
 The evaluation routes (Brisbane Event VPR, synthetic seed 0) are not used, so the figures
 in the README measure how the model carries over. Prints the NoiseModel to paste into
 lensd/track.py, and how well it is calibrated on the fitting data.
@@ -79,20 +83,32 @@ def truth_places(gt: np.ndarray) -> np.ndarray:
     return np.where(gt.any(axis=1), np.argmax(gt, axis=1), -1)
 
 
-def process_noise_sweep(routes, model, values, lengths=(1, 4, 10, 30)) -> dict[float, tuple[float, float]]:
-    """Per process noise: (the worst gain in Recall@1 of the track over the raw matcher, the
-    mean gain) over the routes and lengths, tolerance 3 — the issue's criterion first: the
-    track must not lower Recall@1 anywhere."""
+def sweep(routes, model, values, overlaps, lengths=(1, 4, 10, 30)) -> dict[tuple[float, float], tuple]:
+    """Per (process noise, overlap exponent): (the worst gain in Recall@1 of the track over
+    the raw matcher, the mean gain, the mean fraction of tracked queries whose true place lies
+    within 2 sigma) over the routes and lengths, tolerance 3."""
+    from dataclasses import replace
+
     from lensd import pipeline, track
 
     out = {}
     for q in values:
-        st = track.TrackSettings(process_noise=q, measurement_noise=model.sigma)
-        ev = [pipeline.evaluate_track(m, single, spk, gt, L, settings=st, noise_model=model)
-              for m, single, spk, gt in routes for L in lengths]
-        gain = [e["track"]["recall_at_1"] - e["raw"]["recall_at_1"] for e in ev]
-        out[q] = (float(np.min(gain)), float(np.mean(gain)))
+        for g in overlaps:
+            st = track.TrackSettings(process_noise=q, measurement_noise=model.sigma)
+            nm = replace(model, overlap=g)
+            ev = [pipeline.evaluate_track(m, single, spk, gt, L, settings=st, noise_model=nm)
+                  for m, single, spk, gt in routes for L in lengths]
+            gain = [e["track"]["recall_at_1"] - e["raw"]["recall_at_1"] for e in ev]
+            cover = [e["track"]["tracked"]["within_2_sigma"] or 0.0 for e in ev]
+            out[(q, g)] = (float(np.min(gain)), float(np.mean(gain)), float(np.mean(cover)))
     return out
+
+
+def choose(results: dict):
+    """The issue's criterion: the track must not lower Recall@1 anywhere — the best worst
+    gain over the routes and lengths, ties by the mean gain. (The 2-sigma coverage is
+    printed beside: no setting reached 0.9 on the fitting routes, see the README.)"""
+    return max(results, key=lambda k: (results[k][0], results[k][1]))
 
 
 def main(argv=None) -> int:
@@ -101,7 +117,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=180.0)
     ap.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4, 8, 16, 30])
     ap.add_argument("--inlier", type=float, default=3.0, help="an estimate within this many places is right")
-    ap.add_argument("--process-noise", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.5, 1.0])
+    ap.add_argument("--process-noise", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.5])
+    ap.add_argument("--overlap", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
     a = ap.parse_args(argv)
     from lensd import track
 
@@ -121,13 +138,15 @@ def main(argv=None) -> int:
         print(f"  {lo:.2f}-{hi:.2f}: predicted {p[s].mean():.3f}, observed {y[s].mean():.3f} ({s.sum()})")
     seeds = " and ".join(map(str, a.seeds))
     model = track.NoiseModel(float(w[0]), float(w[1]), float(w[2]), float(w[3]), sigma, a.inlier)
-    sweep = process_noise_sweep(routes, model, a.process_noise)
-    print("process noise (places/s^2) -> Recall@1 gain of the track over the raw matcher, seeds x L = 1, 4, 10, 30:")
-    for q, (lo, mean) in sweep.items():
-        print(f"  {q:6.3f}: worst {lo:+.4f}, mean {mean:+.4f}")
-    print(f"best process_noise: {max(sweep, key=sweep.get):g}")
+    res = sweep(routes, model, a.process_noise, a.overlap)
+    print("process noise (places/s^2), overlap -> Recall@1 gain of the track over the raw matcher "
+          "(seeds x L = 1, 4, 10, 30), truth within 2 sigma:")
+    for (q, g), (lo, mean, cover) in res.items():
+        print(f"  {q:6.3f} {g:4.2f}: worst {lo:+.4f}, mean {mean:+.4f}, within 2 sigma {cover:.3f}")
+    q, g = choose(res)
+    print(f"chosen: process_noise {q:g}, overlap {g:g}")
     print(f'NOISE_MODEL = NoiseModel(bias={w[0]:.3f}, w_margin={w[1]:.3f}, w_spikes={w[2]:.3f}, '
-          f'w_length={w[3]:.3f}, sigma={sigma:.3f}, inlier_places={a.inlier:g},\n'
+          f'w_length={w[3]:.3f}, sigma={sigma:.3f}, inlier_places={a.inlier:g}, overlap={g:g},\n'
           f'                         fitted_on="synthetic seeds {seeds}, {a.seconds:.0f} s, L {",".join(map(str, a.lengths))}")')
     return 0
 
