@@ -20,7 +20,12 @@ Measurements
     ``sigma`` places (rms). The measurement variance is ``sigma² / pi``: a doubtful estimate
     still moves the track, but little. Relative features are what make the model carry over
     between routes: a margin means nothing by itself (it scales with the map, the numerics
-    and L), a margin twice this run's usual one does.
+    and L), a margin twice this run's usual one does. Successive answers of a sequence
+    matcher over L bins share L-1 of them, so their errors are not independent: the
+    covariance counts each estimate's noise ``bins ** overlap`` times (the Joseph form with
+    that noise; the gain stays the filter's own), so that the reported uncertainty does not
+    shrink by evidence counted L times. ``overlap`` and the default process noise were
+    chosen by the same tool, on the same routes, for the best worst-case Recall@1 gain.
 
 Gating and states
     ``initialising`` (after a start, a reset or a map swap) -> ``tracking`` once

@@ -316,3 +316,21 @@ def test_the_documented_pose_example_is_what_the_decoder_accepts():
     tr = tracker(positions=[(float(i), 0.0) for i in range(30)])
     sent = set(protocol.pose_body(**feed(tr, [3, 4, 5, 6])[-1].body(), map_id="m", bin=3))
     assert sent == documented == set(example) - {"schema", "robot_id", "seq", "stamp", "mono"}
+
+
+def test_every_measurement_reaches_filterpy_as_a_column_beside_a_column_state():
+    """The shape filterpy 2.0.0 needs when H is explicit (it no longer reshapes z then)."""
+    from filterpy.kalman import KalmanFilter
+
+    seen = []
+
+    class Recording(KalmanFilter):
+        def update(self, z, R=None, H=None):
+            seen.append((np.shape(z), np.shape(self.x), None if H is None else np.shape(H)))
+            super().update(z, R=R, H=H)
+            assert np.shape(self.x) == (2, 1)
+
+    route = track.Route.from_places([None] * 100)
+    tr = track.Tracker(route, kalman_factory=lambda dx, dz: Recording(dim_x=dx, dim_z=dz))
+    feed(tr, [5, 6, 7, 8, 9, 40, 11, 12])
+    assert len(seen) >= 4 and all(s == ((1, 1), (2, 1), (1, 2)) for s in seen)
