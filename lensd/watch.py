@@ -299,6 +299,9 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     )
     c = msg.get("counters") or {}
     lines.append("counters   " + ", ".join(f"{k} {v}" for k, v in c.items()))
+    trk = msg.get("track")
+    if isinstance(trk, Mapping):  # only with track.enabled
+        lines.append(f"pose track {trk.get('reason') or trk.get('status') or 'no bins yet'}")
     lines.append(f"last error {msg.get('last_error') or '-'}")
     return lines
 

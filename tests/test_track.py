@@ -280,6 +280,9 @@ def test_without_filterpy_the_pose_is_off_and_status_says_why():
     st = d.status_body()
     protocol.validate(protocol.stamp(st, protocol.SCHEMA_STATUS, "r1", 0))
     assert st["track"]["enabled"] is True and "pip install 'lensd[track]'" in st["track"]["reason"]
+    from lensd.watch import render_status
+
+    assert any(line.startswith("pose track pose off:") and "lensd[track]" in line for line in render_status(st))
 
 
 def test_daemon_adds_the_pose_output_only_with_the_track_on():
