@@ -168,8 +168,9 @@ class Route:
 
     @classmethod
     def from_map(cls, m) -> "Route":
-        """The route of a :class:`lensd.mapfile.PlaceMap` (its places' positions, ``matching.loop``)."""
-        return cls.from_places([p.position for p in m.places], loop=bool(m.matching.get("loop", False)))
+        """The route of a :class:`lensd.mapfile.PlaceMap`: its places' positions, and a loop
+        when ``matching["loop"]`` is ``true`` (anything else, e.g. the string "yes", is not)."""
+        return cls.from_places([p.position for p in m.places], loop=m.matching.get("loop") is True)
 
     def local_spacing(self, place: int) -> float:
         """Distance per place around ``place`` (metres; 1 in places), over +-2 neighbours so
