@@ -17,8 +17,12 @@ Measurements
     ``tools/fit_track_noise.py``): an estimate is right (within a few places) with
     probability ``pi`` = logistic of the margin and the bin's spike count, each relative to
     its running median in this run, and of the sequence length; a right estimate is off by
-    ``sigma`` places (rms). The measurement variance is ``sigma² / pi``: a doubtful estimate
-    still moves the track, but little. Relative features are what make the model carry over
+    ``sigma`` places (rms); a wrong one lies anywhere on the route. The update is the
+    moment-matched posterior of that two-way mixture (probabilistic data association with
+    one candidate): the Kalman step scaled by ``beta``, the probability that the estimate
+    is right given its quality *and* where it lies, and a covariance that includes the
+    spread between "right" and "wrong" — so a doubtful estimate moves the track little and
+    says so in the uncertainty. Relative features are what make the model carry over
     between routes: a margin means nothing by itself (it scales with the map, the numerics
     and L), a margin twice this run's usual one does. Successive answers of a sequence
     matcher over L bins share L-1 of them, so their errors are not independent: the
@@ -374,6 +378,25 @@ class Tracker:
             K = np.asarray(self.kf.K, dtype=np.float64).reshape(2, 1)
             self.kf.P = self.kf.P + (shared - 1) * var * (K @ K.T)
 
+    def _pda_update(self, z: float, var: float, pi: float, shared: float = 1.0) -> float:
+        """The posterior of "right (prior ``pi``, Gaussian ``var``) or wrong (anywhere on
+        the route)", moment-matched: the mean and covariance of that two-way mixture.
+        Returns the probability that the estimate is right, given where it lies."""
+        x0, P0 = self.kf.x.copy(), self.kf.P.copy()
+        y = self.route.wrap(z - float(x0[0, 0]))
+        S = float(P0[0, 0]) + var
+        like = math.exp(-0.5 * y * y / S) / math.sqrt(2 * math.pi * S)
+        u = 1.0 / max(self.route.length, self.route.spacing)  # a wrong estimate: anywhere
+        beta = pi * like / (pi * like + (1 - pi) * u)
+        self._kalman_update(z, var, shared)
+        x1, P1 = self.kf.x.copy(), self.kf.P.copy()
+        dx = x1 - x0
+        dx[0, 0] = self.route.wrap(float(dx[0, 0]))
+        self.kf.x = x0 + beta * dx
+        self.kf.x[0, 0] = self.route.normalise(float(self.kf.x[0, 0]))
+        self.kf.P = beta * P1 + (1 - beta) * P0 + beta * (1 - beta) * (dx @ dx.T)
+        return beta
+
     def _mahalanobis(self, z: float, var: float) -> float:
         y = self.route.wrap(z - float(self.kf.x[0, 0]))
         return abs(y) / math.sqrt(float(self.kf.P[0, 0]) + var)
@@ -406,13 +429,13 @@ class Tracker:
                     break  # the best match passes: use it
             if best is None:
                 d0 = self._mahalanobis(self.route.s[p], self._var(p, 1.0))
-                return self._finish(t, p, "gated", d0, math.sqrt(self._var(p, pi)), pi)
+                return self._finish(t, p, "gated", d0, math.sqrt(self._var(p)), pi)
             c, d = best
             pi_c = pi if c == p else PI_FLOOR  # a runner-up: as doubtful as an estimate can be
-            var = self._var(c, pi_c)  # the weight says how likely it is to be right
-            self._kalman_update(float(self.route.s[c]), var, shared=max(int(bins), 1) ** self.noise_model.overlap)
+            var = self._var(c, 1.0)
+            beta = self._pda_update(float(self.route.s[c]), var, pi_c, shared=max(int(bins), 1) ** self.noise_model.overlap)
             self._t_fix = t
-            return self._finish(t, c, "accepted", d, math.sqrt(var), pi_c)
+            return self._finish(t, c, "accepted", d, math.sqrt(var), beta)
         # initialising or lost: collect a consistent run
         if meas is None:
             if self._run and t - self._run[-1].t > st.lost_after_s:
@@ -427,7 +450,7 @@ class Tracker:
             return self._finish(t, p, "initialised", None, sig, pi)
         return self._finish(t, p, "collecting", None, sig, pi)
 
-    def _var(self, place: int, pi: float) -> float:
+    def _var(self, place: int, pi: float = 1.0) -> float:
         sig = self._sigma_places() * self.route.local_spacing(place)
         return sig * sig / pi
 

@@ -37,34 +37,42 @@ def test_one_scalar_measurement_equals_a_hand_written_kalman_update():
     P0 = tr.kf.P.copy()
     pose = feed(tr, [14], t0=3.0, bins=1)[0]  # one bin later, a measurement 1 place ahead of the line
     assert pose.reason == "accepted"
-    var = pose.measurement_sigma ** 2
-    # by hand: predict 1 s with constant velocity and white acceleration, then update
-    F = np.array([[1.0, 1.0], [0.0, 1.0]])
-    q = 0.2 * tr.route.spacing
-    Q = q * q * np.array([[0.25, 0.5], [0.5, 1.0]])
-    x = F @ x0
-    P = F @ P0 @ F.T + Q
-    H = np.array([[1.0, 0.0]])
-    S = (H @ P @ H.T)[0, 0] + var
-    K = P @ H.T / S
-    x = x + K * (14.0 - (H @ x)[0, 0])
-    P = (np.eye(2) - K @ H) @ P
+    var = pose.measurement_sigma ** 2  # a right estimate's variance
+    pi = tr.noise_model.inlier_probability(1.0, 1.0, 1)  # margin and spikes at their medians
+    u = 1.0 / tr.route.length  # a wrong estimate: anywhere on the route
+
+    def by_hand(x0, P0, z, shared):
+        """Predict 1 s (constant velocity, white acceleration); the textbook update with a
+        (1, 1) z; the covariance of that gain against a noise counted ``shared`` times
+        (Joseph form); then the moment-matched mixture of right (beta) and wrong."""
+        F = np.array([[1.0, 1.0], [0.0, 1.0]])
+        q = tr.settings.process_noise * tr.route.spacing
+        Q = q * q * np.array([[0.25, 0.5], [0.5, 1.0]])
+        x, P = F @ x0, F @ P0 @ F.T + Q
+        H = np.array([[1.0, 0.0]])
+        S = (H @ P @ H.T)[0, 0] + var
+        K = P @ H.T / S
+        y = z - (H @ x)[0, 0]
+        x_in = x + K * y
+        I_KH = np.eye(2) - K @ H
+        P_in = I_KH @ P @ I_KH.T + K @ K.T * var * shared
+        like = math.exp(-0.5 * y * y / S) / math.sqrt(2 * math.pi * S)
+        beta = pi * like / (pi * like + (1 - pi) * u)
+        dx = x_in - x
+        return x + beta * dx, beta * P_in + (1 - beta) * P + beta * (1 - beta) * dx @ dx.T, beta
+
+    x, P, beta = by_hand(x0, P0, 14.0, 1.0)
     assert tr.kf.x.shape == (2, 1) and tr.kf.P.shape == (2, 2)
     np.testing.assert_allclose(tr.kf.x, x, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(tr.kf.P, P, rtol=1e-9, atol=1e-12)
     assert pose.s == pytest.approx(float(x[0, 0])) and pose.var_s == pytest.approx(float(P[0, 0]))
-    # an estimate over 4 bins: the same gain, and the covariance of that gain against a noise
-    # counted 4**overlap times (the Joseph form)
+    assert pose.inlier_probability == pytest.approx(beta) and pi < beta < 1
+    # an estimate over 4 bins: its noise counts 4**overlap times in the covariance
     x0, P0 = tr.kf.x.copy(), tr.kf.P.copy()
+    pi = tr.noise_model.inlier_probability(1.0, 1.0, 4)
     pose = feed(tr, [15], t0=4.0, bins=4)[0]
     assert pose.reason == "accepted"
-    var = pose.measurement_sigma ** 2
-    shared = 4 ** tr.noise_model.overlap
-    x, P = F @ x0, F @ P0 @ F.T + Q
-    K = P @ H.T / ((H @ P @ H.T)[0, 0] + var)
-    x = x + K * (15.0 - (H @ x)[0, 0])
-    I_KH = np.eye(2) - K @ H
-    P = I_KH @ P @ I_KH.T + K @ K.T * var * shared
+    x, P, _ = by_hand(x0, P0, 15.0, 4 ** tr.noise_model.overlap)
     np.testing.assert_allclose(tr.kf.x, x, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(tr.kf.P, P, rtol=1e-9, atol=1e-12)
 
