@@ -245,7 +245,7 @@ class TrackConfig:
     """The pose track (lensd.track); see config/lensd.toml for what each key means."""
 
     enabled: bool = field(default=False, metadata=_c())
-    process_noise: float = field(default=0.2, metadata=_c(_positive))
+    process_noise: float = field(default=0.5, metadata=_c(_positive))
     measurement_noise: float = field(default=0.0, metadata=_c(_non_negative))
     lost_after_s: float = field(default=5.0, metadata=_c(_positive))
     gate_sigma: float = field(default=3.0, metadata=_c(_positive))

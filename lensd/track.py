@@ -97,7 +97,7 @@ class NoiseModel:
 #: sequence lengths 1, 2, 4, 8, 16, 30; online matcher, chip numerics). The evaluation
 #: routes (Brisbane, synthetic seed 0) were not used. Re-run the tool to refit.
 NOISE_MODEL = NoiseModel(bias=-0.502, w_margin=0.685, w_spikes=0.054, w_length=0.462, sigma=1.180, inlier_places=3,
-                         overlap=0.5, fitted_on="synthetic seeds 1 and 2, 180 s, L 1,2,4,8,16,30")
+                         overlap=0.75, fitted_on="synthetic seeds 1 and 2, 180 s, L 1,2,4,8,16,30")
 
 PI_FLOOR = 0.02  # a measurement never counts for less than 2 % of a right one's weight
 
@@ -239,7 +239,7 @@ class Route:
 class TrackSettings:
     """The filter's settings (see ``[track]`` in config/lensd.toml)."""
 
-    process_noise: float = 0.2  # acceleration std, places / s² (chosen by tools/fit_track_noise.py)
+    process_noise: float = 0.5  # acceleration std, places / s² (chosen by tools/fit_track_noise.py)
     measurement_noise: float = 0.0  # sigma of a right estimate, places; 0 = the fitted model's
     lost_after_s: float = 5.0
     gate_sigma: float = 3.0
