@@ -59,6 +59,8 @@ class PoseOutput(Output):
         if loaded is not None and loaded.map_id != self.map_id:  # a swap we were not told of
             self.on_map(loaded)
         t = est.bin_end_us / 1e6
+        if self.last is not None and t <= self.last.t:  # the device clock started again (a reopened device)
+            self.tracker.reset()
         if est.place is None:
             pose = self.tracker.update(t, None, spikes=est.spikes)
         else:

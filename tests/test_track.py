@@ -259,6 +259,8 @@ def test_pose_output_resets_on_a_map_swap_and_takes_new_noise_settings():
         out.on_estimate(_est(i, 10 + i), a)
     pub = bus.pubs[protocol.KEY_POSE]
     assert pub.bodies[-1]["status"] == "tracking" and pub.bodies[-1]["map_id"] == "A"
+    out.on_estimate(_est(0, 3), a)  # the device was reopened: its clock starts again
+    assert pub.bodies[-1]["status"] == "initialising"
     b = _loaded("B", [None] * 40)
     out.on_map(b)
     out.on_estimate(_est(6, 3), b)
