@@ -224,3 +224,15 @@ def test_train_with_auto_features_takes_as_many_as_fit(frames, tmp_path, capsys)
     m = mapfile.load(out)
     assert m.shape[1] == 200  # few places: the 200-feature cap binds, not the chip
     assert main(["map", "check", str(out)]) == 0
+
+
+def test_eval_track_json_has_the_track_beside_the_raw_matcher(frames, trained, capsys):
+    pytest.importorskip("filterpy", reason="the pose track needs filterpy (pip install 'lensd[track]')")
+    assert main(_eval_args(frames, trained, "--sequence-length", "2", "--json", "--track")) == 0
+    obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    t = obj["track"]
+    assert set(t) >= {"recall_at_1", "error_places", "lost_fraction"} and set(t["error_places"]) == {"mean", "p95"}
+    assert 0.0 <= t["recall_at_1"] <= 1.0 and 0.0 <= t["lost_fraction"] <= 1.0
+    assert "error_m" not in t  # the tiny map's places have no positions
+    # the raw matcher's along-route figures sit beside its Recall@N, and agree with it
+    assert obj["lens"]["error_places"]["p95"] >= obj["lens"]["error_places"]["mean"] >= 0

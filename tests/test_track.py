@@ -347,3 +347,26 @@ def test_every_measurement_reaches_filterpy_as_a_column_beside_a_column_state():
     tr = track.Tracker(route, kalman_factory=lambda dx, dz: Recording(dim_x=dx, dim_z=dz))
     feed(tr, [5, 6, 7, 8, 9, 40, 11, 12])
     assert len(seen) >= 4 and all(s == ((1, 1), (2, 1), (1, 2)) for s in seen)
+
+
+def test_eval_figures_agree_with_the_matcher_metrics_and_give_metres_with_positions():
+    from types import SimpleNamespace
+
+    from lensd import metrics, pipeline
+
+    rng = np.random.default_rng(1)
+    R, Q, L = 60, 80, 4
+    truth_place = (np.arange(Q) * 0.75).astype(int)  # the query drives slower than the map
+    single = rng.normal(0, 1, (Q, R))
+    single[np.arange(Q), truth_place] += 2.5
+    gt = np.zeros((Q, R))
+    gt[np.arange(Q), truth_place] = 1
+    spacing = 3.0
+    m = SimpleNamespace(places=[SimpleNamespace(position=(spacing * i, 0.0)) for i in range(R)], matching={})
+    r = pipeline.evaluate_track(m, single, np.full(Q, 50.0), gt, L, tolerance=2)
+    ev, _, _ = pipeline.evaluate_sequence(single, metrics.tolerance_truth(gt, 2), L)
+    assert r["raw"]["recall_at_1"] == pytest.approx(ev.recall[1], abs=1e-4)  # two implementations, one answer
+    # a straight route with even spacing: metres are places x spacing
+    assert r["raw"]["error_m"]["mean"] == pytest.approx(r["raw"]["error_places"]["mean"] * spacing, rel=1e-3)
+    assert r["track"]["units"] == "m" and "error_m" in r["track"]
+    assert r["track"]["recall_at_1"] >= r["raw"]["recall_at_1"]
