@@ -373,9 +373,16 @@ class Token:
                 pass
 
 
-def zenoh_config(zcfg: ZenohConfig) -> zenoh.Config:
+def zenoh_config(zcfg: ZenohConfig, robot_id: str | None = None, prefix: str | None = None) -> zenoh.Config:
     """The zenoh.Config for a :class:`lensd.config.ZenohConfig`, every relevant key
-    written explicitly (pitfall 4), via ``insert_json5`` on zenoh's own default config."""
+    written explicitly (pitfall 4), via ``insert_json5`` on zenoh's own default config.
+
+    The security keys (``zenoh.tls``, ``zenoh.auth``, ``zenoh.access``) map onto
+    zenoh's ``transport/link/tls``, ``transport/auth/usrpwd`` and ``access_control``;
+    generated access rules need the ``robot_id`` (and ``prefix``, default the
+    config's key_prefix) whose keys they protect. Raises :class:`BusError` for a
+    password or ACL file that cannot be read, or generated rules without a robot id.
+    """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(zcfg.mode))
     listen = [] if zcfg.mode == "client" else list(zcfg.listen)
@@ -383,7 +390,101 @@ def zenoh_config(zcfg: ZenohConfig) -> zenoh.Config:
     c.insert_json5("connect/endpoints", json.dumps(list(zcfg.connect)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.scouting)))
     c.insert_json5("scouting/gossip/enabled", json.dumps(bool(zcfg.gossip)))
+    tls = zcfg.tls
+    for key, path in tls.files().items():
+        c.insert_json5(f"transport/link/tls/{key}", json.dumps(os.path.expanduser(path)))
+    if tls.files() or tls.enable_mtls:
+        c.insert_json5("transport/link/tls/enable_mtls", json.dumps(bool(tls.enable_mtls)))
+        c.insert_json5("transport/link/tls/verify_name_on_connect", json.dumps(bool(tls.verify_name_on_connect)))
+    auth = zcfg.auth
+    if auth.user:
+        c.insert_json5("transport/auth/usrpwd/user", json.dumps(auth.user))
+        c.insert_json5("transport/auth/usrpwd/password", json.dumps(_read_secret(auth.password_file, "zenoh.auth.password_file")))
+    if auth.dictionary_file:
+        c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(os.path.expanduser(auth.dictionary_file)))
+    acl = zcfg.access
+    if acl.enabled:
+        if acl.file:
+            text = _read_secret(acl.file, "zenoh.access.file", first_line=False)
+            c.insert_json5("access_control", text)
+            c.insert_json5("access_control/enabled", "true")
+        else:
+            if robot_id is None:
+                raise BusError("zenoh.access.enabled: the generated access rules protect one robot's keys, and this session has no robot_id")
+            rules = access_control(zcfg.key_prefix if prefix is None else prefix, robot_id,
+                                   acl.map_loaders, acl.map_loader_certs)
+            c.insert_json5("access_control", json.dumps(rules))
     return c
+
+
+def _read_secret(path: str, key: str, first_line: bool = True) -> str:
+    try:
+        text = open(os.path.expanduser(path), encoding="utf-8").read()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BusError(f"{key} {path!r} cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
+    if not first_line:
+        return text
+    lines = text.splitlines()
+    secret = lines[0].strip() if lines else ""
+    if not secret:
+        raise BusError(f"{key} {path!r} is empty: its first line is the password")
+    return secret
+
+
+READ_QUERY_KEYS = ("*/*", "*/map/event")
+"""Query key expressions (below the prefix) anyone admitted may ask: every robot's
+one-chunk keys (place, pose, power, status, map, ...) and map/event -- but not
+map/load, which is two chunks under the robot and so is not included in these."""
+
+
+def access_control(prefix: str, robot_id: str, map_loaders: tuple[str, ...] | list[str] = (),
+                   map_loader_certs: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
+    """zenoh ``access_control`` rules for the robot's own session.
+
+    zenoh decides per message: a deny rule whose key expression *includes* the
+    message's wins; otherwise, with ``default_permission = "deny"``, an allow rule
+    must include it. Allow-listing is the only safe way for queries, whose key may
+    carry wildcards: a deny rule on ``lensd/r1/map/load`` would not stop a query on
+    ``lensd/*/map/load`` or ``lensd/**``, which reaches the same queryable. So:
+
+    - ``robot-out`` (egress, everyone): this daemon's puts, replies, queryables and
+      liveliness token under ``<prefix>/<robot>/**``;
+    - ``read-declare`` (ingress, everyone): subscribing to ``<prefix>/**``, and
+      liveliness subscribers and queries there;
+    - ``read-query`` (ingress, everyone): queries included in :data:`READ_QUERY_KEYS`
+      -- ``lensd/r1/status``, ``lensd/*/*`` yes; ``lensd/*/map/load``, ``lensd/**`` no;
+    - ``map-load`` (ingress, the named users / certificate common names only): the
+      exact key ``<prefix>/<robot>/map/load`` (``lensd map push`` asks it so).
+
+    Everything else is denied: no other session may publish, answer queries or hold
+    a liveliness token under this robot's keys through this session, and traffic
+    for other robots is not relayed (give a fleet a router, with rules of its own).
+    """
+    base = f"{prefix}/{robot_id}"
+    rules: list[dict[str, Any]] = [
+        {"id": "robot-out", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "delete", "reply", "declare_queryable", "liveliness_token"],
+         "key_exprs": [f"{base}/**"]},
+        {"id": "read-declare", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": [f"{prefix}/**"]},
+        {"id": "read-query", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [f"{prefix}/{k}" for k in READ_QUERY_KEYS]},
+    ]
+    subjects: list[dict[str, Any]] = [{"id": "anyone"}]
+    policies: list[dict[str, Any]] = [{"id": "everyone", "rules": ["robot-out", "read-declare", "read-query"], "subjects": ["anyone"]}]
+    loaders = []
+    if map_loaders:
+        subjects.append({"id": "map-loader-users", "usernames": list(map_loaders)})
+        loaders.append("map-loader-users")
+    if map_loader_certs:
+        subjects.append({"id": "map-loader-certs", "cert_common_names": list(map_loader_certs)})
+        loaders.append("map-loader-certs")
+    if loaders:
+        rules.append({"id": "map-load", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+                      "key_exprs": [f"{base}/{protocol.KEY_MAP_LOAD}"]})
+        policies.append({"id": "map-loaders", "rules": ["map-load"], "subjects": loaders})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 _zenoh_log_started = False
@@ -446,7 +547,7 @@ class Bus:
         """
         _maybe_enable_zenoh_log()
         try:
-            session = zenoh.open(zenoh_config(zcfg))  # zenoh_config can raise on a bad endpoint
+            session = zenoh.open(zenoh_config(zcfg, robot_id, prefix))  # can raise on a bad endpoint
         except zenoh.ZError as exc:
             raise BusError(f"cannot open zenoh session ({zcfg.mode}): {_short(exc)}") from None
         return cls(session, robot_id, zcfg.key_prefix if prefix is None else prefix)

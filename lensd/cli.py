@@ -268,6 +268,14 @@ def _register_optional(sub, map_sub) -> None:
     demo.add_arguments(sub)
     daemon.add_arguments(sub, map_sub)
     watch.add_arguments(sub)
+    _register_install(sub)
+
+
+def _register_install(sub) -> None:
+    """``lensd install`` / ``lensd uninstall`` (lensd/install.py)."""
+    from lensd import install
+
+    install.add_arguments(sub)
 
 
 def main(argv=None) -> int:

@@ -246,6 +246,79 @@ class TrackConfig:
     lost_after_s: float = field(default=5.0, metadata=_c(_positive))
 
 
+def _path(v: str) -> str | None:
+    if v and not os.path.isabs(os.path.expanduser(v)):
+        return "must be an absolute path (or start with ~), or empty"
+    return None
+
+
+def _names(v: tuple[str, ...]) -> str | None:
+    for name in v:
+        if not name or name != name.strip() or ":" in name:
+            return f"{show_value(name)} must be a non-empty name without ':' or surrounding spaces"
+    return None
+
+
+@dataclass(frozen=True)
+class TlsConfig:
+    """zenoh's TLS for ``tls/`` endpoints (``transport/link/tls``): PEM file paths.
+
+    A listener needs ``listen_certificate`` + ``listen_private_key``; with
+    ``enable_mtls`` it also demands a client certificate signed by
+    ``root_ca_certificate``, and a certificate's common name is what
+    ``zenoh.access.map_loader_certs`` names. A connecting side checks the other
+    end against ``root_ca_certificate`` and, for mutual TLS, presents
+    ``connect_certificate`` + ``connect_private_key``.
+    """
+
+    root_ca_certificate: str = field(default="", metadata=_c(_path))
+    listen_certificate: str = field(default="", metadata=_c(_path))
+    listen_private_key: str = field(default="", metadata=_c(_path))
+    connect_certificate: str = field(default="", metadata=_c(_path))
+    connect_private_key: str = field(default="", metadata=_c(_path))
+    enable_mtls: bool = field(default=False, metadata=_c())
+    verify_name_on_connect: bool = field(default=True, metadata=_c())
+
+    def files(self) -> dict[str, str]:
+        """The configured file keys and their paths (empty ones left out)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), str) and getattr(self, f.name)}
+
+
+@dataclass(frozen=True)
+class AuthConfig:
+    """zenoh's user/password authentication (``transport/auth/usrpwd``).
+
+    ``user`` + ``password_file`` are what this session presents when it connects
+    (the password is read from the file, so no secret sits in lensd.toml);
+    ``dictionary_file`` (lines ``user:password``) is what a listener accepts:
+    with it set, a session that presents no valid pair cannot connect.
+    """
+
+    user: str = field(default="", metadata=_c())
+    password_file: str = field(default="", metadata=_c(_path))
+    dictionary_file: str = field(default="", metadata=_c(_path))
+
+
+@dataclass(frozen=True)
+class AccessConfig:
+    """zenoh's access control on this session (``access_control``).
+
+    With ``enabled`` and no ``file``, lensd writes the rules itself (see
+    :func:`lensd.bus.access_control`): everyone it lets connect may subscribe and
+    query this robot's keys, only the users in ``map_loaders`` (zenoh usernames,
+    needs ``zenoh.auth.dictionary_file``) or certificates in ``map_loader_certs``
+    (common names, needs mutual TLS) may query ``map/load``, and nobody but this
+    daemon may publish, answer queries or declare liveliness under its keys.
+    ``file`` is a JSON5 file holding a zenoh ``access_control`` object used as it
+    is instead, for rules of your own.
+    """
+
+    enabled: bool = field(default=False, metadata=_c())
+    map_loaders: tuple[str, ...] = field(default=(), metadata=_c(_names))
+    map_loader_certs: tuple[str, ...] = field(default=(), metadata=_c(_names))
+    file: str = field(default="", metadata=_c(_path))
+
+
 @dataclass(frozen=True)
 class ZenohConfig:
     """How the daemon joins the zenoh network. See config/lensd.toml for the why of the defaults."""
@@ -257,6 +330,9 @@ class ZenohConfig:
     gossip: bool = field(default=True, metadata=_c())
     key_prefix: str = field(default="lensd", metadata=_c(_key_prefix))
     status_period_s: float = field(default=5.0, metadata=_c(_positive))
+    tls: TlsConfig = field(default_factory=TlsConfig)
+    auth: AuthConfig = field(default_factory=AuthConfig)
+    access: AccessConfig = field(default_factory=AccessConfig)
 
 
 @dataclass(frozen=True)
@@ -426,6 +502,68 @@ def _cross_check(cfg: Config, origins: Mapping[str, str]) -> None:
             "a client needs at least one endpoint to connect to (or zenoh.scouting = true)",
             origins.get("zenoh.connect") or origins.get("zenoh.mode"),
         )
+    _cross_check_security(z, origins)
+
+
+def _cross_check_security(z: ZenohConfig, origins: Mapping[str, str]) -> None:
+    """TLS, user/password and access-control keys that only make sense together,
+    and the files they name (readable by the user lensd runs as)."""
+
+    def where(key: str) -> str | None:
+        return origins.get("zenoh." + key) or origins.get("")
+
+    def need(key: str, value: object, why: str, blame: str) -> None:
+        raise ConfigError.bad_value("zenoh." + key, value, why, where(blame) or where(key))
+
+    t, a, acl = z.tls, z.auth, z.access
+    if z.mode != "client" and any(ep.startswith("tls/") for ep in z.listen):
+        for k in ("listen_certificate", "listen_private_key"):
+            if not getattr(t, k):
+                need(f"tls.{k}", "", "required to listen on a tls/ endpoint", "listen")
+    for side in ("listen", "connect"):
+        cert, key = getattr(t, f"{side}_certificate"), getattr(t, f"{side}_private_key")
+        if bool(cert) != bool(key):
+            missing = f"tls.{side}_private_key" if cert else f"tls.{side}_certificate"
+            need(missing, "", f"tls.{side}_certificate and tls.{side}_private_key go together", missing)
+    if t.enable_mtls and any(ep.startswith("tls/") for ep in z.connect) and not t.connect_certificate:
+        need("tls.connect_certificate", "", "required with tls.enable_mtls = true and a tls/ endpoint in zenoh.connect "
+             "(mutual TLS: this side shows its certificate too)", "tls.enable_mtls")
+    if t.enable_mtls and not t.root_ca_certificate:
+        need("tls.root_ca_certificate", "", "required with tls.enable_mtls = true (it signs the peers' certificates)", "tls.enable_mtls")
+    if bool(a.user) != bool(a.password_file):
+        missing = "auth.password_file" if a.user else "auth.user"
+        need(missing, "", "auth.user and auth.password_file go together", missing)
+    if acl.map_loaders and not a.dictionary_file:
+        need("access.map_loaders", list(acl.map_loaders),
+             "names zenoh users, so this robot must check them: set zenoh.auth.dictionary_file", "access.map_loaders")
+    if acl.map_loader_certs and not t.enable_mtls:
+        need("access.map_loader_certs", list(acl.map_loader_certs),
+             "names client certificates, which only mutual TLS checks: set zenoh.tls.enable_mtls = true", "access.map_loader_certs")
+    if acl.file and (acl.map_loaders or acl.map_loader_certs):
+        need("access.file", acl.file, "replaces the generated rules: put the map loaders in that file instead of access.map_loaders/map_loader_certs", "access.file")
+    if (acl.map_loaders or acl.map_loader_certs or acl.file) and not acl.enabled:
+        need("access.enabled", False, "must be true for access.map_loaders, map_loader_certs or file to take effect", "access.enabled")
+    files = {f"tls.{k}": v for k, v in t.files().items()}
+    files.update({f"auth.{k}": getattr(a, k) for k in ("password_file", "dictionary_file") if getattr(a, k)})
+    if acl.file:
+        files["access.file"] = acl.file
+    for key, path in files.items():
+        problem = file_problem(path)
+        if problem:
+            need(key, path, problem, key)
+
+
+def file_problem(path: str) -> str | None:
+    """Why the file at ``path`` (``~`` expanded) cannot be read by this process, or None."""
+    p = Path(path).expanduser()
+    try:
+        if not p.is_file():
+            return "does not exist" if not p.exists() else "is not a file"
+        with open(p, "rb"):
+            pass
+    except OSError as exc:
+        return f"cannot be read by uid {os.getuid()}: {exc.strerror or exc}"
+    return None
 
 
 def _set_dotted(table: dict[str, Any], key: str, value: object) -> None:
@@ -517,3 +655,52 @@ def with_overrides(cfg: Config, overrides: Mapping[str, object]) -> Config:
     out = _build(Config, base, "", origins)
     _cross_check(out, origins)
     return out
+
+
+def client_zenoh(
+    base: ZenohConfig | None = None,
+    connect: tuple[str, ...] | list[str] = (),
+    *,
+    scout: bool = False,
+    prefix: str | None = None,
+) -> ZenohConfig:
+    """The session a client of the robots opens (``lensd watch``, ``status``, ``map push``).
+
+    ``base`` is the ``[zenoh]`` section of a configuration file (``--config``), or
+    None for none. The client keeps its connecting side -- ``tls`` (CA, client
+    certificate, mutual TLS, name check) and ``auth`` (user, password file) -- and
+    its ``key_prefix``; it never listens and enforces no access rules (that is the
+    robot's and the router's job). It connects to ``connect`` if given, else to the
+    file's ``zenoh.connect``, else to the local daemon (:data:`DEFAULT_LISTEN`);
+    ``scout`` makes it a non-listening peer that finds robots by multicast instead.
+    Endpoints are checked like the file's (:class:`ConfigError`).
+    """
+    b = base or ZenohConfig()
+    eps = tuple(connect) or b.connect
+    for ep in eps:
+        problem = endpoint_problem(ep)
+        if problem:
+            raise ConfigError(f"--connect {ep!r} {problem}", key="--connect", value=ep)
+    pre = b.key_prefix if prefix is None else prefix
+    problem = _key_prefix(pre)
+    if problem:
+        raise ConfigError(f"--prefix {pre!r} {problem}", key="--prefix", value=pre)
+    tls = TlsConfig(
+        root_ca_certificate=b.tls.root_ca_certificate,
+        connect_certificate=b.tls.connect_certificate,
+        connect_private_key=b.tls.connect_private_key,
+        enable_mtls=b.tls.enable_mtls,
+        verify_name_on_connect=b.tls.verify_name_on_connect,
+    )
+    auth = AuthConfig(user=b.auth.user, password_file=b.auth.password_file)
+    if scout:
+        return ZenohConfig(mode="peer", listen=(), connect=eps, scouting=True, key_prefix=pre, tls=tls, auth=auth)
+    return ZenohConfig(mode="client", listen=(), connect=eps or (DEFAULT_LISTEN,), scouting=False, gossip=False,
+                       key_prefix=pre, tls=tls, auth=auth)
+
+
+def client_zenoh_from_file(path: str | Path | None, connect: tuple[str, ...] | list[str] = (), *,
+                           scout: bool = False, prefix: str | None = None) -> ZenohConfig:
+    """:func:`client_zenoh` on the ``[zenoh]`` section of the file at ``path`` (None: no file)."""
+    base = load_config(path).zenoh if path is not None else None
+    return client_zenoh(base, connect, scout=scout, prefix=prefix)

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, TextIO
 
 from lensd import protocol
-from lensd.config import DEFAULT_LISTEN, ConfigError, ZenohConfig, endpoint_problem, robot_id_problem
+from lensd.config import DEFAULT_LISTEN, ConfigError, ZenohConfig, client_zenoh_from_file, robot_id_problem
 
 EXIT_OK = 0
 EXIT_NO_REPLY = 1
@@ -324,20 +324,20 @@ def _bus_arguments(p: argparse.ArgumentParser) -> None:
         help=f"zenoh endpoint to connect to, repeatable (default {DEFAULT_LISTEN}, the daemon's default)",
     )
     p.add_argument("--scout", action="store_true", help="find robots by multicast scouting (peer mode) instead")
-    p.add_argument("--prefix", default="lensd", help="key prefix (default lensd)")
+    p.add_argument("--prefix", default=None, help="key prefix (default: the --config file's, else lensd)")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="a lensd.toml whose [zenoh] section (connect, tls, auth, key_prefix) this client uses")
 
 
 def client_config(args: argparse.Namespace) -> ZenohConfig:
-    """Client mode to the given endpoints (default: the local daemon), or a
-    non-listening peer with multicast scouting for ``--scout``."""
-    connect = tuple(args.connect or ())
-    for ep in connect:
-        problem = endpoint_problem(ep)
-        if problem:
-            raise ConfigError(f"--connect {ep!r} {problem}", key="--connect", value=ep)
-    if getattr(args, "scout", False):
-        return ZenohConfig(mode="peer", listen=(), connect=connect, scouting=True, key_prefix=args.prefix)
-    return ZenohConfig(mode="client", listen=(), connect=connect or (DEFAULT_LISTEN,), scouting=False, gossip=False, key_prefix=args.prefix)
+    """Client mode to the given endpoints (default: the ``--config`` file's
+    ``zenoh.connect``, else the local daemon), or a non-listening peer with multicast
+    scouting for ``--scout``; TLS and user/password from ``--config``
+    (:func:`lensd.config.client_zenoh`). Sets ``args.prefix`` to the prefix in force."""
+    zcfg = client_zenoh_from_file(getattr(args, "config", None), tuple(args.connect or ()),
+                                  scout=getattr(args, "scout", False), prefix=args.prefix)
+    args.prefix = zcfg.key_prefix
+    return zcfg
 
 
 def _robot_selector(robot: str) -> str:
