@@ -270,6 +270,44 @@ class PowerConfig:
     period_s: float = field(default=1.0, metadata=_c(_positive))
 
 
+def _ros_namespace(v: str) -> str | None:
+    from lensd.ros import namespace_problem
+
+    return namespace_problem(v)
+
+
+def _ros_topic(v: str) -> str | None:
+    from lensd.ros import topic_problem
+
+    return topic_problem(v)
+
+
+def _ros_node(v: str) -> str | None:
+    from lensd.ros import node_problem
+
+    return node_problem(v)
+
+
+def _ros_frame(v: str) -> str | None:
+    ok = re.fullmatch(r"[A-Za-z0-9_.-][A-Za-z0-9_/.-]{0,127}", v)
+    return None if ok else "must be 1 to 128 characters from A-Z a-z 0-9 _ / . -, not starting with '/' (a tf2 frame id)"
+
+
+@dataclass(frozen=True)
+class RosConfig:
+    """ROS 2 output over the same zenoh session (lensd.ros; needs the ``lensd[ros]`` extra)."""
+
+    enabled: bool = field(default=False, metadata=_c())
+    flavour: str = field(default="rmw_zenoh", metadata=_c(_choice("rmw_zenoh", "bridge")))
+    distro: str = field(default="jazzy", metadata=_c(_choice("humble", "jazzy", "kilted")))
+    domain_id: int = field(default=-1, metadata=_c(_int_range(-1, 232)))
+    namespace: str = field(default="", metadata=_c(_ros_namespace))
+    node_name: str = field(default="lensd", metadata=_c(_ros_node))
+    topic: str = field(default="lensd/pose", metadata=_c(_ros_topic))
+    diagnostics_topic: str = field(default="/diagnostics", metadata=_c(_ros_topic))
+    frame_id: str = field(default="map", metadata=_c(_ros_frame))
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole configuration. ``Config()`` alone is a valid one, save for robot_id."""
@@ -282,6 +320,7 @@ class Config:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     log: LogConfig = field(default_factory=LogConfig)
     power: PowerConfig = field(default_factory=PowerConfig)
+    ros: RosConfig = field(default_factory=RosConfig)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists), e.g. for ``lensd config --dump``."""
