@@ -268,6 +268,14 @@ def _register_optional(sub, map_sub) -> None:
     demo.add_arguments(sub)
     daemon.add_arguments(sub, map_sub)
     watch.add_arguments(sub)
+    _register_ros(sub)
+
+
+def _register_ros(sub) -> None:
+    """``lensd ros-echo`` (lensd.rosecho; rosbags is imported only when it runs)."""
+    from lensd import rosecho
+
+    rosecho.add_arguments(sub)
 
 
 def main(argv=None) -> int:
