@@ -68,6 +68,13 @@ class Output:
     def on_config(self, cfg: Config) -> None:
         """The configuration was reloaded (SIGHUP)."""
 
+    def on_bus(self, bus: Any) -> None:
+        """The daemon's bus is open (before the first status): declare what needs it."""
+
+    def status(self) -> dict[str, Any]:
+        """Fields this output adds to every status body (e.g. ``{"ros": {...}}``)."""
+        return {}
+
     def close(self) -> None:
         """The daemon stops."""
 
@@ -351,7 +358,17 @@ class Daemon:
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
             bus=self.bus.stats.as_dict() if self.bus is not None else {},
+            **self._outputs_status(),
         )
+
+    def _outputs_status(self) -> dict[str, Any]:
+        extra: dict[str, Any] = {}
+        for out in self.outputs:
+            try:
+                extra.update(out.status())
+            except Exception as e:  # noqa: BLE001 - an output must never stop the status
+                log.warning("output status failed", output=out.name, error=describe(e, 200))
+        return extra
 
     def _publish_status(self) -> None:
         body = self.status_body()
@@ -408,6 +425,7 @@ class Daemon:
         if self.cfg.map.allow_remote_load:
             b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
         self.token = b.liveliness_token()
+        self._each_output("on_bus", b)
 
     # -- maps ------------------------------------------------------------------------------
 

@@ -413,15 +413,16 @@ def diagnostic_level(status: Mapping[str, Any], previous_errors: int | None = No
     """(level, message) of a ``lensd.status/1`` body: OK while running with a map; WARN while
     starting, reloading or stopping, or when errors were counted since the last report
     (``previous_errors``: the ``errors`` counter then); ERROR while running without a map or
-    while the device is lost (``last_error`` "device lost: ...", until it is reopened)."""
+    while the device is lost (``device.state`` "lost", or ``last_error`` "device lost: ...",
+    until it is reopened)."""
     state = status.get("state")
     last = status.get("last_error") or ""
     errors = int((status.get("counters") or {}).get("errors", 0))
     if state == "running":
         if status.get("map") is None:
             return LEVEL_ERROR, "running without a map"
-        if last.startswith("device lost"):
-            return LEVEL_ERROR, last
+        if (status.get("device") or {}).get("state") == "lost" or last.startswith("device lost"):
+            return LEVEL_ERROR, last or "device lost"
         if previous_errors is not None and errors > previous_errors:
             return LEVEL_WARN, f"{errors - previous_errors} new error(s): {last}" if last else f"{errors - previous_errors} new error(s)"
         return LEVEL_OK, "localising"

@@ -428,3 +428,116 @@ def test_remote_map_load_refuses_garbage_with_the_reason(route, tmp_path):
     finally:
         rc, _, out = stop(p)
     assert rc == 0, out
+
+
+# --- ROS 2 output (lensd.ros, lensd.rosout) ----------------------------------------------------
+
+class _RawCollector:
+    """(key, payload, attachment) of every sample on a key expression, from the client's session."""
+
+    def __init__(self, bus: Bus, keyexpr: str):
+        self.got: list = []
+        self._sub = bus.session.declare_subscriber(keyexpr, lambda s: self.got.append(
+            (str(s.key_expr), s.payload.to_bytes(), None if s.attachment is None else s.attachment.to_bytes())))
+
+    def wait(self, until, timeout: float = 30.0) -> bool:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if until(list(self.got)):
+                return True
+            time.sleep(0.05)
+        return False
+
+
+def test_ros_output_of_a_running_daemon_is_decoded_by_rosbags(route, tmp_path):
+    """`lensd run` with [ros] on (rmw_zenoh, Jazzy, domain 0): diagnostics arrive on the rmw_zenoh
+    key with the 33-byte attachment and rosbags decodes them; the status says the output is on;
+    with no pose track on main yet, no pose is published (and the status says so)."""
+    from lensd import ros
+
+    d, map_a, _ = route
+    cfg = tmp_path / "ros.toml"
+    cfg.write_text('[ros]\nenabled = true\ndistro = "jazzy"\ndomain_id = 0\nnamespace = "/bot1"\n'
+                   '[zenoh]\nstatus_period_s = 0.5\n')
+    p, port, _ = start_daemon(d, tmp_path, robot="rosbot", extra=("--config", str(cfg)))
+    codec = ros.Codec(ros.load_typestore("jazzy"), "jazzy")
+    diag_key = f"0/diagnostics/diagnostic_msgs::msg::dds_::DiagnosticArray_/{codec.type_hash(ros.DIAGNOSTICS_TYPE)}"
+    try:
+        with connect_when_up(port) as bus:
+            raw = _RawCollector(bus, "0/**")
+            assert raw.wait(lambda g: len([x for x in g if x[0] == diag_key]) >= 2), raw.got
+            diags = [x for x in raw.got if x[0] == diag_key]
+            seqs = [ros.parse_attachment(att)[0] for _k, _p, att in diags]
+            assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+            m = codec.decode(diags[-1][1], ros.DIAGNOSTICS_TYPE)
+            kv = {v.key: v.value for v in m.status[0].values}
+            assert kv["map_id"] == map_a and kv["device_backend"] == "sim" and m.status[0].level == ros.LEVEL_OK
+            assert not [x for x in raw.got if "PoseWithCovarianceStamped" in x[0]]  # no track, no pose
+            (st,) = [r.decode() for r in bus.get("lensd/rosbot/status", timeout=3)]
+            assert st["ros"]["enabled"] and st["ros"]["diagnostics"] >= 2 and st["ros"]["pose_source"] is False
+            assert st["ros"]["pose_topic"] == "/bot1/lensd/pose"
+            tokens = {str(r.ok.key_expr) for r in bus.session.liveliness().get("@ros2_lv/0/**", timeout=2) if r.ok}
+            assert any(t.endswith("/NN/%/%bot1/lensd") for t in tokens)
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out
+    assert "ROS 2 output on" in out
+
+
+def test_ros_output_publishes_the_pose_a_track_hands_it(route, tmp_path):
+    """In process, with a stand-in pose track (an Output before the ROS output): one pose a bin
+    while tracking, none while lost, stamped with the wall clock; decoded by rosbags."""
+    import threading
+
+    from lensd import daemon, ros
+    from lensd.config import load_config
+    from lensd.rosout import RosOutput
+
+    class StandInTrack(daemon.Output):
+        """Every other bin 'lost'; otherwise the place's position, heading along +x."""
+        name = "track"
+        latest = None
+
+        def on_estimate(self, est, loaded):
+            lost = est.bin % 2 == 1 or est.position is None
+            self.latest = protocol.pose_body(status="lost" if lost else "tracking", position=None if lost else est.position,
+                                             covariance=None if lost else [0.5, 0.0, 0.0, 0.5], place=est.place,
+                                             map_id=est.map_id, heading=0.0, heading_var=0.1)
+
+    d, _map_a, _ = route
+    port = free_port()
+    cfg = load_config(None, {"robot_id": "posebot", "zenoh.listen": [f"tcp/127.0.0.1:{port}"], "map.file": str(d / "a.lensmap"),
+                             "map.dir": str(tmp_path / "maps"), "device.backend": "sim", "device.sim.source": "events",
+                             "device.sim.path": str(d / "query.npz"), "device.sim.speed": 10.0, "device.sim.loop": True,
+                             "ros.enabled": True, "ros.distro": "kilted", "ros.domain_id": 3})
+    track = StandInTrack()
+    rout = RosOutput(cfg.ros, cfg.robot_id, pose_source=lambda: track.latest)
+    dmn = daemon.Daemon(cfg, outputs=[track, rout])
+    th = threading.Thread(target=dmn.run, daemon=True)
+    th.start()
+    codec = ros.Codec(ros.load_typestore("kilted"), "kilted")
+    pose_key = f"3/lensd/pose/geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/{codec.type_hash(ros.POSE_TYPE)}"
+    try:
+        with connect_when_up(port) as bus:
+            raw = _RawCollector(bus, pose_key)
+            assert raw.wait(lambda g: len(g) >= 3)
+            t_now = time.time()
+            for _k, payload, att in raw.got:
+                seq, ts_ns, gid = ros.parse_attachment(att)
+                m = codec.decode(payload, ros.POSE_TYPE)
+                stamp = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+                assert abs(stamp - t_now) < 30 and m.header.frame_id == "map" and m.pose.covariance[35] == 0.1
+            assert [ros.parse_attachment(a)[0] for _k, _p, a in raw.got] == list(range(1, len(raw.got) + 1))
+            # the poses are the positions of the map's places, as the stand-in track passed them on
+            positions = {tuple(map(float, pl.position)) for pl in mapfile.load(d / "a.lensmap").places if pl.position}
+            got_xy = set()
+            for _k, payload, _a in raw.got:
+                pp = codec.decode(payload, ros.POSE_TYPE).pose.pose.position
+                got_xy.add((pp.x, pp.y))
+            assert got_xy and got_xy <= positions
+            st = dmn.status_body(rates={"bins_per_s": 0.0, "input_events_per_s": 0.0, "output_spikes_per_s": 0.0})
+            assert st["ros"]["pose"] >= 3 and st["ros"]["pose_skipped"] >= 1 and st["ros"]["pose_source"] is True
+    finally:
+        dmn.stop_requested.set()
+        th.join(timeout=10)
+    assert not th.is_alive()

@@ -458,3 +458,22 @@ def test_ros_echo_says_when_the_distro_does_not_match(pair, codecs):
     finally:
         stop.set()
         t.join()
+
+
+def test_daemon_hook_without_rosbags_stays_off_and_the_status_says_why(pair):
+    from lensd.rosout import RosOutput
+
+    robot, other, _ep = pair
+
+    def absent(distro: str):
+        raise missing_package("the ROS 2 output", "rosbags", "ros")
+
+    out = RosOutput(RosConfig(enabled=True), "r1", pose_source=lambda: {"status": "tracking", "position": [1, 2]},
+                    loader=absent)
+    out.on_bus(robot)
+    entry = out.status()["ros"]
+    assert entry["enabled"] is False and "pip install 'lensd[ros]'" in entry["reason"]
+    out.on_estimate(None, None)  # nothing to publish with, nothing raised
+    out.on_status(status())
+    assert not [r for r in other.session.liveliness().get("@ros2_lv/**", timeout=1.0) if r.ok]
+    out.close()
