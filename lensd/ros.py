@@ -696,7 +696,7 @@ class RosPublisher:
         hardware_id = f"{self.robot_id}/{dev.get('backend', 'none')}:{dev.get('name', '')}"
         data = self.codec.diagnostics_cdr(
             ros_time(self._clock_ns() if stamp_ns is None else stamp_ns), level,
-            f"{self.plan.node}: place recognition", message, hardware_id, diagnostic_values(status))
+            f"{self.plan.node}: place recognition ({self.robot_id})", message, hardware_id, diagnostic_values(status))
         return self._put("diagnostics", self._pub_diag, self.plan.diagnostics, data)
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -712,6 +712,17 @@ class RosPublisher:
                 pass
 
     close = undeclare
+
+
+def status_text(entry: Mapping[str, Any]) -> str:
+    """The ``ros`` entry of a status message in one line (``lensd status``)."""
+    if not entry.get("enabled"):
+        return f"off: {entry['reason']}" if entry.get("reason") else "off"
+    where = f"domain {entry.get('domain_id')}, " if entry.get("domain_id") is not None else ""
+    pose = (f"{entry.get('pose_topic')} {entry.get('pose', 0)} sent, {entry.get('pose_skipped', 0)} skipped (lost)"
+            if entry.get("pose_source", True) else f"{entry.get('pose_topic')} none (no pose track)")
+    return (f"{entry.get('flavour')} {entry.get('distro')}, {where}pose {pose}; "
+            f"{entry.get('diagnostics_topic')} {entry.get('diagnostics', 0)} sent; errors {entry.get('errors', 0)}")
 
 
 def disabled_status(reason: str | None) -> dict[str, Any]:

@@ -285,6 +285,10 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     c = msg.get("counters") or {}
     lines.append("counters   " + ", ".join(f"{k} {v}" for k, v in c.items()))
     lines.append(f"last error {msg.get('last_error') or '-'}")
+    if isinstance(msg.get("ros"), Mapping):  # the ROS 2 output (lensd.ros)
+        from lensd.ros import status_text
+
+        lines.append(f"ros 2      {status_text(msg['ros'])}")
     return lines
 
 

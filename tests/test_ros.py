@@ -477,3 +477,19 @@ def test_daemon_hook_without_rosbags_stays_off_and_the_status_says_why(pair):
     out.on_status(status())
     assert not [r for r in other.session.liveliness().get("@ros2_lv/**", timeout=1.0) if r.ok]
     out.close()
+
+
+def test_status_text_for_lensd_status():
+    from lensd.watch import render_status
+
+    off = ros.status_text({"enabled": False, "reason": "the ROS 2 output needs the optional package 'rosbags'"})
+    assert off.startswith("off: ") and "rosbags" in off
+    assert ros.status_text({"enabled": False, "reason": None}) == "off"
+    on = {"enabled": True, "flavour": "rmw_zenoh", "distro": "humble", "domain_id": 3, "pose_topic": "/lensd/pose",
+          "diagnostics_topic": "/diagnostics", "pose": 7, "pose_skipped": 2, "diagnostics": 4, "errors": 0,
+          "pose_source": True}
+    assert ros.status_text(on) == ("rmw_zenoh humble, domain 3, pose /lensd/pose 7 sent, 2 skipped (lost); "
+                                   "/diagnostics 4 sent; errors 0")
+    assert "none (no pose track)" in ros.status_text(dict(on, pose_source=False))
+    lines = render_status(dict(status(), robot_id="r1", ros=on))
+    assert lines[-1].startswith("ros 2      rmw_zenoh humble")
