@@ -125,7 +125,14 @@ class Reply:
         try:
             return str(protocol.decode(self.payload, protocol.SCHEMA_ERROR)["reason"])
         except protocol.ProtocolError:
-            return self.payload.decode("utf-8", "replace")
+            pass
+        try:  # zenoh's own error replies are plain text
+            text = self.payload.decode("utf-8")
+        except UnicodeDecodeError:
+            return f"an error reply lensd cannot read ({len(self.payload)} bytes, {self.encoding or 'no encoding'})"
+        if not text.isprintable():
+            return f"an error reply lensd cannot read ({len(self.payload)} bytes, {self.encoding or 'no encoding'})"
+        return text[:500]
 
 
 class Stats:

@@ -314,3 +314,29 @@ def test_status_report() -> None:
     assert "18250 events/s" in text and "errors 0" in text and "last error -" in text
     text = "\n".join(W.render_status(stamped(status_body(map=None, last_error="usb gone"), P.SCHEMA_STATUS)))
     assert "map        none" in text and "usb gone" in text
+
+
+# ----- the document's examples are what the decoder accepts -----------------------------------
+
+def _doc_examples():
+    import json
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    out = []
+    for block in re.findall(r"```\n(.*?)```", text, flags=re.S):
+        for chunk in re.split(r"\n\s*\n", block.strip()):
+            if chunk.lstrip().startswith("{") and '"schema"' in chunk and "..." not in chunk:
+                out.append(json.loads(chunk))
+    return out
+
+
+def test_every_full_example_in_the_protocol_document_decodes():
+    import msgpack
+
+    examples = _doc_examples()
+    assert len(examples) >= 5  # place, power, status, mapinfo, error at least
+    for msg in examples:
+        decoded = P.decode(msgpack.packb(msg, use_bin_type=True), msg["schema"])
+        assert decoded["schema"] == msg["schema"]

@@ -37,6 +37,16 @@ class EventSource:
     description: str = ""
     n_inputs: int | None = None
 
+    def sensor_extent(self) -> tuple[int, int] | None:
+        """(width, height) the sensor events need at least; None for input-index sources."""
+        if self.x is None or self.y is None:
+            return None
+        ext = getattr(self, "_extent", None)
+        if ext is None:
+            ext = (int(self.x.max()) + 1 if len(self.x) else 0, int(self.y.max()) + 1 if len(self.y) else 0)
+            object.__setattr__(self, "_extent", ext)
+        return ext
+
     def window(self, t0: int, t1: int):
         """Events in [t0, t1) of the (looped) stream, with times in stream time."""
         out_t, out_a, out_b = [], [], []
@@ -193,6 +203,11 @@ class SimDevice(Device):
     def load_map(self, m: "PlaceMap") -> None:
         inputs = m.shape[0]
         if self.source.idx is None:
+            ext = self.source.sensor_extent()
+            sw, sh = m.preprocessing.sensor_size
+            if ext is not None and (ext[0] > sw or ext[1] > sh):
+                raise DeviceMapError(f"map sensor {sw}x{sh} is smaller than the source's events "
+                                     f"(they reach {ext[0]}x{ext[1]}: {self.source.description or 'this source'})")
             front = FrontEnd.from_preprocessing(m.preprocessing)
             if front.n_inputs != inputs:
                 raise DeviceMapError(f"map input grid {front.input_shape} gives {front.n_inputs} inputs, network has {inputs}")
