@@ -380,7 +380,7 @@ class Token:
                 pass
 
 
-def zenoh_config(zcfg: ZenohConfig) -> zenoh.Config:
+def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None) -> zenoh.Config:
     """The zenoh.Config for a :class:`lensd.config.ZenohConfig`, every relevant key
     written explicitly (pitfall 4), via ``insert_json5`` on zenoh's own default config."""
     c = zenoh.Config()
@@ -390,6 +390,8 @@ def zenoh_config(zcfg: ZenohConfig) -> zenoh.Config:
     c.insert_json5("connect/endpoints", json.dumps(list(zcfg.connect)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.scouting)))
     c.insert_json5("scouting/gossip/enabled", json.dumps(bool(zcfg.gossip)))
+    if max_message_bytes is not None:
+        c.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
     return c
 
 
@@ -445,15 +447,19 @@ class Bus:
         _register_exit_guard(self)
 
     @classmethod
-    def open(cls, zcfg: ZenohConfig, robot_id: str | None = None, prefix: str | None = None) -> Bus:
+    def open(cls, zcfg: ZenohConfig, robot_id: str | None = None, prefix: str | None = None, *,
+             max_message_bytes: int | None = None) -> Bus:
         """Open a session as configured. ``prefix`` defaults to ``zcfg.key_prefix``.
+        ``max_message_bytes`` caps what zenoh itself will reassemble from the network
+        (zenoh's default is 1 GiB), so an oversize payload is dropped by the transport
+        before it costs memory.
 
         Raises :class:`BusError` (with zenoh's reason) if zenoh refuses: an endpoint
         already in use, nothing reachable for a client, a malformed endpoint.
         """
         _maybe_enable_zenoh_log()
         try:
-            session = zenoh.open(zenoh_config(zcfg))  # zenoh_config can raise on a bad endpoint
+            session = zenoh.open(zenoh_config(zcfg, max_message_bytes))  # can raise on a bad endpoint
         except zenoh.ZError as exc:
             raise BusError(f"cannot open zenoh session ({zcfg.mode}): {_short(exc)}") from None
         return cls(session, robot_id, zcfg.key_prefix if prefix is None else prefix)

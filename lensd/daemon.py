@@ -369,7 +369,10 @@ class Daemon:
     def _open_bus(self) -> None:
         from lensd.bus import Bus, QueryError
 
-        self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id)
+        # the largest thing the daemon accepts from the network is a map (when remote loads
+        # are on); anything larger is dropped by zenoh's transport before it is buffered
+        biggest = self.cfg.map.max_bytes if self.cfg.map.allow_remote_load else 0
+        self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id, max_message_bytes=max(biggest, 1 << 20) + (1 << 16))
         b = self.bus
         # express: a place message goes out at once, not batched with what follows
         self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
