@@ -242,9 +242,7 @@ def cmd_run(a) -> int:
     overrides = _run_overrides(a)
     cfg = load_config(a.config, overrides)  # ConfigError -> 78 in main()
     configure_logging(cfg.log.level, cfg.log.format)
-    from lensd.rosout import daemon_outputs
-
-    d = Daemon(cfg, a.config, overrides, outputs=daemon_outputs(cfg))  # ROS 2 output: pose_source to connect to the track
+    d = Daemon(cfg, a.config, overrides)
     signal.signal(signal.SIGTERM, lambda *_: d.stop_requested.set())
     signal.signal(signal.SIGINT, lambda *_: d.stop_requested.set())
     signal.signal(signal.SIGHUP, lambda *_: d.reload_requested.set())

@@ -68,12 +68,12 @@ class Output:
     def on_config(self, cfg: Config) -> None:
         """The configuration was reloaded (SIGHUP)."""
 
-    def on_bus(self, bus: Any) -> None:
-        """The daemon's bus is open (before the first status): declare what needs it."""
+    def on_bus(self, bus) -> None:
+        """The bus is open: declare publishers on it."""
 
-    def status(self) -> dict[str, Any]:
-        """Fields this output adds to every status body (e.g. ``{"ros": {...}}``)."""
-        return {}
+    def status(self) -> dict[str, Any] | None:
+        """A field for the status message, under the output's ``name`` (None: none)."""
+        return None
 
     def close(self) -> None:
         """The daemon stops."""
@@ -272,6 +272,10 @@ class Daemon:
         self.overrides = overrides or {}
         self.device_factory = device_factory
         self.outputs: list[Output] = list(outputs or [])
+        if cfg.ros.enabled and not any(o.name == "ros" for o in self.outputs):  # after the track: it reads its pose
+            from lensd.rosout import RosOutput
+
+            self.outputs.append(RosOutput.for_daemon(cfg, self.outputs))
         self.stop_requested = threading.Event()
         self.reload_requested = threading.Event()
         self.state = "starting"
@@ -358,17 +362,19 @@ class Daemon:
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
             bus=self.bus.stats.as_dict() if self.bus is not None else {},
-            **self._outputs_status(),
+            **self._output_status(),
         )
 
-    def _outputs_status(self) -> dict[str, Any]:
-        extra: dict[str, Any] = {}
-        for out in self.outputs:
+    def _output_status(self) -> dict[str, Any]:
+        out = {}
+        for o in self.outputs:
             try:
-                extra.update(out.status())
-            except Exception as e:  # noqa: BLE001 - an output must never stop the status
-                log.warning("output status failed", output=out.name, error=describe(e, 200))
-        return extra
+                st = o.status()
+            except Exception:  # noqa: BLE001 - status must go out whatever an output does
+                st = None
+            if st is not None:
+                out[o.name] = st
+        return out
 
     def _publish_status(self) -> None:
         body = self.status_body()
@@ -396,6 +402,7 @@ class Daemon:
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
         self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
         self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
+        self._each_output("on_bus", b)  # outputs declare their own publishers (the pose track)
 
         def on_status(params, payload):
             # built fresh, but without touching the rate snapshot the published status keeps
@@ -428,7 +435,6 @@ class Daemon:
         if self.cfg.map.allow_remote_load:
             b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
         self.token = b.liveliness_token()
-        self._each_output("on_bus", b)
 
     # -- maps ------------------------------------------------------------------------------
 

@@ -320,8 +320,8 @@ class PoseInput:
     def from_pose_body(cls, body: Mapping[str, Any], stamp_ns: int) -> PoseInput:
         """From a ``lensd.pose/1`` body (docs/protocol.md): ``status``, ``position``,
         ``covariance`` (the (x, y) block of its 2x2 or 4x4), ``place`` (along-route, in places);
-        and, where the track adds them, ``heading``/``heading_var`` and
-        ``along``/``along_var``. Without ``heading``, the direction of ``velocity`` (when the
+        and, where the track adds them, ``heading``/``heading_var``, ``along`` and its
+        variance (``along_var``, or the first entry of ``along_covariance``). Without ``heading``, the direction of ``velocity`` (when the
         robot moves) stands in for it."""
         pos = body.get("position")
         cov = body.get("covariance")
@@ -334,12 +334,16 @@ class PoseInput:
         if heading is None and vel is not None and math.hypot(float(vel[0]), float(vel[1])) > 1e-9:
             heading = math.atan2(float(vel[1]), float(vel[0]))
         along = body.get("along", body.get("place"))
+        along_var = body.get("along_var")
+        along_cov = body.get("along_covariance")  # (along, along velocity) 2x2, row-major
+        if along_var is None and along_cov:
+            along_var = along_cov[0]
         return cls(
             state=str(body.get("status", "lost")), stamp_ns=int(stamp_ns),
             x=None if pos is None else float(pos[0]), y=None if pos is None else float(pos[1]),
             cov_xy=cov_xy, heading=None if heading is None else float(heading),
             heading_var=_opt_float(body.get("heading_var")),
-            along=_opt_float(along), along_var=_opt_float(body.get("along_var")),
+            along=_opt_float(along), along_var=_opt_float(along_var),
         )
 
 

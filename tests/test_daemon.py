@@ -485,24 +485,35 @@ def test_ros_output_of_a_running_daemon_is_decoded_by_rosbags(route, tmp_path):
 
 
 def test_ros_output_publishes_the_pose_a_track_hands_it(route, tmp_path):
-    """In process, with a stand-in pose track (an Output before the ROS output): one pose a bin
-    while tracking, none while lost, stamped with the wall clock; decoded by rosbags."""
+    """In process, with a stand-in pose track (an Output named "track", shaped like the pose
+    track's: a ``last`` pose with ``t`` and ``body()``): the daemon adds the ROS output after
+    it; one pose a bin while tracking, none while lost, stamped with the wall clock; decoded
+    by rosbags."""
     import threading
+    from dataclasses import dataclass
 
     from lensd import daemon, ros
     from lensd.config import load_config
-    from lensd.rosout import RosOutput
+
+    @dataclass
+    class StandInPose:
+        t: float
+        fields: dict
+
+        def body(self):
+            return self.fields
 
     class StandInTrack(daemon.Output):
         """Every other bin 'lost'; otherwise the place's position, heading along +x."""
         name = "track"
-        latest = None
+        last = None
 
         def on_estimate(self, est, loaded):
             lost = est.bin % 2 == 1 or est.position is None
-            self.latest = protocol.pose_body(status="lost" if lost else "tracking", position=None if lost else est.position,
-                                             covariance=None if lost else [0.5, 0.0, 0.0, 0.5], place=est.place,
-                                             map_id=est.map_id, heading=0.0, heading_var=0.1)
+            self.last = StandInPose(est.bin_end_us / 1e6, protocol.pose_body(
+                status="lost" if lost else "tracking", position=None if lost else est.position,
+                covariance=None if lost else [0.5, 0.0, 0.0, 0.5], place=est.place, map_id=est.map_id,
+                heading=0.0, heading_var=0.1))
 
     d, _map_a, _ = route
     port = free_port()
@@ -510,9 +521,8 @@ def test_ros_output_publishes_the_pose_a_track_hands_it(route, tmp_path):
                              "map.dir": str(tmp_path / "maps"), "device.backend": "sim", "device.sim.source": "events",
                              "device.sim.path": str(d / "query.npz"), "device.sim.speed": 10.0, "device.sim.loop": True,
                              "ros.enabled": True, "ros.distro": "kilted", "ros.domain_id": 3})
-    track = StandInTrack()
-    rout = RosOutput(cfg.ros, cfg.robot_id, pose_source=lambda: track.latest)
-    dmn = daemon.Daemon(cfg, outputs=[track, rout])
+    dmn = daemon.Daemon(cfg, outputs=[StandInTrack()])
+    assert [o.name for o in dmn.outputs] == ["track", "ros"]
     th = threading.Thread(target=dmn.run, daemon=True)
     th.start()
     codec = ros.Codec(ros.load_typestore("kilted"), "kilted")
@@ -537,6 +547,7 @@ def test_ros_output_publishes_the_pose_a_track_hands_it(route, tmp_path):
             assert got_xy and got_xy <= positions
             st = dmn.status_body(rates={"bins_per_s": 0.0, "input_events_per_s": 0.0, "output_spikes_per_s": 0.0})
             assert st["ros"]["pose"] >= 3 and st["ros"]["pose_skipped"] >= 1 and st["ros"]["pose_source"] is True
+            assert st["ros"]["no_pose_bins"] == 0  # every bin's pose was that bin's
     finally:
         dmn.stop_requested.set()
         th.join(timeout=10)

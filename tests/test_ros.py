@@ -468,10 +468,10 @@ def test_daemon_hook_without_rosbags_stays_off_and_the_status_says_why(pair):
     def absent(distro: str):
         raise missing_package("the ROS 2 output", "rosbags", "ros")
 
-    out = RosOutput(RosConfig(enabled=True), "r1", pose_source=lambda: {"status": "tracking", "position": [1, 2]},
+    out = RosOutput(RosConfig(enabled=True), "r1", pose_source=lambda est: {"status": "tracking", "position": [1, 2]},
                     loader=absent)
     out.on_bus(robot)
-    entry = out.status()["ros"]
+    entry = out.status()
     assert entry["enabled"] is False and "pip install 'lensd[ros]'" in entry["reason"]
     out.on_estimate(None, None)  # nothing to publish with, nothing raised
     out.on_status(status())
@@ -493,3 +493,28 @@ def test_status_text_for_lensd_status():
     assert "none (no pose track)" in ros.status_text(dict(on, pose_source=False))
     lines = render_status(dict(status(), robot_id="r1", ros=on))
     assert lines[-1].startswith("ros 2      rmw_zenoh humble")
+
+
+def test_pose_source_reads_the_track_output_of_the_same_bin_only():
+    from types import SimpleNamespace
+
+    from lensd.rosout import pose_source_from
+
+    class Pose:
+        def __init__(self, t):
+            self.t = t
+
+        def body(self):
+            return {"status": "tracking", "position": [1.0, 2.0], "t": self.t}
+
+    track = SimpleNamespace(name="track", last=None)
+    outputs: list = [SimpleNamespace(name="other")]
+    src = pose_source_from(outputs)
+    est = SimpleNamespace(bin_end_us=5_000_000)
+    assert src(est) is None  # no track output yet
+    outputs.append(track)  # found at call time
+    assert src(est) is None  # no pose yet
+    track.last = Pose(4.0)
+    assert src(est) is None  # the previous bin's pose: not published as this one's
+    track.last = Pose(5.0)
+    assert src(est) == {"status": "tracking", "position": [1.0, 2.0], "t": 5.0}
