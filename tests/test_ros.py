@@ -518,3 +518,12 @@ def test_pose_source_reads_the_track_output_of_the_same_bin_only():
     assert src(est) is None  # the previous bin's pose: not published as this one's
     track.last = Pose(5.0)
     assert src(est) == {"status": "tracking", "position": [1.0, 2.0], "t": 5.0}
+
+
+def test_a_bad_ros_domain_id_turns_the_output_off_with_the_reason(pair):
+    robot, _other, _ep = pair
+    pub, entry = ros.open_output(robot, RosConfig(enabled=True), "r1", env={"ROS_DOMAIN_ID": "seven"})
+    assert pub is None and entry["enabled"] is False and "ROS_DOMAIN_ID='seven'" in entry["reason"]
+    pub, entry = ros.open_output(robot, RosConfig(enabled=True, domain_id=5), "r1", env={"ROS_DOMAIN_ID": "seven"})
+    assert pub is not None and entry["domain_id"] == 5  # the configured id wins over the environment
+    pub.undeclare()
