@@ -279,7 +279,7 @@ def cmd_push(a) -> int:
     if not replies:
         return _fail(f"no daemon {a.robot_id!r} answered map/load at {where} "
                      "(is it running there, with map.allow_remote_load on, and does its zenoh.access "
-                     "list you in map_loaders?)", EX_UNAVAILABLE)
+                     "let you load maps (map_loaders, map_loader_certs)?)", EX_UNAVAILABLE)
     r = replies[0]
     if not r.ok:
         return _fail(f"{a.robot_id} refused: {r.error_reason()}", EX_FAILURE)

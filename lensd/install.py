@@ -522,6 +522,11 @@ def _warn_unreachable(steps: Sequence[Step], user: bool, out: TextIO) -> None:
     unit = next(s for s in steps if s.kind == "file")
     text = (unit.content or b"").decode()
     for line in text.splitlines():
+        if line.startswith("ExecStart="):
+            exe = line.split("=", 1)[1].split()[0]
+            if exe.startswith(("/tmp/", "/var/tmp/")):
+                out.write(f"warning: {exe} is under a temporary directory, which the service cannot see "
+                          f"(PrivateTmp=yes): install lensd elsewhere (python3 -m venv /opt/lensd)\n")
         if line.startswith("BindReadOnlyPaths="):
             for p in line.split("=", 1)[1].split():
                 blocked = unreachable_by_others(p)

@@ -298,7 +298,7 @@ def test_status_and_map_push_from_a_config_file(pki: dict[str, Any], tmp_path: P
         assert "r1: map m1 loaded" in capsys.readouterr().out
         assert robot.loads == [m.read_bytes()]
         rc = cli.main(["map", "push", str(m), "r1", "--config", str(client_file("viewer")), "--timeout", "2"])
-        assert rc == 69 and "map_loaders" in capsys.readouterr().err
+        assert rc == 69 and "map_loader_certs" in capsys.readouterr().err
         assert len(robot.loads) == 1
         assert cli.main(["status", "r1", "--json", "--config", str(client_file("viewer")), "--timeout", "2"]) == 0
         assert json.loads(capsys.readouterr().out)["device"]["name"] == "stand-in"
