@@ -11,16 +11,14 @@ router configuration, config/zenoh-router.json5.
 from __future__ import annotations
 
 import datetime
-import io
 import ipaddress
 import json
 import random
-import re
 import socket
 import time
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import pytest
 
