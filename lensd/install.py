@@ -60,6 +60,27 @@ SYSTEM_ONLY_KEYS = frozenset({
 })
 
 
+# Settings newer than the oldest systemd the unit supports (245, JetPack 5): the version
+# that introduced each. The installer leaves them out for an older running systemd, which
+# would otherwise log "Unknown key name" at every daemon-reload.
+MIN_SYSTEMD = {"ProtectProc": 247}
+
+
+def systemd_version(run: Callable[[list[str]], str] | None = None) -> int | None:
+    """The running systemd's version (``systemctl --version``: "systemd 245 (...)"), or None."""
+    def _out(argv: list[str]) -> str:
+        try:
+            return subprocess.run(argv, capture_output=True, text=True, timeout=10).stdout
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    text = (run or _out)(["systemctl", "--version"])
+    parts = text.split()
+    if len(parts) >= 2 and parts[0] == "systemd" and parts[1].isdigit():
+        return int(parts[1])
+    return None
+
+
 class InstallError(OutputError):
     """A file or directory of the installation cannot be written or removed."""
 
@@ -165,12 +186,14 @@ class Layout:
                    f"{data}/doc/lensd/{DOC_NAME}", (f"{st}/lensd", f"{st}/lensd/maps", f"{cache}/lensd"), f"{st}/lensd/maps")
 
 
-def render_unit(template: str, command: Sequence[str], layout: Layout, home_paths: Sequence[str] = ()) -> str:
+def render_unit(template: str, command: Sequence[str], layout: Layout, home_paths: Sequence[str] = (),
+                systemd: int | None = None) -> str:
     """The unit for ``layout`` from the shipped template: ExecStart runs ``command``,
     Documentation= names the installed protocol document, a venv under a home
     directory gets ``ProtectHome=tmpfs`` + ``BindReadOnlyPaths=`` of ``home_paths``, and
     a user unit leaves out the settings a user manager cannot apply (and the comments
-    above them)."""
+    above them), and settings newer than ``systemd`` (the target's version, when known)
+    are left out with a comment saying so."""
     exec_start = " ".join(shlex.quote(c) for c in command) + f" run --config {layout.config}"
     out: list[str] = []
     comments: list[str] = []
@@ -197,6 +220,9 @@ def render_unit(template: str, command: Sequence[str], layout: Layout, home_path
             continue
         out.extend(comments)
         comments = []
+        if systemd is not None and systemd < MIN_SYSTEMD.get(key, 0):
+            out.append(f"# {key}= needs systemd {MIN_SYSTEMD[key]}; this one is {systemd}: left out")
+            continue
         if key == "ExecStart":
             line = f"ExecStart={exec_start}"
         elif key == "Documentation":
@@ -308,13 +334,16 @@ def _commands(root: str, layout: Layout, changed: bool, *, systemd: bool, user_m
 
 def plan_install(root: str = "/", *, user: bool = False, command: Sequence[str] | None = None,
                  home: str | None = None, systemd: bool | None = None, user_manager: bool | None = None,
-                 which: Callable[[str], str | None] = shutil.which) -> list[Step]:
-    """Every step of an install, with what each would do; nothing is touched."""
+                 which: Callable[[str], str | None] = shutil.which, target_systemd: int | None = None) -> list[Step]:
+    """Every step of an install, with what each would do; nothing is touched.
+    ``target_systemd``: the version the unit is for (installing on this system, the
+    running one: see :func:`cmd_install`); under ``--root`` it is not known."""
     layout = Layout.for_user(home) if user else Layout.system()
     command = list(command or lensd_command())
     homes = [] if user else runtime_paths(command)
+    version = target_systemd if root in ("", "/") else None
     steps = [
-        _file_step(root, layout.unit, render_unit(resource("unit"), command, layout, homes)),
+        _file_step(root, layout.unit, render_unit(resource("unit"), command, layout, homes, version)),
         _file_step(root, layout.config, render_config(resource("config"), layout), keep_existing=True),
     ]
     if layout.udev:
@@ -477,7 +506,7 @@ def cmd_install(a, out: TextIO | None = None) -> int:
     out = out or sys.stdout
     try:
         root = _root_arg(a)
-        steps = plan_install(root, user=a.user)
+        steps = plan_install(root, user=a.user, target_systemd=systemd_version() if root == "/" else None)
         where = "user unit" if a.user else "system service"
         out.write(f"lensd install: {where}{'' if root == '/' else ' under ' + root}{' (dry run: nothing is touched)' if a.dry_run else ''}\n")
         if not a.dry_run:

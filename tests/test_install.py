@@ -284,3 +284,14 @@ def test_shipped_files_are_packaged() -> None:
         assert I.resource(name) == (ROOT / in_tree).read_text()
     assert 'share/*' in (ROOT / "pyproject.toml").read_text()
     assert stat.S_ISLNK((share / "lensd.toml").lstat().st_mode)
+
+
+def test_settings_newer_than_the_target_systemd_are_left_out() -> None:
+    layout = I.Layout.system()
+    old = I.render_unit(I.resource("unit"), VENV_LENSD, layout, [], systemd=245)  # JetPack 5
+    assert not [line for line in old.splitlines() if line.startswith("ProtectProc")]
+    assert "# ProtectProc= needs systemd 247; this one is 245: left out" in old
+    new = I.render_unit(I.resource("unit"), VENV_LENSD, layout, [], systemd=249)  # JetPack 6
+    assert "ProtectProc=invisible" in new.splitlines()
+    assert I.systemd_version(lambda argv: "systemd 245 (245.4-4ubuntu3.24)\n+PAM +AUDIT\n") == 245
+    assert I.systemd_version(lambda argv: "") is None
