@@ -207,6 +207,78 @@ def cmd_map(a) -> int:
     return _fail(f"unknown map command {a.map_cmd!r}")
 
 
+# --- the Speck2f devkit: chip-config, devices, chip-check -------------------------------------
+
+def cmd_chip_config(a) -> int:
+    """``lensd map chip-config MAP [--json]``: the Speck2f configuration a map becomes."""
+    from lensd import mapfile
+    from lensd.devices import speck_config
+
+    m = mapfile.load(a.map)
+    try:
+        desc = speck_config.build_config(m, pass_sensor_events=not a.replay)
+    except speck_config.ChipConfigError as e:
+        return _fail(f"map {m.map_id} cannot go on Speck2f: {e}", 1)
+    desc["lensd"]["map_id"] = m.map_id
+    if a.json:
+        print(speck_config.to_json(desc, indent=None if a.compact else 1))
+    else:
+        print(f"map {m.map_id}: {m.shape[0]}-{m.shape[1]}-{m.shape[2]} on Speck2f")
+        print(speck_config.summary(desc))
+    return 0
+
+
+def cmd_devices(a) -> int:
+    """``lensd devices``: SynSense devkits on USB, and whether samna can drive them."""
+    from lensd.config import load_config
+    from lensd.devices import discovery
+
+    cfg = load_config(a.config) if a.config else load_config(None)
+    rep = discovery.report(cfg)
+    if a.json:
+        print(json.dumps(rep.as_dict(), indent=1))
+    else:
+        print(rep.describe())
+    return 0 if rep.devices else 1
+
+
+def cmd_chip_check(a) -> int:
+    """``lensd chip-check --map MAP --events FILE``: the chip against the software Speck."""
+    from lensd import mapfile
+    from lensd.config import load_config
+    from lensd.devices import chip_check
+    from lensd.events import read_events
+
+    cfg = load_config(a.config) if a.config else load_config(None)
+    m = mapfile.load(a.map)
+    ev = read_events(a.events)
+    rep = chip_check.run(cfg, m, ev, seconds=a.seconds)
+    print(json.dumps(rep, indent=1) if a.json else chip_check.describe(rep))
+    return 0 if rep["winner_agreement"] >= a.min_agreement else 1
+
+
+def add_speck_arguments(sub, map_sub) -> None:
+    x = map_sub.add_parser("chip-config", help="print the Speck2f configuration a map becomes (samna's field names)")
+    x.add_argument("map")
+    x.add_argument("--json", action="store_true", help="the whole configuration, weights included, as JSON")
+    x.add_argument("--compact", action="store_true", help="with --json: one line")
+    x.add_argument("--replay", action="store_true", help="as chip-check configures it (pass_sensor_events false)")
+    x.set_defaults(func=cmd_chip_config)
+    d = sub.add_parser("devices", help="list SynSense devkits on USB and whether samna can drive them")
+    d.add_argument("--config", help="TOML configuration (device.speck.vendor_ids)")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_devices)
+    c = sub.add_parser("chip-check", help="run recorded events through the devkit and the software Speck; compare")
+    c.add_argument("--map", required=True)
+    c.add_argument("--events", required=True, metavar="FILE")
+    c.add_argument("--config", help="TOML configuration (device.speck)")
+    c.add_argument("--seconds", type=float, default=None, help="only the first SECONDS of the recording")
+    c.add_argument("--min-agreement", type=float, default=0.9,
+                   help="exit 1 when the winning place agrees in fewer bins than this (default 0.9)")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_chip_check)
+
+
 # --- parser -------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -258,6 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--csv", metavar="FILE", help="frame order of --reference")
     mp.set_defaults(func=cmd_map)
     _register_optional(sub, ms)
+    add_speck_arguments(sub, ms)
     return p
 
 

@@ -204,13 +204,31 @@ class SimConfig:
     power_trace: str = field(default="", metadata=_c())
 
 
+def _usb_address(v: str) -> str | None:
+    if v == "" or re.fullmatch(r"[0-9]{1,3}:[0-9]{1,3}", v):
+        return None
+    return 'must be "" (any) or "BUS:ADDRESS" as lensd devices prints it, e.g. "4:55"'
+
+
+def _usb_ids(v: tuple[str, ...]) -> str | None:
+    if v and all(re.fullmatch(r"[0-9a-fA-F]{4}", x) for x in v):
+        return None
+    return 'must be a non-empty list of 4-digit hex USB vendor ids, e.g. ["337d"]'
+
+
 @dataclass(frozen=True)
 class SpeckConfig:
-    """The real Speck2f on USB."""
+    """The real Speck2f devkit on USB, through samna."""
 
-    serial: str = field(default="", metadata=_c())
+    # which devkit: the index among Speck2f devkits sorted by USB address, or BUS:ADDRESS
+    # (recorded samna serial numbers are empty, so they cannot tell boards apart)
+    index: int = field(default=0, metadata=_c(_int_range(0, 63)))
+    usb: str = field(default="", metadata=_c(_usb_address))
+    vendor_ids: tuple[str, ...] = field(default=("337d", "04b4", "152a"), metadata=_c(_usb_ids))
     power_monitor: bool = field(default=True, metadata=_c())
-    power_rate_hz: float = field(default=10.0, metadata=_c(_positive))
+    power_rate_hz: float = field(default=20.0, metadata=_c(_positive))
+    latency_ms: float = field(default=100.0, metadata=_c(_non_negative))
+    presence_poll_s: float = field(default=1.0, metadata=_c(_positive))
 
 
 @dataclass(frozen=True)
