@@ -252,7 +252,12 @@ def cmd_chip_check(a) -> int:
     cfg = load_config(a.config) if a.config else load_config(None)
     m = mapfile.load(a.map)
     ev = read_events(a.events)
-    rep = chip_check.run(cfg, m, ev, seconds=a.seconds)
+    from lensd.errors import LensdError
+
+    try:
+        rep = chip_check.run(cfg, m, ev, seconds=a.seconds)
+    except LensdError as e:  # no devkit, no samna, or it went away: say so (69)
+        return _fail(str(e), e.exit_code)
     print(json.dumps(rep, indent=1) if a.json else chip_check.describe(rep))
     return 0 if rep["winner_agreement"] >= a.min_agreement else 1
 

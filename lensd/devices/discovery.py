@@ -1,0 +1,143 @@
+"""Finding a Speck2f devkit: USB by vendor id (pyusb), samna present and real, and the
+``auto`` backend choice. ``lensd devices`` prints :func:`report`.
+
+SynSense publishes no product ids (337d:5bc9 is one unverified report), so devkits are
+matched by vendor id alone: 337d SynSense, 04b4 Cypress (the FX3 boot loader), 152a
+[doc 1a]; the list is ``device.speck.vendor_ids``. The pyusb backend and the samna probe
+are handed in, so tests need neither libusb nor samna.
+"""
+from __future__ import annotations
+
+import errno
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any, Callable
+
+from lensd.devices.speck import SamnaStatus, samna_status
+
+if TYPE_CHECKING:
+    from lensd.config import Config
+
+UDEV_RULE_PATH = "/etc/udev/rules.d/60-synsense.rules"
+UDEV_FIX = (
+    f"give your user the devkit with a udev rule: write to {UDEV_RULE_PATH} one line per vendor id,\n"
+    '  SUBSYSTEM=="usb", ATTR{idVendor}=="337d", MODE="0666"   (and the same for 04b4 and 152a),\n'
+    "  then: sudo udevadm control --reload-rules && sudo udevadm trigger, and replug the devkit"
+)
+LIBUSB_FIX = "install libusb 1.0 (Debian/Ubuntu/JetPack: sudo apt-get install libusb-1.0-0)"
+
+
+@dataclass
+class UsbDevice:
+    bus: int
+    address: int
+    vendor_id: str
+    product_id: str
+    product: str | None = None  # the product string, when it can be read
+    problem: str | None = None  # why the product string could not be read
+
+    def describe(self) -> str:
+        what = self.product or "(product string not readable)"
+        s = f"USB {self.bus}:{self.address}  {self.vendor_id}:{self.product_id}  {what}"
+        return s + (f"\n    {self.problem}" if self.problem else "")
+
+
+@dataclass
+class Report:
+    devices: list[UsbDevice] = field(default_factory=list)
+    usb_problem: str | None = None  # libusb missing, or listing failed
+    samna: SamnaStatus | None = None
+    vendor_ids: tuple[str, ...] = ()
+
+    @property
+    def permission_problem(self) -> bool:
+        return any(d.problem and "permission" in d.problem for d in self.devices)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "devices": [asdict(d) for d in self.devices],
+            "usb_problem": self.usb_problem,
+            "samna": None if self.samna is None else dict(asdict(self.samna), install_command=self.samna.install_command),
+            "vendor_ids": list(self.vendor_ids),
+            "udev_fix": UDEV_FIX if self.permission_problem else None,
+        }
+
+    def describe(self) -> str:
+        out = []
+        if self.usb_problem:
+            out.append(f"USB: {self.usb_problem}")
+        elif not self.devices:
+            out.append(f"USB: no SynSense devkit (vendor ids {', '.join(self.vendor_ids)}) is plugged in")
+        else:
+            out.append(f"USB: {len(self.devices)} SynSense device(s):")
+            out += ["  " + d.describe().replace("\n", "\n  ") for d in self.devices]
+        if self.permission_problem:
+            out.append(UDEV_FIX)
+        s = self.samna
+        if s is not None:
+            if s.state == "real":
+                out.append(f"samna: {s.detail}")
+            elif s.state == "loader":
+                out.append(f"samna: {s.detail}\n  install the real one: {s.install_command}")
+            else:
+                out.append(f"samna: not installed (the speck backend needs it): {s.install_command}")
+        return "\n".join(out)
+
+
+def _hex(v: int) -> str:
+    return f"{int(v):04x}"
+
+
+def list_usb(vendor_ids: tuple[str, ...], backend: Any = None) -> tuple[list[UsbDevice], str | None]:
+    """USB devices with one of ``vendor_ids``, and a problem string (libusb missing, or
+    listing failed) or None. ``backend`` is a pyusb backend (None: pyusb's default)."""
+    try:
+        import usb.core
+        import usb.util
+    except ImportError:
+        return [], "pyusb is not installed (pip install pyusb)"
+    ids = {v.lower() for v in vendor_ids}
+    try:
+        found = list(usb.core.find(find_all=True, backend=backend, custom_match=lambda d: _hex(d.idVendor) in ids))
+    except usb.core.NoBackendError:
+        return [], f"libusb is missing, so USB cannot be listed: {LIBUSB_FIX}"
+    except Exception as e:  # noqa: BLE001 - a USB stack failure is a finding, not a crash
+        return [], f"listing USB devices failed: {e}"
+    out = []
+    for d in sorted(found, key=lambda d: (int(d.bus or 0), int(d.address or 0))):
+        dev = UsbDevice(int(d.bus or 0), int(d.address or 0), _hex(d.idVendor), _hex(d.idProduct))
+        try:
+            dev.product = usb.util.get_string(d, d.iProduct) if d.iProduct else None
+        except usb.core.USBError as e:
+            if e.errno in (errno.EACCES, errno.EPERM) or "ccess" in str(e):
+                dev.problem = f"permission denied reading it (USB {dev.bus}:{dev.address}): see the udev rule below"
+            else:
+                dev.problem = f"cannot read its strings: {e}"
+        except (ValueError, NotImplementedError) as e:  # no language ids: usually no permission
+            dev.problem = f"permission denied reading it, or no string descriptors ({e}): see the udev rule below"
+        out.append(dev)
+    return out, None
+
+
+def report(cfg: "Config", *, usb_backend: Any = None,
+           samna_probe: Callable[[], SamnaStatus] = samna_status) -> Report:
+    ids = tuple(cfg.device.speck.vendor_ids)
+    devs, problem = list_usb(ids, usb_backend)
+    return Report(devices=devs, usb_problem=problem, samna=samna_probe(), vendor_ids=ids)
+
+
+def choose_auto(cfg: "Config", *, usb_backend: Any = None,
+                samna_probe: Callable[[], SamnaStatus] = samna_status) -> tuple[str, str]:
+    """``device.backend = "auto"``: ("speck", why) when a devkit is on USB and a real samna
+    is installed, else ("sim", why not). The reason is what the daemon logs."""
+    rep = report(cfg, usb_backend=usb_backend, samna_probe=samna_probe)
+    s = rep.samna
+    if rep.usb_problem:
+        return "sim", f"auto: no devkit seen ({rep.usb_problem})"
+    if not rep.devices:
+        return "sim", f"auto: no SynSense devkit on USB (vendor ids {', '.join(rep.vendor_ids)})"
+    d = rep.devices[0]
+    where = f"devkit {d.vendor_id}:{d.product_id} at USB {d.bus}:{d.address}"
+    if s is None or s.state != "real":
+        why = "samna is not installed" if s is None or s.state == "missing" else "the installed samna is PyPI's loader"
+        return "sim", f"auto: {where}, but {why} ({SamnaStatus('missing', '', '', '').install_command})"
+    return "speck", f"auto: {where} and samna {s.version or '(version unknown)'}"
