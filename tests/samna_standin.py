@@ -203,8 +203,10 @@ class Silicon:
             ev = self.o.sensor_window(self.t_done, t1)
             ts, xs, ys, ps = ev["t"], ev["x"], ev["y"], ev["p"]
         else:
-            due = [e for e in self.written if e.timestamp < t1]
-            self.written = [e for e in self.written if e.timestamp >= t1]
+            n = 0  # written in time order: the due ones are a prefix
+            while n < len(self.written) and self.written[n].timestamp < t1:
+                n += 1
+            due, self.written = self.written[:n], self.written[n:]
             ts = np.array([e.timestamp for e in due], np.int64)
             xs = np.array([e.x for e in due], np.int64)
             ys = np.array([e.y for e in due], np.int64)

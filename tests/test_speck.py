@@ -3,6 +3,7 @@ in; discovery against a stand-in pyusb backend; chip-check's comparison; samna d
 from __future__ import annotations
 
 import errno
+import itertools
 import types
 
 import numpy as np
@@ -42,8 +43,9 @@ def open_on(standin, clock, **kw):
 
 
 def soft_spikes(m, ev, upto_us):
-    ticks = iter(np.arange(0, 1e6, 1e3))
-    sim = SimDevice(source_from_events(ev, loop=False), clock=lambda: next(ticks))
+    src = source_from_events(ev, loop=False)
+    ticks = itertools.count(0.0, src.duration_us / 1e6)
+    sim = SimDevice(src, clock=lambda: next(ticks))
     sim.load_map(m)
     s, _ = sim.read(0.0)
     return s[s["t"] < upto_us]

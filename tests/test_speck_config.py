@@ -145,8 +145,9 @@ def test_stride_one_map_has_no_selection_core():
 
 def _run_both(m, ev):
     """Output spikes of the software Speck from the map, and from the configuration read back."""
-    ticks = itertools.count(0.0, 1e4)  # each look at the clock: 10 000 s later, so one read plays it all
-    sim = SimDevice(source_from_events(ev, loop=False), clock=lambda: next(ticks))
+    src = source_from_events(ev, loop=False)
+    ticks = itertools.count(0.0, src.duration_us / 1e6)  # each look at the clock: the whole recording later
+    sim = SimDevice(src, clock=lambda: next(ticks))
     sim.load_map(m)
     a, _ = sim.read(0.0)
     lut, layers = read_back(build_config(m))

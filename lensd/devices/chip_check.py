@@ -62,8 +62,9 @@ def software_counts(m: "PlaceMap", ev: np.ndarray, n_bins: int) -> np.ndarray:
     whole second."""
     from lensd.devices.sim import SimDevice, source_from_events
 
-    ticks = itertools.count(0.0, 1e6)  # a clock that jumps: each read plays what is left
-    dev = SimDevice(source_from_events(ev, loop=False), clock=lambda: next(ticks))
+    src = source_from_events(ev, loop=False)
+    ticks = itertools.count(0.0, src.duration_us / 1e6)  # a clock that jumps: one read plays it all
+    dev = SimDevice(src, clock=lambda: next(ticks))
     dev.load_map(m)
     parts = []
     while not dev.finished:
