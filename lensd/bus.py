@@ -125,7 +125,14 @@ class Reply:
         try:
             return str(protocol.decode(self.payload, protocol.SCHEMA_ERROR)["reason"])
         except protocol.ProtocolError:
-            return self.payload.decode("utf-8", "replace")
+            pass
+        try:  # zenoh's own error replies are plain text
+            text = self.payload.decode("utf-8")
+        except UnicodeDecodeError:
+            return f"an error reply lensd cannot read ({len(self.payload)} bytes, {self.encoding or 'no encoding'})"
+        if not text.isprintable():
+            return f"an error reply lensd cannot read ({len(self.payload)} bytes, {self.encoding or 'no encoding'})"
+        return text[:500]
 
 
 class Stats:
@@ -373,7 +380,7 @@ class Token:
                 pass
 
 
-def zenoh_config(zcfg: ZenohConfig) -> zenoh.Config:
+def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None) -> zenoh.Config:
     """The zenoh.Config for a :class:`lensd.config.ZenohConfig`, every relevant key
     written explicitly (pitfall 4), via ``insert_json5`` on zenoh's own default config."""
     c = zenoh.Config()
@@ -383,6 +390,8 @@ def zenoh_config(zcfg: ZenohConfig) -> zenoh.Config:
     c.insert_json5("connect/endpoints", json.dumps(list(zcfg.connect)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.scouting)))
     c.insert_json5("scouting/gossip/enabled", json.dumps(bool(zcfg.gossip)))
+    if max_message_bytes is not None:
+        c.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
     return c
 
 
@@ -438,15 +447,19 @@ class Bus:
         _register_exit_guard(self)
 
     @classmethod
-    def open(cls, zcfg: ZenohConfig, robot_id: str | None = None, prefix: str | None = None) -> Bus:
+    def open(cls, zcfg: ZenohConfig, robot_id: str | None = None, prefix: str | None = None, *,
+             max_message_bytes: int | None = None) -> Bus:
         """Open a session as configured. ``prefix`` defaults to ``zcfg.key_prefix``.
+        ``max_message_bytes`` caps what zenoh itself will reassemble from the network
+        (zenoh's default is 1 GiB), so an oversize payload is dropped by the transport
+        before it costs memory.
 
         Raises :class:`BusError` (with zenoh's reason) if zenoh refuses: an endpoint
         already in use, nothing reachable for a client, a malformed endpoint.
         """
         _maybe_enable_zenoh_log()
         try:
-            session = zenoh.open(zenoh_config(zcfg))  # zenoh_config can raise on a bad endpoint
+            session = zenoh.open(zenoh_config(zcfg, max_message_bytes))  # can raise on a bad endpoint
         except zenoh.ZError as exc:
             raise BusError(f"cannot open zenoh session ({zcfg.mode}): {_short(exc)}") from None
         return cls(session, robot_id, zcfg.key_prefix if prefix is None else prefix)
@@ -489,14 +502,22 @@ class Bus:
         self._check_open()
         return self._track(Publisher(self, name, schema, serve_latest, express))
 
-    def queryable(self, name: str, handler: QueryHandler, *, maxsize: int = 16) -> Queryable:
+    def encode(self, schema: str, body: Mapping[str, Any], seq: int = 0) -> tuple[bytes, str]:
+        """A query reply from a message body: stamped with this bus's robot id, validated
+        and encoded — the one place replies are stamped, as :meth:`Publisher.put` is for
+        samples. Returns ``(payload, encoding)``, what a queryable handler returns."""
+        return protocol.encode(protocol.stamp(body, schema, self.robot_id or "", seq)), protocol.encoding_for(schema)
+
+    def queryable(self, name: str, handler: QueryHandler, *, maxsize: int = 16,
+                  max_payload: int | None = None) -> Queryable:
         """Serve ``<prefix>/<robot_id>/<name>`` with ``handler(params, payload)``.
 
         The handler runs on a worker thread, never on zenoh's. It returns
         ``(payload_bytes, encoding)`` to reply, None to send no reply, or raises:
         :class:`QueryError` for a refusal, anything else for a bug (logged with a
         traceback); either way the querier gets a ``lensd.error/1`` error reply.
-        Queries beyond ``maxsize`` waiting are refused oldest first with "busy".
+        Queries beyond ``maxsize`` waiting are refused oldest first with "busy". A query
+        payload over ``max_payload`` bytes is refused ("too_large") before it is copied.
         """
         self._check_open()
         key = self.key(name)
@@ -504,7 +525,10 @@ class Bus:
         def serve(query: zenoh.Query) -> None:
             try:
                 params = _params(query.parameters)
-                payload = query.payload.to_bytes() if query.payload is not None else None
+                zp = query.payload
+                if zp is not None and max_payload is not None and len(zp) > max_payload:
+                    raise QueryError(f"payload of {len(zp)} bytes is over the limit of {max_payload}", "too_large")
+                payload = zp.to_bytes() if zp is not None else None
                 result = handler(params, payload)
                 if result is not None:
                     data, encoding = result

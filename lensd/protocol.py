@@ -205,8 +205,8 @@ def _dict_of(valspec: Spec) -> Spec:
 
 def _power_source(value: Any, path: str) -> None:
     _str(value, path)
-    if value not in ("measured", "model") and not (value.startswith("replay:") and len(value) > 7):
-        raise ProtocolError(BAD_VALUE, f"expected measured, model or replay:<file>; got {value!r}", path)
+    if value not in ("speck", "model") and not (value.startswith("replay:") and len(value) > 7):
+        raise ProtocolError(BAD_VALUE, f"expected speck, model or replay:<file>; got {value!r}", path)
 
 
 Fields = Mapping[str, "tuple[Spec, bool]"]  # name -> (spec, required)
