@@ -310,3 +310,76 @@ def test_devkit_and_real_samna_means_speck_and_lists_what_it_found():
     assert name == "sim" and "loader" in why
     only = cfg(**{"device.speck.vendor_ids": ["152a"]})
     assert discovery.choose_auto(only, usb_backend=be, samna_probe=REAL)[0] == "sim"
+
+
+# --- the daemon on the stand-in devkit -----------------------------------------------------
+
+def test_daemon_on_the_standin_places_power_swap_unplug_and_return(tmp_path):
+    """``lensd run --device speck`` in process: the speck backend on the stand-in, handed in
+    as the daemon's device factory. Places and measured power on the bus, a map swap by
+    rename, an unplug (status: device lost) and the devkit coming back."""
+    import os
+    import threading
+
+    from test_daemon import Collector, free_port, places
+
+    from lensd import mapfile
+    from lensd.bus import Bus
+    from lensd.config import ZenohConfig
+    from lensd.daemon import Daemon
+
+    a, b = synthetic_map(), synthetic_map(features=8, places=4)
+    mapfile.save(a, tmp_path / "a.lensmap")
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    sam = StandinSamna(sensor=sensor_events(seconds=4, seed=2), speed=4.0)  # 4 device seconds a second
+    opened = []
+
+    def factory(c):
+        dev = SpeckDevice.open(c, samna=sam, clock=sam.clock)
+        opened.append(dev)
+        return dev
+
+    port = free_port()
+    bus = Bus.open(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), scouting=False))
+    c = Collector(bus, "lensd/sp1/**")
+    conf = load_config(None, {"robot_id": "sp1", "device.backend": "speck", "zenoh.listen": [f"tcp/127.0.0.1:{free_port()}"],
+                              "zenoh.connect": [f"tcp/127.0.0.1:{port}"], "map.file": str(tmp_path / "a.lensmap"),
+                              "map.dir": str(maps), "map.poll_s": 0.1, "zenoh.status_period_s": 0.3,
+                              "power.period_s": 0.25, "device.speck.presence_poll_s": 0.2})
+    dmn = Daemon(conf, device_factory=factory)
+    th = threading.Thread(target=dmn.run, daemon=True)
+    th.start()
+
+    def status(g, pred):
+        return any(k.endswith("/status") and pred(m) for k, m in g)
+
+    try:
+        assert c.wait(lambda g: sum(1 for p in places(g) if p["spikes"] > 0) >= 3, timeout=30)
+        assert {p["map_id"] for p in places(c.got)} == {a.map_id}
+        assert c.wait(lambda g: any(k.endswith("/power") for k, m in g), timeout=10)
+        pw = [m for k, m in c.got if k.endswith("/power")]
+        assert pw[0]["source"] == "speck"
+        assert pw[0]["tracks"] == pytest.approx({"io": 1e-4, "ram": 2e-4, "logic": 3e-4, "vddd": 4e-4, "vdda": 5e-4})
+        assert status(c.got, lambda m: m["device"]["backend"] == "speck" and m["device"]["state"] == "ok")
+        # a swap: the new map goes to the chip between two bins
+        mapfile.save(b, maps / ".b.tmp")
+        os.rename(maps / ".b.tmp", maps / "b.lensmap")
+        assert c.wait(lambda g: any(p["map_id"] == b.map_id for p in places(g)), timeout=30)
+        assert sam.handle.model.config["cnn_layers"][1]["dimensions"]["output_shape"]["feature_count"] == 8
+        # unplugged: the daemon says so and keeps publishing status
+        sam.unplug()
+        assert c.wait(lambda g: status(g, lambda m: m["device"].get("state") == "lost"
+                                       and "left the device list" in (m.get("last_error") or "")), timeout=30)
+        n = len(places(c.got))
+        sam.replug()
+        assert c.wait(lambda g: status(g, lambda m: m["device"].get("state") == "ok"
+                                       and "reopened" in (m.get("last_error") or "")), timeout=30)
+        assert c.wait(lambda g: len(places(g)) >= n + 3, timeout=30)  # localising again, on map b
+        assert places(c.got)[-1]["map_id"] == b.map_id
+    finally:
+        dmn.stop_requested.set()
+        th.join(timeout=10)
+        bus.close()
+    assert not th.is_alive()
+    assert len(opened) == 2 and opened[0]._closed
