@@ -139,5 +139,5 @@ def choose_auto(cfg: "Config", *, usb_backend: Any = None,
     where = f"devkit {d.vendor_id}:{d.product_id} at USB {d.bus}:{d.address}"
     if s is None or s.state != "real":
         why = "samna is not installed" if s is None or s.state == "missing" else "the installed samna is PyPI's loader"
-        return "sim", f"auto: {where}, but {why} ({SamnaStatus('missing', '', '', '').install_command})"
+        return "sim", f"auto: {where}, but {why} ({(s or SamnaStatus('missing', '', '', '')).install_command})"
     return "speck", f"auto: {where} and samna {s.version or '(version unknown)'}"

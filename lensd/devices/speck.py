@@ -55,8 +55,11 @@ class SamnaStatus:
 
     @property
     def install_command(self) -> str:
-        pin = f"=={self.version}" if self.version else ""
-        return f"pip install --force-reinstall 'samna{pin}' --index-url {SAMNA_INDEX}"
+        """The one command that installs the real samna (over PyPI's loader, if that is there)."""
+        if self.state == "loader":
+            pin = f"=={self.version}" if self.version else ""
+            return f"pip install --force-reinstall 'samna{pin}' --index-url {SAMNA_INDEX}"
+        return f"pip install samna --index-url {SAMNA_INDEX}"
 
 
 _NATIVE = (".so", ".pyd", ".dylib")
@@ -107,7 +110,7 @@ def import_samna(status: SamnaStatus | None = None):
     st = status or samna_status()
     if st.state == "missing":
         raise MissingPackageError("the speck backend needs SynSense's samna, which is not installed: "
-                                  + SamnaStatus("missing", "", "", "").install_command)
+                                  + st.install_command)
     if st.state == "loader":
         raise MissingPackageError(f"{st.detail}; lensd will not run pip inside the daemon. Install the real "
                                   f"package once: {st.install_command}")

@@ -104,6 +104,25 @@ def slow_clock_hz(m: "PlaceMap", tick_us: int = 1000) -> float | None:
     return None
 
 
+def behaviour_notes(m: "PlaceMap") -> list[str]:
+    """Where the chip may not do what the software Speck does, for this map [UNC]: said in
+    the configuration's notes, measured by ``lensd chip-check``."""
+    out = []
+    for layer in m.chip.layers:
+        if not np.size(layer.w) or not np.size(layer.thr):
+            continue
+        w, thr = int(np.abs(np.asarray(layer.w, np.int64)).max()), int(np.asarray(layer.thr).min())
+        if w > thr:
+            # [DOC sinabs dangers.md] MultiSpike (several spikes at once, as the software Speck)
+            # matched the chip best "empirically"; not documented as the chip's rule [UNC]
+            out.append(f"layer '{layer.name}': one input can carry a neuron past more than one threshold "
+                       f"(largest |weight| {w} > threshold {thr}); the software Speck then fires several spikes at "
+                       "once, as sinabs finds the chip does; lensd chip-check measures it")
+    if m.preprocessing.hot_pixel_hz:
+        out.append("the chip's hot-pixel filter is its own (dvs_filter), not the software Speck's running rate")
+    return out
+
+
 def kernel_from_dense(w: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """Dense weights (out, W*H) on a (W, H) grid, input index y*W + x (as
     :class:`lensd.events.FrontEnd` numbers inputs) -> a kernel (out, 1, kx, ky) in
@@ -216,6 +235,7 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
             raise ChipConfigError(f"layer '{c['name']}': the fit check's shape {s} differs from the configuration's")
         cores.append(fit.cores[c["name"]])
 
+    notes += behaviour_notes(m)
     slow = slow_clock_hz(m)
     cnn_layers = []
     for j, c in enumerate(chain):
