@@ -2,6 +2,7 @@
 in; discovery against a stand-in pyusb backend; chip-check's comparison; samna detection."""
 from __future__ import annotations
 
+import dataclasses
 import errno
 import itertools
 import types
@@ -286,30 +287,49 @@ class UsbBackend:
 
 
 REAL = lambda: SamnaStatus("real", "0.48.6", "/x/samna", "samna 0.48.6")  # noqa: E731
+NOBODY = lambda: []  # noqa: E731 - the real samna lists no devkit
 LOADER_ST = lambda: SamnaStatus("loader", "0.48.6", "/x/samna", "loader")  # noqa: E731
 
 
 def test_no_devices_means_sim_with_the_reason():
-    name, why = discovery.choose_auto(cfg(), usb_backend=UsbBackend([]), samna_probe=REAL)
+    name, why = discovery.choose_auto(cfg(), usb_backend=UsbBackend([]), samna_probe=REAL, samna_lister=NOBODY)
     assert name == "sim" and "no SynSense devkit" in why
+    assert "samna sees: no Speck2f devkit" in discovery.report(cfg(), usb_backend=UsbBackend([]), samna_probe=REAL,
+                                                               samna_lister=NOBODY).describe()
 
 
 def test_devkit_and_real_samna_means_speck_and_lists_what_it_found():
     be = UsbBackend([(4, 55, 0x337D, 0x5BC9, "Speck2f DevKit"), (1, 3, 0x046D, 0xC52B, "a mouse"),
                      (2, 7, 0x04B4, 0x00F3, None)])
-    rep = discovery.report(cfg(), usb_backend=be, samna_probe=REAL)
+    rep = discovery.report(cfg(), usb_backend=be, samna_probe=REAL, samna_lister=NOBODY)
     assert [(d.bus, d.address, d.vendor_id, d.product_id) for d in rep.devices] == [(2, 7, "04b4", "00f3"),
                                                                                   (4, 55, "337d", "5bc9")]
     assert rep.devices[1].product == "Speck2f DevKit"
     assert "permission denied" in rep.devices[0].problem and rep.permission_problem
     text = rep.describe()
     assert "60-synsense.rules" in text and "udevadm" in text and "USB 4:55" in text
-    name, why = discovery.choose_auto(cfg(), usb_backend=be, samna_probe=REAL)
+    name, why = discovery.choose_auto(cfg(), usb_backend=be, samna_probe=REAL, samna_lister=NOBODY)
     assert name == "speck" and "samna 0.48.6" in why
     name, why = discovery.choose_auto(cfg(), usb_backend=be, samna_probe=LOADER_ST)
     assert name == "sim" and "loader" in why
     only = cfg(**{"device.speck.vendor_ids": ["152a"]})
-    assert discovery.choose_auto(only, usb_backend=be, samna_probe=REAL)[0] == "sim"
+    assert discovery.choose_auto(only, usb_backend=be, samna_probe=REAL, samna_lister=NOBODY)[0] == "sim"
+
+
+def test_without_libusb_a_real_samnas_own_list_decides():
+    class NoLibusb(UsbBackend):
+        def enumerate_devices(self):
+            import usb.core
+
+            raise usb.core.NoBackendError("No backend available")
+
+    be = NoLibusb([])
+    rep = discovery.report(cfg(), usb_backend=be, samna_probe=LOADER_ST)
+    assert "libusb" in rep.usb_problem and "apt-get install libusb-1.0-0" in rep.describe()
+    assert discovery.choose_auto(cfg(), usb_backend=be, samna_probe=LOADER_ST)[0] == "sim"
+    name, why = discovery.choose_auto(cfg(), usb_backend=be, samna_probe=REAL,
+                                      samna_lister=lambda: ["Speck2fDevKit at USB 4:55"])
+    assert name == "speck" and "samna lists Speck2fDevKit at USB 4:55" in why
 
 
 # --- the daemon on the stand-in devkit -----------------------------------------------------
@@ -383,3 +403,30 @@ def test_daemon_on_the_standin_places_power_swap_unplug_and_return(tmp_path):
         bus.close()
     assert not th.is_alive()
     assert len(opened) == 2 and opened[0]._closed
+
+
+def test_hot_pixel_filter_gets_the_slow_clock_it_needs():
+    clock = FakeClock()
+    sam = StandinSamna(clock=clock)
+    dev = open_on(sam, clock)
+    m = synthetic_map()
+    dev.load_map(m)
+    assert sam.handle.io.slow_clk is False  # nothing needs it
+    m.preprocessing = dataclasses.replace(m.preprocessing, hot_pixel_hz=100.0)
+    dev.load_map(m)
+    f = sam.handle.model.config["dvs_filter"]
+    assert f["hot_pixel_filter_enable"] and f["threshold"] == 10  # 100 Hz at 10 Hz ticks
+    assert sam.handle.io.slow_clk is True and sam.handle.io.slow_clk_hz == 10
+
+
+def test_real_pyusb_lists_only_the_configured_vendors():
+    import usb.backend.libusb1
+
+    if usb.backend.libusb1.get_backend() is None:
+        pytest.skip("libusb 1.0 is not installed here (apt-get install libusb-1.0-0)")
+    ids = ("337d", "04b4", "152a")
+    devs, problem = discovery.list_usb(ids)
+    assert problem is None
+    assert all(d.vendor_id in ids for d in devs)  # on this project's machines: none at all
+    name, why = discovery.choose_auto(cfg(), samna_probe=LOADER_ST)
+    assert name == "sim" and why.startswith("auto: ")

@@ -47,6 +47,8 @@ class Report:
     usb_problem: str | None = None  # libusb missing, or listing failed
     samna: SamnaStatus | None = None
     vendor_ids: tuple[str, ...] = ()
+    samna_devkits: list[str] | None = None  # what the real samna lists, when it is real
+    samna_problem: str | None = None
 
     @property
     def permission_problem(self) -> bool:
@@ -58,6 +60,8 @@ class Report:
             "usb_problem": self.usb_problem,
             "samna": None if self.samna is None else dict(asdict(self.samna), install_command=self.samna.install_command),
             "vendor_ids": list(self.vendor_ids),
+            "samna_devkits": self.samna_devkits,
+            "samna_problem": self.samna_problem,
             "udev_fix": UDEV_FIX if self.permission_problem else None,
         }
 
@@ -76,6 +80,10 @@ class Report:
         if s is not None:
             if s.state == "real":
                 out.append(f"samna: {s.detail}")
+                if self.samna_problem:
+                    out.append(f"  {self.samna_problem}")
+                elif self.samna_devkits is not None:
+                    out.append("  samna sees: " + (", ".join(self.samna_devkits) or "no Speck2f devkit"))
             elif s.state == "loader":
                 out.append(f"samna: {s.detail}\n  install the real one: {s.install_command}")
             else:
@@ -118,20 +126,38 @@ def list_usb(vendor_ids: tuple[str, ...], backend: Any = None) -> tuple[list[Usb
     return out, None
 
 
-def report(cfg: "Config", *, usb_backend: Any = None,
-           samna_probe: Callable[[], SamnaStatus] = samna_status) -> Report:
+def samna_devkits() -> list[str]:
+    """The Speck2f devkits the real samna lists ("Speck2fDevKit at USB 4:55"); only called
+    once :func:`samna_status` said the installed samna is real."""
+    from lensd.devices.speck import import_samna, speck_devkits
+
+    return [f"{i.device_type_name} at USB {int(i.usb_bus_number)}:{int(i.usb_device_address)}"
+            for i in speck_devkits(import_samna())]
+
+
+def report(cfg: "Config", *, usb_backend: Any = None, samna_probe: Callable[[], SamnaStatus] = samna_status,
+           samna_lister: Callable[[], list[str]] = samna_devkits) -> Report:
     ids = tuple(cfg.device.speck.vendor_ids)
     devs, problem = list_usb(ids, usb_backend)
-    return Report(devices=devs, usb_problem=problem, samna=samna_probe(), vendor_ids=ids)
+    rep = Report(devices=devs, usb_problem=problem, samna=samna_probe(), vendor_ids=ids)
+    if rep.samna is not None and rep.samna.state == "real":
+        try:
+            rep.samna_devkits = list(samna_lister())
+        except Exception as e:  # noqa: BLE001 - samna's own failure is a finding
+            rep.samna_problem = f"samna cannot list devices: {e}"
+    return rep
 
 
-def choose_auto(cfg: "Config", *, usb_backend: Any = None,
-                samna_probe: Callable[[], SamnaStatus] = samna_status) -> tuple[str, str]:
+def choose_auto(cfg: "Config", *, usb_backend: Any = None, samna_probe: Callable[[], SamnaStatus] = samna_status,
+                samna_lister: Callable[[], list[str]] = samna_devkits) -> tuple[str, str]:
     """``device.backend = "auto"``: ("speck", why) when a devkit is on USB and a real samna
-    is installed, else ("sim", why not). The reason is what the daemon logs."""
-    rep = report(cfg, usb_backend=usb_backend, samna_probe=samna_probe)
+    is installed, else ("sim", why not). The reason is what the daemon logs. Where pyusb
+    cannot list USB (no system libusb) but samna is real, samna's own list decides."""
+    rep = report(cfg, usb_backend=usb_backend, samna_probe=samna_probe, samna_lister=samna_lister)
     s = rep.samna
     if rep.usb_problem:
+        if rep.samna_devkits:
+            return "speck", f"auto: samna lists {rep.samna_devkits[0]} (pyusb could not look: {rep.usb_problem})"
         return "sim", f"auto: no devkit seen ({rep.usb_problem})"
     if not rep.devices:
         return "sim", f"auto: no SynSense devkit on USB (vendor ids {', '.join(rep.vendor_ids)})"
