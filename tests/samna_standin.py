@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 import types
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 

@@ -26,7 +26,7 @@ from lensd.devices import speck_config
 from lensd.devices.base import (
     SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading,
 )
-from lensd.errors import MissingPackageError, UnavailableError, describe
+from lensd.errors import MissingPackageError, describe
 
 if TYPE_CHECKING:
     from lensd.config import Config, SpeckConfig
@@ -442,4 +442,4 @@ def power_means(evs: list) -> dict[str, float]:
 
 
 __all__ = ["SpeckDevice", "SamnaStatus", "samna_status", "import_samna", "find_devkit", "speck_devkits",
-           "spikes_from_samna", "dvs_to_events", "power_means", "UnavailableError"]
+           "spikes_from_samna", "dvs_to_events", "power_means"]

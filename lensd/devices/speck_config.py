@@ -395,7 +395,7 @@ def read_back(desc: dict[str, Any]) -> tuple[np.ndarray, list[ChipLayer]]:
     by_core = {c["core"]: c for c in desc["cnn_layers"]}
     ox, oy, cx, cy = d["origin"]["x"], d["origin"]["y"], d["cut"]["x"], d["cut"]["y"]
     px, py = d["pooling"]["x"], d["pooling"]["y"]
-    rx, ry = (cx - ox + 1) // px, (cy - oy + 1) // py
+    rx = (cx - ox + 1) // px  # pooled ROI width: the next core's row length
     ys, xs = np.mgrid[0:sh, 0:sw]
     inside = (xs >= ox) & (xs <= cx) & (ys >= oy) & (ys <= cy)
     lut = np.where(inside, ((ys - oy) // py) * rx + (xs - ox) // px, -1).astype(np.int64)
