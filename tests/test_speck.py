@@ -430,3 +430,11 @@ def test_real_pyusb_lists_only_the_configured_vendors():
     assert all(d.vendor_id in ids for d in devs)  # on this project's machines: none at all
     name, why = discovery.choose_auto(cfg(), samna_probe=LOADER_ST)
     assert name == "sim" and why.startswith("auto: ")
+
+
+def test_chip_check_with_samna_but_no_devkit_says_so():
+    sam = StandinSamna(devices=0)
+    with pytest.raises(chip_check.DeviceError, match="needs a Speck2f devkit.*no Speck2f devkit number 0") as e:
+        chip_check.run(cfg(), synthetic_map(), sensor_events(seconds=1),
+                       open_device=lambda c: SpeckDevice.open(c, samna=sam, pass_sensor_events=False))
+    assert e.value.exit_code == 69

@@ -396,6 +396,9 @@ def read_back(desc: dict[str, Any]) -> tuple[np.ndarray, list[ChipLayer]]:
     ox, oy, cx, cy = d["origin"]["x"], d["origin"]["y"], d["cut"]["x"], d["cut"]["y"]
     px, py = d["pooling"]["x"], d["pooling"]["y"]
     rx = (cx - ox + 1) // px  # pooled ROI width: the next core's row length
+    # events leave the DVS layer relative to its origin, pooled: the first core's input is
+    # the ROI (sinabs sizes it so [SRC dynapcnn.py, dvs_layer.py]; the reference doc names
+    # no other frame)
     ys, xs = np.mgrid[0:sh, 0:sw]
     inside = (xs >= ox) & (xs <= cx) & (ys >= oy) & (ys <= cy)
     lut = np.where(inside, ((ys - oy) // py) * rx + (xs - ox) // px, -1).astype(np.int64)
