@@ -56,6 +56,7 @@ from lensd.mapfile import Preprocessing
 # 8 puts the default route's 99th percentile (~29 events) near 232, like the Brisbane
 # frames' (~237); under 1% of pixels saturate.
 FRAME_SCALE = 8
+QUERY_PROFILES = ("random", "steady", "stop-and-go", "speed-change")
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,14 @@ class RouteConfig:
     reference_stops: int = 1
     query_stops: int = 2
     stop_s: float = 3.0
+    # How the query is driven (the mapping traverse keeps its random profile unless steady):
+    # "random" (speed targets in speed_range_mps, query_stops stops), "steady" (both drives at
+    # one constant speed, no stops), "stop-and-go" (the random profile with a stop every
+    # ~stop_every_s), "speed-change" (alternating half and double the reference's mean speed
+    # every speed_change_s, no stops).
+    query_profile: str = "random"
+    stop_every_s: float = 15.0
+    speed_change_s: float = 12.0
     lateral_offset_m: float = 0.4  # query relative to reference, towards the facades
     lateral_wobble_m: float = 0.1
     heading_offset_deg: float = 1.5  # query relative to reference
@@ -670,6 +679,8 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> 
     """
     if config.bin_us % config.step_us:
         raise ValueError("bin_us must be a multiple of step_us")
+    if config.query_profile not in QUERY_PROFILES:
+        raise ValueError(f"query_profile must be one of {QUERY_PROFILES}, got {config.query_profile!r}")
     root = np.random.SeedSequence(config.seed)
     s_world, s_ref, s_query, s_line, s_noise_ref, s_noise_q, s_camera = root.spawn(7)
     r_world, r_ref, r_query, r_line = (np.random.default_rng(x) for x in (s_world, s_ref, s_query, s_line))
@@ -677,14 +688,31 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> 
     steps_per_bin = config.bin_us // config.step_us
     n_ref_bins = max(1, int(round(config.duration_s * 1e6 / config.bin_us)))
     n_ref = n_ref_bins * steps_per_bin
-    v_ref = speed_profile(r_ref, n_ref, config, config.reference_stops)
+    profile = config.query_profile
+    if profile == "steady":
+        v_ref = np.full(n_ref, float(np.mean(config.speed_range_mps)))
+    else:
+        v_ref = speed_profile(r_ref, n_ref, config, config.reference_stops)
     m_ref = _motion(r_ref, v_ref, config, query=False)
     length = float(m_ref.s[-1] + v_ref[-1] * dt)
 
     # The query drives the same length at its own pace (in whole bins).
     lo = max(config.speed_range_mps[0], 0.5)
-    n_max = int((length / lo + config.query_stops * (config.stop_s + 3.0) + 2) / dt) + steps_per_bin
-    v_q = speed_profile(r_query, n_max, config, config.query_stops, stops_within_m=length)
+    n_stops = config.query_stops
+    if profile == "stop-and-go":
+        n_stops = max(n_stops, int(config.duration_s // max(config.stop_every_s, 1.0)))
+    if profile == "speed-change":
+        lo = max(0.5 * float(np.mean(v_ref)), 0.5)
+        n_stops = 0
+    n_max = int((length / lo + n_stops * (config.stop_s + 3.0) + 2) / dt) + steps_per_bin
+    if profile == "steady":
+        v_q = np.full(n_max, float(v_ref[0]))
+    elif profile == "speed-change":
+        seg = max(1, int(config.speed_change_s / dt))
+        factor = np.where((np.arange(n_max) // seg) % 2 == 0, 0.5, 2.0)
+        v_q = np.clip(_smooth(float(np.mean(v_ref)) * factor, 1.0 / dt), lo, None)
+    else:
+        v_q = speed_profile(r_query, n_max, config, n_stops, stops_within_m=length)
     s_q = np.cumsum(v_q * dt)
     steps = int(np.searchsorted(s_q, length)) + 1  # steps until the route's end is reached
     n_q_bins = min(max(1, -(-steps // steps_per_bin)), n_max // steps_per_bin)
