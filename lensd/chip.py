@@ -8,13 +8,19 @@ import numpy as np
 
 @dataclass
 class ChipNetwork:
-    """A LENS network as the Speck2f runs it: integers only.
+    """A place network as the Speck2f runs it: integers only, a chain of dense layers.
 
-    Weights are int8 (features x inputs, places x features); thresholds int16 per neuron;
-    ``vmin_*`` is the lower bound of the int16 membrane state; ``leak_*`` is subtracted from
-    every positive membrane state per slow-clock tick (0 = pure IAF). ``scale_*`` is the float
-    value of one weight step of that layer (float weight ~= int weight * scale), kept so that
-    a chip network can be compared to the float one it came from.
+    Weights are int8 (out x in); thresholds int16 per neuron; ``vmin`` is the lower bound of
+    the int16 membrane state; ``leak`` is subtracted from every positive membrane state per
+    slow-clock tick (0 = pure IAF). ``scale`` is the float value of one weight step of that
+    layer (float weight ~= int weight * scale), kept so that a chip network can be compared
+    to the float one it came from.
+
+    The paper's STDP model is two layers (feature, output) and is built from the ``*_feat``
+    / ``*_out`` fields, as before; any other chain (one layer or more) is built with
+    :meth:`from_layers` and then ``chain`` holds it, the ``*_feat`` fields mirroring its first
+    layer and the ``*_out`` fields its last (the place layer). Consumers that must not care
+    how many layers a map kind has iterate :attr:`layers`.
     """
 
     w_feat: np.ndarray  # int8 (F, I)
@@ -27,17 +33,34 @@ class ChipNetwork:
     leak_out: int = 0
     scale_feat: float = 1.0
     scale_out: float = 1.0
+    chain: tuple["ChipLayer", ...] | None = None
+
+    @classmethod
+    def from_layers(cls, layers) -> "ChipNetwork":
+        """A chip network of any chain of :class:`ChipLayer` (input side first, places last)."""
+        layers = tuple(layers)
+        if not layers:
+            raise ValueError("a chip network needs at least one layer")
+        for a, b in zip(layers, layers[1:]):
+            if b.w.shape[1] != a.w.shape[0]:
+                raise ValueError(f"layer '{b.name}' takes {b.w.shape[1]} inputs but '{a.name}' gives {a.w.shape[0]}")
+        first, last = layers[0], layers[-1]
+        return cls(first.w, last.w, first.thr, last.thr, first.vmin, last.vmin, first.leak, last.leak,
+                   first.scale, last.scale, chain=layers)
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        """(inputs, features, places)."""
-        return (int(self.w_feat.shape[1]), int(self.w_feat.shape[0]), int(self.w_out.shape[0]))
+        """(inputs, inputs of the place layer, places); for two layers (inputs, features, places)."""
+        ls = self.layers
+        return (int(ls[0].w.shape[1]), int(ls[-1].w.shape[1]), int(ls[-1].w.shape[0]))
 
     @property
     def layers(self) -> tuple["ChipLayer", ...]:
         """The network as a chain of dense integer layers, input side first. Every consumer
         that must not care how many layers a map kind has (the chip configuration, the fit
         check's layer names) reads this."""
+        if self.chain is not None:
+            return self.chain
         return (
             ChipLayer("feature", self.w_feat, self.thr_feat, self.vmin_feat, self.leak_feat, self.scale_feat),
             ChipLayer("output", self.w_out, self.thr_out, self.vmin_out, self.leak_out, self.scale_out),
@@ -48,7 +71,7 @@ class ChipNetwork:
 class ChipLayer:
     """One dense integer layer: ``w`` int8 (out, in), ``thr`` int16 (out,), the membrane's
     lower bound ``vmin``, the leak per slow-clock tick, and the float value of one weight step.
-    ``name`` matches the fit check's layer name (:func:`lens_layers`)."""
+    ``name`` matches the fit check's layer name (:func:`chain_layer_specs`)."""
 
     name: str
     w: np.ndarray
@@ -134,12 +157,12 @@ def run_frames(chip: ChipNetwork, counts: np.ndarray, steps: int = 50, carry: bo
     carries over from bin to bin, as on the chip; without, every bin starts from zero.
     """
     c = np.asarray(counts)
-    i_, f_, p_ = chip.shape
+    i_, _, p_ = chip.shape
     if c.ndim != 2 or c.shape[1] != i_:
         raise ValueError(f"expected counts of shape (N, {i_}), got {c.shape}")
     sp = SoftSpeck(chip)
     out = np.zeros((len(c), p_), np.int32)
-    w1 = sp._w1f
+    w1 = sp._wf[0]
     per_step = spread_counts(c, steps).astype(np.float32)  # (steps, N, I)
     drive = np.clip(per_step @ w1, -32768.0, 32767.0)  # (steps, N, F)
     for b in range(len(c)):
@@ -147,6 +170,20 @@ def run_frames(chip: ChipNetwork, counts: np.ndarray, steps: int = 50, carry: bo
             sp.reset()
         out[b] = _step_layers(sp, drive[:, b, :], np.arange(steps) + b * steps).sum(axis=0)
     return out
+
+
+def run_rates(chip: ChipNetwork, counts: np.ndarray) -> np.ndarray:
+    """The chain's rate model in float: per layer ``max(W x, 0) / thr`` on whole-bin counts.
+
+    What the integer dynamics approximate when a bin's drive is spread evenly (the
+    integer counts equal it within the quantisation bound, see the tests); used to check
+    the chip numerics and as a cheap float path for chain maps.
+    """
+    x = np.asarray(counts, dtype=np.float64)
+    for l in chip.layers:
+        x = np.maximum(x @ l.w.astype(np.float64).T, 0.0) / l.thr.astype(np.float64)
+    return x
+
 
 SPIKE_DTYPE = np.dtype([("t", "<i8"), ("place", "<u2")])
 
@@ -173,18 +210,17 @@ class SoftSpeck:
         self.chip = chip
         self.step_us = int(step_us)
         self.tick_us = int(tick_us)
-        i_, f_, p_ = chip.shape
-        self._w1f = chip.w_feat.astype(np.float32).T.copy()  # (I, F)
-        self._w2f = chip.w_out.astype(np.float32).T.copy()  # (F, P)
-        self._t1 = chip.thr_feat.astype(np.float32)
-        self._t2 = chip.thr_out.astype(np.float32)
-        self.n_inputs = i_
+        layers = chip.layers
+        self._wf = [l.w.astype(np.float32).T.copy() for l in layers]  # (in, out) per layer
+        self._tf = [l.thr.astype(np.float32) for l in layers]
+        self._vmin = [float(l.vmin) for l in layers]
+        self._leaks = [int(l.leak) for l in layers]
+        self.n_inputs = chip.shape[0]
         self.reset()
 
     def reset(self) -> None:
         # float32 holding integers: exact below 2**24, and the state is clamped to int16
-        self._v1 = np.zeros(self.chip.shape[1], np.float32)
-        self._v2 = np.zeros(self.chip.shape[2], np.float32)
+        self._v = [np.zeros(l.w.shape[0], np.float32) for l in self.chip.layers]
         self._last_step: int | None = None
         self.input_events = 0
         self.output_spikes = 0
@@ -211,7 +247,7 @@ class SoftSpeck:
         # All of a step's input charge at once: one gather and one segmented sum for the
         # whole call; the Python loop below only thresholds. float32 keeps the matmuls in
         # BLAS and is exact for these integer sums (|x| < 2**24).
-        drive = np.add.reduceat(self._w1f[idx], starts, axis=0)
+        drive = np.add.reduceat(self._wf[0][idx], starts, axis=0)
         np.clip(drive, -32768.0, 32767.0, out=drive)  # one step's input is int16 too
         fired = _step_layers(self, drive, step[starts])
         ks, ps = np.nonzero(fired)
@@ -230,46 +266,45 @@ class SoftSpeck:
 
 
 def _step_layers(sp: "SoftSpeck", drive: np.ndarray, step_index: np.ndarray) -> np.ndarray:
-    """The chip's integer dynamics, one time step at a time; output spikes (steps, P).
+    """The chip's integer dynamics, one time step at a time; place-layer spikes (steps, P).
 
-    ``drive`` (steps, F) is each step's summed input charge to the feature layer. Shared
-    by :class:`SoftSpeck` (events) and :func:`run_frames` (event counts), so the frame
-    path and the event path are one implementation of the chip's numerics.
+    ``drive`` (steps, F) is each step's summed input charge to the first layer; every later
+    layer of the chain is driven by the spikes of the one before it. Shared by
+    :class:`SoftSpeck` (events) and :func:`run_frames` (event counts), so the frame path and
+    the event path are one implementation of the chip's numerics, for any number of layers.
     """
-    c = sp.chip
-    v1, v2, w2, t1, t2 = sp._v1, sp._v2, sp._w2f, sp._t1, sp._t2
-    leaky = bool(c.leak_feat or c.leak_out)
-    vmin1, vmin2 = float(c.vmin_feat), float(c.vmin_out)
-    fired = np.zeros((len(drive), v2.size), np.float32)  # output spikes per step
-    n1 = np.empty_like(v1)
-    tmp1 = np.empty_like(v1)
-    tmp2 = np.empty_like(v2)
+    vs, ws, ts, vmins, leaks = sp._v, sp._wf, sp._tf, sp._vmin, sp._leaks
+    leaky = any(leaks)
+    last = len(vs) - 1
+    fired = np.zeros((len(drive), vs[-1].size), np.float32)  # place-layer spikes per step
+    ns = [np.empty_like(v) for v in vs]
+    tmps = [np.empty_like(v) for v in vs]
     for k in range(len(drive)):
         if leaky:
             s = int(step_index[k])
             if sp._last_step is not None:
                 gap = s - sp._last_step
-                sp._leak(v1, c.leak_feat, gap)
-                sp._leak(v2, c.leak_out, gap)
+                for v, lk in zip(vs, leaks):
+                    sp._leak(v, lk, gap)
             sp._last_step = s
-        # ufuncs with out= only: np.clip and np.where allocate and cost ~10 µs a call
-        v1 += drive[k]
-        np.maximum(v1, vmin1, out=v1)
-        np.minimum(v1, 32767.0, out=v1)  # the 16-bit state saturates
-        np.floor_divide(v1, t1, out=n1)
-        np.maximum(n1, 0.0, out=n1)  # v1 >= -thr, so only -1 needs lifting to 0
-        if not n1.any():
-            continue
-        np.multiply(n1, t1, out=tmp1)
-        v1 -= tmp1
-        v2 += n1 @ w2
-        np.maximum(v2, vmin2, out=v2)
-        np.minimum(v2, 32767.0, out=v2)
-        n2 = fired[k]
-        np.floor_divide(v2, t2, out=n2)
-        np.maximum(n2, 0.0, out=n2)
-        np.multiply(n2, t2, out=tmp2)
-        v2 -= tmp2
+        x = drive[k]
+        for j in range(len(vs)):
+            v = vs[j]
+            n = fired[k] if j == last else ns[j]
+            # ufuncs with out= only: np.clip and np.where allocate and cost ~10 us a call
+            if j == 0:
+                v += x
+            else:
+                v += x @ ws[j]
+            np.maximum(v, vmins[j], out=v)
+            np.minimum(v, 32767.0, out=v)  # the 16-bit state saturates
+            np.floor_divide(v, ts[j], out=n)
+            np.maximum(n, 0.0, out=n)  # v >= -thr, so only -1 needs lifting to 0
+            if j < last and not n.any():
+                break
+            np.multiply(n, ts[j], out=tmps[j])
+            v -= tmps[j]
+            x = n
     return fired
 
 
@@ -416,6 +451,38 @@ def check_fit(layers: list[LayerSpec], cores=SPECK2F_CORES) -> FitReport:
     return FitReport(fits=not problems, cores=dict(assignment) if not problems else {}, problems=problems, layers=layers)
 
 
+def chain_layer_specs(chip: ChipNetwork, preprocessing=None) -> list[LayerSpec]:
+    """The chip network's layers as Speck cores see them, one :class:`LayerSpec` per
+    :class:`ChipLayer` (same names), after the optional selection convolution: the first
+    layer's kernel covers the input grid, every later one is a 1x1 convolution over the
+    previous layer's channels."""
+    shape = sel = None
+    if preprocessing is not None:
+        shape = preprocessing.input_shape
+        if preprocessing.stride > 1:
+            rw, rh = preprocessing.roi_size
+            sel = (rw, rh, preprocessing.stride)
+    inputs = chip.shape[0]
+    if shape is None:
+        side = int(round(np.sqrt(inputs)))
+        shape = (side, side) if side * side == inputs else (inputs, 1)
+    w, h = shape
+    specs = []
+    if sel is not None:
+        specs.append(LayerSpec("selection", 1, sel[2], sel[2], 1, w, h))
+    for j, l in enumerate(chip.layers):
+        if j == 0:
+            specs.append(LayerSpec(l.name, 1, w, h, int(l.w.shape[0])))
+        else:
+            specs.append(LayerSpec(l.name, int(l.w.shape[1]), 1, 1, int(l.w.shape[0])))
+    return specs
+
+
+def check_chip_fit(chip: ChipNetwork, preprocessing=None) -> FitReport:
+    """Fits-on-chip check for any chip network: every layer of its chain on its own core."""
+    return check_fit(chain_layer_specs(chip, preprocessing))
+
+
 def check_network_fit(inputs: int, features: int, places: int, preprocessing=None) -> FitReport:
     """Fits-on-chip check for a LENS network with the map's preprocessing."""
     shape = sel = None
@@ -435,7 +502,7 @@ def run_events(chip: ChipNetwork, t: np.ndarray, idx: np.ndarray, n_bins: int, b
     daemon. Events are fed a few bins at a time to bound memory.
     """
     sp = SoftSpeck(chip, step_us=step_us)
-    out = np.zeros((n_bins, chip.shape[2]), np.int32)
+    out = np.zeros((n_bins, chip.shape[2]), np.int32)  # shape[2]: places
     t = np.asarray(t, dtype=np.int64)
     for b0 in range(0, n_bins, chunk_bins):
         a, b = np.searchsorted(t, [b0 * bin_us, (b0 + chunk_bins) * bin_us])

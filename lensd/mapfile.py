@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from lensd.chip import ChipNetwork
+from lensd.chip import ChipLayer, ChipNetwork
+from lensd.models import ChainNetwork, FloatLayer
 from lensd.network import LensNetwork
 
 
@@ -76,8 +77,9 @@ class Preprocessing:
 # --------------------------------------------------------------------------------------
 
 MAGIC = b"LENSMAP\x00"
-FORMAT_VERSION = 1
-SUPPORTED_VERSIONS: frozenset[int] = frozenset({1})
+FORMAT_VERSION = 1  # what the paper's two-layer STDP maps are written as (unchanged)
+CHAIN_FORMAT_VERSION = 2  # any other map kind: a named chain of layers (see _canonical_chain)
+SUPPORTED_VERSIONS: frozenset[int] = frozenset({1, 2})
 DEFAULT_MAX_BYTES = 64 * 2**20
 NEURON = "iaf"
 
@@ -133,7 +135,7 @@ class PlaceMap:
     compare :attr:`map_id` for equal content.
     """
 
-    network: LensNetwork
+    network: LensNetwork | ChainNetwork
     chip: ChipNetwork
     preprocessing: Preprocessing
     places: list[Place]
@@ -145,8 +147,13 @@ class PlaceMap:
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        """(inputs, features, places)."""
+        """(inputs, features, places); for a chain map, features = the place layer's inputs."""
         return self.network.shape
+
+    @property
+    def kind(self) -> str:
+        """The map kind: ``stdp`` (the paper's network) or a chain kind (:mod:`lensd.models`)."""
+        return self.network.kind if isinstance(self.network, ChainNetwork) else "stdp"
 
     @property
     def map_id(self) -> str:
@@ -301,6 +308,8 @@ def _canonical(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """
     if not isinstance(m, PlaceMap):
         raise MapError(f"expected a PlaceMap, got {type(m).__name__}")
+    if isinstance(m.network, ChainNetwork):
+        return _canonical_chain(m)
     net, chip = m.network, m.chip
     if not isinstance(net, LensNetwork):
         raise MapError(f"network must be a LensNetwork, got {type(net).__name__}")
@@ -418,7 +427,7 @@ def dumps(m: PlaceMap) -> bytes:
     header["arrays"] = table
     header["payload_nbytes"] = offset
     hb = _header_bytes(header)
-    body = _PREAMBLE.pack(MAGIC, FORMAT_VERSION, 0, len(hb)) + hb + b"".join(chunks)
+    body = _PREAMBLE.pack(MAGIC, header["format_version"], 0, len(hb)) + hb + b"".join(chunks)
     return body + hashlib.sha256(body).digest()
 
 
@@ -686,7 +695,10 @@ def loads(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> PlaceMap:
             f"hash mismatch: content sha256 {digest.hex()[:16]}... but the file records "
             f"{data[n - _HASH_BYTES:].hex()[:16]}... (corrupted)"
         )
-    return _from_header(header, memoryview(data)[header_end : header_end + payload_nbytes])
+    payload = memoryview(data)[header_end : header_end + payload_nbytes]
+    if version == CHAIN_FORMAT_VERSION:
+        return _from_header_chain(header, payload)
+    return _from_header(header, payload)
 
 
 def load(path: str | os.PathLike[str], *, max_bytes: int = DEFAULT_MAX_BYTES) -> PlaceMap:
@@ -714,7 +726,9 @@ def summary(m: PlaceMap) -> dict[str, Any]:
     inputs, features, places = m.shape
     return {
         "map_id": m.map_id,
-        "format_version": FORMAT_VERSION,
+        "format_version": header["format_version"],
+        "kind": m.kind,
+        "layers": [[l.name, int(l.w.shape[1]), int(l.w.shape[0])] for l in m.chip.layers],
         "shape": [inputs, features, places],  # (inputs, features, places), as PlaceMap.shape
         "neuron": NEURON,
         "places": places,
@@ -727,3 +741,254 @@ def summary(m: PlaceMap) -> dict[str, Any]:
         "training": header["training"],
         "calibration": header["calibration"],
     }
+
+
+# ----- format version 2: a chain of named layers (every map kind but the paper's) -----------------
+#
+# Same container as version 1 (preamble, JSON header, aligned payload, sha256). The header
+# differs in three keys: "kind" (the map kind), "architecture.layers" (the chain, input side
+# first, place layer last: name, inputs, outputs, and the chip layer's vmin, leak, scale) and
+# "cores" (layer name -> Speck2f core from the fit check, {} when it does not fit). Arrays are
+# "network/<layer>/w" f4 (out, in), "network/<layer>/thr" f4 (out,), "chip/<layer>/w" i1,
+# "chip/<layer>/thr" i2, and the calibration arrays as in version 1.
+
+_CHAIN_HEADER_KEYS = frozenset(
+    {
+        "format_version", "kind", "architecture", "network", "cores", "preprocessing", "places",
+        "matching", "training", "calibration", "source", "created", "payload_nbytes", "arrays",
+    }
+)
+_LAYER_KEYS = ("name", "inputs", "outputs", "vmin", "leak", "scale")
+_MAX_LAYERS = 8
+
+
+def _layer_name(name: object, where: str) -> str:
+    if not isinstance(name, str) or not 1 <= len(name) <= 32 or not all(ch.isalnum() or ch == "_" for ch in name):
+        raise MapError(f"{where}: layer names must be 1-32 letters, digits or '_', got {name!r:.40}")
+    if name == "selection":
+        raise MapError(f"{where}: 'selection' is the front end's layer name, not a network layer's")
+    return name
+
+
+def _pre_json(pre: Preprocessing) -> dict[str, Any]:
+    return {
+        "sensor_size": list(pre.sensor_size), "roi_origin": list(pre.roi_origin), "roi_cut": list(pre.roi_cut),
+        "stride": pre.stride, "pixel": list(pre.pixel), "bin_us": pre.bin_us, "hot_pixel_hz": pre.hot_pixel_hz,
+    }
+
+
+def _canonical_chain(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    from lensd.chip import check_chip_fit
+    from lensd.models import KINDS
+
+    net, chip = m.network, m.chip
+    if not isinstance(chip, ChipNetwork):
+        raise MapError(f"chip must be a ChipNetwork, got {type(chip).__name__}")
+    if net.kind not in KINDS or net.kind == "stdp":
+        raise MapError(f"unknown chain map kind {net.kind!r:.40} (known: {[k for k in KINDS if k != 'stdp']})")
+    fl, cl = list(net.layers), list(chip.layers)
+    if not 1 <= len(fl) <= _MAX_LAYERS:
+        raise MapError(f"a chain map has 1..{_MAX_LAYERS} layers, got {len(fl)}")
+    if len(fl) != len(cl):
+        raise MapError(f"inconsistent architecture: {len(fl)} float layers but {len(cl)} chip layers")
+    arrays: dict[str, np.ndarray] = {}
+    layers_h = []
+    names = set()
+    n_in = None
+    for j, (f, c) in enumerate(zip(fl, cl)):
+        if not isinstance(f, FloatLayer) or not isinstance(c, ChipLayer):
+            raise MapError(f"layer {j} must be a FloatLayer and a ChipLayer")
+        name = _layer_name(f.name, f"layer {j}")
+        if c.name != name:
+            raise MapError(f"layer {j}: float layer '{name}' but chip layer {c.name!r:.40}")
+        if name in names:
+            raise MapError(f"duplicate layer name '{name}'")
+        names.add(name)
+        w = f.w
+        if not isinstance(w, np.ndarray) or w.ndim != 2 or 0 in w.shape:
+            raise MapError(f"layer '{name}': weights must be a non-empty 2-D (out, in) array")
+        out_n, in_n = (int(x) for x in w.shape)
+        if n_in is not None and in_n != n_in:
+            raise MapError(f"inconsistent architecture: layer '{name}' takes {in_n} inputs, the layer before gives {n_in}")
+        n_in = out_n
+        arrays[f"network/{name}/w"] = _float32(f"network.{name}.w", w, (out_n, in_n))
+        arrays[f"network/{name}/thr"] = _float32(f"network.{name}.thr", f.thr, (out_n,))
+        arrays[f"chip/{name}/w"] = _integers(f"chip.{name}.w", c.w, (out_n, in_n), _I1)
+        arrays[f"chip/{name}/thr"] = _integers(f"chip.{name}.thr", c.thr, (out_n,), _I2)
+        layers_h.append({
+            "name": name, "inputs": in_n, "outputs": out_n,
+            "vmin": _int_scalar(f"chip.{name}.vmin", c.vmin, _INT16[0], _INT16[1]),
+            "leak": _int_scalar(f"chip.{name}.leak", c.leak, 0, _INT16[1]),
+            "scale": _float_scalar(f"chip.{name}.scale", c.scale, positive=True),
+        })
+    inputs, places = layers_h[0]["inputs"], layers_h[-1]["outputs"]
+    if not isinstance(m.calibration, dict):
+        raise MapError(f"calibration must be a dict, got {type(m.calibration).__name__}")
+    for key in sorted(m.calibration, key=str):
+        if not isinstance(key, str) or not key:
+            raise MapError(f"calibration names must be non-empty strings, got {key!r:.80}")
+        arrays[_CALIBRATION_PREFIX + key] = _float32(f"calibration[{key!r}]", m.calibration[key], (places,))
+    pre = _check_preprocessing(m.preprocessing, inputs)
+    place_list = _check_places(m.places, places)
+    if not isinstance(m.source, str):
+        raise MapError(f"source must be a string, got {type(m.source).__name__}")
+    for name in ("matching", "training"):
+        if not isinstance(getattr(m, name), dict):
+            raise MapError(f"{name} must be a dict, got {type(getattr(m, name)).__name__}")
+    fit = check_chip_fit(chip, pre)
+    header = {
+        "format_version": CHAIN_FORMAT_VERSION,
+        "kind": net.kind,
+        "architecture": {"inputs": inputs, "places": places, "neuron": NEURON, "layers": layers_h},
+        "network": {"input_scale": _float_scalar("network.input_scale", net.input_scale, positive=True),
+                    "params": _json_value("network.params", net.params)},
+        "cores": dict(sorted(fit.cores.items())) if fit.fits else {},
+        "preprocessing": _pre_json(pre),
+        "places": [_place_json(p) for p in place_list],
+        "matching": _json_value("matching", m.matching),
+        "training": _json_value("training", m.training),
+        "calibration": sorted(m.calibration),
+        "source": m.source,
+        "created": _check_created(m.created),
+    }
+    return header, arrays
+
+
+def _from_header_chain(header: Any, payload: memoryview) -> PlaceMap:
+    if not isinstance(header, dict):
+        raise MapError(f"header must be a JSON object, got {type(header).__name__}")
+    _only(header, _CHAIN_HEADER_KEYS, "")
+    version = _get(header, "format_version", "int", "")
+    if version != CHAIN_FORMAT_VERSION:
+        raise MapError(f"header format_version {version} disagrees with the preamble's {CHAIN_FORMAT_VERSION}")
+    kind = _get(header, "kind", "str", "")
+    arch = _section(header, "architecture", ("inputs", "places", "neuron", "layers"))
+    neuron = _get(arch, "neuron", "str", "architecture")
+    if neuron != NEURON:
+        raise MapError(f"unsupported neuron model {neuron!r:.40} (supported: {NEURON!r})")
+    layers_h = _get(arch, "layers", "list", "architecture")
+    if not 1 <= len(layers_h) <= _MAX_LAYERS:
+        raise MapError(f"header: architecture.layers must list 1..{_MAX_LAYERS} layers, got {len(layers_h)}")
+    calibration = _get(header, "calibration", "list", "")
+    for c in calibration:
+        if not isinstance(c, str) or not c:
+            raise MapError(f"header: calibration names must be non-empty strings, got {c!r:.80}")
+    if len(set(calibration)) != len(calibration):
+        raise MapError("header: duplicate calibration name")
+    specs = []
+    for j, lh in enumerate(layers_h):
+        where = f"architecture.layers[{j}]"
+        if not isinstance(lh, dict):
+            raise MapError(f"header: {where} must be of type dict, got {type(lh).__name__}")
+        _only(lh, _LAYER_KEYS, where)
+        name = _layer_name(_get(lh, "name", "str", where), where)
+        n_in, n_out = _get(lh, "inputs", "int", where), _get(lh, "outputs", "int", where)
+        if not (1 <= n_in <= 2**20 and 1 <= n_out <= 2**20):
+            raise MapError(f"header: {where}: inputs and outputs must be 1..{2**20}, got {n_in}, {n_out}")
+        specs.append((name, n_in, n_out, lh))
+    places = specs[-1][2]
+    if _get(arch, "inputs", "int", "architecture") != specs[0][1] or _get(arch, "places", "int", "architecture") != places:
+        raise MapError("inconsistent architecture: architecture.inputs/places disagree with the layer chain")
+    expected: dict[str, tuple[str, tuple[int, ...]]] = {}
+    for name, n_in, n_out, _ in specs:
+        expected[f"network/{name}/w"] = (_F4, (n_out, n_in))
+        expected[f"network/{name}/thr"] = (_F4, (n_out,))
+        expected[f"chip/{name}/w"] = (_I1, (n_out, n_in))
+        expected[f"chip/{name}/thr"] = (_I2, (n_out,))
+    for cname in calibration:
+        expected[_CALIBRATION_PREFIX + cname] = (_F4, (places,))
+    arrays = _read_table(header, payload, expected)
+    net_h = _section(header, "network", ("input_scale", "params"))
+    params = _get(net_h, "params", "dict", "network")
+    fl, cl = [], []
+    for name, _, _, lh in specs:
+        fl.append(FloatLayer(name, arrays[f"network/{name}/w"], arrays[f"network/{name}/thr"]))
+        cl.append(ChipLayer(name, arrays[f"chip/{name}/w"], arrays[f"chip/{name}/thr"],
+                            _get(lh, "vmin", "int", "layer"), _get(lh, "leak", "int", "layer"),
+                            float(_get(lh, "scale", "number", "layer"))))
+    pre_h = _section(header, "preprocessing",
+                     ("sensor_size", "roi_origin", "roi_cut", "stride", "pixel", "bin_us", "hot_pixel_hz"))
+    pre = Preprocessing(
+        sensor_size=_pair(pre_h, "sensor_size"), roi_origin=_pair(pre_h, "roi_origin"), roi_cut=_pair(pre_h, "roi_cut"),
+        stride=_get(pre_h, "stride", "int", "preprocessing"), pixel=_pair(pre_h, "pixel"),
+        bin_us=_get(pre_h, "bin_us", "int", "preprocessing"),
+        hot_pixel_hz=_get(pre_h, "hot_pixel_hz", "number", "preprocessing", optional=True),
+    )
+    place_list = _places_from_header(header)
+    try:
+        chip = ChipNetwork.from_layers(cl)
+    except ValueError as e:
+        raise MapError(f"inconsistent architecture: {e}") from None
+    m = PlaceMap(
+        network=ChainNetwork(kind, fl, float(_get(net_h, "input_scale", "number", "network")), params),
+        chip=chip,
+        preprocessing=pre,
+        places=place_list,
+        matching=_get(header, "matching", "dict", ""),
+        calibration={c: arrays[_CALIBRATION_PREFIX + c] for c in calibration},
+        training=_get(header, "training", "dict", ""),
+        source=_get(header, "source", "str", ""),
+        created=_get(header, "created", "str", ""),
+    )
+    canon, _ = _canonical(m)  # kind, finiteness, ranges, preprocessing/place consistency
+    cores = _get(header, "cores", "dict", "")
+    if cores != canon["cores"]:
+        raise MapError(f"header: cores {cores!r:.120} disagree with the fit check's {canon['cores']!r:.120}")
+    if m.preprocessing.hot_pixel_hz is not None:
+        m.preprocessing = replace(m.preprocessing, hot_pixel_hz=float(m.preprocessing.hot_pixel_hz))
+    return m
+
+
+def _places_from_header(header: dict[str, Any]) -> list[Place]:
+    places = []
+    for i, entry in enumerate(_get(header, "places", "list", "")):
+        where = f"places[{i}]"
+        if not isinstance(entry, dict):
+            raise MapError(f"header: {where} must be of type dict, got {type(entry).__name__}")
+        _only(entry, ("index", "name", "position"), where)
+        pos = _get(entry, "position", "list", where, optional=True)
+        numbers = pos is not None and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pos)
+        if pos is not None and (len(pos) != 2 or not numbers):
+            raise MapError(f"header: {where}.position must be a pair of numbers, got {pos!r:.80}")
+        places.append(Place(_get(entry, "index", "int", where), _get(entry, "name", "str", where, optional=True),
+                            None if pos is None else (float(pos[0]), float(pos[1]))))
+    return places
+
+
+def _read_table(header: dict[str, Any], payload: memoryview, expected: dict[str, tuple[str, tuple[int, ...]]]):
+    """The arrays the header's table lists, each checked against ``expected`` (name -> dtype, shape)."""
+    table = _get(header, "arrays", "dict", "")
+    for name in table:
+        if name not in expected:
+            raise MapError(f"header: unknown array '{name:.80}' (not in the architecture or calibration list)")
+    spans: list[tuple[int, int, str]] = []
+    out: dict[str, np.ndarray] = {}
+    for name, (dtype, shape) in expected.items():
+        if name not in table:
+            raise MapError(f"header: missing array '{name}'")
+        entry = table[name]
+        where = f"arrays.{name}"
+        if not isinstance(entry, dict):
+            raise MapError(f"header: key '{where}' must be of type dict, got {type(entry).__name__}")
+        _only(entry, ("dtype", "shape", "offset", "nbytes"), where)
+        if _get(entry, "dtype", "str", where) != dtype:
+            raise MapError(f"array '{name}': expected dtype {dtype}, got {entry['dtype']!r:.40}")
+        got_shape = _get(entry, "shape", "list", where)
+        if got_shape != list(shape):
+            raise MapError(f"inconsistent architecture: array '{name}' has shape {got_shape!r:.80}, the chain needs {list(shape)}")
+        offset = _get(entry, "offset", "int", where)
+        nbytes = _get(entry, "nbytes", "int", where)
+        want = math.prod(shape) * np.dtype(dtype).itemsize
+        if nbytes != want:
+            raise MapError(f"array '{name}': nbytes {nbytes} does not match its dtype and shape ({want})")
+        if offset < 0 or offset % _ALIGN:
+            raise MapError(f"array '{name}': offset {offset} is not a non-negative multiple of {_ALIGN}")
+        if offset + nbytes > len(payload):
+            raise MapError(f"array '{name}': bytes {offset}..{offset + nbytes} lie outside the {len(payload)}-byte payload")
+        spans.append((offset, offset + nbytes, name))
+        out[name] = np.frombuffer(payload, dtype=dtype, count=math.prod(shape), offset=offset).reshape(shape).copy()
+    spans.sort()
+    for (_, end, a), (start, _, b) in zip(spans, spans[1:]):
+        if start < end:
+            raise MapError(f"arrays '{a}' and '{b}' overlap in the payload")
+    return out

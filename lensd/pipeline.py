@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from lensd import chip as chipmod
-from lensd import matching
+from lensd import matching, models
 from lensd.mapfile import Place, PlaceMap, Preprocessing
 from lensd.network import TrainConfig, infer, train
 
@@ -19,6 +19,8 @@ NUMERICS = ("float", "chip")
 def responses(m: PlaceMap, counts: np.ndarray, numerics: str = "chip") -> np.ndarray:
     """Output responses (N, P) of the map's network to event counts (N, I)."""
     if numerics == "float":
+        if isinstance(m.network, models.ChainNetwork):
+            return models.infer_chain(m.network, counts)
         return infer(m.network, counts)
     if numerics == "chip":
         return chipmod.run_frames(m.chip, np.rint(np.asarray(counts)).astype(np.int64)).astype(np.float64)
@@ -35,8 +37,22 @@ def calibrate(m: PlaceMap, reference_counts: np.ndarray) -> None:
     """
     for numerics, prefix in (("chip", ""), ("float", "float_")):
         r = responses(m, reference_counts, numerics)
+        store_calibration(m, r, prefix)
+
+
+def store_calibration(m: PlaceMap, r: np.ndarray, prefix: str = "") -> None:
+    """Calibration from the map traverse's own responses ``r`` (N bins = N places, P).
+
+    Every kind: ``place_activity``, the place layer's spike total in each map bin (the
+    activity measure the chip gives; the matcher's gate is derived from it, see
+    :func:`lensd.matching.activity_gate`). The STDP kind also gets each place neuron's mean
+    and spread (its own gain and noise); template places share one gain, so they need none.
+    """
+    if m.kind == "stdp":
         m.calibration[prefix + "place_mean"] = r.mean(axis=0).astype(np.float32)
         m.calibration[prefix + "place_std"] = np.maximum(r.std(axis=0), 1e-3).astype(np.float32)
+    if len(r) == r.shape[1]:  # one bin per place: the traverse the map was made from
+        m.calibration[prefix + "place_activity"] = r.sum(axis=1).astype(np.float32)
 
 
 def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, bin_us: int = 1_000_000) -> np.ndarray:
@@ -48,8 +64,7 @@ def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, b
     so the calibration matches the daemon's counts exactly. Returns the counts (n_bins, P).
     """
     out = chipmod.run_events(m.chip, t, idx, n_bins, bin_us).astype(np.float64)
-    m.calibration["place_mean"] = out.mean(axis=0).astype(np.float32)
-    m.calibration["place_std"] = np.maximum(out.std(axis=0), 1e-3).astype(np.float32)
+    store_calibration(m, out)
     return out
 
 
@@ -69,13 +84,27 @@ def make_map(
     sequence_length: int = 10,
     source: str = "lensd train",
     progress=None,
+    model: str = models.DEFAULT_KIND,
 ) -> PlaceMap:
-    """Train, quantise and calibrate a map from one count vector per place."""
+    """Train, quantise and calibrate a map from one count vector per place.
+
+    ``model``: ``stdp`` (the paper's network, trained with ``cfg``) or ``template`` (the
+    fixed feature chain with one-shot place templates, :mod:`lensd.models`; ``cfg`` unused).
+    """
     c = np.asarray(reference_counts, dtype=np.float64)
+    if model not in models.KINDS:
+        raise ValueError(f"model must be one of {models.KINDS}, got {model!r}")
     t0 = time.perf_counter()
-    net = train(c, cfg, input_scale, progress)
-    t_train = time.perf_counter() - t0
-    chip = chipmod.quantize(net, c)
+    if model == "template":
+        net = models.train_template(c)
+        chip = models.quantize_chain(net, c)
+        t_train = time.perf_counter() - t0
+        training = {"model": "template", **net.params, "train_seconds": round(t_train, 4), "places": c.shape[0]}
+    else:
+        net = train(c, cfg, input_scale, progress)
+        t_train = time.perf_counter() - t0
+        chip = chipmod.quantize(net, c)
+        training = {**cfg.as_dict(), "train_seconds": round(t_train, 3), "places": c.shape[0]}
     n = c.shape[0]
     if preprocessing is None:
         side = int(round(np.sqrt(c.shape[1])))
@@ -85,8 +114,9 @@ def make_map(
         chip=chip,
         preprocessing=preprocessing,
         places=places if places is not None else [Place(i) for i in range(n)],
-        matching={"sequence_length": int(sequence_length), "min_spikes": 1},
-        training={**cfg.as_dict(), "train_seconds": round(t_train, 3), "places": n},
+        matching={"sequence_length": int(sequence_length), "min_spikes": 1,
+                  **({"kind": "flexible"} if model == "template" else {})},
+        training=training,
         source=source,
     )
     calibrate(m, c)
