@@ -126,8 +126,11 @@ class OnlineMatcher:
     def bins_seen(self) -> int:
         return self._seen
 
-    def push_scores(self, scores: np.ndarray) -> np.ndarray:
-        """Add one bin's single-bin scores (R,); return the sequence scores (R,)."""
+    kind = "diagonal"
+
+    def push_scores(self, scores: np.ndarray, activity: float | None = None) -> np.ndarray:
+        """Add one bin's single-bin scores (R,); return the sequence scores (R,).
+        ``activity`` is accepted for the matchers' common interface and not used."""
         s = np.asarray(scores, dtype=np.float64)
         if s.shape != (self.n_places,):
             raise ValueError(f"expected {self.n_places} scores, got shape {s.shape}")
@@ -140,9 +143,9 @@ class OnlineMatcher:
             total[k:] += row[: self.n_places - k]
         return total / n
 
-    def push(self, scores: np.ndarray) -> Match:
+    def push(self, scores: np.ndarray, activity: float | None = None) -> Match:
         """Add one bin's scores and return the best place with its margin and top-k."""
-        seq = self.push_scores(scores)
+        seq = self.push_scores(scores, activity)
         return self.decide(seq)
 
     def decide(self, seq: np.ndarray) -> Match:
@@ -160,7 +163,153 @@ class OnlineMatcher:
             bins=min(self._seen, self.length),
         )
 
-    def score_matrix(self, scores: np.ndarray) -> np.ndarray:
+    def score_matrix(self, scores: np.ndarray, activity: np.ndarray | None = None) -> np.ndarray:
         """Run a whole (Q, R) score matrix through the matcher; (Q, R) sequence scores."""
         self.reset()
-        return np.stack([self.push_scores(row) for row in np.asarray(scores)])
+        act = [None] * len(scores) if activity is None else activity
+        return np.stack([self.push_scores(row, a) for row, a in zip(np.asarray(scores), act)])
+
+
+#: A query bin is held as standing still when its place-layer spike total is at most this
+#: times the quietest bin of the map traverse (the map's own noise floor: a stop, or its
+#: dullest second); map bins at or below that level make no state of the flexible matcher.
+GATE_MARGIN = 1.1
+#: Largest place step per bin the flexible matcher allows (the query up to 4x map speed).
+MAX_STEP = 4
+#: Cost per place of departing from one place per bin, in units of the z-scored single-bin
+#: score (so independent of the route's count scale).
+STEP_COST = 1.0
+
+
+def activity_gate(place_activity: np.ndarray | None) -> tuple[float, np.ndarray | None]:
+    """The gate level and the usable map bins from the map traverse's place-layer totals.
+
+    ``place_activity`` (P,) is the place layer's spike total in each bin of the traverse the
+    map was made from (stored at training time, calibration ``place_activity``). Returns
+    ``(gate, usable)``: query bins with a total <= gate are held; ``usable`` marks the map
+    bins above it. Without the array (older maps) nothing is gated.
+    """
+    if place_activity is None or len(place_activity) == 0:
+        return 0.0, None
+    a = np.asarray(place_activity, dtype=np.float64)
+    gate = GATE_MARGIN * float(a.min())
+    usable = a > gate
+    if usable.sum() < max(2, len(a) // 2):  # a degenerate traverse: gate nothing
+        return 0.0, None
+    return gate, usable
+
+
+class FlexibleMatcher:
+    """Causal sequence matcher that follows speed changes and stops.
+
+    Per bin it finds the best monotone path through the last L (non-held) bins' single-bin
+    scores, advancing 0..``max_step`` places per bin at a cost of ``step_cost * |step - 1|``
+    (so one place per bin is free and a traverse at the map's own pace loses nothing
+    against the diagonal), and scores each place by the mean score of the best path ending
+    there. A dynamic programme over the window: O(L x R x steps) per bin, vectorised over
+    places. Paths may enter the window from before the map's start with score 0, as the
+    diagonal matcher counts missing bins.
+
+    Standing still: a bin whose activity (the place layer's spike total, what the chip
+    reads out) is at or below ``gate`` is *held*: it is not pushed, and the previous answer
+    stands (a stopped robot stays where it was). Map bins not ``usable`` (stops in the map
+    traverse) are left out of the path, so passing them costs no step; they are never the
+    answer. Same interface as :class:`OnlineMatcher`.
+    """
+
+    kind = "flexible"
+
+    def __init__(self, n_places: int, length: int, top_k: int = 5, exclusion: int = 2, *,
+                 max_step: int = MAX_STEP, step_cost: float = STEP_COST, gate: float = 0.0,
+                 usable: np.ndarray | None = None):
+        if n_places < 1:
+            raise ValueError("a matcher needs at least one place")
+        if length < 1:
+            raise ValueError(f"sequence length must be >= 1, got {length}")
+        self.n_places = int(n_places)
+        self.length = int(length)
+        self.top_k = max(1, min(int(top_k), self.n_places))
+        self.exclusion = int(exclusion)
+        self.max_step = int(max_step)
+        self.step_cost = float(step_cost)
+        self.gate = float(gate)
+        if usable is None:
+            usable = np.ones(self.n_places, bool)
+        usable = np.asarray(usable, bool)
+        if usable.shape != (self.n_places,) or not usable.any():
+            raise ValueError("usable must mark at least one of the map's places")
+        self._cols = np.nonzero(usable)[0]
+        self._cost = self.step_cost * np.abs(np.arange(self.max_step + 1) - 1.0)
+        self.reset()
+
+    def reset(self) -> None:
+        self._ring = np.zeros((self.length, len(self._cols)))
+        self._seen = 0
+        self._last: np.ndarray | None = None
+        self.held = 0
+
+    @property
+    def bins_seen(self) -> int:
+        return self._seen
+
+    def push_scores(self, scores: np.ndarray, activity: float | None = None) -> np.ndarray:
+        s = np.asarray(scores, dtype=np.float64)
+        if s.shape != (self.n_places,):
+            raise ValueError(f"expected {self.n_places} scores, got shape {s.shape}")
+        if activity is not None and activity <= self.gate and self.gate > 0:
+            self.held += 1
+            if self._last is not None:
+                return self._last
+            return np.zeros(self.n_places)
+        self._ring[self._seen % self.length] = s[self._cols]
+        self._seen += 1
+        n = min(self._seen, self.length)
+        r, m = len(self._cols), self.max_step
+        pad = np.zeros(r + m)  # D shifted right by m: index m + i is place i; 0..m-1 off the map
+        d = self._ring[(self._seen - n) % self.length].copy()
+        if n > 1:
+            # P[k, i] = D[i - k]: a strided view of the padded D, one row per step size
+            view = np.lib.stride_tricks.as_strided(pad[m:], shape=(m + 1, r), strides=(-pad.strides[0], pad.strides[0]))
+            cost = self._cost[:, None]
+            for j in range(n - 2, -1, -1):
+                pad[m:] = d
+                d = (view - cost).max(axis=0)
+                d += self._ring[(self._seen - 1 - j) % self.length]
+        out = np.full(self.n_places, float(d.min()) / n - 1.0)
+        out[self._cols] = d / n
+        self._last = out
+        return out
+
+    def push(self, scores: np.ndarray, activity: float | None = None) -> Match:
+        return self.decide(self.push_scores(scores, activity))
+
+    decide = OnlineMatcher.decide
+
+    def score_matrix(self, scores: np.ndarray, activity: np.ndarray | None = None) -> np.ndarray:
+        self.reset()
+        act = [None] * len(scores) if activity is None else activity
+        return np.stack([self.push_scores(row, a) for row, a in zip(np.asarray(scores), act)])
+
+
+MATCHER_KINDS = ("diagonal", "flexible")
+
+
+def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, numerics: str = "chip"):
+    """The one constructor of a map's online matcher (daemon, ``lensd eval``, benchmarks).
+
+    ``kind`` "auto" takes the map's own choice (``matching.kind``; maps without one:
+    diagonal); ``length`` 0 takes the map's sequence length. The flexible matcher's gate
+    and usable map bins come from the map's ``place_activity`` calibration
+    (:func:`activity_gate`), i.e. from the map traverse itself.
+    """
+    if kind == "auto":
+        kind = str(m.matching.get("kind", "diagonal"))
+    if kind not in MATCHER_KINDS:
+        raise ValueError(f"matcher kind must be one of {MATCHER_KINDS} or 'auto', got {kind!r}")
+    length = int(length) or int(m.matching.get("sequence_length", 4))
+    places = m.shape[2]
+    if kind == "diagonal":
+        return OnlineMatcher(places, length, top_k=top_k)
+    prefix = "" if numerics == "chip" else "float_"
+    gate, usable = activity_gate(m.calibration.get(prefix + "place_activity"))
+    return FlexibleMatcher(places, length, top_k=top_k, gate=gate, usable=usable)

@@ -123,12 +123,18 @@ def make_map(
     return m
 
 
-def sequence_scores(single: np.ndarray, length: int, matcher: str = "online") -> np.ndarray:
+def sequence_scores(single: np.ndarray, length: int, matcher="online", activity=None) -> np.ndarray:
     """Sequence-matched scores for a whole (Q, R) single-bin score matrix.
 
-    ``online``: the causal matcher the daemon runs, (Q, R), rows before L-1 warming up.
+    ``online``: the causal diagonal matcher, (Q, R), rows before L-1 warming up.
     ``offline``: the paper's valid-region identity-kernel convolution, (Q-L+1, R-L+1).
+    ``flexible``: :class:`lensd.matching.FlexibleMatcher` without gate, (Q, R). Or a matcher
+    object (:func:`lensd.matching.matcher_for_map`), fed ``activity`` (Q,) per bin.
     """
+    if not isinstance(matcher, str):
+        return matcher.score_matrix(single, activity)
+    if matcher == "flexible":
+        return matching.FlexibleMatcher(single.shape[1], length).score_matrix(single)
     if matcher == "online":
         return matching.OnlineMatcher(single.shape[1], length).score_matrix(single)
     if matcher == "offline":
@@ -136,18 +142,18 @@ def sequence_scores(single: np.ndarray, length: int, matcher: str = "online") ->
     raise ValueError(f"matcher must be 'online' or 'offline', got {matcher!r}")
 
 
-def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher: str = "online",
-                      ns=None):
+def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher="online",
+                      ns=None, activity=None):
     """Sequence-match a (Q, R) single-bin score matrix and evaluate it against ``truth``.
 
-    Online: the warm-up rows (the first L-1 queries) are left out, every reference kept.
+    Online (diagonal, flexible or a matcher object): the warm-up rows (the first L-1 queries) are left out, every reference kept.
     Offline: the valid region, queries and references from L-1 on. Returns
     ``(evaluation, sequence scores, the truth rows/columns they stand for)``.
     """
     from lensd import metrics
 
-    seq = sequence_scores(single, length, matcher)
-    if matcher == "online":
+    seq = sequence_scores(single, length, matcher, activity)
+    if matcher != "offline":
         seq, aligned = seq[length - 1 :], truth[length - 1 :]
     else:
         aligned = truth[length - 1 :, length - 1 :]

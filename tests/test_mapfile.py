@@ -217,7 +217,9 @@ def test_bad_magic(valid: bytes) -> None:
 
 
 def test_unsupported_version_and_flags(valid: bytes) -> None:
-    refused(valid[:8] + struct.pack("<H", 2) + valid[10:], "unsupported format version 2", "[1]")
+    refused(valid[:8] + struct.pack("<H", 3) + valid[10:], "unsupported format version 3", "[1, 2]")
+    header, payload = split(valid)
+    refused(build(header, payload, version=2), "unknown key 'chip'")  # a v1 header is no v2 one
     refused(valid[:10] + struct.pack("<H", 1) + valid[12:], "unsupported flags")
     header, payload = split(valid)
     header["format_version"] = 2
