@@ -68,6 +68,7 @@ def cmd_train(a) -> int:
     m = pipeline.make_map(
         counts, cfg, preprocessing=pre, input_scale=scale, sequence_length=a.sequence_length,
         source=f"lensd train {Path(a.reference).name}", progress=Progress(None if not a.quiet else False),
+        model=a.model,
     )
     fit = _fit(m)
     mapfile.save(m, a.out)
@@ -79,9 +80,9 @@ def cmd_train(a) -> int:
 
 
 def _fit(m):
-    from lensd.chip import check_network_fit
+    from lensd.chip import check_chip_fit
 
-    return check_network_fit(*m.shape, preprocessing=m.preprocessing)
+    return check_chip_fit(m.chip, m.preprocessing)
 
 
 # --- eval -------------------------------------------------------------------------------
@@ -104,9 +105,31 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
     singles = {"lens": pipeline.scores(m, resp, numerics)}
     if r_counts is not None:
         singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
+    kind = matcher_kind(m, matcher)
     for name, single in singles.items():
-        out[name] = pipeline.evaluate_sequence(single, truth, length, matcher)
+        if kind == "offline":
+            out[name] = pipeline.evaluate_sequence(single, truth, length, "offline")
+            continue
+        if name == "lens":  # the map's own matcher, gated on place-layer spike totals
+            mt = matching.matcher_for_map(m, kind=kind, length=length, numerics=numerics)
+            act = resp.sum(axis=1)
+        elif kind == "flexible":  # SAD, same matcher, gated on the frames' event totals
+            gate, usable = matching.activity_gate(np.asarray(r_counts, float).reshape(len(r_counts), -1).sum(axis=1))
+            mt = matching.FlexibleMatcher(single.shape[1], length, gate=gate, usable=usable)
+            act = np.asarray(q_counts, float).reshape(len(q_counts), -1).sum(axis=1)
+        else:
+            mt, act = matching.OnlineMatcher(single.shape[1], length), None
+        out[name] = pipeline.evaluate_sequence(single, truth, length, mt, activity=act)
     return out
+
+
+def matcher_kind(m, matcher: str) -> str:
+    """``--matcher``: auto (the map's own), diagonal (= online), flexible, offline."""
+    if matcher == "online":
+        return "diagonal"
+    if matcher == "auto":
+        return str(m.matching.get("kind", "diagonal"))
+    return matcher
 
 
 def cmd_eval(a) -> int:
@@ -326,6 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs-out", type=int, default=128)
     t.add_argument("--input-size", type=int, default=10, help="side of the input grid for frames larger than it")
     t.add_argument("--sequence-length", type=int, default=10, help="matcher sequence length stored in the map")
+    t.add_argument("--model", choices=("stdp", "template"), default="stdp",
+                   help="map kind: the paper's STDP network, or fixed knee features with one-shot place templates")
     t.add_argument("--out", required=True, metavar="MAP")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)
@@ -340,7 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--tolerance", type=int, default=3)
     e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict")
     e.add_argument("--sequence-length", type=int, default=0, help="0 = the map's")
-    e.add_argument("--matcher", choices=("online", "offline"), default="online")
+    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "online", "offline"), default="auto",
+                   help="auto: the map's own (flexible for template maps, diagonal for STDP); online = diagonal")
     e.add_argument("--numerics", choices=("float", "chip"), default="chip")
     e.add_argument("--json", action="store_true")
     e.add_argument("--plots", metavar="OUTDIR")

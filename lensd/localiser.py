@@ -27,7 +27,7 @@ from lensd.chip import count_spikes
 from lensd.config import MatcherConfig
 from lensd.errors import describe
 from lensd.mapfile import MapError, PlaceMap
-from lensd.matching import OnlineMatcher
+from lensd.matching import OnlineMatcher, matcher_for_map
 
 #: Longest matching sequence a map or the configuration may ask for: 10 minutes of 1 s
 #: bins. The online matcher keeps L x places floats and costs O(L x places) per bin, so
@@ -117,8 +117,12 @@ def sequence_length(m: PlaceMap, cfg: MatcherConfig) -> int:
 
 
 def new_matcher(m: PlaceMap, cfg: MatcherConfig) -> OnlineMatcher:
-    """The one place the daemon's matcher is built: from the map and the configuration."""
-    return OnlineMatcher(m.shape[2], sequence_length(m, cfg), top_k=cfg.top_k)
+    """The one place the daemon's matcher is built: from the map and the configuration
+    (:func:`lensd.matching.matcher_for_map`: ``matcher.kind``, else the map's own kind)."""
+    try:
+        return matcher_for_map(m, kind=cfg.kind, length=sequence_length(m, cfg), top_k=cfg.top_k)
+    except ValueError as e:  # e.g. a map whose matching.kind is unknown
+        raise MapError(f"cannot build its matcher: {e}") from None
 
 
 def check_usable(m: PlaceMap) -> None:
@@ -273,7 +277,7 @@ class Localiser:
             single = pipeline.scores(m, counts[None, :].astype(np.float64), "chip")[0]
         else:
             single = np.zeros(n)  # votes for nobody, keeps the sequence aligned
-        match = lm.matcher.push(single)
+        match = lm.matcher.push(single, activity=float(total))  # the flexible matcher's gate
         if not estimate:
             status = "no_estimate"
         else:

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_network_fit
+from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_chip_fit
 from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
 from lensd.events import FrontEnd, HotPixelTracker
 
@@ -200,7 +200,7 @@ class SimDevice(Device):
             front = None
             if self.source.n_inputs is not None and self.source.n_inputs != inputs:
                 raise DeviceMapError(f"the frame source has {self.source.n_inputs} inputs, the map's network {inputs}")
-        fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
+        fit = check_chip_fit(m.chip, m.preprocessing)
         if not fit.fits:
             raise DeviceMapError("map does not fit on Speck2f: " + "; ".join(fit.problems))
         self._front, self._chip = front, SoftSpeck(m.chip)

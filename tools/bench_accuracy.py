@@ -1,0 +1,227 @@
+#!/usr/bin/env python3
+"""Accuracy across routes: every map kind x matcher, and SAD with each matcher.
+
+    nice -n 10 python tools/bench_accuracy.py [--quick] [--json] [--seeds N] [--data DIR]
+
+Routes: Brisbane Event VPR forward (sunset2 map -> sunset1 queries) and reverse (sunset1
+map -> sunset2 queries, ground truth transposed), tolerance +/-3 places, strict; the
+synthetic street (:mod:`lensd.synth`, 90 s) over route seeds and query driving profiles
+(``random`` = the default, ``steady``, ``stop-and-go``, ``speed-change``), tolerance +/-2.
+Methods: ``stdp`` (the paper's network, chip numerics; Brisbane 49-63-641 as the paper,
+synthetic as many features as fit), ``template`` (:mod:`lensd.models`, chip numerics) and
+``SAD`` (pixels); matchers ``diagonal`` (the paper's, online) and ``flexible``
+(:class:`lensd.matching.FlexibleMatcher`, gate from each method's own map traverse: place
+layer spike totals for the models, pixel totals for SAD). Recall@1 at L = 1, 4, 10, 30
+(synthetic: up to half the query length). Synthetic rows are means over the seeds.
+Also measured: the flexible matcher's time per bin at 641 places, L = 30.
+
+Synthetic routes are generated once and cached (``$LENSD_CACHE_DIR`` or ~/.cache/lensd).
+``--quick``: one synthetic seed, no reverse Brisbane. Brisbane rows are skipped with a
+message where ``../shared/data`` is absent.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+DEFAULT_DATA = ROOT.parent / "shared" / "data"
+LENGTHS = (1, 4, 10, 30)
+PROFILES = ("random", "steady", "stop-and-go", "speed-change")
+METHODS = ("SAD", "stdp", "template")
+MATCHERS = ("diagonal", "flexible")
+SYNTH_SECONDS = 90.0
+
+
+def synthetic_route(seed: int, profile: str) -> dict:
+    """(reference counts, query counts, ground truth) of one synthetic route, cached."""
+    from lensd import demo, synth
+    from lensd.events import FrontEnd
+    from lensd.mapfile import Preprocessing
+
+    cfg = synth.RouteConfig(seed=seed, duration_s=SYNTH_SECONDS, query_profile=profile)
+    key = hashlib.sha256(json.dumps(cfg.to_json(), sort_keys=True).encode()).hexdigest()[:16]
+    path = demo.cache_dir() / "bench-accuracy" / f"{profile}-{seed}-{key}.npz"
+    if path.is_file():
+        f = np.load(path)
+        return {k: f[k] for k in f.files}
+    pair = synth.generate_route(cfg)
+    pre = Preprocessing(sensor_size=tuple(cfg.sensor_size))
+    fe = FrontEnd.from_preprocessing(pre)
+    out = {"ref": synth.input_frames(pair.reference, cfg, fe).reshape(pair.reference.n_places, -1),
+           "query": synth.input_frames(pair.query, cfg, fe).reshape(pair.query.n_places, -1),
+           "gt": pair.ground_truth}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **out)
+    return out
+
+
+def brisbane(data_dir: Path, reverse: bool) -> dict:
+    from lensd import dataset
+
+    d = data_dir / "brisbane-event-vpr"
+    r = dataset.load_frames(d / "sunset2", d / "sunset2.csv").reshape(641, -1).astype(np.float64)
+    q = dataset.load_frames(d / "sunset1", d / "sunset1.csv").reshape(724, -1).astype(np.float64)
+    gt = np.load(d / "ground_truth_sunset2_sunset1.npy")
+    return {"ref": q, "query": r, "gt": gt.T} if reverse else {"ref": r, "query": q, "gt": gt}
+
+
+def build_map(method: str, ref: np.ndarray, brisbane_route: bool, seed: int = 0):
+    from lensd import pipeline
+    from lensd.chip import max_features
+    from lensd.mapfile import Preprocessing
+    from lensd.network import TrainConfig
+
+    if method == "template":
+        return pipeline.make_map(ref, model="template")
+    if brisbane_route:  # as bench_brisbane: the paper's 49-63-641, frames 0..255
+        return pipeline.make_map(ref, TrainConfig(features=63, seed=seed), input_scale=1.0 / 255.0)
+    pre = Preprocessing(sensor_size=(128, 128))  # as the demo map
+    return pipeline.make_map(ref, TrainConfig(seed=seed, features=max_features(ref.shape[1], len(ref), pre)),
+                             preprocessing=pre)
+
+
+def evaluate_route(route: dict, tolerance: int, lengths, brisbane_route: bool, seed: int = 0) -> dict:
+    """method -> matcher -> L -> Recall@1 for one route."""
+    from lensd import matching, metrics, pipeline
+
+    ref, query = route["ref"].astype(np.float64), route["query"].astype(np.float64)
+    truth = metrics.tolerance_truth(route["gt"], tolerance, "strict")
+    res: dict = {}
+    for method in METHODS:
+        if method == "SAD":
+            single = matching.standardise_rows(-matching.sad_distance(query, ref))
+            act = query.sum(axis=1)
+            gate, usable = matching.activity_gate(ref.sum(axis=1))
+            make = {"diagonal": lambda L: matching.OnlineMatcher(len(ref), L),
+                    "flexible": lambda L: matching.FlexibleMatcher(len(ref), L, gate=gate, usable=usable)}
+        else:
+            m = build_map(method, ref, brisbane_route, seed)
+            resp = pipeline.responses(m, query, "chip")
+            single = pipeline.scores(m, resp, "chip")
+            act = resp.sum(axis=1)
+            make = {k: (lambda L, k=k: matching.matcher_for_map(m, kind=k, length=L)) for k in MATCHERS}
+        res[method] = {}
+        for mt in MATCHERS:
+            res[method][mt] = {}
+            for L in lengths:
+                ev = pipeline.evaluate_sequence(single, truth, L, make[mt](L), ns=(1,), activity=act)[0]
+                res[method][mt][L] = float(ev.recall[1])
+    return res
+
+
+def matcher_time(places: int = 641, length: int = 30, bins: int = 200) -> float:
+    """Milliseconds per bin of the flexible matcher (push + decide)."""
+    from lensd.matching import FlexibleMatcher
+
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(bins, places))
+    mt = FlexibleMatcher(places, length)
+    for row in s[:length]:
+        mt.push(row)
+    t0 = time.perf_counter()
+    for row in s[length:]:
+        mt.push(row, activity=1.0)
+    return (time.perf_counter() - t0) / (bins - length) * 1e3
+
+
+def mean_of(results: list[dict]) -> dict:
+    out: dict = {}
+    for method in METHODS:
+        out[method] = {}
+        for mt in MATCHERS:
+            ls = sorted(set.intersection(*(set(r[method][mt]) for r in results)))
+            out[method][mt] = {L: float(np.mean([r[method][mt][L] for r in results])) for L in ls}
+    return out
+
+
+def format_table(table: dict[str, dict]) -> str:
+    head = f"{'route':22s} {'method':9s} {'matcher':9s}" + "".join(f"{'L=' + str(L):>7s}" for L in LENGTHS)
+    lines = [head, "-" * len(head)]
+    for route, res in table.items():
+        for method in METHODS:
+            for mt in MATCHERS:
+                vals = res[method][mt]
+                lines.append(f"{route:22s} {method:9s} {mt:9s}" +
+                             "".join(f"{vals[L]:7.3f}" if L in vals else f"{'-':>7s}" for L in LENGTHS))
+    return "\n".join(lines)
+
+
+def verdict(table: dict[str, dict]) -> list[str]:
+    """Where template + flexible falls short of SAD-flexible or of today's LENS (stdp, diagonal)."""
+    short = []
+    for route, res in table.items():
+        ours = res["template"]["flexible"]
+        for L, v in ours.items():
+            for other in (("SAD", "flexible"), ("stdp", "diagonal")):
+                o = res[other[0]][other[1]].get(L)
+                if o is not None and v < o - 1e-9:
+                    short.append(f"{route} L={L}: template+flexible {v:.3f} < {other[0]}+{other[1]} {o:.3f}")
+    return short
+
+
+def run(data_dir: Path, quick: bool, seeds: int, out=print) -> dict:
+    t0 = time.perf_counter()
+    table: dict[str, dict] = {}
+    notes = []
+    if (data_dir / "brisbane-event-vpr").is_dir():
+        for name, rev in (("brisbane-forward", False), ("brisbane-reverse", True)):
+            if quick and rev:
+                continue
+            table[name] = evaluate_route(brisbane(data_dir, rev), 3, LENGTHS, True)
+            out(f"{name}: done ({time.perf_counter() - t0:.0f} s)")
+    else:
+        notes.append(f"Brisbane skipped: {data_dir / 'brisbane-event-vpr'} absent")
+    for profile in PROFILES:
+        per_seed = []
+        for seed in range(1 if quick else seeds):
+            route = synthetic_route(seed, profile)
+            lengths = [L for L in LENGTHS if L <= len(route["query"]) // 2]
+            per_seed.append(evaluate_route(route, 2, lengths, False, seed))
+        table[f"synth-{profile} (x{len(per_seed)})"] = mean_of(per_seed)
+        out(f"synth-{profile}: done ({time.perf_counter() - t0:.0f} s)")
+    ms = matcher_time()
+    out("")
+    out("Recall@1 (Brisbane: tolerance ±3 places; synthetic: ±2, mean over route seeds); chip numerics")
+    out(format_table(table))
+    out(f"flexible matcher: {ms:.3f} ms per bin at 641 places, L = 30")
+    short = verdict(table)
+    out("template + flexible vs SAD + flexible and stdp + diagonal: " +
+        ("at least both everywhere" if not short else f"short in {len(short)} cells:"))
+    for s in short:
+        out("  " + s)
+    for n in notes:
+        out(n)
+    out(f"total {time.perf_counter() - t0:.0f} s")
+    return {"table": {r: {m: {k: {str(L): round(v, 4) for L, v in d.items()} for k, d in res[m].items()} for m in res}
+                      for r, res in table.items()},
+            "flexible_ms_per_bin_641_L30": round(ms, 4), "short": short, "notes": notes}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--quick", action="store_true", help="one synthetic seed, forward Brisbane only")
+    ap.add_argument("--seeds", type=int, default=3, help="synthetic route seeds per profile (default 3)")
+    ap.add_argument("--json", action="store_true", help="print all figures as one JSON object on the last line")
+    a = ap.parse_args(argv)
+    if a.seeds < 1:
+        print("bench_accuracy: --seeds must be >= 1", file=sys.stderr)
+        return 2
+    result = run(a.data, a.quick, a.seeds)
+    if a.json:
+        print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
