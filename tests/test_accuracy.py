@@ -1,0 +1,209 @@
+"""The template map kind, the N-layer chip chain and the flexible sequence matcher."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lensd import chip, mapfile, matching, metrics, models, pipeline
+from lensd.config import MatcherConfig
+from lensd.errors import DataError
+
+
+def _route(n=120, d=40, seed=0):
+    """A map traverse of n places with smooth, place-specific features (n, d)."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=(n + 8, d))
+    k = np.exp(-0.5 * (np.arange(-4, 5) / 1.5) ** 2)
+    smooth = np.stack([np.convolve(base[:, j], k, mode="valid") for j in range(d)], axis=1)[:n]
+    return smooth
+
+
+def _scores(feats_q, feats_r):
+    zq = matching.standardise_rows(feats_q)
+    zr = matching.standardise_rows(feats_r)
+    return matching.standardise_rows(zq @ zr.T)
+
+
+def _query(ref, positions, rng, noise=0.8, still=()):
+    q = ref[np.clip(np.rint(positions).astype(int), 0, len(ref) - 1)] + noise * rng.normal(size=(len(positions), ref.shape[1]))
+    for i in still:  # standing still: a bin of sensor noise only
+        q[i] = noise * rng.normal(size=ref.shape[1])
+    return q
+
+
+def _recall(seq, truth, L):
+    return metrics.recall_at_n(seq[L - 1:], truth[L - 1:], ns=(1,))[1]
+
+
+def _truth(positions, n, tol=1):
+    gt = np.zeros((len(positions), n))
+    gt[np.arange(len(positions)), np.clip(np.rint(positions).astype(int), 0, n - 1)] = 1
+    return metrics.tolerance_truth(gt, tol)
+
+
+@pytest.mark.parametrize("profile", ["half", "double", "stops"])
+def test_flexible_follows_speed_changes_and_stops_where_the_diagonal_fails(profile):
+    rng = np.random.default_rng(1)
+    ref = _route()
+    still: list[int] = []
+    if profile == "half":
+        pos = np.arange(0, 110, 0.5)
+    elif profile == "double":
+        pos = np.arange(0, 118, 2.0)
+    else:  # stops: drive at map pace, stand still 6 bins three times
+        pos, t = [], 0
+        for k in range(115):
+            pos.append(k)
+            if k in (20, 45, 70, 95):
+                for _ in range(8):
+                    pos.append(k)
+                    still.append(len(pos) - 1)
+        pos = np.array(pos, float)
+    q = _query(ref, pos, rng, still=still)
+    single = _scores(q, ref)
+    activity = np.where(np.isin(np.arange(len(q)), still), 1.0, 10.0)
+    truth = _truth(pos, len(ref))
+    L = 10
+    diag = matching.OnlineMatcher(len(ref), L).score_matrix(single)
+    flex = matching.FlexibleMatcher(len(ref), L, gate=2.0).score_matrix(single, activity)
+    r_diag, r_flex = _recall(diag, truth, L), _recall(flex, truth, L)
+    assert r_flex >= 0.75, (r_flex, r_diag)
+    assert r_flex >= r_diag + (0.1 if profile == "stops" else 0.3), (r_flex, r_diag)
+
+
+def test_flexible_loses_nothing_on_a_steady_traverse():
+    rng = np.random.default_rng(2)
+    ref = _route(seed=3)
+    pos = np.arange(0, 120, 1.0)
+    single = _scores(_query(ref, pos, rng, noise=1.5), ref)
+    truth = _truth(pos, len(ref))
+    for L in (4, 10):
+        diag = _recall(matching.OnlineMatcher(len(ref), L).score_matrix(single), truth, L)
+        flex = _recall(matching.FlexibleMatcher(len(ref), L).score_matrix(single), truth, L)
+        assert flex >= diag - 1e-9, (L, flex, diag)
+
+
+def test_flexible_equals_diagonal_at_length_one_and_skips_unusable_map_bins():
+    rng = np.random.default_rng(4)
+    s = rng.normal(size=(20, 30))
+    np.testing.assert_allclose(matching.FlexibleMatcher(30, 1).score_matrix(s), s)
+    usable = np.ones(30, bool)
+    usable[10:15] = False
+    mt = matching.FlexibleMatcher(30, 5, usable=usable)
+    for row in s:
+        m = mt.push(row)
+        assert not 10 <= m.place < 15
+
+
+def test_activity_gate_from_the_map_traverse():
+    act = np.array([50.0, 48, 3, 2.5, 52, 47, 60])
+    gate, usable = matching.activity_gate(act)
+    assert gate == pytest.approx(matching.GATE_MARGIN * 2.5)
+    np.testing.assert_array_equal(usable, act > gate)
+    assert matching.activity_gate(None) == (0.0, None)
+    mt = matching.FlexibleMatcher(7, 3, gate=gate, usable=usable)
+    first = mt.push(np.eye(7)[4] * 3, activity=40.0)
+    held = mt.push(np.eye(7)[0] * 3, activity=1.0)  # standing still: the answer stands
+    assert held.place == first.place == 4 and mt.held == 1 and mt.bins_seen == 1
+
+
+def _template_map(n=40, inputs=49, seed=0, peaky=True):
+    rng = np.random.default_rng(seed)
+    base = rng.gamma(0.4 if peaky else 8.0, 20.0, size=(n, inputs))
+    return np.rint(np.clip(base, 0, 255)), pipeline.make_map(np.rint(np.clip(base, 0, 255)), model="template")
+
+
+def test_compression_strength_follows_the_frames():
+    peaky, _ = _template_map(peaky=True)
+    flat, _ = _template_map(peaky=False)
+    assert models.compression_strength(peaky) > 0.8
+    assert models.compression_strength(flat) == 0.0
+
+
+def test_integer_outputs_equal_the_float_model_within_the_quantisation_bound():
+    counts, m = _template_map()
+    rng = np.random.default_rng(5)
+    q = np.rint(counts * rng.uniform(0.6, 1.4, size=counts.shape))
+    # one time step per bin, no carry: each layer's count is floor(max(Q x, 0) / t) exactly
+    ints = chip.run_frames(m.chip, q.astype(np.int64), steps=1, carry=False).astype(np.float64)
+    fl = models.infer_chain(m.network, q)
+    # the bound, layer by layer: weight rounding (half a step per input) and the inputs'
+    # error through |Q|, over the threshold, plus one for the floor
+    f, e = q.astype(np.float64), np.zeros_like(q, dtype=np.float64)
+    for cl, fl_layer in zip(m.chip.layers, m.network.layers):
+        qa = np.abs(cl.w.astype(np.float64))
+        t = float(cl.thr[0])
+        e = (0.5 * np.abs(f).sum(axis=1, keepdims=True) + e @ qa.T) / t + 1.0
+        f = np.maximum(f @ fl_layer.w.astype(np.float64).T, 0) / fl_layer.thr.astype(np.float64)
+    assert np.all(np.abs(ints - fl) <= e + 1e-6)
+    assert ints.sum() > 0
+
+
+def test_template_map_round_trips_and_the_fit_check_names_each_layer_core():
+    counts, m = _template_map()
+    data = mapfile.dumps(m)
+    assert data[8:10] == (2).to_bytes(2, "little")  # chain maps: format version 2
+    back = mapfile.loads(data)
+    assert back.kind == "template" and back.map_id == m.map_id
+    for a, b in zip(m.chip.layers, back.chip.layers):
+        assert a.name == b.name and a.vmin == b.vmin and a.scale == b.scale
+        np.testing.assert_array_equal(a.w, b.w)
+        np.testing.assert_array_equal(a.thr, b.thr)
+    np.testing.assert_array_equal(chip.run_frames(m.chip, counts[:5].astype(int)), chip.run_frames(back.chip, counts[:5].astype(int)))
+    fit = chip.check_chip_fit(back.chip, back.preprocessing)
+    assert fit.fits
+    assert set(fit.cores) == {"knee", "compress", "place"} and len(set(fit.cores.values())) == 3
+    assert mapfile.summary(back)["kind"] == "template"
+    text = fit.describe()
+    for name, core in fit.cores.items():
+        assert f"-> core {core}" in [ln for ln in text.splitlines() if ln.startswith(name)][0][-12:] or f"core {core}" in text
+
+
+def test_old_stdp_maps_still_load_as_version_one():
+    rng = np.random.default_rng(6)
+    m = pipeline.make_map(rng.poisson(20, (12, 49)).astype(float), pipeline.TrainConfig(features=8, epochs_feat=2, epochs_out=2))
+    data = mapfile.dumps(m)
+    assert data[8:10] == (1).to_bytes(2, "little")
+    back = mapfile.loads(data)
+    assert back.kind == "stdp" and [l.name for l in back.chip.layers] == ["feature", "output"]
+
+
+def test_a_corrupted_core_layout_is_refused():
+    import json
+
+    _, m = _template_map()
+    data = mapfile.dumps(m)
+    hl = int.from_bytes(data[12:16], "little")
+    header = json.loads(data[16:16 + hl])
+    header["cores"] = {"knee": 8, "compress": 8, "place": 8}
+    hb = json.dumps(header, sort_keys=True).encode()
+    hb += b" " * (-(16 + len(hb)) % 8)
+    import hashlib
+    body = data[:12] + len(hb).to_bytes(4, "little") + hb + data[16 + hl:-32]
+    with pytest.raises(mapfile.MapError, match="cores"):
+        mapfile.loads(body + hashlib.sha256(body).digest())
+
+
+def test_extend_places_adds_templates_and_leaves_old_places_alone():
+    counts, m = _template_map(n=40)
+    old, new = counts[:30], counts[30:]
+    m30 = pipeline.make_map(old, model="template")
+    net, ch = models.extend_places(m30.network, m30.chip, new)
+    assert ch.shape[2] == 40
+    np.testing.assert_array_equal(ch.layers[-1].w[:30], m30.chip.layers[-1].w)
+    out = chip.run_frames(ch, new.astype(int), carry=False)
+    assert (out.argmax(axis=1) == np.arange(30, 40)).mean() >= 0.8
+
+
+def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
+    from lensd import localiser
+
+    _, m = _template_map()
+    assert isinstance(localiser.new_matcher(m, MatcherConfig()), matching.FlexibleMatcher)
+    assert isinstance(localiser.new_matcher(m, MatcherConfig(kind="diagonal")), matching.OnlineMatcher)
+    mt = localiser.new_matcher(m, MatcherConfig())
+    gate, _ = matching.activity_gate(m.calibration["place_activity"])
+    assert mt.gate == gate > 0
+    m.matching["kind"] = "zigzag"
+    with pytest.raises(DataError, match="matcher"):
+        localiser.new_matcher(m, MatcherConfig())
