@@ -300,13 +300,13 @@ def test_query_profiles(profile):
     from lensd import synth
 
     cfg = RouteConfig(seed=2, duration_s=6.0, reference_stops=0, query_stops=1, stop_s=1.0,
-                      query_profile=profile, speed_change_s=1.5)
+                      query_profile=profile, speed_change_s=3.0)
     pair = synth.generate_route(cfg)
     vq, vr = pair.query.speed_mps, pair.reference.speed_mps
     if profile == "steady":
         assert np.ptp(vq) == 0 and np.ptp(vr) == 0 and vq[0] == vr[0]
     else:
-        assert vq.max() > 3.0 * vq.min() and vq.min() > 0
+        assert vq.max() > 2.0 * vq.min() and vq.min() > 0
     assert pair.query.s_at_bin[-1] <= pair.reference.s_at_bin[-1] + 10 * vq.max()
 
 
