@@ -181,8 +181,7 @@ class Silicon:
         desc = {"dvs_layer": d["dvs_layer"], "cnn_layers": [c for c in cores if c["weights"]],
                 "lensd": {"sensor_size": [128, 128]}}
         lut, layers = read_back(desc)
-        feat, out = layers  # LENS: two dense layers after the relay
-        chip = ChipNetwork(feat.w, out.w, feat.thr, out.thr, feat.vmin, out.vmin, feat.leak, out.leak)
+        chip = ChipNetwork.from_layers(layers)
         self.config = d
         self.lut = lut.ravel()
         self.soft = SoftSpeck(chip)  # states start from zero, as neurons_initial_value says

@@ -151,8 +151,8 @@ def _run_both(m, ev):
     sim.load_map(m)
     a, _ = sim.read(0.0)
     lut, layers = read_back(build_config(m))
-    f, o = layers
-    soft = SoftSpeck(ChipNetwork(f.w, o.w, f.thr, o.thr, f.vmin, o.vmin, f.leak, o.leak))
+    assert [l.name for l in layers] == [l.name for l in m.chip.layers]
+    soft = SoftSpeck(ChipNetwork.from_layers(layers))
     idx = lut.ravel()[ev["y"].astype(np.int64) * lut.shape[1] + ev["x"]]
     keep = idx >= 0
     t0 = (int(ev["t"][0]) // 1_000_000) * 1_000_000
@@ -167,6 +167,32 @@ def test_round_trip_synthetic_map_same_spikes():
     assert (lut == FrontEnd.from_preprocessing(m.preprocessing).lookup_table()).all()
     assert len(a) > 50  # the test means something: the network spikes
     assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("sizes", [(5,), (12, 9, 5)])
+def test_round_trip_chains_of_one_and_three_layers(sizes):
+    """Maps of other kinds than the paper's two layers: the first layer a kernel on the grid,
+    every later one a 1x1 convolution on the previous layer's channels."""
+    from lensd.chip import ChipLayer
+
+    base = synthetic_map()
+    layers, n_in = [], 100
+    for j, n in enumerate(sizes):
+        w = ((np.add.outer(np.arange(n) * 7, np.arange(n_in) * 3) + j) % 11 - 4).astype(np.int8)
+        thr = 30 if j == 0 else 20
+        layers.append(ChipLayer(f"layer{j}", w, np.full(n, thr, np.int16), -thr, 0, 1.0))
+        n_in = n
+    m = PlaceMap(network=base.network, chip=ChipNetwork.from_layers(layers), preprocessing=base.preprocessing,
+                 places=[Place(i) for i in range(sizes[-1])])
+    d = build_config(m)
+    assert [c["name"] for c in d["cnn_layers"]] == ["selection"] + [f"layer{j}" for j in range(len(sizes))]
+    assert d["lensd"]["places"] == sizes[-1] and sum(c["monitor_enable"] for c in d["cnn_layers"]) == 1
+    if len(sizes) == 3:  # the middle layer: 12 channels in, 9 out, a 1x1 kernel
+        mid = d["cnn_layers"][2]
+        assert np.array(mid["weights"]).shape == (9, 12, 1, 1)
+        assert mid["weights"][4][7][0][0] == (4 * 7 + 7 * 3 + 1) % 11 - 4
+    a, b, _ = _run_both(m, sensor_events())
+    assert len(a) > 20 and np.array_equal(a, b)
 
 
 def test_apply_to_sets_samna_fields_and_refuses_unknown_ones():

@@ -18,7 +18,7 @@ How a LENS network becomes chip layers (the same numbers the software Speck uses
 - each dense layer of ``m.chip.layers``: the first, on a k x k input grid, is a k x k
   convolution on one channel (output 1 x 1 x features); every later one, on a 1-D input,
   is a 1 x 1 convolution on c channels;
-- cores come from the fits-on-chip check (:func:`lensd.chip.check_network_fit`), so
+- cores come from the fits-on-chip check (:func:`lensd.chip.check_chip_fit`), so
   ``lensd map check`` and the chip agree; the place layer alone is monitored.
 
 Where ``../shared/docs/speck2f-samna-ros2.md`` marks a fact as uncertain, the choice sits
@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lensd.chip import ChipLayer, check_network_fit
+from lensd.chip import ChipLayer, check_chip_fit
 from lensd.devices.base import DeviceMapError
 
 if TYPE_CHECKING:
@@ -187,7 +187,7 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
                      "on a devkit its region of interest is those pixels of the Speck's own sensor")
     if any(not 0 <= c < s for c, s in zip(pre.roi_cut, SENSOR)):
         raise ChipConfigError(f"the region of interest {pre.roi_origin}..{pre.roi_cut} is outside the 128x128 sensor")
-    fit = check_network_fit(*m.shape, preprocessing=pre)
+    fit = check_chip_fit(m.chip, pre)
     if not fit.fits:
         raise ChipConfigError("map does not fit on Speck2f: " + "; ".join(fit.problems))
     specs = {s.name: s for s in fit.layers}
@@ -292,7 +292,7 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
             "layers": {c["name"]: cores[j] for j, c in enumerate(chain)},
             "slow_clock_hz": slow,
             "sensor_size": list(pre.sensor_size),
-            "places": int(m.shape[2]),
+            "places": int(np.asarray(layers[-1].w).shape[0]),
             "notes": notes,
         },
     }
