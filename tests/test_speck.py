@@ -438,3 +438,23 @@ def test_chip_check_with_samna_but_no_devkit_says_so():
         chip_check.run(cfg(), synthetic_map(), sensor_events(seconds=1),
                        open_device=lambda c: SpeckDevice.open(c, samna=sam, pass_sensor_events=False))
     assert e.value.exit_code == 69
+
+
+def test_a_board_that_fails_while_opening_is_released():
+    clock = FakeClock()
+    sam = StandinSamna(clock=clock)
+    plain_open = sam.device.open_device
+
+    def open_then_break(info):
+        h = plain_open(info)
+
+        def broken():
+            raise RuntimeError("power monitor unavailable")
+
+        h.get_power_monitor = broken
+        return h
+
+    sam.device.open_device = open_then_break
+    with pytest.raises(DeviceLostError, match="power monitor unavailable"):
+        open_on(sam, clock)
+    assert not sam.opened  # closed again: the next open is not handed a half-set-up handle

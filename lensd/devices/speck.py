@@ -204,6 +204,7 @@ class SpeckDevice(Device):
         self._wm = 0
         self.warnings: list[str] = []
         self._t_presence = clock()
+        self.handle = None
         try:
             self.handle = samna.device.open_device(info)
             self.model = self.handle.get_model()
@@ -216,9 +217,14 @@ class SpeckDevice(Device):
                 self._pm.start_auto_power_measurement(float(scfg.power_rate_hz))
             else:
                 self._pm = None
-        except DeviceError:
-            raise
         except Exception as e:  # noqa: BLE001 - samna raises RuntimeError and friends
+            if self.handle is not None:  # opened, then failed: do not leave it held by this process
+                try:
+                    samna.device.close_device(self.handle)
+                except Exception:  # noqa: BLE001
+                    pass
+            if isinstance(e, DeviceError):
+                raise
             raise DeviceLostError(f"cannot open the Speck2f devkit at USB {self.usb[0]}:{self.usb[1]}: {describe(e)}") from None
 
     @classmethod
@@ -316,7 +322,14 @@ class SpeckDevice(Device):
         if now - self._t_presence < self.scfg.presence_poll_s:
             return
         self._t_presence = now
-        infos = self._samna_call("get_all_devices", lambda: list(self.samna.device.get_all_devices()))
+        def listed():  # an open board may be listed as opened only [3P LENS falls back to it]
+            d = self.samna.device
+            out = list(d.get_all_devices())
+            if hasattr(d, "get_opened_devices"):
+                out += list(d.get_opened_devices())
+            return out
+
+        infos = self._samna_call("device list", listed)
         if not any(_usb(i) == self.usb and str(i.device_type_name).startswith(DEVICE_TYPE_PREFIX) for i in infos):
             raise DeviceLostError(f"the Speck2f devkit at USB {self.usb[0]}:{self.usb[1]} left the device list")
 
