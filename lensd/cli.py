@@ -1,21 +1,54 @@
-"""The ``lensd`` command line: train, eval, map, demo-data, run, watch, status."""
+"""The ``lensd`` command line: train, eval, map, demo-data, run, watch, status.
+
+One top-level handler (:func:`main`) turns every :class:`lensd.errors.LensdError` into one
+line on stderr and the error's exit code, and any other exception (a bug) into one line
+and exit 70; ``LENSD_DEBUG=1`` adds the traceback. Option values are checked when they are
+parsed (argparse ``type=``), so a bad one is refused with exit 2 before any work starts.
+"""
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
+import signal
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from lensd.errors import EX_INTERRUPTED, EX_SOFTWARE, EX_USAGE, EXIT_CODES, LensdError, OutputError, UsageError, describe
+from lensd.text import printable
+
+
+def _progress_wanted(stream) -> bool:
+    """Progress only for a person watching: a terminal, not a pipe, a file or the journal."""
+    if os.environ.get("JOURNAL_STREAM") or os.environ.get("LENSD_NO_PROGRESS"):
+        return False
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False
+
 
 class Progress:
-    """A one-line progress bar on stderr (only on a terminal, or when forced)."""
+    """Progress of a long step on stderr: a bar (``__call__(done, total, what)``) or a
+    counted status line (:meth:`stage`), redrawn in place on one line. Nothing at all
+    unless stderr is a terminal (or ``enabled=True``): a pipe, a log file and systemd's
+    journal get no progress noise."""
 
-    def __init__(self, enabled: bool | None = None):
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+    def __init__(self, enabled: bool | None = None, stream=None):
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = _progress_wanted(self.stream) if enabled is None else enabled
         self._last = 0.0
+        self._open = False  # a line is drawn and not yet ended
+
+    def _write(self, text: str, end: bool) -> None:
+        cols = shutil.get_terminal_size((80, 24)).columns
+        self.stream.write("\r" + text[: max(10, cols - 1)] + "\x1b[K" + ("\n" if end else ""))
+        self.stream.flush()
+        self._open = not end
 
     def __call__(self, done: int, total: int, what: str = "") -> None:
         if not self.enabled:
@@ -26,15 +59,109 @@ class Progress:
         self._last = now
         width = 30
         k = int(width * done / max(total, 1))
-        sys.stderr.write(f"\r{what:8s} [{'#' * k}{'.' * (width - k)}] {done}/{total}")
-        if done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        self._write(f"{what:8s} [{'#' * k}{'.' * (width - k)}] {done}/{total}", done >= total)
+
+    def stage(self, index: int, total: int, what: str) -> None:
+        """``[index/total] what`` — for steps that have no count of their own."""
+        if self.enabled:
+            self._write(f"[{index}/{total}] {what}", False)
+
+    def done(self) -> None:
+        """Erase an unfinished line (before the step's own output)."""
+        if self.enabled and self._open:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+            self._open = False
 
 
-def _fail(msg: str, code: int = 2) -> int:
-    print(f"lensd: {msg}", file=sys.stderr)
+def _fail(msg: str, code: int = EX_USAGE) -> int:
+    print(f"lensd: {printable(msg)}", file=sys.stderr)
     return code
+
+
+# --- option values: checked at parse time, refused with exit 2 and one line ---------------------
+
+def _int_at_least(lo: int, what: str = "an integer"):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{text} is too small: must be an integer >= {lo}")
+        return v
+    parse.__name__ = f"integer >= {lo}"
+    return parse
+
+
+def _number_at_least(lo: float, *, strict: bool = False):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not np.isfinite(v) or v < lo or (strict and v == lo):
+            raise argparse.ArgumentTypeError(f"{text} is out of range: must be a number {'>' if strict else '>='} {lo:g}")
+        return v
+    parse.__name__ = "number"
+    return parse
+
+
+def _features(text: str):
+    if text == "auto":
+        return text
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither 'auto' nor an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text}: a map needs at least 1 feature neuron")
+    return v
+
+
+def _existing_parent(p: Path) -> Path:
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{str(p)!r}: directory {str(parent)!r} does not exist"
+                                         + (" (it is a file)" if parent.exists() else ""))
+    return parent
+
+
+def _out_file(text: str) -> str:
+    """An output file: its directory must exist (lensd does not invent directories), and
+    it must not be a directory itself."""
+    p = Path(text)
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, not a file name")
+    _existing_parent(p)
+    return text
+
+
+def _out_dir(text: str) -> str:
+    """An output directory: an existing one, or a new one in an existing directory."""
+    p = Path(text)
+    if p.exists():
+        if not p.is_dir():
+            raise argparse.ArgumentTypeError(f"{text!r} exists and is not a directory")
+        return text
+    _existing_parent(p)
+    return text
+
+
+def _out_prefix(text: str) -> str:
+    """A file-name prefix (``out/sim`` -> ``out/sim.lens.npy``): its directory must exist."""
+    p = Path(text)
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory; give a file-name prefix inside it ({text.rstrip('/')}/sim)")
+    _existing_parent(p)
+    return text
+
+
+def _save(what: str, path, write) -> None:
+    try:
+        write()
+    except OSError as e:
+        raise OutputError(f"cannot write {what} {str(path)!r}: {e.strerror or e}") from None
 
 
 # --- train ------------------------------------------------------------------------------
@@ -43,6 +170,8 @@ def cmd_train(a) -> int:
     from lensd import dataset, mapfile, pipeline
     from lensd.network import TrainConfig
 
+    progress = Progress(False if a.quiet else None)
+    progress.stage(1, 3, f"loading frames from {a.reference}")
     frames = dataset.load_frames(a.reference, a.csv)
     pre = None
     scale = 1.0 / 255.0  # PNG event frames are 8-bit
@@ -65,16 +194,18 @@ def cmd_train(a) -> int:
     else:
         features = int(a.features)
     cfg = TrainConfig(features=features, seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
+    progress.done()
     m = pipeline.make_map(
         counts, cfg, preprocessing=pre, input_scale=scale, sequence_length=a.sequence_length,
-        source=f"lensd train {Path(a.reference).name}", progress=Progress(None if not a.quiet else False),
+        source=f"lensd train {Path(a.reference).name}", progress=progress,
     )
     fit = _fit(m)
-    mapfile.save(m, a.out)
-    print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} in {m.training['train_seconds']:.2f} s; "
-          f"map {m.map_id} -> {a.out}; {'fits' if fit.fits else 'does NOT fit'} on Speck2f")
-    if not fit.fits:
-        print(fit.describe())
+    _save("the map", a.out, lambda: mapfile.save(m, a.out))
+    if not a.quiet:
+        print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} in {m.training['train_seconds']:.2f} s; "
+              f"map {m.map_id} -> {a.out}; {'fits' if fit.fits else 'does NOT fit'} on Speck2f")
+        if not fit.fits:
+            print(fit.describe())
     return 0
 
 
@@ -94,17 +225,21 @@ def _input_counts(m, directory, csv_path):
 
 
 def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",
-                 numerics="chip", tolerance_mode="strict"):
+                 numerics="chip", tolerance_mode="strict", progress=None):
     """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices."""
     from lensd import matching, metrics, pipeline
 
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
     out = {}
+    if progress:
+        progress.stage(3, 4, f"LENS responses of {len(q_counts)} queries ({numerics} numerics)")
     resp = pipeline.responses(m, q_counts, numerics)
     singles = {"lens": pipeline.scores(m, resp, numerics)}
     if r_counts is not None:
         singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
     for name, single in singles.items():
+        if progress:
+            progress.stage(4, 4, f"{name.upper()} sequence matching (L={length}, {matcher})")
         out[name] = pipeline.evaluate_sequence(single, truth, length, matcher)
     return out
 
@@ -112,26 +247,44 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
 def cmd_eval(a) -> int:
     from lensd import dataset, mapfile
 
+    if a.plots:
+        _matplotlib()  # before the work: --plots without matplotlib fails at once (69)
+    progress = Progress()
+    progress.stage(1, 4, f"loading {a.map}")
     m = mapfile.load(a.map)
+    progress.stage(2, 4, f"loading query frames from {a.query}" + (f" and reference frames from {a.reference}" if a.reference else ""))
     q = _input_counts(m, a.query, a.csv)
     r = _input_counts(m, a.reference, a.reference_csv) if a.reference else None
     gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
     L = a.sequence_length or int(m.matching.get("sequence_length", 10))
+    whose = "--sequence-length" if a.sequence_length else "the map's sequence length"
+    if L > len(q):
+        raise UsageError(f"{whose} {L} is longer than the {len(q)} queries: nothing to evaluate")
+    if a.matcher == "offline" and L > m.shape[2]:
+        raise UsageError(f"{whose} {L} is longer than the {m.shape[2]} reference places (offline matcher)")
     res = evaluate_all(m, q, gt, r_counts=r, tolerance=a.tolerance, length=L, matcher=a.matcher,
-                       numerics=a.numerics, tolerance_mode=a.tolerance_mode)
+                       numerics=a.numerics, tolerance_mode=a.tolerance_mode, progress=progress)
+    progress.done()
     ns = (1, 5, 10, 15, 20, 25)
-    print(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
-          f"L={L}, tolerance ±{a.tolerance} ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics")
-    print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}")
+    table = sys.stderr if a.json else sys.stdout  # with --json, stdout is the JSON alone
+    print(printable(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
+                    f"L={L}, tolerance ±{a.tolerance} places ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics"),
+          file=table)
+    print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}", file=table)
     for name, (ev, _, _) in res.items():
-        print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}")
+        print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}",
+              file=table)
     if r is None:
-        print("(SAD needs the reference frames: --reference DIR)")
+        print("(SAD needs the reference frames: --reference DIR)", file=table)
     if a.save_similarity:
         for name, (_, seq, _) in res.items():
-            np.save(f"{a.save_similarity}.{name}.npy", seq)
+            path = f"{a.save_similarity}.{name}.npy"
+            _save("the similarity matrix", path, lambda: np.save(path, seq))
+        print(printable(f"similarity matrices: {a.save_similarity}.{{{','.join(res)}}}.npy"), file=table)
     if a.plots:
-        _plots(a.plots, res, L)
+        title = _dataset_title(a, m)
+        written = _plots(a.plots, res, L, matcher=a.matcher, tolerance=a.tolerance, mode=a.tolerance_mode, title=title)
+        print(printable(f"plots: {', '.join(str(w) for w in written)}"), file=table)
     if a.json:
         obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
         obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
@@ -140,39 +293,99 @@ def cmd_eval(a) -> int:
     return 0
 
 
-def _plots(outdir, res, L) -> None:
+def _dataset_title(a, m) -> str:
+    """``query vs reference`` by directory name (what a reader of the figure needs)."""
+    q = Path(a.query).resolve().name
+    ref = Path(a.reference).resolve().name if a.reference else (m.source or "map")
+    return f"{q} vs {ref}"
+
+
+def _matplotlib():
+    """pyplot with the file-only Agg backend, or MissingPackageError (exit 69)."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        print("lensd: --plots needs matplotlib: pip install 'lensd[tools]'", file=sys.stderr)
-        return
+        from lensd.errors import missing_package
+
+        raise missing_package("--plots", "matplotlib", "tools") from None
+    return plt
+
+
+def _plots(outdir, res, L, *, matcher="online", tolerance=3, mode="strict", title="") -> list[Path]:
+    """Similarity matrices (with the ground-truth band and a colour bar), PR and Recall@N
+    curves as PNGs in ``outdir``; returns the files written.
+
+    Axes are in the data's own indices: sequence row k of the online matcher is query
+    k + L - 1 (the first L - 1 queries warm the matcher up); the offline matcher's valid
+    region starts at query and reference L - 1.
+    """
+    plt = _matplotlib()
     from lensd.metrics import recall_at_n
 
     out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, (_, seq, _) in res.items():
-        fig, ax = plt.subplots(figsize=(7, 6))
-        ax.imshow(seq.T, aspect="auto", cmap="viridis", origin="lower")
+    try:
+        out.mkdir(exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create the plot directory {str(out)!r}: {e.strerror or e}") from None
+    q0 = L - 1
+    r0 = L - 1 if matcher == "offline" else 0
+    what = f"L={L}, tolerance ±{tolerance} places ({mode}), {matcher} matcher"
+    sup = f"{title}: " if title else ""
+    written: list[Path] = []
+
+    def save(fig, name):
+        path = out / name
+        _save("the plot", path, lambda: fig.savefig(path, dpi=120))
+        plt.close(fig)
+        written.append(path)
+
+    for name, (_, seq, aligned) in res.items():
+        nq, nr = seq.shape
+        fig, ax = plt.subplots(figsize=(8, 6.5))
+        extent = (q0 - 0.5, q0 + nq - 0.5, r0 - 0.5, r0 + nr - 0.5)
+        im = ax.imshow(seq.T, aspect="auto", cmap="viridis", origin="lower", extent=extent, interpolation="nearest")
+        fig.colorbar(im, ax=ax, label="sequence score (higher = better match)")
+        truth = np.asarray(aligned, dtype=float)
+        if truth.any():
+            ax.contour(np.arange(q0, q0 + nq), np.arange(r0, r0 + nr), truth.T, levels=[0.5],
+                       colors="white", linewidths=0.8)
         best = seq.argmax(axis=1)
-        ax.scatter(np.arange(len(best)), best, s=2, c="r", label="best match")
-        ax.set_xlabel("query (after warm-up)"), ax.set_ylabel("reference place"), ax.legend()
-        ax.set_title(f"{name.upper()} sequence scores, L={L}")
-        fig.savefig(out / f"similarity_{name}.png", dpi=120), plt.close(fig)
-    fig, ax = plt.subplots()
+        qs = np.arange(q0, q0 + nq)
+        hit = truth[np.arange(nq), best] > 0
+        ax.scatter(qs[hit], best[hit] + r0, s=6, c="white", edgecolors="none", label="best match, correct")
+        ax.scatter(qs[~hit], best[~hit] + r0, s=6, c="red", edgecolors="none", label="best match, wrong")
+        ax.plot([], [], c="white", lw=0.8, label=f"ground truth ±{tolerance}")
+        ax.set_xlim(extent[0], extent[1]), ax.set_ylim(extent[2], extent[3])
+        ax.set_xlabel("query index"), ax.set_ylabel("reference place")
+        leg = ax.legend(loc="upper left", fontsize=8, facecolor="0.3", labelcolor="white", framealpha=0.8)
+        leg.get_frame().set_edgecolor("none")
+        ax.set_title(f"{sup}{name.upper()} sequence scores\n{what}", fontsize=10)
+        fig.tight_layout()
+        save(fig, f"similarity_{name}.png")
+
+    fig, ax = plt.subplots(figsize=(6.5, 5))
     for name, (ev, _, _) in res.items():
-        ax.plot(ev.recall_curve, ev.precision_curve, label=f"{name.upper()} (AUC {ev.pr_auc:.2f})")
-    ax.set_xlabel("recall"), ax.set_ylabel("precision"), ax.legend(), ax.set_title("Precision-recall")
-    fig.savefig(out / "pr_curve.png", dpi=120), plt.close(fig)
-    fig, ax = plt.subplots()
+        ax.plot(ev.recall_curve, ev.precision_curve, label=f"{name.upper()} (AUC {ev.pr_auc:.3f})")
+    ax.set_xlim(0, 1.0), ax.set_ylim(0, 1.02)
+    ax.set_xlabel("recall"), ax.set_ylabel("precision"), ax.grid(alpha=0.3), ax.legend(loc="lower left")
+    ax.set_title(f"{sup}precision-recall\n{what}", fontsize=10)
+    fig.tight_layout()
+    save(fig, "pr_curve.png")
+
+    fig, ax = plt.subplots(figsize=(6.5, 5))
     ns = list(range(1, 26))
     for name, (_, seq, aligned) in res.items():
         r = recall_at_n(seq, aligned, ns)
         ax.plot(ns, [r[n] for n in ns], marker=".", label=name.upper())
-    ax.set_xlabel("N"), ax.set_ylabel("Recall@N"), ax.legend(), ax.set_title("Recall@N")
-    fig.savefig(out / "recall_at_n.png", dpi=120), plt.close(fig)
+    ax.set_xlim(0, ns[-1] + 0.5), ax.set_ylim(0, 1.02)
+    ax.set_xlabel("N (references retrieved)"), ax.set_ylabel("Recall@N"), ax.grid(alpha=0.3), ax.legend(loc="lower right")
+    ax.set_title(f"{sup}Recall@N\n{what}", fontsize=10)
+    fig.tight_layout()
+    save(fig, "recall_at_n.png")
+    return written
 
 
 # --- map ----------------------------------------------------------------------------------
@@ -182,106 +395,379 @@ def cmd_map(a) -> int:
 
     if a.map_cmd == "info":
         m = mapfile.load(a.map)
-        print(json.dumps(mapfile.summary(m), indent=2, default=str))
+        print(json.dumps(mapfile.summary(m), indent=2, default=str))  # ASCII JSON: control characters escaped
         return 0
     if a.map_cmd == "check":
         m = mapfile.load(a.map)
         rep = _fit(m)
-        print(f"map {m.map_id}: {m.shape[0]}-{m.shape[1]}-{m.shape[2]}")
-        print(rep.describe())
+        print(printable(f"map {m.map_id}: {m.shape[0]}-{m.shape[1]}-{m.shape[2]}"))
+        print(printable(rep.describe(), keep_newlines=True))
         return 0 if rep.fits else 1
     if a.map_cmd == "import":
         from lensd.pth import import_lens_pth
 
+        out = a.out or str(Path(a.map).with_suffix(".lensmap").name)
+        _out_file(out)
         m = import_lens_pth(a.map, sequence_length=a.sequence_length)
         if a.reference:  # calibrate on the mapping traverse, as lensd's own maps are
             from lensd import pipeline
 
             pipeline.calibrate(m, _input_counts(m, a.reference, a.csv))
-        out = a.out or str(Path(a.map).with_suffix(".lensmap").name)
-        mapfile.save(m, out)
+        _save("the map", out, lambda: mapfile.save(m, out))
         rep = _fit(m)
-        print(f"imported {a.map} -> {out}: map {m.map_id}, {m.shape[0]}-{m.shape[1]}-{m.shape[2]}, "
-              f"{'fits' if rep.fits else 'does NOT fit'} on Speck2f")
+        print(printable(f"imported {a.map} -> {out}: map {m.map_id}, {m.shape[0]}-{m.shape[1]}-{m.shape[2]}, "
+                        f"{'fits' if rep.fits else 'does NOT fit'} on Speck2f"))
         return 0
-    return _fail(f"unknown map command {a.map_cmd!r}")
+    a._parser.print_help()
+    return EX_USAGE
+
+
+# --- demo-data ----------------------------------------------------------------------------
+
+def cmd_demo_data(a) -> int:
+    from lensd import demo, mapfile, synth
+
+    out = Path(a.outdir)
+    progress = Progress()
+    pair = synth.generate_route(demo.route_config(a.seconds, a.seed), progress=progress)
+    try:
+        synth.write_route(pair, out, progress=progress)
+    except OSError as e:
+        raise OutputError(f"cannot write the demo route to {str(out)!r}: {e.strerror or e}") from None
+    m = demo.train_route_map(pair, progress=progress)
+    _save("the map", out / "demo.lensmap", lambda: mapfile.save(m, out / "demo.lensmap"))
+    progress.done()
+    print(printable(f"wrote the demo route to {out}: {len(pair.reference.events)} + {len(pair.query.events)} events, "
+                    f"{pair.ground_truth.shape[1]} reference / {pair.ground_truth.shape[0]} query places, map {m.map_id}"))
+    return 0
+
+
+# --- watch and status ---------------------------------------------------------------------
+
+def _open_client(args, command: str, err):
+    from lensd.bus import Bus, BusError
+    from lensd.config import DEFAULT_LISTEN, ConfigError
+    from lensd.log import configure_logging
+    from lensd.watch import client_config
+
+    # stdout carries the table or the JSON stream: our own logs go to stderr.
+    configure_logging("warning", "auto", stream=sys.stderr)
+    try:
+        return Bus.open(client_config(args.connect, args.scout, args.prefix), None, args.prefix)
+    except (ConfigError, BusError) as exc:
+        where = ", ".join(args.connect or ()) or ("multicast scouting" if args.scout else DEFAULT_LISTEN)
+        print(printable(f"lensd {command}: cannot reach {where}: {exc}"), file=err)
+        return None
+
+
+def _check_robot(args, command: str, err) -> bool:
+    from lensd.config import robot_id_problem
+
+    problem = args.robot != "all" and robot_id_problem(args.robot)
+    if problem:
+        print(printable(f"lensd {command}: robot id {args.robot!r} {problem}"), file=err)
+    return not problem
+
+
+class _Terminated(Exception):
+    """SIGTERM while watching: unwind (restoring the terminal) and exit 0."""
+
+
+def cmd_watch(args, out=None, err=None) -> int:
+    """``lensd watch``: 0 when stopped (Ctrl-C, SIGTERM, --count, --duration), 1 when the
+    bus cannot be reached, 2 for a bad robot id."""
+    import queue
+
+    from lensd import protocol, watch
+    from lensd.config import DEFAULT_LISTEN
+
+    out = sys.stdout if out is None else out
+    err = sys.stderr if err is None else err
+    if not _check_robot(args, "watch", err):
+        return EX_USAGE
+    bus = _open_client(args, "watch", err)
+    if bus is None:
+        return 1
+    events: queue.Queue = queue.Queue()
+    sel = "*" if args.robot == "all" else args.robot
+    prefix = args.prefix
+    screen = watch.Screen(out, tty=False if args.json else None)
+    old_term = None
+
+    def on_term(*_):
+        raise _Terminated()
+
+    try:
+        old_term = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread (tests): Ctrl-C/SIGTERM are the caller's
+        pass
+    try:
+        bus.subscribe(f"{prefix}/{sel}/**", lambda r: events.put(("sample", r)))
+        bus.subscribe_liveliness(f"{prefix}/{sel}/{protocol.KEY_ALIVE}", lambda k, a: events.put(("alive", k, a)))
+        for reply in bus.get(f"{prefix}/{sel}/*", timeout=2.0):
+            if reply.ok and reply.key:
+                events.put(("reply", reply))
+        where = ", ".join(args.connect or ()) or ("scouting" if args.scout else DEFAULT_LISTEN)
+        watch.watch_loop(events, watch.WatchState(prefix=prefix), as_json=args.json, count=args.count,
+                         duration=args.duration, title=f"lensd watch {args.robot} ({where})", out=out, err=err,
+                         screen=screen)
+        return 0
+    except (KeyboardInterrupt, _Terminated):
+        return 0
+    except BrokenPipeError:  # lensd watch --json | head
+        watch.silence(out)
+        return 0
+    finally:
+        screen.close()
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+        bus.close()
+
+
+def cmd_status(args, out=None, err=None) -> int:
+    """``lensd status``: 0 with at least one status, 1 with none in time."""
+    from lensd import protocol, watch
+
+    out = sys.stdout if out is None else out
+    err = sys.stderr if err is None else err
+    if not _check_robot(args, "status", err):
+        return EX_USAGE
+    bus = _open_client(args, "status", err)
+    if bus is None:
+        return 1
+    try:
+        sel = "*" if args.robot == "all" else args.robot
+        replies = bus.get(f"{args.prefix}/{sel}/{protocol.KEY_STATUS}", timeout=args.timeout)
+    finally:
+        bus.close()
+    found = watch.statuses(replies, err)
+    if not found:
+        print(f"lensd status: no status from {args.robot} within {args.timeout:g} s", file=err)
+        return 1
+    try:
+        for i, (key, msg) in enumerate(found):
+            if args.json:
+                print(watch.json_line(key, msg), file=out)
+            else:
+                if i:
+                    print(file=out)
+                print("\n".join(watch.render_status(msg)), file=out)
+        out.flush()
+    except BrokenPipeError:
+        watch.silence(out)
+    return 0
 
 
 # --- parser -------------------------------------------------------------------------------
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lensd", description="Visual place recognition with LENS on a Speck2f.")
-    p.add_argument("--version", action="version", version=f"lensd {__import__('lensd').__version__}")
-    sub = p.add_subparsers(dest="cmd", required=True)
+def exit_codes_text() -> str:
+    """The exit statuses, for every command's --help (from lensd.errors.EXIT_CODES)."""
+    return "exit status:\n" + "\n".join(f"  {code:<4d}{text}" for code, text in EXIT_CODES.items())
 
-    t = sub.add_parser("train", help="train a place map from a directory of event frames")
-    t.add_argument("--reference", required=True, metavar="DIR")
+
+class _Help(argparse.HelpFormatter):
+    """Descriptions wrapped by paragraph, the exit-status epilog as written; every
+    option's default shown, unless it has none worth showing (None, False, empty) or its
+    help already says it."""
+
+    def _fill_text(self, text, width, indent):
+        if text.startswith("exit status:"):
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return "\n\n".join(super(_Help, self)._fill_text(par, width, indent) for par in text.split("\n\n"))
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "%(default)" in text or "default" in text.lower() or action.default in (None, False, [], "", argparse.SUPPRESS):
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text + " (default: %(default)s)"
+        return text
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with lensd's error shape: one line (what is wrong, where to look), exit 2."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _Help)
+        kwargs.setdefault("epilog", exit_codes_text())
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        self.exit(EX_USAGE, printable(f"{self.prog}: {message} (see '{self.prog} --help')") + "\n")
+
+
+def command(sub, name: str, summary: str, description: str | None = None, **kw) -> argparse.ArgumentParser:
+    """Add a subcommand with a one-line ``summary`` (in ``lensd --help``) and a
+    ``description`` (in ``lensd NAME --help``); every command shows the exit codes."""
+    return sub.add_parser(name, help=summary, description=description or summary[:1].upper() + summary[1:] + ".", **kw)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="lensd", description=(
+        "Visual place recognition with LENS on a SynSense Speck2f: train and check place maps, "
+        "run the daemon (on the chip or a software Speck), watch robots on the zenoh bus.\n\n"
+        "Start with 'lensd run' (a demo route on the software Speck) and, in a second terminal, "
+        "'lensd watch'. 'lensd COMMAND --help' describes each command."))
+    p.add_argument("--version", action="version", version=f"lensd {__import__('lensd').__version__}")
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND", title="commands")
+
+    t = command(sub, "train", "train a place map from a directory of event frames",
+                "Train a LENS place map (one output neuron per frame = place) from a directory of event frames "
+                "(8-bit PNG, one per place), quantise it for Speck2f and say whether it fits the chip.")
+    t.add_argument("--reference", required=True, metavar="DIR", help="directory of the reference traverse's frames")
     t.add_argument("--csv", metavar="FILE", help="frame order (Image_name,index); default: name order")
-    t.add_argument("--features", default="auto",
+    t.add_argument("--features", default="auto", type=_features, metavar="N|auto",
                    help="feature neurons; 'auto' (default): as many as fit on Speck2f, up to 200 (641 places: 64)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--epochs-feat", type=int, default=64)
-    t.add_argument("--epochs-out", type=int, default=128)
-    t.add_argument("--input-size", type=int, default=10, help="side of the input grid for frames larger than it")
-    t.add_argument("--sequence-length", type=int, default=10, help="matcher sequence length stored in the map")
-    t.add_argument("--out", required=True, metavar="MAP")
-    t.add_argument("--quiet", action="store_true")
+    t.add_argument("--seed", type=_int_at_least(0), default=0, help="training seed")
+    t.add_argument("--epochs-feat", type=_int_at_least(1), default=64, metavar="N", help="feature-layer (STDP) epochs")
+    t.add_argument("--epochs-out", type=_int_at_least(1), default=128, metavar="N", help="place-layer (delta rule) epochs")
+    t.add_argument("--input-size", type=_int_at_least(1), default=10, metavar="PIXELS",
+                   help="side of the input grid, in pixels, for frames larger than it")
+    t.add_argument("--sequence-length", type=_int_at_least(1), default=10, metavar="PLACES",
+                   help="matcher sequence length stored in the map, in places (bins)")
+    t.add_argument("--out", required=True, metavar="MAP", type=_out_file,
+                   help="the .lensmap to write (its directory must exist)")
+    t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
     t.set_defaults(func=cmd_train)
 
-    e = sub.add_parser("eval", help="evaluate a map on a query traverse (LENS and SAD)")
-    e.add_argument("--map", required=True)
-    e.add_argument("--query", required=True, metavar="DIR")
-    e.add_argument("--csv", metavar="FILE")
+    e = command(sub, "eval", "evaluate a map on a query traverse (LENS and SAD)",
+                "Localise every frame of a query traverse with a map (chip numerics by default) and report "
+                "Recall@N, PR-AUC and recall at 100 % precision against a ground truth; with --reference also "
+                "the SAD baseline on the same frames. --json puts the figures alone on stdout (the table "
+                "goes to stderr).")
+    e.add_argument("--map", required=True, metavar="MAP", help="the .lensmap to evaluate")
+    e.add_argument("--query", required=True, metavar="DIR", help="directory of the query traverse's frames")
+    e.add_argument("--csv", metavar="FILE", help="frame order of --query (Image_name,index); default: name order")
     e.add_argument("--reference", metavar="DIR", help="reference frames, for the SAD baseline")
-    e.add_argument("--reference-csv", metavar="FILE")
-    e.add_argument("--ground-truth", required=True, metavar="GT.npy", help="(queries x references)")
-    e.add_argument("--tolerance", type=int, default=3)
-    e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict")
-    e.add_argument("--sequence-length", type=int, default=0, help="0 = the map's")
-    e.add_argument("--matcher", choices=("online", "offline"), default="online")
-    e.add_argument("--numerics", choices=("float", "chip"), default="chip")
-    e.add_argument("--json", action="store_true")
-    e.add_argument("--plots", metavar="OUTDIR")
-    e.add_argument("--save-similarity", metavar="PREFIX")
+    e.add_argument("--reference-csv", metavar="FILE", help="frame order of --reference")
+    e.add_argument("--ground-truth", required=True, metavar="GT.npy",
+                   help="(queries x references) matrix, non-zero where a query was taken at a reference place")
+    e.add_argument("--tolerance", type=_int_at_least(0), default=3, metavar="PLACES",
+                   help="a match within this many places of a true one counts as correct")
+    e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict",
+                   help="strict: within the tolerance of the query's own true places; square: the original "
+                        "LENS code's 2-D dilation (also a neighbouring query's)")
+    e.add_argument("--sequence-length", type=_int_at_least(0), default=0, metavar="PLACES",
+                   help="matcher sequence length in places (bins); 0 (default): the map's")
+    e.add_argument("--matcher", choices=("online", "offline"), default="online",
+                   help="online: the causal matcher the daemon runs; offline: the paper's convolution")
+    e.add_argument("--numerics", choices=("float", "chip"), default="chip",
+                   help="chip: Speck2f integer inference; float: the trained float network")
+    e.add_argument("--json", action="store_true", help="print the figures as one JSON object on stdout (table to stderr)")
+    e.add_argument("--plots", metavar="OUTDIR", type=_out_dir,
+                   help="write similarity matrices, PR and Recall@N curves as PNGs here (needs matplotlib: lensd[tools])")
+    e.add_argument("--save-similarity", metavar="PREFIX", type=_out_prefix,
+                   help="save the sequence score matrices as PREFIX.lens.npy (and PREFIX.sad.npy)")
     e.set_defaults(func=cmd_eval)
 
-    mp = sub.add_parser("map", help="inspect, import, check or push place maps")
-    ms = mp.add_subparsers(dest="map_cmd", required=True)
-    for name, hlp in (("info", "show a map's metadata"), ("check", "check that a map fits on Speck2f")):
-        x = ms.add_parser(name, help=hlp)
-        x.add_argument("map")
-    x = ms.add_parser("import", help="import an original LENS .pth model")
-    x.add_argument("map", metavar="PTH")
-    x.add_argument("--out", metavar="MAP")
-    x.add_argument("--sequence-length", type=int, default=None)
+    mp = command(sub, "map", "inspect, import, check or push place maps",
+                 "Place maps (.lensmap files): show their metadata, check that they fit on Speck2f, import an "
+                 "original LENS .pth model, send one to a running daemon.")
+    ms = mp.add_subparsers(dest="map_cmd", metavar="MAP_COMMAND", title="map commands")
+    x = command(ms, "info", "show a map's metadata as JSON")
+    x.add_argument("map", metavar="MAP", help="a .lensmap file")
+    x = command(ms, "check", "check that a map fits on Speck2f (exit 1 if not)",
+                "Report per-core memory use of a map's layers and the core each goes to, or why it does not fit; "
+                "exit 1 when it does not fit.")
+    x.add_argument("map", metavar="MAP", help="a .lensmap file")
+    x = command(ms, "import", "import an original LENS .pth model",
+                "Convert an original LENS model (.pth, a torch zip) to a .lensmap without torch: no pickle code runs.")
+    x.add_argument("map", metavar="PTH", help="the .pth model file")
+    x.add_argument("--out", metavar="MAP", help="the .lensmap to write; default: the .pth's name with .lensmap, here")
+    x.add_argument("--sequence-length", type=_int_at_least(1), default=None, metavar="PLACES",
+                   help="matcher sequence length to store, in places (bins); default: the model's, else 10")
     x.add_argument("--reference", metavar="DIR", help="the model's reference frames, to calibrate the place responses")
     x.add_argument("--csv", metavar="FILE", help="frame order of --reference")
-    mp.set_defaults(func=cmd_map)
+    mp.set_defaults(func=cmd_map, _parser=mp)
+
+    from lensd.demo import DEMO_SECONDS, DEMO_SEED, MIN_SECONDS
+
+    d = command(sub, "demo-data", "write a synthetic route pair, its ground truth and a trained map",
+                "Generate the synthetic demo route (a mapping and a localisation drive of one street, rendered "
+                "through a simulated 128x128 DVS): events, 10x10 PNG frames, CSVs, ground truth, place positions "
+                "and a map trained on the reference drive, in OUTDIR (created; its parent must exist).")
+    d.add_argument("outdir", metavar="OUTDIR", type=_out_dir, help="directory to write (created if missing)")
+    d.add_argument("--seconds", type=_number_at_least(MIN_SECONDS), default=DEMO_SECONDS, metavar="S",
+                   help=f"length of the reference drive in seconds, one place per second (at least {MIN_SECONDS})")
+    d.add_argument("--seed", type=_int_at_least(0), default=DEMO_SEED, help="route seed (integer >= 0)")
+    d.set_defaults(func=cmd_demo_data)
+
     _register_optional(sub, ms)
+    _add_watch_commands(sub)
     return p
 
 
-def _register_optional(sub, map_sub) -> None:
-    """Subcommands that live beside their code (demo route, daemon, client)."""
-    from lensd import daemon, demo, watch
+def _bus_arguments(p: argparse.ArgumentParser) -> None:
+    from lensd.config import DEFAULT_LISTEN
 
-    demo.add_arguments(sub)
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help=f"zenoh endpoint to connect to, repeatable (default: {DEFAULT_LISTEN}, the daemon's default)")
+    p.add_argument("--scout", action="store_true", help="find robots by multicast scouting (peer mode) instead")
+    p.add_argument("--prefix", default="lensd", help="key prefix")
+
+
+def _add_watch_commands(sub) -> None:
+    w = command(sub, "watch", "show the place estimates of one robot or all, live",
+                "Live table of each robot's place, score, margin, pose, power and map, redrawn once a second "
+                "(on a terminal in the alternate screen, restored on exit); --json streams every message as one "
+                "JSON line instead (lensd's 'gpspipe -w').")
+    w.add_argument("robot", nargs="?", default="all", help="robot id, or 'all' (default)")
+    _bus_arguments(w)
+    w.add_argument("--json", action="store_true", help="one JSON line per message instead of the table")
+    w.add_argument("--count", type=_int_at_least(1), metavar="N", help="stop after N messages (default: never)")
+    w.add_argument("--duration", type=_number_at_least(0, strict=True), metavar="S",
+                   help="stop after S seconds (default: never)")
+    w.set_defaults(func=cmd_watch)
+
+    s = command(sub, "status", "ask a robot for its status once (exit 1 if no reply)",
+                "Query <prefix>/<robot>/status and print it; exit 1 when no robot answers in time, so it doubles "
+                "as a health check in scripts.")
+    s.add_argument("robot", help="robot id, or 'all'")
+    _bus_arguments(s)
+    s.add_argument("--json", action="store_true", help="print the status message as JSON")
+    s.add_argument("--timeout", type=_number_at_least(0, strict=True), default=3.0, metavar="S",
+                   help="seconds to wait for replies")
+    s.set_defaults(func=cmd_status)
+
+
+def _register_optional(sub, map_sub) -> None:
+    """Subcommands that live beside their code (the daemon)."""
+    from lensd import daemon
+
     daemon.add_arguments(sub, map_sub)
-    watch.add_arguments(sub)
 
 
 def main(argv=None) -> int:
-    from lensd.dataset import DatasetError
-    from lensd.mapfile import MapError
-    from lensd.pth import PthError
-
-    args = build_parser().parse_args(argv)
+    """Run one command; every failure is one line on stderr and an exit code (see --help)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return EX_USAGE
     try:
         return int(args.func(args) or 0)
-    except (MapError, DatasetError, PthError) as e:
-        return _fail(str(e))
     except KeyboardInterrupt:
-        return 130
+        print("lensd: interrupted", file=sys.stderr)
+        return EX_INTERRUPTED
+    except BrokenPipeError:
+        from lensd.watch import silence
+
+        silence(sys.stdout)
+        return 0
+    except LensdError as e:
+        _traceback_if_debug()
+        return _fail(describe(e), e.exit_code)
+    except Exception as e:  # noqa: BLE001 - a bug: one line, not a traceback on a user's terminal
+        _traceback_if_debug()
+        return _fail(f"internal error: {type(e).__name__}: {describe(e)} "
+                     "(a bug in lensd; LENSD_DEBUG=1 shows the traceback)", EX_SOFTWARE)
+
+
+def _traceback_if_debug() -> None:
+    if os.environ.get("LENSD_DEBUG") == "1":
+        import traceback
+
+        traceback.print_exc()
 
 
 if __name__ == "__main__":

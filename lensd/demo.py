@@ -1,13 +1,15 @@
 """The demo route: a synthetic mapping and localisation traverse and a map trained on it.
 
 So that a fresh install runs end to end with no files from anywhere: ``lensd demo-data
-OUTDIR`` writes everything to look at, and the daemon's default configuration builds (once,
-then caches) the same assets for its software Speck.
+OUTDIR`` (its command line is in :mod:`lensd.cli`) writes everything to look at, and the
+daemon's default configuration builds (once, then caches) the same assets for its
+software Speck.
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -19,6 +21,11 @@ from lensd.network import TrainConfig
 DEMO_SECONDS = 90.0
 DEMO_SEED = 0
 DEMO_SEQUENCE_LENGTH = 4
+MIN_SECONDS = 2 * DEMO_SEQUENCE_LENGTH
+"""The shortest demo route: enough places for the sequence matcher to warm up and then
+localise (a 1-place route trains and evaluates to nothing)."""
+
+Progress = Callable[[int, int, str], None]
 
 
 def cache_dir() -> Path:
@@ -35,8 +42,10 @@ def route_config(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED) -> synth.
     return synth.RouteConfig(seed=seed, duration_s=seconds)
 
 
-def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: int = DEMO_SEQUENCE_LENGTH) -> mapfile.PlaceMap:
-    """A map of the route's reference traverse, with place positions."""
+def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: int = DEMO_SEQUENCE_LENGTH,
+                    progress: Progress | None = None) -> mapfile.PlaceMap:
+    """A map of the route's reference traverse, with place positions.
+    ``progress(done, total, what)`` follows the training epochs."""
     pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
     front = FrontEnd.from_preprocessing(pre)
     frames = synth.input_frames(pair.reference, pair.config, front)
@@ -47,15 +56,18 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
 
     cfg = TrainConfig(seed=seed, features=max_features(counts.shape[1], len(counts), pre))
     m = pipeline.make_map(counts, cfg, preprocessing=pre, places=places,
-                          sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}")
+                          sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}",
+                          progress=progress)
     t, idx = front(pair.reference.events)  # the daemon sees events: calibrate on them
     t0 = (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000 if len(t) else 0
     pipeline.calibrate_events(m, t - t0, idx, len(counts))
     return m
 
 
-def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> tuple[Path, Path]:
-    """(map path, query events path) of the demo route, generated on first use."""
+def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None,
+                progress: Progress | None = None) -> tuple[Path, Path]:
+    """(map path, query events path) of the demo route, generated on first use
+    (``progress(done, total, what)`` follows the route's rendering and the training)."""
     d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"  # v2: features as many as fit
     mp, qp = d / "demo.lensmap", d / "query_events.npz"
     if mp.is_file() and qp.is_file():
@@ -65,26 +77,13 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
         except mapfile.MapError:
             pass  # a damaged cache is rebuilt
     d.mkdir(parents=True, exist_ok=True)
-    pair = synth.generate_route(route_config(seconds, seed))
+    pair = synth.generate_route(route_config(seconds, seed), progress=progress)
     write_events_npz(qp, pair.query.events)
-    mapfile.save(train_route_map(pair), mp)
+    mapfile.save(train_route_map(pair, progress=progress), mp)
     return mp, qp
 
 
-def cmd_demo_data(a) -> int:
-    out = Path(a.outdir)
-    pair = synth.generate_route(route_config(a.seconds, a.seed))
-    synth.write_route(pair, out)
-    m = train_route_map(pair)
-    mapfile.save(m, out / "demo.lensmap")
-    print(f"wrote the demo route to {out}: {len(pair.reference.events)} + {len(pair.query.events)} events, "
-          f"{pair.ground_truth.shape[1]} reference / {pair.ground_truth.shape[0]} query places, map {m.map_id}")
-    return 0
-
-
-def add_arguments(sub) -> None:
-    p = sub.add_parser("demo-data", help="write a synthetic route pair, its ground truth and a trained map")
-    p.add_argument("outdir")
-    p.add_argument("--seconds", type=float, default=DEMO_SECONDS)
-    p.add_argument("--seed", type=int, default=DEMO_SEED)
-    p.set_defaults(func=cmd_demo_data)
+def is_cached(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> bool:
+    """Whether :func:`demo_assets` would return at once (nothing to build)."""
+    d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"
+    return (d / "demo.lensmap").is_file() and (d / "query_events.npz").is_file()

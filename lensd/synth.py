@@ -42,9 +42,11 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -582,12 +584,14 @@ def simulate(
     *,
     camera_rng: np.random.Generator | None = None,
     block_steps: int = 100,
+    on_block: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
     """Render the motion through the world and return the sorted DVS + noise events.
 
     ``camera_rng`` draws the sensor's fixed pattern (threshold mismatch, per-pixel noise
     rates, hot pixels): pass generators from one seed to drive the same camera twice.
     ``rng`` draws everything that differs from run to run (the noise events).
+    ``on_block(done, total)`` is called after each block of ``block_steps`` steps (progress).
     """
     cam = Camera(tuple(config.sensor_size), config.fov_deg, config.camera_height_m)
     camera_rng = rng if camera_rng is None else camera_rng
@@ -621,6 +625,8 @@ def simulate(
         chunks.append(
             _assemble(np.concatenate([t, tn]), np.concatenate([pix, pn]), np.concatenate([on, on_n]), w, t_lo)
         )
+        if on_block is not None:
+            on_block(a // block_steps + 1, -(-n // block_steps))
     return np.concatenate(chunks) if chunks else empty_events()
 
 
@@ -662,11 +668,14 @@ def ground_truth(s_query: np.ndarray, s_ref: np.ndarray, tolerance_m: float = 0.
     return gt
 
 
-def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> RoutePair:
+def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
+                   progress: Callable[[int, int, str], None] | None = None) -> RoutePair:
     """A mapping and a localisation traverse of one synthetic street (deterministic).
 
     ``workers`` > 1 simulates the two traverses in threads (numpy releases the GIL in
     the heavy array work); each has its own generators, so the bytes do not depend on it.
+    ``progress(done, total, "route")`` reports rendered blocks of both traverses together
+    (called from the worker threads, one at a time).
     """
     if config.bin_us % config.step_us:
         raise ValueError("bin_us must be a multiple of step_us")
@@ -695,11 +704,21 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> 
     line = _centreline(config, r_line, max(length, float(m_q.s[-1])) + 20.0)
     # One camera, two drives: the same fixed pattern, fresh noise.
     jobs = [(m_ref, s_noise_ref), (m_q, s_noise_q)]
+    block = 100
+    total = sum(-(-m.s.size // block) for m, _ in jobs)
+    done = [0]
+    lock = threading.Lock()
+
+    def tick(_i: int, _n: int) -> None:
+        with lock:
+            done[0] += 1
+            progress(done[0], total, "route")
 
     def run(job) -> np.ndarray:
         motion, noise_seed = job
         rng, cam_rng = np.random.default_rng(noise_seed), np.random.default_rng(s_camera)
-        return simulate(world, motion, config, rng, camera_rng=cam_rng)
+        return simulate(world, motion, config, rng, camera_rng=cam_rng, block_steps=block,
+                        on_block=tick if progress is not None else None)
 
     if workers > 1:
         with ThreadPoolExecutor(max_workers=min(workers, 2)) as pool:
@@ -730,7 +749,8 @@ def counts_to_uint8(counts: np.ndarray, scale: float = FRAME_SCALE) -> np.ndarra
     return np.minimum(np.asarray(counts, dtype=np.float64) * scale, 255).astype(np.uint8)
 
 
-def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRAME_SCALE) -> Path:
+def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRAME_SCALE,
+                progress: Callable[[int, int, str], None] | None = None) -> Path:
     """Write a route as a dataset directory, laid out like Brisbane-Event-VPR::
 
         route.json             config, frame scale, sizes
@@ -739,10 +759,14 @@ def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRA
         reference.csv query.csv        Image_name,index
         ground_truth.npy       (n_query, n_ref), queries x references
         places.csv             index,x,y of the reference places
+
+    ``progress(done, total, "frames")`` counts the PNG frames written.
     """
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = pair.config
+    n_frames = pair.reference.n_places + pair.query.n_places
+    written = 0
     for name, trav in (("reference", pair.reference), ("query", pair.query)):
         write_events_npz(out / f"{name}.npz", trav.events)
         frames = counts_to_uint8(input_frames(trav, cfg), frame_scale)
@@ -752,6 +776,9 @@ def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRA
             fname = f"images_{k:05d}.png"
             write_png_gray(out / name / fname, fr)
             rows.append(f"{fname},{k}")
+            written += 1
+            if progress is not None:
+                progress(written, n_frames, "frames")
         (out / f"{name}.csv").write_text("\n".join(rows) + "\n")
     np.save(out / "ground_truth.npy", pair.ground_truth)
     pos = pair.reference.place_positions

@@ -1,25 +1,26 @@
-"""``lensd watch`` and ``lensd status``: the fleet seen from a terminal or a script.
+"""What ``lensd watch`` and ``lensd status`` show: the fleet seen from a terminal or a script.
 
 Why a client in the daemon's package: an operator on a robot (or a laptop on the
 fleet's network) needs "what does every robot think right now" without writing zenoh
 code, and the same decoder that the daemon's tests exercise keeps the client honest.
+The command line (options, opening the bus, exit codes) is in :mod:`lensd.cli`; this
+module holds the bookkeeping, the rendering and the redraw loop.
 
 ``watch`` subscribes to ``<prefix>/<robot>/**`` and to the robots' liveliness tokens,
 then asks every robot's latest messages with one ``get`` (the daemon answers with
 its last place, pose, power and status at once, see lensd.bus), and redraws a table
-once a second: plain ANSI (home, clear) on a terminal, plain lines otherwise, no
+once a second: on a terminal in the alternate screen (restored on exit, as ``top`` and
+``less`` do, so frames never pile up in the scrollback), plain lines otherwise, no
 curses. ``--json`` streams each message as one JSON line instead, for scripts.
-
-``status`` asks one robot (or all) for its status once; exit status 1 when nobody
-answers in time, so it doubles as a health check in shell scripts.
 
 The rendering functions (:func:`render_table`, :func:`json_line`,
 :func:`render_status`) are pure, and :class:`WatchState` does all the bookkeeping
-without touching the network, so they are tested on fake messages.
+without touching the network, so they are tested on fake messages. Everything a
+human reads goes through :func:`lensd.text.printable`: names and ids come from any
+publisher on the bus and must not be able to drive the terminal.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -30,10 +31,8 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, TextIO
 
 from lensd import protocol
-from lensd.config import DEFAULT_LISTEN, ConfigError, ZenohConfig, endpoint_problem, robot_id_problem
-
-EXIT_OK = 0
-EXIT_NO_REPLY = 1
+from lensd.config import DEFAULT_LISTEN, ConfigError, ZenohConfig, endpoint_problem
+from lensd.text import printable
 
 # --- bookkeeping -------------------------------------------------------------------
 
@@ -171,12 +170,18 @@ def place_text(place: Mapping[str, Any] | None) -> str:
 
 
 def score_text(place: Mapping[str, Any] | None) -> str:
+    """The sequence score of an ``ok`` estimate (higher is better)."""
     if not place or place.get("status") != "ok":
         return "-"
-    text = _num(place.get("score"), ".3f")
-    if protocol.is_finite_number(place.get("margin")):
-        text += f" +{place['margin']:.3f}"
-    return text
+    return _num(place.get("score"), ".3f")
+
+
+def margin_text(place: Mapping[str, Any] | None) -> str:
+    """How far the best place's score is ahead of the best rival outside its
+    neighbourhood (``lensd.place/1`` ``margin``): near 0 means an ambiguous match."""
+    if not place or place.get("status") != "ok":
+        return "-"
+    return _num(place.get("margin"), ".3f")
 
 
 def pose_text(pose: Mapping[str, Any] | None) -> str:
@@ -201,42 +206,67 @@ def alive_text(view: RobotView) -> str:
     return "yes" if view.alive else "GONE"
 
 
-COLUMNS = ("ROBOT", "ALIVE", "STATE", "PLACE", "SCORE", "POSE", "POWER mW", "MAP", "AGE")
-_WIDTH = {"ROBOT": 16, "STATE": 9, "PLACE": 24, "SCORE": 13, "POSE": 16, "MAP": 14}
+COLUMNS = ("ROBOT", "ALIVE", "STATE", "PLACE", "SCORE", "MARGIN", "POSE", "POWER mW", "MAP", "AGE")
+#: columns that shrink, in this order, when the table is wider than the terminal (ids never:
+#: a user needs the whole robot id for ``lensd status ROBOT_ID`` and the whole map id)
+_SHRINK = ("PLACE", "POSE", "STATE")
+_MIN_WIDTH = {"PLACE": 8, "POSE": 6, "STATE": 5}
+DEFAULT_WIDTH = 120
 
 
 def table_rows(state: WatchState, now: float) -> list[tuple[str, ...]]:
     rows: list[tuple[str, ...]] = []
     for rid in sorted(state.robots):
         v = state.robots[rid]
-        rows.append(
-            (
-                rid,
-                alive_text(v),
-                str(v.status.get("state", "?")) if v.status else "-",
-                place_text(v.place),
-                score_text(v.place),
-                pose_text(v.pose),
-                power_text(v.power),
-                v.map_id or "-",
-                _fmt_age(None if v.seen is None else now - v.seen),
-            )
-        )
+        rows.append(tuple(printable(c) for c in (
+            rid,
+            alive_text(v),
+            str(v.status.get("state", "?")) if v.status else "-",
+            place_text(v.place),
+            score_text(v.place),
+            margin_text(v.place),
+            pose_text(v.pose),
+            power_text(v.power),
+            v.map_id or "-",
+            _fmt_age(None if v.seen is None else now - v.seen),
+        )))
     return rows
 
 
-def render_table(state: WatchState, now: float, *, title: str = "") -> list[str]:
-    """The watch screen as lines: a header, one row per robot, a footer."""
-    rows = [tuple(_cut(c, _WIDTH.get(h, 12)) for h, c in zip(COLUMNS, r)) for r in table_rows(state, now)]
+def _fit_widths(widths: list[int], width: int) -> list[int]:
+    """Shrink the shrinkable columns until the row (two spaces between columns) fits."""
+    out = list(widths)
+    excess = sum(out) + 2 * (len(out) - 1) - width
+    for name in _SHRINK:
+        if excess <= 0:
+            break
+        i = COLUMNS.index(name)
+        give = min(excess, max(0, out[i] - max(_MIN_WIDTH[name], len(name))))
+        out[i] -= give
+        excess -= give
+    return out
+
+
+def render_table(state: WatchState, now: float, *, title: str = "", width: int | None = DEFAULT_WIDTH,
+                 waiting: str = "(no robot seen yet)") -> list[str]:
+    """The watch screen as lines: a header, one row per robot, a footer.
+
+    Rows fit ``width`` columns (``None``: no limit) by shortening place names, poses and
+    states; robot and map ids are never cut. ``waiting`` is the line shown when no robot
+    has been seen."""
+    rows = table_rows(state, now)
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(COLUMNS)]
+    if width is not None:
+        widths = _fit_widths(widths, width)
+    rows = [tuple(_cut(c, w) for c, w in zip(r, widths)) for r in rows]
     lines = []
     if title:
-        lines.append(title)
+        lines.append(printable(title))
     lines.append("  ".join(h.ljust(w) for h, w in zip(COLUMNS, widths)).rstrip())
     for r in rows:
         lines.append("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
     if not rows:
-        lines.append("(no robot seen yet)")
+        lines.append(waiting)
     footer = f"{len(rows)} robot{'s' if len(rows) != 1 else ''}, {state.messages} messages"
     if state.bad:
         footer += f", {state.bad} bad"
@@ -258,13 +288,16 @@ def _jsonable(obj: Any) -> Any:
 
 def json_line(key: str, msg: Mapping[str, Any]) -> str:
     """One message as one JSON line: ``{"key": ..., <the message's fields>}``.
-    Strict JSON (NaN and infinities become null), keys in the message's order."""
+    Strict JSON (NaN and infinities become null), keys in the message's order.
+    Control characters in strings are JSON escapes (``\\u001b``), never raw."""
     return json.dumps({"key": key, **_jsonable(msg)}, allow_nan=False, ensure_ascii=False, separators=(",", ":"))
 
 
 def render_status(msg: Mapping[str, Any]) -> list[str]:
-    """A status message as a short human-readable report."""
+    """A status message as a short human-readable report (control characters escaped)."""
     dev = msg.get("device") or {}
+    if not isinstance(dev, Mapping):
+        dev = {}
     lines = [
         f"robot      {msg.get('robot_id', '?')}",
         f"state      {msg.get('state', '?')} (up {_fmt_age(msg.get('uptime_s') if protocol.is_finite_number(msg.get('uptime_s')) else None)})",
@@ -285,144 +318,130 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     c = msg.get("counters") or {}
     lines.append("counters   " + ", ".join(f"{k} {v}" for k, v in c.items()))
     lines.append(f"last error {msg.get('last_error') or '-'}")
-    return lines
+    return [printable(line) for line in lines]
 
 
-# --- command line -----------------------------------------------------------------------
+# --- the client's plumbing (driven by lensd.cli) ------------------------------------------
 
 
-def add_arguments(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Register ``watch`` and ``status`` on the CLI's subparsers; each sets
-    ``func`` (watch_main / status_main) to be called with the parsed args."""
-    w = subparsers.add_parser(
-        "watch",
-        help="show the place estimates of one robot or all, live",
-        description="Live table of each robot's place, score, pose, power and map; --json streams messages.",
-    )
-    w.add_argument("robot", nargs="?", default="all", help="robot id, or 'all' (default)")
-    _bus_arguments(w)
-    w.add_argument("--json", action="store_true", help="one JSON line per message instead of the table")
-    w.add_argument("--count", type=int, metavar="N", help="stop after N messages")
-    w.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    w.set_defaults(func=watch_main)
-
-    s = subparsers.add_parser(
-        "status",
-        help="ask a robot for its status once (exit 1 if no reply)",
-        description="Query <prefix>/<robot>/status and print it.",
-    )
-    s.add_argument("robot", help="robot id, or 'all'")
-    _bus_arguments(s)
-    s.add_argument("--json", action="store_true", help="print the status message as JSON")
-    s.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait for replies (default 3)")
-    s.set_defaults(func=status_main)
-
-
-def _bus_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--connect", action="append", default=None, metavar="ENDPOINT",
-        help=f"zenoh endpoint to connect to, repeatable (default {DEFAULT_LISTEN}, the daemon's default)",
-    )
-    p.add_argument("--scout", action="store_true", help="find robots by multicast scouting (peer mode) instead")
-    p.add_argument("--prefix", default="lensd", help="key prefix (default lensd)")
-
-
-def client_config(args: argparse.Namespace) -> ZenohConfig:
+def client_config(connect: Iterable[str] | None, scout: bool, prefix: str) -> ZenohConfig:
     """Client mode to the given endpoints (default: the local daemon), or a
-    non-listening peer with multicast scouting for ``--scout``."""
-    connect = tuple(args.connect or ())
-    for ep in connect:
+    non-listening peer with multicast scouting for ``scout``."""
+    eps = tuple(connect or ())
+    for ep in eps:
         problem = endpoint_problem(ep)
         if problem:
             raise ConfigError(f"--connect {ep!r} {problem}", key="--connect", value=ep)
-    if getattr(args, "scout", False):
-        return ZenohConfig(mode="peer", listen=(), connect=connect, scouting=True, key_prefix=args.prefix)
-    return ZenohConfig(mode="client", listen=(), connect=connect or (DEFAULT_LISTEN,), scouting=False, gossip=False, key_prefix=args.prefix)
+    if scout:
+        return ZenohConfig(mode="peer", listen=(), connect=eps, scouting=True, key_prefix=prefix)
+    return ZenohConfig(mode="client", listen=(), connect=eps or (DEFAULT_LISTEN,), scouting=False, gossip=False,
+                       key_prefix=prefix)
 
 
-def _robot_selector(robot: str) -> str:
-    return "*" if robot == "all" else robot
+class Screen:
+    """Where the table goes. On a terminal: the alternate screen, the cursor hidden, each
+    frame drawn over the last; :meth:`close` restores the terminal (call it in a
+    ``finally``: on Ctrl-C and SIGTERM too) and prints the last frame once on the normal
+    screen. Elsewhere (a pipe, a file): each frame as plain lines, a blank line between."""
+
+    ENTER = "\x1b[?1049h\x1b[?25l"  # alternate screen, cursor off
+    LEAVE = "\x1b[?25h\x1b[?1049l"  # cursor on, normal screen
+
+    def __init__(self, out: TextIO, tty: bool | None = None):
+        self.out = out
+        self.tty = isatty(out) if tty is None else tty
+        self.active = False
+        self.last: list[str] = []
+
+    def width(self) -> int | None:
+        if not self.tty:
+            return DEFAULT_WIDTH
+        try:
+            return os.get_terminal_size(self.out.fileno()).columns
+        except (AttributeError, ValueError, OSError):
+            return DEFAULT_WIDTH
+
+    def draw(self, lines: list[str]) -> None:
+        self.last = lines
+        if self.tty:
+            if not self.active:
+                self.out.write(self.ENTER)
+                self.active = True
+            # home, then each line erased to its end, then everything below erased
+            self.out.write("\x1b[H" + "".join(line + "\x1b[K\n" for line in lines) + "\x1b[J")
+        else:
+            self.out.write("\n".join(lines) + "\n\n")
+        self.out.flush()
+
+    def close(self) -> None:
+        if self.active:
+            self.active = False
+            try:
+                self.out.write(self.LEAVE + "\n".join(self.last) + "\n")
+                self.out.flush()
+            except (OSError, ValueError):
+                pass
 
 
-def _open_client(args: argparse.Namespace, command: str, err: TextIO) -> Any:
-    from lensd.bus import Bus, BusError
-    from lensd.log import configure_logging
-
-    # stdout carries the table or the JSON stream: our own logs go to stderr.
-    configure_logging("warning", "auto", stream=sys.stderr)
-    try:
-        zcfg = client_config(args)
-        return Bus.open(zcfg, None, args.prefix)
-    except (ConfigError, BusError) as exc:
-        where = ", ".join(args.connect or ()) or ("multicast scouting" if args.scout else DEFAULT_LISTEN)
-        print(f"lensd {command}: cannot reach {where}: {exc}", file=err)
-        return None
+def drain(events: queue.Queue, handle) -> None:
+    """Hand every event already queued to ``handle`` (before a frame is drawn, so the
+    first frame shows what the initial query brought, not "no robot seen yet")."""
+    while True:
+        try:
+            ev = events.get_nowait()
+        except queue.Empty:
+            return
+        handle(ev)
 
 
-def watch_main(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
-    """Run ``lensd watch``; returns the exit status."""
-    out = sys.stdout if out is None else out
-    err = sys.stderr if err is None else err
-    if args.robot != "all" and robot_id_problem(args.robot):
-        print(f"lensd watch: robot id {args.robot!r} {robot_id_problem(args.robot)}", file=err)
-        return 2
-    bus = _open_client(args, "watch", err)
-    if bus is None:
-        return EXIT_NO_REPLY
-    events: queue.Queue[tuple[Any, ...]] = queue.Queue()
-    sel = _robot_selector(args.robot)
-    prefix = args.prefix
-    try:
-        bus.subscribe(f"{prefix}/{sel}/**", lambda r: events.put(("sample", r)))
-        bus.subscribe_liveliness(f"{prefix}/{sel}/{protocol.KEY_ALIVE}", lambda k, a: events.put(("alive", k, a)))
-        for reply in bus.get(f"{prefix}/{sel}/*", timeout=2.0):
-            if reply.ok and reply.key:
-                events.put(("reply", reply))
-        return _watch_loop(args, events, out, err)
-    except KeyboardInterrupt:
-        return EXIT_OK
-    except BrokenPipeError:  # lensd watch --json | head
-        _silence(out)
-        return EXIT_OK
-    finally:
-        bus.close()
-
-
-def _watch_loop(args: argparse.Namespace, events: queue.Queue[tuple[Any, ...]], out: TextIO, err: TextIO) -> int:
-    state = WatchState(prefix=args.prefix)
+def watch_loop(events: queue.Queue, state: WatchState, *, as_json: bool, count: int | None,
+               duration: float | None, title: str, out: TextIO, err: TextIO, screen: Screen | None = None) -> None:
+    """Handle events until ``count`` messages or ``duration`` seconds (or forever),
+    redrawing the table once a second unless ``as_json``."""
     start = time.monotonic()
-    deadline = start + args.duration if args.duration is not None else None
-    tty = _isatty(out)
+    deadline = start + duration if duration is not None else None
+    screen = screen or Screen(out)
+    waiting = "(no robot seen yet)"
+
+    def handle(ev: tuple[Any, ...]) -> None:
+        handle_event(ev, state, as_json=as_json, count=count, out=out, err=err)
+
+    def frame() -> list[str]:
+        return render_table(state, time.monotonic(), title=title + time.strftime("  %H:%M:%S"),
+                            width=screen.width(), waiting=waiting)
+
+    drain(events, handle)
     next_draw = start
-    title = f"lensd watch {args.robot} ({', '.join(args.connect or ()) or ('scouting' if args.scout else DEFAULT_LISTEN)})"
     while True:
         now = time.monotonic()
         if deadline is not None and now >= deadline:
             break
-        if args.count is not None and state.messages >= args.count:
+        if count is not None and state.messages >= count:
             break
-        if not args.json and now >= next_draw:
-            _draw(render_table(state, now, title=title + time.strftime("  %H:%M:%S")), out, tty)
+        if not as_json and now >= next_draw:
+            drain(events, handle)
+            screen.draw(frame())
             next_draw = now + 1.0
-        wait = 1.0 if args.json else max(0.0, next_draw - now)
+        wait = 1.0 if as_json else max(0.0, next_draw - now)
         if deadline is not None:
             wait = min(wait, max(0.0, deadline - now))
         try:
             ev = events.get(timeout=wait)
         except queue.Empty:
             continue
-        _handle(ev, state, args, out, err)
-    if not args.json:
-        _draw(render_table(state, time.monotonic(), title=title + time.strftime("  %H:%M:%S")), out, tty)
-    return EXIT_OK
+        handle(ev)
+    if not as_json:
+        drain(events, handle)
+        screen.draw(frame())
 
 
-def _handle(ev: tuple[Any, ...], state: WatchState, args: argparse.Namespace, out: TextIO, err: TextIO) -> None:
+def handle_event(ev: tuple[Any, ...], state: WatchState, *, as_json: bool, count: int | None,
+                 out: TextIO, err: TextIO) -> None:
     now = time.monotonic()
     if ev[0] == "alive":
         _, key, alive = ev
         state.on_liveliness(key, alive, now)
-        if args.json:
+        if as_json:
             print(json.dumps({"key": key, "alive": alive}, separators=(",", ":")), file=out, flush=True)
         return
     item = ev[1]
@@ -432,64 +451,24 @@ def _handle(ev: tuple[Any, ...], state: WatchState, args: argparse.Namespace, ou
         msg = item.decode()
     except protocol.ProtocolError as exc:
         state.on_bad(item.key)
-        if args.json:
-            print(f"lensd watch: bad message on {item.key}: {exc}", file=err, flush=True)
+        if as_json:
+            print(printable(f"lensd watch: bad message on {item.key}: {exc}"), file=err, flush=True)
         return
-    if args.count is not None and state.messages >= args.count:
+    if count is not None and state.messages >= count:
         return
     fresh = state.on_message(item.key, msg, now, wall_now=time.time(), from_query=ev[0] == "reply")
-    if fresh and args.json:
+    if fresh and as_json:
         print(json_line(item.key, msg), file=out, flush=True)
 
 
-def _draw(lines: list[str], out: TextIO, tty: bool) -> None:
-    if tty:
-        out.write("\x1b[H\x1b[J" + "\n".join(lines) + "\n")
-    else:
-        out.write("\n".join(lines) + "\n\n")
-    out.flush()
-
-
-def _isatty(stream: TextIO) -> bool:
+def isatty(stream: TextIO) -> bool:
     try:
         return stream.isatty()
     except (AttributeError, ValueError):
         return False
 
 
-def status_main(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
-    """Run ``lensd status``; 0 with at least one status, 1 with none in time."""
-    out = sys.stdout if out is None else out
-    err = sys.stderr if err is None else err
-    if args.robot != "all" and robot_id_problem(args.robot):
-        print(f"lensd status: robot id {args.robot!r} {robot_id_problem(args.robot)}", file=err)
-        return 2
-    bus = _open_client(args, "status", err)
-    if bus is None:
-        return EXIT_NO_REPLY
-    try:
-        replies = bus.get(f"{args.prefix}/{_robot_selector(args.robot)}/{protocol.KEY_STATUS}", timeout=args.timeout)
-    finally:
-        bus.close()
-    statuses = _statuses(replies, err)
-    if not statuses:
-        print(f"lensd status: no status from {args.robot} within {args.timeout:g} s", file=err)
-        return EXIT_NO_REPLY
-    try:
-        for i, (key, msg) in enumerate(statuses):
-            if args.json:
-                print(json_line(key, msg), file=out)
-            else:
-                if i:
-                    print(file=out)
-                print("\n".join(render_status(msg)), file=out)
-        out.flush()
-    except BrokenPipeError:
-        _silence(out)
-    return EXIT_OK
-
-
-def _silence(out: TextIO) -> None:
+def silence(out: TextIO) -> None:
     """After EPIPE on stdout, point it at /dev/null so the interpreter's final flush
     does not print a second traceback."""
     if out is sys.stdout:
@@ -501,14 +480,15 @@ def _silence(out: TextIO) -> None:
             pass
 
 
-def _statuses(replies: Iterable[Any], err: TextIO) -> list[tuple[str, dict[str, Any]]]:
+def statuses(replies: Iterable[Any], err: TextIO) -> list[tuple[str, dict[str, Any]]]:
+    """The decodable status replies, sorted by key; the others named on ``err``."""
     out = []
     for r in replies:
         if not r.ok:
-            print(f"lensd status: error reply: {r.error_reason()}", file=err)
+            print(printable(f"lensd status: error reply: {r.error_reason()}"), file=err)
             continue
         try:
             out.append((r.key, r.decode(protocol.SCHEMA_STATUS)))
         except protocol.ProtocolError as exc:
-            print(f"lensd status: bad reply on {r.key}: {exc}", file=err)
+            print(printable(f"lensd status: bad reply on {r.key}: {exc}"), file=err)
     return sorted(out, key=lambda kv: kv[0])

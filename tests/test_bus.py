@@ -26,7 +26,7 @@ import pytest
 from lensd import protocol as P
 from lensd.bus import Bus, BusError, QueryError, Received, zenoh_config
 from lensd.config import ZenohConfig
-from lensd.watch import add_arguments
+from lensd.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -358,9 +358,7 @@ def test_a_bus_left_open_does_not_hang_interpreter_exit(buses: Buses) -> None:
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="lensd")
-    add_arguments(parser.add_subparsers(dest="command", required=True))
-    return parser.parse_args(argv)
+    return build_parser().parse_args(argv)
 
 
 def test_watch_json_streams_latest_then_live_messages(buses: Buses) -> None:

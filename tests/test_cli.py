@@ -59,7 +59,8 @@ def test_train_writes_a_loadable_map(trained):
 
 def test_train_prints_a_summary_line(frames, tmp_path, capsys):
     out = tmp_path / "m.lensmap"
-    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), *FAST, "--seed", "3"]) == 0
+    loud = [a for a in FAST if a != "--quiet"]
+    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), *loud, "--seed", "3"]) == 0
     line = capsys.readouterr().out.strip().splitlines()[0]
     assert line.startswith("trained 49-16-20") and "fits on Speck2f" in line
     assert mapfile.load(out).map_id in line
@@ -147,7 +148,7 @@ def _assert_one_line_error(capsys, *needles):
 
 
 @pytest.mark.parametrize("damage", ["garbage", "flipped-byte", "truncated", "empty"])
-def test_corrupt_map_exit_2_one_line_no_traceback(frames, trained, tmp_path, capsys, damage):
+def test_corrupt_map_exit_65_one_line_no_traceback(frames, trained, tmp_path, capsys, damage):
     data = trained.read_bytes()
     bad = tmp_path / "bad.lensmap"
     if damage == "garbage":
@@ -161,24 +162,24 @@ def test_corrupt_map_exit_2_one_line_no_traceback(frames, trained, tmp_path, cap
     else:
         bad.write_bytes(b"")
     for argv in (["map", "info", str(bad)], ["map", "check", str(bad)], _eval_args(frames, bad, "--json")):
-        assert main(argv) == 2
+        assert main(argv) == 65  # DataError
         _assert_one_line_error(capsys, "bad.lensmap")
 
 
-def test_missing_map_file_exit_2(tmp_path, capsys):
-    assert main(["map", "info", str(tmp_path / "nope.lensmap")]) == 2
+def test_missing_map_file_exit_65(tmp_path, capsys):
+    assert main(["map", "info", str(tmp_path / "nope.lensmap")]) == 65
     _assert_one_line_error(capsys, "nope.lensmap")
 
 
-def test_eval_transposed_ground_truth_exit_2(frames, trained, tmp_path, capsys):
+def test_eval_transposed_ground_truth_exit_65(frames, trained, tmp_path, capsys):
     np.save(tmp_path / "gt_t.npy", np.load(frames["gt"]).T)
     args = ["eval", "--map", str(trained), "--query", str(frames["qry"]), "--ground-truth", str(tmp_path / "gt_t.npy")]
-    assert main(args) == 2
+    assert main(args) == 65
     _assert_one_line_error(capsys, "transpose")
 
 
-def test_train_missing_reference_dir_exit_2(tmp_path, capsys):
-    assert main(["train", "--reference", str(tmp_path / "none"), "--out", str(tmp_path / "m.lensmap"), "--quiet"]) == 2
+def test_train_missing_reference_dir_exit_65(tmp_path, capsys):
+    assert main(["train", "--reference", str(tmp_path / "none"), "--out", str(tmp_path / "m.lensmap"), "--quiet"]) == 65
     _assert_one_line_error(capsys, "none")
     assert not (tmp_path / "m.lensmap").exists()
 

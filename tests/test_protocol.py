@@ -264,7 +264,9 @@ def test_table_has_one_row_per_robot() -> None:
     assert lines[1].split()[:3] == ["ROBOT", "ALIVE", "STATE"]
     r1 = next(line for line in lines if line.startswith("r1"))
     r2 = next(line for line in lines if line.startswith("r2"))
-    assert "yes" in r1 and "running" in r1 and "42 corridor-3" in r1 and "0.912 +0.134" in r1
+    assert "yes" in r1 and "running" in r1 and "42 corridor-3" in r1
+    # score and margin: each under its own labelled header
+    assert r1[lines[1].index("SCORE"):].startswith("0.912") and r1[lines[1].index("MARGIN"):].startswith("0.134")
     assert "(12.4, -3.1)" in r1 and "1.38" in r1 and "9f2c01ab" in r1 and "1.5s" in r1
     assert "GONE" in r2 and "warming 2/4" in r2 and "12s" in r2
     assert lines[-1] == "2 robots, 5 messages"
