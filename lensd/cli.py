@@ -740,12 +740,20 @@ def _register_optional(sub, map_sub) -> None:
 def main(argv=None) -> int:
     """Run one command; every failure is one line on stderr and an exit code (see --help)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version, or a bad option (already said, one line)
+        return e.code if isinstance(e.code, int) else EX_USAGE
     if getattr(args, "func", None) is None:
         parser.print_help()
         return EX_USAGE
+    return run_command(args.func, args)
+
+
+def run_command(func, args) -> int:
+    """Call ``func(args)``; map what it raises to one line on stderr and an exit code."""
     try:
-        return int(args.func(args) or 0)
+        return int(func(args) or 0)
     except KeyboardInterrupt:
         print("lensd: interrupted", file=sys.stderr)
         return EX_INTERRUPTED

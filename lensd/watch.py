@@ -211,6 +211,8 @@ COLUMNS = ("ROBOT", "ALIVE", "STATE", "PLACE", "SCORE", "MARGIN", "POSE", "POWER
 #: a user needs the whole robot id for ``lensd status ROBOT_ID`` and the whole map id)
 _SHRINK = ("PLACE", "POSE", "STATE")
 _MIN_WIDTH = {"PLACE": 8, "POSE": 6, "STATE": 5}
+#: columns left out, in this order, when shrinking is not enough (very long ids, narrow terminals)
+_DROP = ("POSE", "POWER mW", "ALIVE", "AGE", "MARGIN")
 DEFAULT_WIDTH = 120
 
 
@@ -233,17 +235,25 @@ def table_rows(state: WatchState, now: float) -> list[tuple[str, ...]]:
     return rows
 
 
-def _fit_widths(widths: list[int], width: int) -> list[int]:
-    """Shrink the shrinkable columns until the row (two spaces between columns) fits."""
-    out = list(widths)
-    excess = sum(out) + 2 * (len(out) - 1) - width
+def _fit_widths(widths: list[int], width: int) -> list[int | None]:
+    """Shrink the shrinkable columns until the row (two spaces between columns) fits,
+    then leave columns out (width None) until it does."""
+    out: list[int | None] = list(widths)
+
+    def excess() -> int:
+        shown = [w for w in out if w is not None]
+        return sum(shown) + 2 * (len(shown) - 1) - width
+
     for name in _SHRINK:
-        if excess <= 0:
+        if excess() <= 0:
             break
         i = COLUMNS.index(name)
-        give = min(excess, max(0, out[i] - max(_MIN_WIDTH[name], len(name))))
-        out[i] -= give
-        excess -= give
+        w = out[i] or 0
+        out[i] = w - min(excess(), max(0, w - max(_MIN_WIDTH[name], len(name))))
+    for name in _DROP:
+        if excess() <= 0:
+            break
+        out[COLUMNS.index(name)] = None
     return out
 
 
@@ -252,19 +262,21 @@ def render_table(state: WatchState, now: float, *, title: str = "", width: int |
     """The watch screen as lines: a header, one row per robot, a footer.
 
     Rows fit ``width`` columns (``None``: no limit) by shortening place names, poses and
-    states; robot and map ids are never cut. ``waiting`` is the line shown when no robot
+    states, then by leaving out pose, power, alive, age and margin; robot and map ids are
+    never cut. ``waiting`` is the line shown when no robot
     has been seen."""
     rows = table_rows(state, now)
-    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(COLUMNS)]
-    if width is not None:
-        widths = _fit_widths(widths, width)
-    rows = [tuple(_cut(c, w) for c, w in zip(r, widths)) for r in rows]
+    widths: list[int | None] = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h)
+                                for i, h in enumerate(COLUMNS)]
+    if width is not None and rows:
+        widths = _fit_widths(widths, width)  # type: ignore[arg-type]
+    keep = [i for i, w in enumerate(widths) if w is not None]
     lines = []
     if title:
         lines.append(printable(title))
-    lines.append("  ".join(h.ljust(w) for h, w in zip(COLUMNS, widths)).rstrip())
+    lines.append("  ".join(COLUMNS[i].ljust(widths[i]) for i in keep).rstrip())  # type: ignore[arg-type]
     for r in rows:
-        lines.append("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+        lines.append("  ".join(_cut(r[i], widths[i]).ljust(widths[i]) for i in keep).rstrip())  # type: ignore[arg-type]
     if not rows:
         lines.append(waiting)
     footer = f"{len(rows)} robot{'s' if len(rows) != 1 else ''}, {state.messages} messages"
