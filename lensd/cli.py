@@ -294,10 +294,15 @@ def cmd_eval(a) -> int:
 
 
 def _dataset_title(a, m) -> str:
-    """``query vs reference`` by directory name (what a reader of the figure needs)."""
-    q = Path(a.query).resolve().name
-    ref = Path(a.reference).resolve().name if a.reference else (m.source or "map")
-    return f"{q} vs {ref}"
+    """``data set: query vs reference`` from the directories (what a reader of the figure
+    needs: ``brisbane-event-vpr: sunset1 vs sunset2``)."""
+    q = Path(a.query).resolve()
+    if not a.reference:
+        return f"{q.parent.name}: {q.name} vs map {m.map_id} ({m.source})"
+    r = Path(a.reference).resolve()
+    if q.parent == r.parent:
+        return f"{q.parent.name}: {q.name} vs {r.name}"
+    return f"{q.parent.name}/{q.name} vs {r.parent.name}/{r.name}"
 
 
 def _matplotlib():
