@@ -579,6 +579,16 @@ class Bus:
         key = self.key(name)
         return self._track(Token(key, self.session.liveliness().declare_token(key)))
 
+    def alive_tokens(self, keyexpr: str, timeout: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens matching ``keyexpr`` that are alive now (a
+        liveliness query, answered by the sessions and routers this one reaches)."""
+        self._check_open()
+        try:
+            return sorted({str(r.ok.key_expr) for r in self.session.liveliness().get(keyexpr, timeout=timeout)
+                           if r.ok is not None})
+        except zenoh.ZError as exc:
+            raise BusError(f"liveliness get {keyexpr!r} failed: {_short(exc)}") from None
+
     # -- the client's side -------------------------------------------------------------
 
     def subscribe(self, keyexpr: str, callback: Callable[[Received], None], *, maxsize: int = 256) -> Subscription:

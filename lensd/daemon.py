@@ -366,11 +366,30 @@ class Daemon:
         if self.bus is not None:
             self._publish_status()
 
+    def _refuse_a_taken_robot_id(self, b) -> None:
+        """A second daemon under one robot id would interleave its messages with the first's
+        on the same keys: ask the bus (liveliness) before declaring anything, and refuse."""
+        from lensd.bus import BusError
+
+        key = b.key(protocol.KEY_ALIVE)
+        try:
+            taken = b.alive_tokens(key, timeout=1.0)
+        except BusError as e:
+            log.warning("could not check whether the robot id is taken", robot_id=self.cfg.robot_id, error=describe(e))
+            return
+        if taken:
+            b.close()
+            self.bus = None
+            raise ConfigError(f"robot id {self.cfg.robot_id!r} is already on the bus ({key} is alive): another lensd "
+                              "runs under it; give this one its own (--robot-id, or robot_id in the configuration)",
+                              key="robot_id", value=self.cfg.robot_id)
+
     def _open_bus(self) -> None:
         from lensd.bus import Bus, QueryError
 
         self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id)
         b = self.bus
+        self._refuse_a_taken_robot_id(b)
         # express: a place message goes out at once, not batched with what follows
         self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)

@@ -139,13 +139,9 @@ def _commands():
 def test_every_command_has_a_description_helped_options_and_the_exit_codes(name):
     p = dict(_commands())[name]
     text = p.format_help()
-    if name in ("run", "map push") and not p.description:
-        pytest.skip("TEMPORARY: the daemon's command line is moving into lensd.cli (daemon: split)")
     assert p.description, name
     for code in errors.EXIT_CODES:
         assert f"\n  {code:<4d}" in text, (name, code)
-    if name in ("run", "map push"):
-        return  # the daemon's options are documented with the daemon (lensd/daemon.py)
     for action in p._actions:
         if action.option_strings and action.dest != "help":
             assert action.help, (name, action.option_strings)
