@@ -552,7 +552,10 @@ def cmd_push(a) -> int:
         data = Path(a.file).read_bytes()
     except OSError as e:
         raise mf.MapError(f"{a.file}: {e.strerror or e}") from None
-    mf.loads(data)  # refuse locally what the daemon would refuse
+    try:
+        mf.loads(data)  # refuse locally what the daemon would refuse
+    except mf.MapError as e:
+        raise mf.MapError(f"{a.file}: {e}") from None
     zc = client_zenoh(a.connect)
     where = ", ".join(zc.connect)
     with Bus.open(zc) as bus:

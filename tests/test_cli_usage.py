@@ -73,6 +73,17 @@ BAD_INPUT = {
     "map import a non-.pth": (lambda d: ["map", "import", str(d["file"]), "--out", str(d["root"] / "imp.lensmap")], 65, "afile"),
     "map info a missing file": (lambda d: ["map", "info", str(d["root"] / "nope.lensmap")], 65, "nope.lensmap"),
     "watch --count 0": (lambda d: ["watch", "--count", "0"], 2, "--count"),
+    "run --set an unknown key": (lambda d: ["run", "--set", "matcher.topk=3"], 78, "did you mean 'matcher.top_k'"),
+    "run --set a bad value": (lambda d: ["run", "--set", "matcher.top_k=0"], 78, "matcher.top_k"),
+    "run --set without =": (lambda d: ["run", "--set", "nonsense"], 2, "KEY=VALUE"),
+    "run --set and --robot-id": (lambda d: ["run", "--set", "robot_id=a", "--robot-id", "b"], 2, "--robot-id"),
+    "run --map-dir on a file": (lambda d: ["run", "--map-dir", str(d["file"])], 2, "not a directory"),
+    "run --map-dir missing": (lambda d: ["run", "--map-dir", str(d["root"] / "nomaps")], 2, "does not exist"),
+    "run --speed 0": (lambda d: ["run", "--speed", "0"], 2, "--speed"),
+    "run --config missing": (lambda d: ["run", "--config", str(d["root"] / "none.toml")], 78, "none.toml"),
+    "run --no-scouting (gone: scouting is off by default)": (lambda d: ["run", "--no-scouting"], 2, "--no-scouting"),
+    "map push a missing file": (lambda d: ["map", "push", str(d["root"] / "nope.lensmap"), "r1"], 65, "nope.lensmap"),
+    "map push a non-map": (lambda d: ["map", "push", str(d["file"]), "r1"], 65, "afile"),
     "status --timeout -1": (lambda d: ["status", "r1", "--timeout", "-1"], 2, "--timeout"),
     "an unknown command": (lambda d: ["bogus"], 2, "bogus"),
 }
@@ -300,3 +311,75 @@ def test_printable():
     assert printable("a\tb\nc") == "a b c"
     assert printable("a\nb", keep_newlines=True) == "a\nb"
     assert printable("\x1b[31m\x7f\x9b") == "\\x1b[31m\\x7f\\x9b"
+
+
+# --- run: configuration from the command line, the environment; one daemon per robot id ---------
+
+
+def test_run_set_overrides_reach_the_configuration(tmp_path):
+    from lensd.config import load_config
+
+    args = cli.build_parser().parse_args(["run", "--set", "matcher.top_k=3", "--set", "robot_id=r7", "--speed", "2",
+                                          "--set", 'zenoh.listen=["tcp/127.0.0.1:7600"]'])
+    cfg = load_config(cli._config_path(args), cli._run_overrides(args))
+    assert (cfg.matcher.top_k, cfg.robot_id, cfg.device.sim.speed, cfg.zenoh.listen) == (3, "r7", 2.0, ("tcp/127.0.0.1:7600",))
+
+
+def test_run_honours_lensd_config_and_config_wins_over_it(tmp_path, monkeypatch):
+    from lensd.config import load_config
+
+    env_file, arg_file = tmp_path / "env.toml", tmp_path / "arg.toml"
+    env_file.write_text('robot_id = "fromenv"\n')
+    arg_file.write_text('robot_id = "fromarg"\n')
+    monkeypatch.setenv("LENSD_CONFIG", str(env_file))
+    args = cli.build_parser().parse_args(["run"])
+    assert load_config(cli._config_path(args), cli._run_overrides(args)).robot_id == "fromenv"
+    args = cli.build_parser().parse_args(["run", "--config", str(arg_file)])
+    assert load_config(cli._config_path(args), {}).robot_id == "fromarg"
+    monkeypatch.setenv("LENSD_CONFIG", str(tmp_path / "missing.toml"))
+    assert main(["run"]) == errors.EX_CONFIG  # asked for, and not there: refused, not ignored
+
+
+def test_a_second_daemon_under_a_taken_robot_id_refuses(tmp_path):
+    import socket
+
+    from lensd.bus import Bus
+    from lensd.config import ConfigError, ZenohConfig, load_config
+    from lensd.daemon import Daemon
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    first = Bus.open(ZenohConfig(listen=(ep,), scouting=False, gossip=False), "twin")
+    try:
+        first.liveliness_token()
+        opened = []
+        cfg = load_config(None, {"robot_id": "twin", "zenoh.listen": [], "zenoh.connect": [ep]})
+        d = Daemon(cfg, device_factory=lambda c: opened.append(c) or pytest.fail("must not open a device"))
+        with pytest.raises(ConfigError, match="already on the bus"):
+            d.run()
+        assert not opened
+        other = Daemon(load_config(None, {"robot_id": "other", "zenoh.listen": [], "zenoh.connect": [ep]}),
+                       device_factory=lambda c: (_ for _ in ()).throw(errors.UnavailableError("no device here")))
+        with pytest.raises(errors.UnavailableError):  # a free id gets past the check, to the device
+            other.run()
+    finally:
+        first.close()
+
+
+def test_run_with_a_missing_source_path_is_one_error_line_before_any_build(tmp_path):
+    import os
+    import socket
+    import subprocess
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=str(Path(cli.__file__).parents[1]))
+    r = subprocess.run([sys.executable, "-m", "lensd", "run", "--listen", f"tcp/127.0.0.1:{port}", "--source", "events",
+                        "--source-path", str(tmp_path / "none.npz")], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == errors.EX_DATAERR
+    assert "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("lensd: ") and "none.npz" in r.stderr.strip().splitlines()[-1]
+    assert "building the demo route" not in r.stderr and not (tmp_path / "cache").exists()
