@@ -383,3 +383,9 @@ def test_run_with_a_missing_source_path_is_one_error_line_before_any_build(tmp_p
     assert "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("lensd: ") and "none.npz" in r.stderr.strip().splitlines()[-1]
     assert "building the demo route" not in r.stderr and not (tmp_path / "cache").exists()
+
+
+def test_the_readme_lists_every_exit_status():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    for code, text in errors.EXIT_CODES.items():
+        assert f"| {code} | {text} |" in readme, code
