@@ -374,6 +374,7 @@ def test_a_bad_map_at_start_is_an_error_not_the_demo(tmp_path):
     ev["t"] = np.arange(10) * 1000
     write_events_npz(tmp_path / "ev.npz", ev)
     env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"))
+    (tmp_path / "none").mkdir()  # an empty map directory (a missing one is refused, exit 2)
     r = subprocess.run([sys.executable, "-m", "lensd", "run", "--map", str(bad), "--map-dir", str(tmp_path / "none"),
                         "--listen", f"tcp/127.0.0.1:{free_port()}", "--device", "sim", "--source", "events",
                         "--source-path", str(tmp_path / "ev.npz")],
