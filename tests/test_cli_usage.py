@@ -389,3 +389,55 @@ def test_the_readme_lists_every_exit_status():
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     for code, text in errors.EXIT_CODES.items():
         assert f"| {code} | {text} |" in readme, code
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGINT"])
+def test_watch_on_a_terminal_restores_it_on_sigterm_and_ctrl_c(tmp_path, how):
+    """In a real pseudo-terminal: the alternate screen is entered, and left again (cursor
+    back on) when the watch is stopped by a signal; exit 0, no traceback."""
+    import os
+    import pty
+    import select
+    import signal as sig
+    import socket
+    import subprocess
+    import time
+
+    from lensd.bus import Bus
+    from lensd.config import ZenohConfig
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    robot = Bus.open(ZenohConfig(listen=(ep,), scouting=False, gossip=False), "r1")
+    master, slave = pty.openpty()
+    try:
+        robot.liveliness_token()
+        env = dict(os.environ, PYTHONPATH=str(Path(cli.__file__).parents[1]), TERM="xterm")
+        p = subprocess.Popen([sys.executable, "-m", "lensd", "watch", "--connect", ep], stdin=slave, stdout=slave,
+                             stderr=slave, env=env, close_fds=True)
+        os.close(slave)
+        seen = b""
+
+        def read_for(seconds, until=None):
+            nonlocal seen
+            end = time.monotonic() + seconds
+            while time.monotonic() < end and not (until and until in seen):
+                r, _, _ = select.select([master], [], [], 0.1)
+                if r:
+                    try:
+                        seen += os.read(master, 65536)
+                    except OSError:  # the child closed the terminal
+                        return
+
+        read_for(20, b"r1")
+        assert W.Screen.ENTER.encode() in seen and b"r1" in seen, seen[-500:]
+        p.send_signal(sig.SIGTERM if how == "SIGTERM" else sig.SIGINT)
+        assert p.wait(timeout=10) == 0
+        read_for(1)
+        tail = seen[seen.rindex(W.Screen.ENTER.encode()):]
+        assert W.Screen.LEAVE.encode() in tail and b"Traceback" not in seen
+    finally:
+        os.close(master)
+        robot.close()
