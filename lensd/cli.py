@@ -298,7 +298,7 @@ def _dataset_title(a, m) -> str:
     needs: ``brisbane-event-vpr: sunset1 vs sunset2``)."""
     q = Path(a.query).resolve()
     if not a.reference:
-        return f"{q.parent.name}: {q.name} vs map {m.map_id} ({m.source})"
+        return f"{q.parent.name}: {q.name} vs map {m.map_id[:8]}"
     r = Path(a.reference).resolve()
     if q.parent == r.parent:
         return f"{q.parent.name}: {q.name} vs {r.name}"
@@ -354,14 +354,16 @@ def _plots(outdir, res, L, *, matcher="online", tolerance=3, mode="strict", titl
         im = ax.imshow(seq.T, aspect="auto", cmap="viridis", origin="lower", extent=extent, interpolation="nearest")
         fig.colorbar(im, ax=ax, label="sequence score (higher = better match)")
         truth = np.asarray(aligned, dtype=float)
+        big = max(nq, nr) > 300  # thinner marks where a pixel is smaller than a line
         if truth.any():
             ax.contour(np.arange(q0, q0 + nq), np.arange(r0, r0 + nr), truth.T, levels=[0.5],
-                       colors="white", linewidths=0.8)
+                       colors="white", linewidths=0.5 if big else 0.8, alpha=0.8)
         best = seq.argmax(axis=1)
         qs = np.arange(q0, q0 + nq)
         hit = truth[np.arange(nq), best] > 0
-        ax.scatter(qs[hit], best[hit] + r0, s=6, c="white", edgecolors="none", label="best match, correct")
-        ax.scatter(qs[~hit], best[~hit] + r0, s=6, c="red", edgecolors="none", label="best match, wrong")
+        size = 2 if big else 6
+        ax.scatter(qs[hit], best[hit] + r0, s=size, c="white", edgecolors="none", label="best match, correct")
+        ax.scatter(qs[~hit], best[~hit] + r0, s=size + 2, c="red", edgecolors="none", label="best match, wrong")
         ax.plot([], [], c="white", lw=0.8, label=f"ground truth ±{tolerance}")
         ax.set_xlim(extent[0], extent[1]), ax.set_ylim(extent[2], extent[3])
         ax.set_xlabel("query index"), ax.set_ylabel("reference place")
