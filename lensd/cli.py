@@ -438,7 +438,8 @@ _RUN_OVERRIDES = {
     "source": "device.sim.source", "source_path": "device.sim.path",
 }
 #: flags that set a configuration key to a fixed value when given
-_RUN_FLAGS = {"allow_remote_load": ("map.allow_remote_load", True), "loop": ("device.sim.loop", True)}
+_RUN_FLAGS = {"no_scouting": ("zenoh.scouting", False), "allow_remote_load": ("map.allow_remote_load", True),
+              "loop": ("device.sim.loop", True)}
 
 
 def _run_overrides(a) -> dict:
@@ -618,6 +619,9 @@ def _add_run_arguments(sub, map_sub) -> None:
                    help=f"zenoh endpoint to listen on, repeatable (zenoh.listen; default: {', '.join(c.zenoh.listen)})")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="zenoh endpoint (a router, a peer) to connect to, repeatable (zenoh.connect; default: none)")
+    r.add_argument("--no-scouting", action="store_true",
+                   help="multicast scouting off even where the configuration file turns it on "
+                        f"(zenoh.scouting; default: {'on' if c.zenoh.scouting else 'off'})")
     r.add_argument("--speed", type=_number_at_least(0, strict=True), metavar="TIMES",
                    help=f"sim: replay speed, times real time (device.sim.speed; default: {c.device.sim.speed:g})")
     r.add_argument("--source", choices=("synthetic", "events", "frames"),

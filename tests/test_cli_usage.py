@@ -81,7 +81,6 @@ BAD_INPUT = {
     "run --map-dir missing": (lambda d: ["run", "--map-dir", str(d["root"] / "nomaps")], 2, "does not exist"),
     "run --speed 0": (lambda d: ["run", "--speed", "0"], 2, "--speed"),
     "run --config missing": (lambda d: ["run", "--config", str(d["root"] / "none.toml")], 78, "none.toml"),
-    "run --no-scouting (gone: scouting is off by default)": (lambda d: ["run", "--no-scouting"], 2, "--no-scouting"),
     "map push a missing file": (lambda d: ["map", "push", str(d["root"] / "nope.lensmap"), "r1"], 65, "nope.lensmap"),
     "map push a non-map": (lambda d: ["map", "push", str(d["file"]), "r1"], 65, "afile"),
     "status --timeout -1": (lambda d: ["status", "r1", "--timeout", "-1"], 2, "--timeout"),
@@ -323,6 +322,16 @@ def test_run_set_overrides_reach_the_configuration(tmp_path):
                                           "--set", 'zenoh.listen=["tcp/127.0.0.1:7600"]'])
     cfg = load_config(cli._config_path(args), cli._run_overrides(args))
     assert (cfg.matcher.top_k, cfg.robot_id, cfg.device.sim.speed, cfg.zenoh.listen) == (3, "r7", 2.0, ("tcp/127.0.0.1:7600",))
+
+
+def test_no_scouting_overrides_a_file_that_turns_scouting_on(tmp_path):
+    from lensd.config import load_config
+
+    f = tmp_path / "scout.toml"
+    f.write_text("[zenoh]\nscouting = true\n")
+    for argv, want in ((["run", "--config", str(f)], True), (["run", "--config", str(f), "--no-scouting"], False)):
+        args = cli.build_parser().parse_args(argv)
+        assert load_config(cli._config_path(args), cli._run_overrides(args)).zenoh.scouting is want
 
 
 def test_run_honours_lensd_config_and_config_wins_over_it(tmp_path, monkeypatch):

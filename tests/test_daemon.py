@@ -45,7 +45,7 @@ def start_daemon(route_dir: Path, tmp: Path, robot="r1", port=None, extra=(), sp
     maps.mkdir(exist_ok=True)
     env = dict(os.environ, LENSD_CACHE_DIR=str(tmp / "cache"), PYTHONUNBUFFERED="1")
     cmd = [sys.executable, "-m", "lensd", "run", "--robot-id", robot, "--listen", f"tcp/127.0.0.1:{port}",
-           "--map", str(route_dir / "a.lensmap"), "--map-dir", str(maps), "--device", "sim",
+           "--no-scouting", "--map", str(route_dir / "a.lensmap"), "--map-dir", str(maps), "--device", "sim",
            "--source", "events", "--source-path", str(route_dir / "query.npz"), "--speed", str(speed), "--loop", *extra]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     return p, port, maps

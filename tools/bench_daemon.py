@@ -58,7 +58,7 @@ def run(workdir: Path, speed: float, seconds: float, swaps: int) -> dict:
     maps.mkdir()
     env = dict(os.environ, LENSD_CACHE_DIR=str(workdir / "cache"))
     cmd = [sys.executable, "-m", "lensd", "run", "--robot-id", "bench", "--listen", f"tcp/127.0.0.1:{port}",
-           "--device", "sim", "--source", "events", "--source-path", str(workdir / "query.npz"),
+           "--no-scouting", "--device", "sim", "--source", "events", "--source-path", str(workdir / "query.npz"),
            "--loop", "--map", str(workdir / "a.lensmap"), "--map-dir", str(maps), "--speed", str(speed)]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     lat, inside, events, statuses = [], [], [], []
