@@ -198,6 +198,7 @@ def cmd_train(a) -> int:
     m = pipeline.make_map(
         counts, cfg, preprocessing=pre, input_scale=scale, sequence_length=a.sequence_length,
         source=f"lensd train {Path(a.reference).name}", progress=progress,
+        model=a.model,
     )
     fit = _fit(m)
     _save("the map", a.out, lambda: mapfile.save(m, a.out))
@@ -210,9 +211,9 @@ def cmd_train(a) -> int:
 
 
 def _fit(m):
-    from lensd.chip import check_network_fit
+    from lensd.chip import check_chip_fit
 
-    return check_network_fit(*m.shape, preprocessing=m.preprocessing)
+    return check_chip_fit(m.chip, m.preprocessing)
 
 
 # --- eval -------------------------------------------------------------------------------
@@ -237,11 +238,33 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
     singles = {"lens": pipeline.scores(m, resp, numerics)}
     if r_counts is not None:
         singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
+    kind = matcher_kind(m, matcher)
     for name, single in singles.items():
         if progress:
-            progress.stage(4, 4, f"{name.upper()} sequence matching (L={length}, {matcher})")
-        out[name] = pipeline.evaluate_sequence(single, truth, length, matcher)
+            progress.stage(4, 4, f"{name.upper()} sequence matching (L={length}, {kind} matcher)")
+        if kind == "offline":
+            out[name] = pipeline.evaluate_sequence(single, truth, length, "offline")
+            continue
+        if name == "lens":  # the map's own matcher, gated on place-layer spike totals
+            mt = matching.matcher_for_map(m, kind=kind, length=length, numerics=numerics)
+            act = resp.sum(axis=1)
+        elif kind == "flexible":  # SAD, same matcher, gated on the frames' event totals
+            gate, usable = matching.activity_gate(np.asarray(r_counts, float).reshape(len(r_counts), -1).sum(axis=1))
+            mt = matching.FlexibleMatcher(single.shape[1], length, gate=gate, usable=usable)
+            act = np.asarray(q_counts, float).reshape(len(q_counts), -1).sum(axis=1)
+        else:
+            mt, act = matching.OnlineMatcher(single.shape[1], length), None
+        out[name] = pipeline.evaluate_sequence(single, truth, length, mt, activity=act)
     return out
+
+
+def matcher_kind(m, matcher: str) -> str:
+    """``--matcher``: auto (the map's own), diagonal (= online), flexible, offline."""
+    if matcher == "online":
+        return "diagonal"
+    if matcher == "auto":
+        return str(m.matching.get("kind", "diagonal"))
+    return matcher
 
 
 def cmd_eval(a) -> int:
@@ -850,6 +873,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="side of the input grid, in pixels, for frames larger than it")
     t.add_argument("--sequence-length", type=_int_at_least(1), default=10, metavar="PLACES",
                    help="matcher sequence length stored in the map, in places (bins)")
+    t.add_argument("--model", choices=("stdp", "template"), default="stdp",
+                   help="map kind: the paper's STDP network, or fixed knee features with one-shot place templates")
     t.add_argument("--out", required=True, metavar="MAP", type=_out_file,
                    help="the .lensmap to write (its directory must exist)")
     t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
@@ -874,8 +899,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "LENS code's 2-D dilation (also a neighbouring query's)")
     e.add_argument("--sequence-length", type=_int_at_least(0), default=0, metavar="PLACES",
                    help="matcher sequence length in places (bins); 0 (default): the map's")
-    e.add_argument("--matcher", choices=("online", "offline"), default="online",
-                   help="online: the causal matcher the daemon runs; offline: the paper's convolution")
+    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "online", "offline"), default="auto",
+                   help="auto: the map's own (flexible for template maps, diagonal for STDP), the causal matcher "
+                        "the daemon runs; online = diagonal; offline: the paper's convolution")
     e.add_argument("--numerics", choices=("float", "chip"), default="chip",
                    help="chip: Speck2f integer inference; float: the trained float network")
     e.add_argument("--json", action="store_true", help="print the figures as one JSON object on stdout (table to stderr)")
@@ -958,6 +984,14 @@ def _add_watch_commands(sub) -> None:
 def _register_optional(sub, map_sub) -> None:
     """The daemon and its admin client."""
     _add_run_arguments(sub, map_sub)
+    _register_ros(sub)
+
+
+def _register_ros(sub) -> None:
+    """``lensd ros-echo`` (lensd.rosecho; rosbags is imported only when it runs)."""
+    from lensd import rosecho
+
+    rosecho.add_arguments(sub)
 
 
 def main(argv=None) -> int:
