@@ -593,7 +593,8 @@ def cmd_push(a) -> int:
     if not r.ok:
         return _fail(f"{a.robot_id} refused: {r.error_reason()}", EX_FAILURE)
     msg = r.decode(protocol.SCHEMA_MAP)
-    print(f"{a.robot_id}: map {msg.get('map_id')} {msg.get('event')}" + (f": {msg.get('reason')}" if msg.get("reason") else ""))
+    what = f"map {msg['map_id']}" if msg.get("map_id") else a.file
+    print(printable(f"{a.robot_id}: {what} {msg.get('event')}" + (f": {msg.get('reason')}" if msg.get("reason") else "")))
     return 0 if msg.get("event") == "loaded" else EX_FAILURE
 
 
