@@ -35,10 +35,10 @@ def add_arguments(subparsers: argparse._SubParsersAction) -> None:  # type: igno
     e.add_argument("--config", help="take the [ros] settings from this lensd configuration file")
     e.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"zenoh endpoint to connect to, repeatable (default {DEFAULT_LISTEN})")
-    e.add_argument("--flavour", choices=ros.FLAVOURS)
-    e.add_argument("--distro", choices=ros.DISTROS)
+    e.add_argument("--flavour", choices=ros.FLAVOURS, help="rmw_zenoh or bridge keys (default: the config's ros.flavour)")
+    e.add_argument("--distro", choices=ros.DISTROS, help="rmw_zenoh: the graph's ROS 2 distro (default: the config's ros.distro)")
     e.add_argument("--domain-id", type=int, help="ROS domain id (default: ROS_DOMAIN_ID, else 0)")
-    e.add_argument("--namespace")
+    e.add_argument("--namespace", help="the ROS namespace of the topics (default: the config's ros.namespace)")
     e.add_argument("--topic", help="the pose topic (default lensd/pose)")
     e.add_argument("--only", choices=("pose", "diagnostics"), help="one of the two topics only")
     e.add_argument("--json", action="store_true", help="one JSON object a message")
