@@ -535,7 +535,7 @@ class Bus:
                     query.reply(key, data, encoding=encoding)
             except QueryError as exc:
                 self.stats.add("query_errors")
-                _log.info("query refused", key=key, reason=exc.reason)
+                _log.debug("query refused", key=key, reason=exc.reason)
                 self._reply_error(query, key, exc.error, exc.reason)
             except Exception as exc:
                 self.stats.add("query_errors")
