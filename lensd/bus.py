@@ -637,7 +637,7 @@ class Bus:
                     query.reply(key, data, encoding=encoding)
             except QueryError as exc:
                 self.stats.add("query_errors")
-                _log.info("query refused", key=key, reason=exc.reason)
+                _log.debug("query refused", key=key, reason=exc.reason)
                 self._reply_error(query, key, exc.error, exc.reason)
             except Exception as exc:
                 self.stats.add("query_errors")
@@ -693,6 +693,16 @@ class Bus:
         self._check_open()
         key = self.key(name)
         return self._track(Token(key, self.session.liveliness().declare_token(key)))
+
+    def alive_tokens(self, keyexpr: str, timeout: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens matching ``keyexpr`` that are alive now (a
+        liveliness query, answered by the sessions and routers this one reaches)."""
+        self._check_open()
+        try:
+            return sorted({str(r.ok.key_expr) for r in self.session.liveliness().get(keyexpr, timeout=timeout)
+                           if r.ok is not None})
+        except zenoh.ZError as exc:
+            raise BusError(f"liveliness get {keyexpr!r} failed: {_short(exc)}") from None
 
     # -- the client's side -------------------------------------------------------------
 

@@ -479,18 +479,26 @@ def report(steps: Sequence[Step], out: TextIO, *, dry_run: bool) -> None:
 # --- command line -----------------------------------------------------------------------------------
 
 def add_arguments(sub) -> None:
-    i = sub.add_parser("install", help="install lensd as a systemd service (unit, config, udev rule, user)",
-                       description="Install the systemd unit (ExecStart: this lensd), /etc/lensd/lensd.toml if absent, "
-                                   "the udev rule for the devkit, the lensd system user and the protocol document; "
-                                   "reload systemd and udev. Running it again changes nothing.")
+    i = sub.add_parser(
+        "install", help="install lensd as a systemd service (unit, config, udev rule, system user)",
+        description="Install the systemd unit (ExecStart: the lensd running this command), /etc/lensd/lensd.toml "
+                    "if there is none (an edited one is never overwritten), the udev rule for the devkit, the lensd "
+                    "system user and the protocol document; create the state directories; reload systemd and udev "
+                    "(skipped, with a note, under --root or where systemd is not running). A second run changes "
+                    "nothing and says so. Exit 0 when done, 73 when a file cannot be written, 1 when a command failed.")
     i.add_argument("--root", default="/", metavar="DIR", help="install under DIR (an image being built); runs no command")
     i.add_argument("--dry-run", action="store_true", help="print every file and command, touch nothing")
-    i.add_argument("--user", action="store_true", help="a systemd user unit for this user (no udev rule, lighter sandbox)")
+    i.add_argument("--user", action="store_true",
+                   help="a systemd user unit for this user instead (no udev rule, no system user, a lighter sandbox)")
     i.set_defaults(func=cmd_install)
-    u = sub.add_parser("uninstall", help="remove what 'lensd install' installed (maps and config stay unless --purge)")
-    u.add_argument("--root", default="/", metavar="DIR")
-    u.add_argument("--dry-run", action="store_true")
-    u.add_argument("--user", action="store_true")
+    u = sub.add_parser(
+        "uninstall", help="remove what 'lensd install' installed (maps and config stay unless --purge)",
+        description="Stop and disable the service, remove the unit, the udev rule, the sysusers file and the "
+                    "document, reload systemd and udev. The configuration and the maps stay unless --purge; "
+                    "files of yours in /etc/lensd (certificates) always stay.")
+    u.add_argument("--root", default="/", metavar="DIR", help="uninstall from under DIR; runs no command")
+    u.add_argument("--dry-run", action="store_true", help="print every file and command, touch nothing")
+    u.add_argument("--user", action="store_true", help="the user unit that 'lensd install --user' wrote")
     u.add_argument("--purge", action="store_true", help="also remove the configuration, the maps and the cache")
     u.set_defaults(func=cmd_uninstall)
 
