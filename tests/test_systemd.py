@@ -229,24 +229,25 @@ mkdir -p /run/systemd/system               # sd_booted(): the user manager refus
 export XDG_RUNTIME_DIR=$rt XDG_CONFIG_HOME=$rt/config
 SYSTEMD_LOG_LEVEL=warning /lib/systemd/systemd --user >"$rt/manager.log" 2>&1 &
 sd=$!
-trap 'kill $sd 2>/dev/null; wait $sd 2>/dev/null' EXIT
+trap 'timeout 20 systemctl --user stop lensd >/dev/null 2>&1; kill $sd 2>/dev/null; wait $sd 2>/dev/null' EXIT
 for i in $(seq 300); do systemctl --user is-system-running >/dev/null 2>&1 && break; sleep 0.05; done
 echo "MANAGER $(systemctl --user is-system-running 2>&1)"
 for opt in "$@"; do
-  systemd-run --user --wait --quiet -p "$opt" /bin/sh -c "test -S $rt/systemd/notify" >/dev/null 2>&1
+  timeout 20 systemd-run --user --wait --quiet -p "$opt" /bin/sh -c "test -S $rt/systemd/notify" >/dev/null 2>&1
   echo "PROBE $? $opt"
 done
 """
 
 RUN = r"""
-systemctl --user daemon-reload
-systemctl --user start lensd; echo "START $?"
+# every step bounded, so the EXIT trap (stop the unit, end the manager) always runs
+timeout 20 systemctl --user daemon-reload
+timeout 70 systemctl --user start lensd; echo "START $?"
 echo "ACTIVE $(systemctl --user is-active lensd)"
-"$PYTHON" -m lensd status "$ROBOT" --connect "$ENDPOINT" --json --timeout 5 > "$rt/status.json"; echo "STATUS $?"
-systemctl --user reload lensd; echo "RELOAD $?"
+timeout 30 "$PYTHON" -m lensd status "$ROBOT" --connect "$ENDPOINT" --json --timeout 5 > "$rt/status.json"; echo "STATUS $?"
+timeout 20 systemctl --user reload lensd; echo "RELOAD $?"
 sleep 0.5
 echo "ACTIVE_AFTER_RELOAD $(systemctl --user is-active lensd)"
-systemctl --user stop lensd; echo "STOP $?"
+timeout 20 systemctl --user stop lensd; echo "STOP $?"
 echo "SHOW $(systemctl --user show lensd -p Result -p ExecMainStatus -p NRestarts | tr '\n' ' ')"
 """
 
@@ -349,5 +350,5 @@ def test_the_installed_unit_runs_under_a_real_systemd(installed: Path, tmp_path:
 
 def _harness(rt: Path, script: str, args: list[str], env: dict[str, str] | None = None) -> str:
     r = subprocess.run(["unshare", "--mount", "--propagation", "private", "bash", "-c", script, "harness", str(rt), *args],
-                       capture_output=True, text=True, timeout=150, env=dict(os.environ, **(env or {})))
+                       capture_output=True, text=True, timeout=240, env=dict(os.environ, **(env or {})))
     return r.stdout + r.stderr
