@@ -381,6 +381,9 @@ def plan_uninstall(root: str = "/", *, user: bool = False, purge: bool = False, 
     for target in (layout.unit, layout.udev, layout.sysusers, layout.doc):
         if target:
             steps.append(Step("remove", target, "remove" if _real(root, target).exists() else "absent"))
+    doc_dir = str(Path(layout.doc).parent)
+    if _real(root, doc_dir).is_dir():
+        steps.append(Step("rmdir", doc_dir, "remove", note="if empty"))
     state_root = layout.state[0]
     if purge:
         steps.append(Step("remove", layout.config, "remove" if _real(root, layout.config).exists() else "absent"))

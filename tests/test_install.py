@@ -114,6 +114,7 @@ def test_uninstall_keeps_maps_and_config_and_purge_removes_them(root: Path) -> N
     assert not (root / "etc/systemd/system/lensd.service").exists()
     assert not (root / "etc/udev/rules.d/60-lensd-speck.rules").exists()
     assert not (root / "etc/sysusers.d/lensd.conf").exists()
+    assert not (root / "usr/local/share/doc/lensd").exists()
     assert m.read_bytes() == b"not really a map"
     assert (root / "etc/lensd/lensd.toml").is_file()
     assert "maps kept (--purge removes it)" in text
