@@ -307,7 +307,7 @@ def test_devkit_and_real_samna_means_speck_and_lists_what_it_found():
     assert rep.devices[1].product == "Speck2f DevKit"
     assert "permission denied" in rep.devices[0].problem and rep.permission_problem
     text = rep.describe()
-    assert "60-synsense.rules" in text and "udevadm" in text and "USB 4:55" in text
+    assert "60-lensd-speck.rules" in text and "lensd install" in text and "udevadm" in text and "USB 4:55" in text
     name, why = discovery.choose_auto(cfg(), usb_backend=be, samna_probe=REAL, samna_lister=NOBODY)
     assert name == "speck" and "samna 0.48.6" in why
     name, why = discovery.choose_auto(cfg(), usb_backend=be, samna_probe=LOADER_ST)

@@ -17,11 +17,12 @@ from lensd.devices.speck import SamnaStatus, samna_status
 if TYPE_CHECKING:
     from lensd.config import Config
 
-UDEV_RULE_PATH = "/etc/udev/rules.d/60-synsense.rules"
+UDEV_RULE_PATH = "/etc/udev/rules.d/60-lensd-speck.rules"
 UDEV_FIX = (
-    f"give your user the devkit with a udev rule: write to {UDEV_RULE_PATH} one line per vendor id,\n"
-    '  SUBSYSTEM=="usb", ATTR{idVendor}=="337d", MODE="0666"   (and the same for 04b4 and 152a),\n'
-    "  then: sudo udevadm control --reload-rules && sudo udevadm trigger, and replug the devkit"
+    f"give the devkit to the plugdev group with lensd's udev rule ({UDEV_RULE_PATH}: SynSense's vendor id\n"
+    "  337d and the FX3 boot loader 04b4:00f3 only, MODE 0660): `sudo lensd install` puts it there (or copy\n"
+    "  systemd/60-lensd-speck.rules), then `sudo udevadm control --reload && sudo udevadm trigger`, add\n"
+    "  your user to plugdev, and replug the devkit"
 )
 LIBUSB_FIX = "install libusb 1.0 (Debian/Ubuntu/JetPack: sudo apt-get install libusb-1.0-0)"
 
