@@ -646,17 +646,6 @@ def cmd_run(a) -> int:
     return d.run()
 
 
-def client_zenoh(connect: list[str] | None, config: str | None = None):
-    """The zenoh settings of lensd's clients (push, watch, status): the same endpoint the
-    daemon listens on by default, no multicast scouting — so a client finds a daemon
-    started with defaults, and never a stranger on the LAN. With ``config`` (a lensd.toml),
-    its ``[zenoh]`` connect endpoints, TLS and user/password settings are used
-    (:func:`lensd.config.client_zenoh`)."""
-    from lensd.config import client_zenoh_from_file
-
-    return client_zenoh_from_file(config, tuple(connect or ()))
-
-
 def cmd_push(a) -> int:
     """``lensd map push MAP ROBOT_ID``: send a map to a daemon's map/load queryable."""
     from lensd import mapfile as mf
@@ -672,7 +661,10 @@ def cmd_push(a) -> int:
         mf.loads(data)  # refuse locally what the daemon would refuse
     except mf.MapError as e:
         raise mf.MapError(f"{a.file}: {e}") from None
-    zc = client_zenoh(a.connect, getattr(a, "config", None))
+    from lensd.config import client_zenoh_from_file
+
+    # the daemon's default endpoint, no scouting; TLS and user/password from --config
+    zc = client_zenoh_from_file(getattr(a, "config", None), tuple(a.connect or ()))
     where = ", ".join(zc.connect)
     with Bus.open(zc) as bus:
         replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_LOAD), payload=data, timeout=a.timeout)

@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, TextIO
 
 from lensd import protocol
-from lensd.config import DEFAULT_LISTEN, ConfigError, ZenohConfig, endpoint_problem
 from lensd.text import printable
 
 # --- bookkeeping -------------------------------------------------------------------
@@ -338,20 +337,6 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
 
 
 # --- the client's plumbing (driven by lensd.cli) ------------------------------------------
-
-
-def client_config(connect: Iterable[str] | None, scout: bool, prefix: str) -> ZenohConfig:
-    """Client mode to the given endpoints (default: the local daemon), or a
-    non-listening peer with multicast scouting for ``scout``."""
-    eps = tuple(connect or ())
-    for ep in eps:
-        problem = endpoint_problem(ep)
-        if problem:
-            raise ConfigError(f"--connect {ep!r} {problem}", key="--connect", value=ep)
-    if scout:
-        return ZenohConfig(mode="peer", listen=(), connect=eps, scouting=True, key_prefix=prefix)
-    return ZenohConfig(mode="client", listen=(), connect=eps or (DEFAULT_LISTEN,), scouting=False, gossip=False,
-                       key_prefix=prefix)
 
 
 class Screen:

@@ -51,7 +51,7 @@ def test_flexible_follows_speed_changes_and_stops_where_the_diagonal_fails(profi
     elif profile == "double":
         pos = np.arange(0, 118, 2.0)
     else:  # stops: drive at map pace, stand still 6 bins three times
-        pos, t = [], 0
+        pos = []
         for k in range(115):
             pos.append(k)
             if k in (20, 45, 70, 95):

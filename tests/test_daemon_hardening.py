@@ -8,7 +8,6 @@ import dataclasses
 import os
 import shutil
 import threading
-import time
 
 import numpy as np
 import pytest
