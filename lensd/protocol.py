@@ -208,8 +208,8 @@ def _dict_of(valspec: Spec) -> Spec:
 
 def _power_source(value: Any, path: str) -> None:
     _str(value, path)
-    if value not in ("measured", "model") and not (value.startswith("replay:") and len(value) > 7):
-        raise ProtocolError(BAD_VALUE, f"expected measured, model or replay:<file>; got {value!r}", path)
+    if value not in ("speck", "model") and not (value.startswith("replay:") and len(value) > 7):
+        raise ProtocolError(BAD_VALUE, f"expected speck, model or replay:<file>; got {value!r}", path)
 
 
 Fields = Mapping[str, "tuple[Spec, bool]"]  # name -> (spec, required)
@@ -519,18 +519,20 @@ def pose_body(
         "position": None if position is None else [float(v) for v in position],
         "velocity": None if velocity is None else [float(v) for v in velocity],
         "covariance": None if covariance is None else [float(v) for v in _flatten(covariance)],
-        "heading": None if heading is None else float(heading),
         "place": None if place is None else float(place),
         "units": units,
-        "along": None if along is None else float(along),
-        "along_velocity": None if along_velocity is None else float(along_velocity),
-        "along_covariance": None if along_covariance is None else [float(v) for v in _flatten(along_covariance)],
         "measurement": dict(measurement) if measurement is not None else
         {"place": None, "reason": "no_estimate", "mahalanobis": None, "sigma": None},
         "map_id": map_id,
         "since_fix_s": None if since_fix_s is None else float(since_fix_s),
-        **extra,
     }
+    # the track's along-route state and heading: sent when there is one (optional fields)
+    for name, v in (("heading", heading), ("along", along), ("along_velocity", along_velocity)):
+        if v is not None:
+            body[name] = float(v)
+    if along_covariance is not None:
+        body["along_covariance"] = [float(v) for v in _flatten(along_covariance)]
+    body.update(extra)
     _check_body(SCHEMA_POSE, body)
     return body
 

@@ -280,17 +280,22 @@ class Pose:
         return None if self.cov_sv is None else self.cov_sv[0]
 
     def body(self) -> dict[str, Any]:
-        """The fields of a ``lensd.pose/1`` body (see :func:`lensd.protocol.pose_body`)."""
-        return dict(
+        """The fields of a ``lensd.pose/1`` body (see :func:`lensd.protocol.pose_body`);
+        the optional along-route ones only where there is a track."""
+        out = dict(
             status=self.status, position=self.xy, velocity=self.velocity_xy, covariance=self.cov_xy,
-            place=self.place, heading=self.heading, units=self.units, along=self.s, along_velocity=self.v,
-            along_covariance=self.cov_sv, since_fix_s=self.since_fix_s,
+            place=self.place, units=self.units, since_fix_s=self.since_fix_s,
             measurement={
                 "place": self.measured_place, "reason": self.reason,
                 "mahalanobis": self.mahalanobis, "sigma": self.measurement_sigma,
                 "inlier_probability": self.inlier_probability,
             },
         )
+        for name, v in (("heading", self.heading), ("along", self.s), ("along_velocity", self.v),
+                        ("along_covariance", self.cov_sv)):
+            if v is not None:
+                out[name] = v
+        return out
 
 
 # --- filterpy, lazily -----------------------------------------------------------------------

@@ -60,7 +60,8 @@ def test_train_writes_a_loadable_map(trained):
 
 def test_train_prints_a_summary_line(frames, tmp_path, capsys):
     out = tmp_path / "m.lensmap"
-    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), *FAST, "--seed", "3"]) == 0
+    loud = [a for a in FAST if a != "--quiet"]
+    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), *loud, "--seed", "3"]) == 0
     line = capsys.readouterr().out.strip().splitlines()[0]
     assert line.startswith("trained 49-16-20") and "fits on Speck2f" in line
     assert mapfile.load(out).map_id in line
