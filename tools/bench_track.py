@@ -33,7 +33,7 @@ LENGTHS = (1, 4, 10, 30)
 DATA_CANDIDATES = (ROOT.parent / "shared" / "data", ROOT.parents[1] / "shared" / "data")
 
 
-def brisbane(data: Path):
+def brisbane(data: Path, model: str = "stdp"):
     from lensd import dataset, pipeline
     from lensd.network import TrainConfig
 
@@ -41,7 +41,8 @@ def brisbane(data: Path):
     r = dataset.load_frames(d / "sunset2", d / "sunset2.csv")
     q = dataset.load_frames(d / "sunset1", d / "sunset1.csv")
     gt = dataset.load_ground_truth(d / "ground_truth_sunset2_sunset1.npy", len(q), len(r))
-    m = pipeline.make_map(r.reshape(len(r), -1), TrainConfig(features=63, seed=0), input_scale=1.0 / 255.0)
+    m = pipeline.make_map(r.reshape(len(r), -1), TrainConfig(features=63, seed=0), input_scale=1.0 / 255.0,
+                          model=model)
     return m, q.reshape(len(q), -1), gt
 
 
@@ -58,11 +59,15 @@ def synthetic(seconds: float, seed: int, tmp: Path):
 
 
 def figures(m, q_counts, gt) -> dict[int, dict]:
-    from lensd import pipeline
+    """At each L, the map's own online matcher (diagonal for STDP maps, flexible for
+    template maps, as the daemon and ``lensd eval`` choose) feeding the track."""
+    from lensd import matching, pipeline
 
     resp = pipeline.responses(m, q_counts, "chip")
     single = pipeline.scores(m, resp, "chip")
-    return {L: pipeline.evaluate_track(m, single, resp.sum(axis=1), gt, L) for L in LENGTHS}
+    act = resp.sum(axis=1)
+    return {L: pipeline.evaluate_track(m, single, act, gt, L, matcher=matching.matcher_for_map(m, length=L), activity=act)
+            for L in LENGTHS}
 
 
 def table(name: str, res: dict[int, dict]) -> list[str]:
@@ -90,15 +95,18 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=180.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--template", action="store_true", help="also Brisbane with a template map (flexible matcher)")
     a = ap.parse_args(argv)
     out: dict[str, dict] = {}
     data = a.data or next((d for d in DATA_CANDIDATES if (d / "brisbane-event-vpr").is_dir()), None)
     if data is not None and (data / "brisbane-event-vpr").is_dir():
-        out["brisbane"] = figures(*brisbane(data))
+        out["Brisbane, stdp map, diagonal matcher"] = figures(*brisbane(data))
+        if a.template:
+            out["Brisbane, template map, flexible matcher"] = figures(*brisbane(data, "template"))
     else:
         print("(Brisbane skipped: no brisbane-event-vpr under ../shared/data; give --data)", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
-        out[f"synthetic seed {a.seed}"] = figures(*synthetic(a.seconds, a.seed, Path(tmp)))
+        out[f"synthetic seed {a.seed}, stdp map, diagonal matcher"] = figures(*synthetic(a.seconds, a.seed, Path(tmp)))
     print("| route | L | Recall@1 raw → track | mean error, places | p95 error, places | p95 error, m | lost | "
           "while tracking: R@1 raw → track | p95 raw → track | within 2σ |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
