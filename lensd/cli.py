@@ -200,6 +200,8 @@ def cmd_train(a) -> int:
         source=f"lensd train {Path(a.reference).name}", progress=progress,
         model=a.model,
     )
+    if a.loop:  # a closed route: the pose track wraps from the last place to the first
+        m.matching["loop"] = True
     fit = _fit(m)
     _save("the map", a.out, lambda: mapfile.save(m, a.out))
     if not a.quiet:
@@ -1007,6 +1009,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, metavar="MAP", type=_out_file,
                    help="the .lensmap to write (its directory must exist)")
     t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
+    t.add_argument("--loop", action="store_true",
+                   help="the route is closed (its end joins its start): stored in the map for the pose track")
     t.set_defaults(func=cmd_train)
 
     e = command(sub, "eval", "evaluate a map on a query traverse (LENS and SAD)",

@@ -237,3 +237,12 @@ def test_eval_track_json_has_the_track_beside_the_raw_matcher(frames, trained, c
     assert "error_m" not in t  # the tiny map's places have no positions
     # the raw matcher's along-route figures sit beside its Recall@N, and agree with it
     assert obj["lens"]["error_places"]["p95"] >= obj["lens"]["error_places"]["mean"] >= 0
+
+
+def test_train_loop_marks_a_closed_route_for_the_pose_track(frames, tmp_path):
+    from lensd import track
+
+    out = tmp_path / "loop.lensmap"
+    assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), "--loop", *FAST]) == 0
+    m = mapfile.load(out)
+    assert m.matching["loop"] is True and track.Route.from_map(m).loop
