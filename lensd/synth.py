@@ -109,6 +109,9 @@ class Traverse:
     s_at_bin: np.ndarray  # (n_places,) along-track position at bin centres
     duration_us: int
     speed_mps: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))  # per step
+    # where the camera was, every POSITION_STEPS steps: (n, 3) t seconds, x, y metres (the
+    # odometry a robot would log beside its events; see :func:`positions_csv`)
+    positions: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def n_places(self) -> int:
@@ -635,21 +638,38 @@ def _centreline(config: RouteConfig, rng: np.random.Generator, length_m: float):
     return np.arange(n) * ds, x, y, phi
 
 
-def _traverse(events: np.ndarray, motion: Motion, config: RouteConfig, line, n_bins: int) -> Traverse:
+POSITION_STEPS = 10  # a position every 10 steps (100 ms at the default 10 ms step)
+
+
+def _xy(line, s: np.ndarray, d: np.ndarray) -> np.ndarray:
     s_grid, x, y, phi = line
+    px = np.interp(s, s_grid, x) - np.sin(np.interp(s, s_grid, phi)) * d
+    py = np.interp(s, s_grid, y) + np.cos(np.interp(s, s_grid, phi)) * d
+    return np.column_stack([px, py])
+
+
+def _traverse(events: np.ndarray, motion: Motion, config: RouteConfig, line, n_bins: int) -> Traverse:
     steps_per_bin = config.bin_us // config.step_us
     centre = np.clip((np.arange(n_bins) * steps_per_bin + steps_per_bin // 2), 0, motion.s.size - 1)
     s_bin = motion.s[centre]
     d_bin = motion.d[centre]
-    px = np.interp(s_bin, s_grid, x) - np.sin(np.interp(s_bin, s_grid, phi)) * d_bin
-    py = np.interp(s_bin, s_grid, y) + np.cos(np.interp(s_bin, s_grid, phi)) * d_bin
+    k = np.arange(0, motion.s.size, POSITION_STEPS)
+    track = np.column_stack([k * config.step_us / 1e6, _xy(line, motion.s[k], motion.d[k])])
     return Traverse(
         events=events,
-        place_positions=np.column_stack([px, py]),
+        place_positions=_xy(line, s_bin, d_bin),
         s_at_bin=s_bin,
         duration_us=n_bins * config.bin_us,
         speed_mps=motion.speed,
+        positions=track,
     )
+
+
+def positions_csv(traverse: Traverse) -> str:
+    """The traverse's positions as ``t,x,y`` CSV (t seconds on the events' clock, metres),
+    the format ``lensd train/eval --positions`` read."""
+    rows = ["t,x,y"] + [f"{t:.3f},{x:.4f},{y:.4f}" for t, x, y in traverse.positions]
+    return "\n".join(rows) + "\n"
 
 
 def ground_truth(s_query: np.ndarray, s_ref: np.ndarray, tolerance_m: float = 0.0) -> np.ndarray:
@@ -737,6 +757,7 @@ def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRA
         reference.npz query.npz        events (key 'events')
         reference/ query/      images_00000.png ... (10x10 input-grid counts, 8-bit)
         reference.csv query.csv        Image_name,index
+        reference_positions.csv query_positions.csv   t,x,y every 100 ms (odometry)
         ground_truth.npy       (n_query, n_ref), queries x references
         places.csv             index,x,y of the reference places
     """
@@ -753,6 +774,7 @@ def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRA
             write_png_gray(out / name / fname, fr)
             rows.append(f"{fname},{k}")
         (out / f"{name}.csv").write_text("\n".join(rows) + "\n")
+        (out / f"{name}_positions.csv").write_text(positions_csv(trav))
     np.save(out / "ground_truth.npy", pair.ground_truth)
     pos = pair.reference.place_positions
     lines = ["index,x,y"] + [f"{k},{x:.3f},{y:.3f}" for k, (x, y) in enumerate(pos)]

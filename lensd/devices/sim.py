@@ -11,7 +11,7 @@ import numpy as np
 
 from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_network_fit
 from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
-from lensd.events import FrontEnd, HotPixelTracker
+from lensd.events import EVENT_DTYPE, FrontEnd, HotPixelTracker
 
 if TYPE_CHECKING:
     from lensd.config import Config
@@ -37,9 +37,24 @@ class EventSource:
     description: str = ""
     n_inputs: int | None = None
 
+    p: np.ndarray | None = None  # sensor events: polarity (uint8), if the source has it
+
     def window(self, t0: int, t1: int):
         """Events in [t0, t1) of the (looped) stream, with times in stream time."""
-        out_t, out_a, out_b = [], [], []
+        t, a, b, _ = self._window(t0, t1, False)
+        return t, a, b
+
+    def window_events(self, t0: int, t1: int) -> np.ndarray:
+        """The sensor events in [t0, t1) of the (looped) stream as EVENT_DTYPE (stream time)."""
+        if self.idx is not None:
+            raise ValueError("a frame source has no sensor events")
+        t, x, y, p = self._window(t0, t1, True)
+        ev = np.empty(len(t), dtype=EVENT_DTYPE)
+        ev["t"], ev["x"], ev["y"], ev["p"] = t, x, y, p
+        return ev
+
+    def _window(self, t0: int, t1: int, with_p: bool):
+        out_t, out_a, out_b, out_p = [], [], [], []
         d = max(self.duration_us, 1)
         start = t0
         while start < t1:
@@ -54,11 +69,15 @@ class EventSource:
             else:
                 out_a.append(self.x[a:b])
                 out_b.append(self.y[a:b])
+                if with_p:
+                    out_p.append(self.p[a:b] if self.p is not None else np.zeros(b - a, np.uint8))
             start += off1 - off0
         t = np.concatenate(out_t) if out_t else np.zeros(0, np.int64)
+        p = (np.concatenate(out_p) if out_p else np.zeros(0, np.uint8)) if with_p else None
         if self.idx is not None:
-            return t, (np.concatenate(out_a) if out_a else np.zeros(0, np.int64)), None
-        return t, np.concatenate(out_a) if out_a else np.zeros(0, np.uint16), np.concatenate(out_b) if out_b else np.zeros(0, np.uint16)
+            return t, (np.concatenate(out_a) if out_a else np.zeros(0, np.int64)), None, None
+        return (t, np.concatenate(out_a) if out_a else np.zeros(0, np.uint16),
+                np.concatenate(out_b) if out_b else np.zeros(0, np.uint16), p)
 
 
 def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "") -> EventSource:
@@ -67,7 +86,7 @@ def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "")
     t = ev["t"].astype(np.int64) - t0
     dur = int(t[-1]) + 1 if len(t) else 1
     dur = int(np.ceil(dur / 1_000_000) * 1_000_000)  # whole bins, so laps keep bins aligned
-    return EventSource(t=t, x=ev["x"], y=ev["y"], duration_us=dur, loop=loop, description=description)
+    return EventSource(t=t, x=ev["x"], y=ev["y"], p=ev["p"], duration_us=dur, loop=loop, description=description)
 
 
 def rate_coded_events(frames01: np.ndarray, steps: int = 1000, bin_us: int = 1_000_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -164,6 +183,7 @@ class SimDevice(Device):
         self._inputs = 0  # device-lifetime counters: they survive map swaps (chip resets)
         self._outputs = 0
         self._closed = False
+        self._tap: Callable[[np.ndarray], None] | None = None
 
     @classmethod
     def open(cls, cfg: "Config") -> "SimDevice":
@@ -215,7 +235,7 @@ class SimDevice(Device):
     def read(self, timeout_s: float) -> tuple[np.ndarray, int]:
         if self._closed:
             raise DeviceLostError("device closed")
-        if self._chip is None:
+        if self._chip is None and self._tap is None:
             raise DeviceError("no map loaded")
         target = self.now_us()
         if target < self._t_dev + self.chunk_us:
@@ -229,15 +249,22 @@ class SimDevice(Device):
         parts = []
         while self._t_dev < target:
             t1 = min(target, self._t_dev + self.chunk_us)
-            t, a, b = self.source.window(self._t_dev, t1)
-            if self._front is not None and len(t):
-                ev = np.empty(len(t), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+            if self._tap is not None:
+                ev = self.source.window_events(self._t_dev, t1)
+                self._tap(ev)  # the sensor's events, before the front end (recording)
+                t, a, b = ev["t"], ev["x"], ev["y"]
+            else:
+                t, a, b = self.source.window(self._t_dev, t1)
+            if self._chip is None:
+                pass  # recording only: no network to run
+            elif self._front is not None and len(t):
+                ev = np.empty(len(t), dtype=EVENT_DTYPE)
                 ev["t"], ev["x"], ev["y"], ev["p"] = t, a, b, 0
                 mask = self._hot.update(ev, t_end=t1) if self._hot is not None else None
                 t, idx = self._front(ev, hot_mask=mask) if mask is not None else self._front(ev, duration_us=t1 - self._t_dev)
             else:
                 idx = a
-            if len(t):
+            if len(t) and self._chip is not None:
                 parts.append(self._chip.feed(t, idx))
                 self._synops += int(len(t)) * self._chip.chip.shape[1]
                 self._inputs += int(len(t))
@@ -246,6 +273,13 @@ class SimDevice(Device):
         self._synops += int(len(spikes))
         self._outputs += int(len(spikes))
         return spikes, self._t_dev
+
+    def set_event_tap(self, tap: Callable[[np.ndarray], None] | None) -> None:
+        """Hand each read chunk's sensor events (device time, before the front end) to
+        ``tap``; works with or without a map loaded (recording only)."""
+        if tap is not None and self.source.idx is not None:
+            raise DeviceError("the frame source has no sensor events to record (use an event source)")
+        self._tap = tap
 
     @property
     def finished(self) -> bool:
