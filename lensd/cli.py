@@ -43,6 +43,12 @@ def cmd_train(a) -> int:
     from lensd import dataset, mapfile, pipeline
     from lensd.network import TrainConfig
 
+    if a.events:  # teach and repeat: a map from an event recording
+        from lensd.teach_cli import cmd_train_events
+
+        return cmd_train_events(a)
+    if not a.reference:
+        return _fail("train needs --reference DIR (frames) or --events FILE (a recording)")
     frames = dataset.load_frames(a.reference, a.csv)
     pre = None
     scale = 1.0 / 255.0  # PNG event frames are 8-bit
@@ -94,13 +100,15 @@ def _input_counts(m, directory, csv_path):
 
 
 def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",
-                 numerics="chip", tolerance_mode="strict"):
-    """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices."""
+                 numerics="chip", tolerance_mode="strict", responses=None):
+    """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices.
+    ``responses`` (Q, P) replaces the map's responses to ``q_counts`` (e.g. the software
+    Speck's counts on the query's events)."""
     from lensd import matching, metrics, pipeline
 
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
     out = {}
-    resp = pipeline.responses(m, q_counts, numerics)
+    resp = pipeline.responses(m, q_counts, numerics) if responses is None else responses
     singles = {"lens": pipeline.scores(m, resp, numerics)}
     if r_counts is not None:
         singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
@@ -112,6 +120,12 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
 def cmd_eval(a) -> int:
     from lensd import dataset, mapfile
 
+    if a.events:  # a query recording; ground truth from positions
+        from lensd.teach_cli import cmd_eval_events
+
+        return cmd_eval_events(a)
+    if not a.query or not a.ground_truth:
+        return _fail("eval needs --query DIR and --ground-truth GT.npy (frames), or --events FILE (a recording)")
     m = mapfile.load(a.map)
     q = _input_counts(m, a.query, a.csv)
     r = _input_counts(m, a.reference, a.reference_csv) if a.reference else None
@@ -119,13 +133,22 @@ def cmd_eval(a) -> int:
     L = a.sequence_length or int(m.matching.get("sequence_length", 10))
     res = evaluate_all(m, q, gt, r_counts=r, tolerance=a.tolerance, length=L, matcher=a.matcher,
                        numerics=a.numerics, tolerance_mode=a.tolerance_mode)
+    head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
+            f"L={L}, tolerance ±{a.tolerance} ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics")
+    print_evaluation(a, head, res, dict(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode,
+                                        matcher=a.matcher, numerics=a.numerics, queries=len(q), references=m.shape[2]),
+                     L, sad_hint=r is None)
+    return 0
+
+
+def print_evaluation(a, head, res, extra, L, sad_hint=True) -> None:
+    """The eval table (and --save-similarity, --plots, --json) of :func:`evaluate_all` results."""
     ns = (1, 5, 10, 15, 20, 25)
-    print(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
-          f"L={L}, tolerance ±{a.tolerance} ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics")
+    print(head)
     print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}")
     for name, (ev, _, _) in res.items():
         print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}")
-    if r is None:
+    if sad_hint and "sad" not in res:
         print("(SAD needs the reference frames: --reference DIR)")
     if a.save_similarity:
         for name, (_, seq, _) in res.items():
@@ -134,10 +157,8 @@ def cmd_eval(a) -> int:
         _plots(a.plots, res, L)
     if a.json:
         obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
-        obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
-                   numerics=a.numerics, queries=len(q), references=m.shape[2])
+        obj.update(extra)
         print(json.dumps(obj))
-    return 0
 
 
 def _plots(outdir, res, L) -> None:
@@ -215,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     t = sub.add_parser("train", help="train a place map from a directory of event frames")
-    t.add_argument("--reference", required=True, metavar="DIR")
+    t.add_argument("--reference", metavar="DIR", help="a directory of event frames (or --events FILE)")
     t.add_argument("--csv", metavar="FILE", help="frame order (Image_name,index); default: name order")
     t.add_argument("--features", default="auto",
                    help="feature neurons; 'auto' (default): as many as fit on Speck2f, up to 200 (641 places: 64)")
@@ -226,15 +247,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--sequence-length", type=int, default=10, help="matcher sequence length stored in the map")
     t.add_argument("--out", required=True, metavar="MAP")
     t.add_argument("--quiet", action="store_true")
+    _teach_cli().add_train_arguments(t)
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate a map on a query traverse (LENS and SAD)")
     e.add_argument("--map", required=True)
-    e.add_argument("--query", required=True, metavar="DIR")
+    e.add_argument("--query", metavar="DIR", help="query frames (or --events FILE)")
     e.add_argument("--csv", metavar="FILE")
     e.add_argument("--reference", metavar="DIR", help="reference frames, for the SAD baseline")
     e.add_argument("--reference-csv", metavar="FILE")
-    e.add_argument("--ground-truth", required=True, metavar="GT.npy", help="(queries x references)")
+    e.add_argument("--ground-truth", metavar="GT.npy", help="(queries x references)")
     e.add_argument("--tolerance", type=int, default=3)
     e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict")
     e.add_argument("--sequence-length", type=int, default=0, help="0 = the map's")
@@ -243,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.add_argument("--plots", metavar="OUTDIR")
     e.add_argument("--save-similarity", metavar="PREFIX")
+    _teach_cli().add_eval_arguments(e)
     e.set_defaults(func=cmd_eval)
 
     mp = sub.add_parser("map", help="inspect, import, check or push place maps")
@@ -268,6 +291,13 @@ def _register_optional(sub, map_sub) -> None:
     demo.add_arguments(sub)
     daemon.add_arguments(sub, map_sub)
     watch.add_arguments(sub)
+    _teach_cli().add_arguments(sub, map_sub)
+
+
+def _teach_cli():
+    from lensd import teach_cli
+
+    return teach_cli
 
 
 def main(argv=None) -> int:

@@ -4,12 +4,14 @@ Everything here works on arrays; the command line, the benchmarks and the daemon
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
 from lensd import chip as chipmod
-from lensd import matching
+from lensd.errors import DataError
+from lensd import matching, network
 from lensd.mapfile import Place, PlaceMap, Preprocessing
 from lensd.network import TrainConfig, infer, train
 
@@ -37,6 +39,7 @@ def calibrate(m: PlaceMap, reference_counts: np.ndarray) -> None:
         r = responses(m, reference_counts, numerics)
         m.calibration[prefix + "place_mean"] = r.mean(axis=0).astype(np.float32)
         m.calibration[prefix + "place_std"] = np.maximum(r.std(axis=0), 1e-3).astype(np.float32)
+    m.training["calibration_bins"] = int(len(reference_counts))
 
 
 def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, bin_us: int = 1_000_000) -> np.ndarray:
@@ -50,6 +53,7 @@ def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, b
     out = chipmod.run_events(m.chip, t, idx, n_bins, bin_us).astype(np.float64)
     m.calibration["place_mean"] = out.mean(axis=0).astype(np.float32)
     m.calibration["place_std"] = np.maximum(out.std(axis=0), 1e-3).astype(np.float32)
+    m.training["calibration_bins"] = int(n_bins)
     return out
 
 
@@ -123,3 +127,141 @@ def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matche
         aligned = truth[length - 1 :, length - 1 :]
     ev = metrics.evaluate(seq, aligned) if ns is None else metrics.evaluate(seq, aligned, ns=ns)
     return ev, seq, aligned
+
+
+# --- extending a map with new places ----------------------------------------------------------
+
+class ExtendError(DataError):
+    """A map cannot be extended as asked (does not fit, wrong input size, unknown kind)."""
+
+
+def max_places(inputs: int, features: int, preprocessing=None, upper: int = 1 << 16) -> int:
+    """The most place neurons a network with this input and feature layer can have on
+    Speck2f (0 if none): the fit check is monotone in places, so a bisection finds it."""
+    fits = lambda p: chipmod.check_network_fit(inputs, features, p, preprocessing).fits  # noqa: E731
+    if not fits(1):
+        return 0
+    lo, hi = 1, 2
+    while hi <= upper and fits(hi):
+        lo, hi = hi, hi * 2
+    hi = min(hi, upper + 1)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    return lo
+
+
+def map_kind(m: PlaceMap) -> str:
+    """The kind of network a map holds ("stdp": LENS's STDP features + delta-rule places).
+    Other kinds register an extender in :data:`EXTENDERS` under their name."""
+    return str(getattr(m, "kind", None) or m.training.get("kind") or "stdp")
+
+
+def _pooled(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and spread over n0 earlier bins (given by their mean/std) plus the rows of r."""
+    n1 = len(r)
+    m0, s0 = mean0.astype(np.float64), std0.astype(np.float64)
+    mean = (n0 * m0 + r.sum(axis=0)) / (n0 + n1)
+    var = (n0 * (s0 ** 2 + m0 ** 2) + (r ** 2).sum(axis=0)) / (n0 + n1) - mean ** 2
+    return mean, np.sqrt(np.maximum(var, 0.0))
+
+
+def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration_responses, progress):
+    c = np.asarray(new_counts, dtype=np.float64)
+    n_inputs, n_feat, n_old = m.shape
+    n_new = len(c)
+    kept = {f.name for f in dataclasses.fields(TrainConfig)}
+    cfg = TrainConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in m.training.items() if k in kept})
+    cfg = dataclasses.replace(cfg, features=n_feat, seed=int(cfg.seed) + n_old)
+    net = m.network
+    x = c * net.input_scale
+    f = network.feature_response(net.w_feat.astype(np.float64), x)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    w_new, thr_new = network.train_output_layer(f, cfg, rng, network._rates(cfg.rate_feat, n_feat), progress)
+    t_train = time.perf_counter() - t0
+    # the chip's place layer keeps its weight step and its one threshold: the old rows stay
+    # bit-identical and the new ones are quantised on the same scale
+    ch = m.chip
+    q = np.rint(w_new / ch.scale_out)
+    clipped = int(np.count_nonzero(np.abs(q) > 127))
+    q_new = np.clip(q, *chipmod.INT8).astype(np.int8)
+    thr_val = int(np.median(ch.thr_out)) if len(ch.thr_out) else 1
+    new_net = network.LensNetwork(
+        w_feat=net.w_feat, w_out=np.vstack([net.w_out, w_new.astype(np.float32)]),
+        thr_feat=net.thr_feat, thr_out=np.concatenate([net.thr_out, thr_new.astype(np.float32)]),
+        input_scale=net.input_scale)
+    new_chip = dataclasses.replace(
+        ch, w_out=np.vstack([ch.w_out, q_new]),
+        thr_out=np.concatenate([ch.thr_out, np.full(n_new, thr_val, dtype=ch.thr_out.dtype)]))
+    n_cal = int(m.training.get("calibration_bins") or m.training.get("places") or n_old)
+    out = PlaceMap(
+        network=new_net, chip=new_chip, preprocessing=m.preprocessing, places=list(m.places) + list(places),
+        matching=dict(m.matching), calibration={},
+        training={**m.training, "places": n_old + n_new,
+                  "extended": list(m.training.get("extended", [])) + [
+                      {"from_map": m.map_id, "old_places": n_old, "new_places": n_new,
+                       "train_seconds": round(t_train, 3), "clipped_weights": clipped}]},
+        source=m.source)
+    # recalibrate: old places pool their stored statistics over the earlier traverse with
+    # their responses on the new one; new places have only the new traverse
+    n_cal_new = n_new
+    for numerics, prefix in (("chip", ""), ("float", "float_")):
+        if numerics == "chip" and calibration_responses is not None:
+            r = np.asarray(calibration_responses(out), dtype=np.float64)
+            n_cal_new = len(r)
+        else:
+            r = responses(out, c, numerics)
+        mean0, std0 = m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std")
+        if mean0 is None or std0 is None:
+            continue
+        mu_old, sd_old = _pooled(mean0, std0, n_cal, r[:, :n_old])
+        mu = np.concatenate([mu_old, r[:, n_old:].mean(axis=0)])
+        sd = np.concatenate([sd_old, r[:, n_old:].std(axis=0)])
+        out.calibration[prefix + "place_mean"] = mu.astype(np.float32)
+        out.calibration[prefix + "place_std"] = np.maximum(sd, 1e-3).astype(np.float32)
+    out.training["calibration_bins"] = n_cal + n_cal_new
+    return out
+
+
+#: map kind -> extender(map, new_counts, places, calibration_responses, progress) -> new map
+EXTENDERS = {"stdp": _extend_stdp}
+
+
+def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | None = None,
+               calibration_responses=None, progress=None) -> PlaceMap:
+    """A new map: ``m``'s places (their weights bit-identical) followed by one new place per
+    row of ``new_counts`` (event counts per input per bin, as the map's front end makes
+    them). Only the new places' output neurons are trained; the feature layer, the chip's
+    weight scale and threshold stay. Refuses with :class:`ExtendError` (saying how many
+    places would fit) when the result does not fit on Speck2f.
+
+    ``calibration_responses(new_map)`` may return the new map's chip responses (bins, P) on
+    the new traverse as the device sees it (e.g. :func:`lensd.chip.run_events` on its input
+    events); otherwise the frame path on ``new_counts`` is used. Dispatches on
+    :func:`map_kind` through :data:`EXTENDERS`.
+    """
+    c = np.asarray(new_counts, dtype=np.float64)
+    n_inputs, n_feat, n_old = m.shape
+    if c.ndim != 2 or c.shape[1] != n_inputs:
+        raise ExtendError(f"new places need counts of shape (places, {n_inputs}), got {c.shape}")
+    if len(c) < 1:
+        raise ExtendError("no new places to add")
+    if not np.isfinite(c).all() or (c < 0).any():
+        raise ExtendError("new counts must be finite and non-negative")
+    total = n_old + len(c)
+    if not chipmod.check_network_fit(n_inputs, n_feat, total, m.preprocessing).fits:
+        most = max_places(n_inputs, n_feat, m.preprocessing)
+        raise ExtendError(
+            f"{n_old} + {len(c)} = {total} places do not fit on Speck2f with {n_feat} features: at most {most} "
+            f"places fit ({max(most - n_old, 0)} new); add fewer places (e.g. a larger place spacing) or retrain")
+    kind = map_kind(m)
+    ext = EXTENDERS.get(kind)
+    if ext is None:
+        raise ExtendError(f"maps of kind {kind!r} cannot be extended (know {', '.join(sorted(EXTENDERS))})")
+    if places is None:
+        places = [Place(n_old + i) for i in range(len(c))]
+    if len(places) != len(c):
+        raise ExtendError(f"{len(places)} places given for {len(c)} new count rows")
+    places = [Place(n_old + i, p.name, p.position) for i, p in enumerate(places)]
+    return ext(m, c, places, calibration_responses, progress)

@@ -34,6 +34,7 @@ SCHEMA_STATUS = "lensd.status/1"
 SCHEMA_MAP = "lensd.map/1"
 SCHEMA_MAPINFO = "lensd.mapinfo/1"
 SCHEMA_ERROR = "lensd.error/1"
+SCHEMA_TEACH = "lensd.teach/1"
 
 MSGPACK = "application/msgpack"
 OCTET_STREAM = "application/octet-stream"
@@ -46,6 +47,7 @@ KEY_STATUS = "status"
 KEY_MAP = "map"
 KEY_MAP_EVENT = "map/event"
 KEY_MAP_LOAD = "map/load"
+KEY_MAP_TEACH = "map/teach"
 KEY_ALIVE = "alive"
 
 MAX_MESSAGE_BYTES = 64 * 1024
@@ -57,7 +59,8 @@ messages and are not subject to it."""
 PLACE_STATUS = ("ok", "no_estimate", "warming_up")
 POSE_STATUS = ("tracking", "lost", "initialising")
 DAEMON_STATE = ("starting", "running", "reloading", "stopping")
-MAP_EVENT = ("loaded", "rejected")
+MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed")
+TEACH_STATE = ("idle", "recording", "building", "done", "failed")
 SPECK_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
 
 
@@ -250,6 +253,23 @@ MAP_SUMMARY: Fields = {
     "sequence_length": (_uint, O),
 }
 
+# What a teach reports: its state, and whatever is known so far.
+TEACH_FIELDS: Fields = {
+    "state": (_one_of(TEACH_STATE), R),
+    "extend": (_bool, R),
+    "seconds": (_float, R),  # device seconds recorded
+    "events": (_uint, R),  # sensor events recorded
+    "places": (_opt(_uint), O),
+    "stage": (_opt(_str), O),  # building: "features", "places", "calibration", ...
+    "done": (_opt(_uint), O),  # building: progress within the stage
+    "total": (_opt(_uint), O),
+    "map_id": (_opt(_str), O),
+    "file": (_opt(_str), O),
+    "loaded": (_opt(_bool), O),
+    "reason": (_opt(_str), O),
+    "build_s": (_opt(_float), O),
+}
+
 BODIES: dict[str, Fields] = {
     SCHEMA_PLACE: {
         "bin": (_uint, R),
@@ -317,7 +337,9 @@ BODIES: dict[str, Fields] = {
         "reason": (_opt(_str), R),
         "swap_ms": (_opt(_float), R),
         "map": (_opt(_map(MAP_SUMMARY)), O),
+        "teach": (_map(TEACH_FIELDS), O),
     },
+    SCHEMA_TEACH: dict(TEACH_FIELDS),
     SCHEMA_MAPINFO: dict(MAP_SUMMARY),
     SCHEMA_ERROR: {
         "error": (_str, R),
@@ -555,6 +577,15 @@ def map_event_body(
     """A ``lensd.map/1`` body: a map was loaded (and swapped in) or rejected."""
     body = {"event": event, "map_id": map_id, "origin": origin, "reason": reason, "swap_ms": None if swap_ms is None else float(swap_ms), **extra}
     _check_body(SCHEMA_MAP, body)
+    return body
+
+
+def teach_body(*, state: str, extend: bool, seconds: float, events: int, **extra: Any) -> dict[str, Any]:
+    """A ``lensd.teach/1`` body: the reply of ``map/teach`` (and the ``teach`` field of its
+    ``lensd.map/1`` events)."""
+    body = {"state": state, "extend": bool(extend), "seconds": float(seconds), "events": int(events),
+            **{k: v for k, v in extra.items() if v is not None}}
+    _check_body(SCHEMA_TEACH, body)
     return body
 
 

@@ -1,0 +1,237 @@
+"""Teach and repeat: a map from one drive's events, a drive's ground truth, a map extended.
+
+The numerical core of ``lensd train --events``, ``lensd eval --events``, ``lensd map extend``
+and the daemon's ``map/teach``: events in (an array, or a recording read in bounded
+chunks), maps and arrays out; no bus, no device. Every drive goes through the map's own
+front end exactly as the software Speck does (:func:`lensd.route.front_end_events`), places
+are time or distance bins (:mod:`lensd.route`), maps are made by
+:func:`lensd.pipeline.make_map` / extended by :func:`lensd.pipeline.extend_map`, calibrated
+on the drive's own 1 s bins through the chip's event path, and fit-checked for Speck2f.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from lensd import chip as chipmod
+from lensd import pipeline, route
+from lensd.errors import DataError
+from lensd.events import EVENT_DTYPE, FrontEnd
+from lensd.mapfile import Place, PlaceMap, Preprocessing
+from lensd.network import TrainConfig
+
+CHUNK_EVENTS = 1 << 20
+
+
+class TeachError(DataError):
+    """A drive that cannot make (or extend) a map: too short, no events, does not fit."""
+
+
+def chunks_of(source, chunk_events: int = CHUNK_EVENTS) -> Iterator[np.ndarray]:
+    """Events in bounded chunks from an EVENT_DTYPE array or an event file."""
+    if isinstance(source, np.ndarray):
+        if source.dtype != EVENT_DTYPE:
+            raise TeachError(f"expected EVENT_DTYPE events, got {source.dtype}")
+        for i in range(0, len(source), chunk_events):
+            yield source[i : i + chunk_events]
+        return
+    from lensd.recording import iter_event_chunks
+
+    yield from iter_event_chunks(source, chunk_events)
+
+
+@dataclass(frozen=True)
+class Drive:
+    """One drive through a front end: its input events and its time span (device µs).
+    ``t0`` is the first event's whole second: the device's bins of this drive start there."""
+
+    t: np.ndarray
+    idx: np.ndarray
+    t_first: int
+    t_last: int
+    n_inputs: int
+    bin_us: int
+
+    @property
+    def t0(self) -> int:
+        return (self.t_first // 1_000_000) * 1_000_000
+
+    @property
+    def n_bins(self) -> int:
+        """The device's bins of this drive (the last one may be partly covered)."""
+        return (self.t_last - self.t0) // self.bin_us + 1
+
+    def bin_counts(self) -> np.ndarray:
+        """(bins, inputs) counts of the device's fixed bins, what the daemon sees."""
+        b = (self.t - self.t0) // self.bin_us
+        flat = b * self.n_inputs + self.idx
+        return np.bincount(flat, minlength=self.n_bins * self.n_inputs).reshape(self.n_bins, self.n_inputs).astype(np.float64)
+
+    def chip_responses(self, m: PlaceMap) -> np.ndarray:
+        """The chip's place counts per device bin, on the software Speck (event path)."""
+        return chipmod.run_events(m.chip, self.t - self.t0, self.idx, self.n_bins, self.bin_us).astype(np.float64)
+
+
+def read_drive(source, pre: Preprocessing) -> Drive:
+    """A drive's events through the front end ``pre`` describes (hot-pixel tracking as on
+    the device), in bounded memory for a file."""
+    fe = FrontEnd.from_preprocessing(pre)
+    try:
+        t, idx, first, last = route.front_end_events(chunks_of(source), fe)
+    except DataError as e:
+        raise TeachError(str(e)) from None
+    return Drive(t, idx, first, last, fe.n_inputs, pre.bin_us)
+
+
+def resolve_hot_pixels(source, pre: Preprocessing, hot_pixel_hz) -> Preprocessing:
+    """``pre`` with its hot-pixel limit: a number, None/"off", or "auto" (from the drive,
+    :func:`lensd.route.auto_hot_pixel_hz`)."""
+    if hot_pixel_hz in (None, "off"):
+        return replace(pre, hot_pixel_hz=None)
+    if hot_pixel_hz == "auto":
+        return replace(pre, hot_pixel_hz=route.auto_hot_pixel_hz(chunks_of(source), tuple(pre.sensor_size)))
+    hz = float(hot_pixel_hz)
+    if not (hz > 0 and math.isfinite(hz)):
+        raise TeachError(f"hot-pixel limit must be > 0 Hz, 'auto' or 'off', got {hot_pixel_hz!r}")
+    return replace(pre, hot_pixel_hz=hz)
+
+
+def drive_places(drive: Drive, track: route.Track | None, every_s: float | None = None,
+                 every_m: float | None = None) -> route.PlaceBins:
+    """The drive's places: every ``every_m`` metres of travel (needs a track), else every
+    ``every_s`` seconds (default 1 s, the device's bin)."""
+    if every_m is not None:
+        if track is None:
+            raise TeachError("places every N metres need positions (--positions CSV)")
+        if drive.t_last < track.t[0] or drive.t_first > track.t[-1]:
+            raise TeachError(
+                f"the positions ({track.t[0] / 1e6:.1f}..{track.t[-1] / 1e6:.1f} s) do not overlap the events "
+                f"({drive.t_first / 1e6:.1f}..{drive.t_last / 1e6:.1f} s): are both on the same clock?")
+        return route.distance_places(track, every_m, drive.t_first, drive.t_last + 1)
+    return route.time_places(drive.t_first, drive.t_last + 1, 1.0 if every_s is None else every_s, track,
+                             align_us=1_000_000)
+
+
+def _places(bins: route.PlaceBins, start: int, prefix: str) -> list[Place]:
+    pos = bins.positions
+    return [Place(start + k, f"{prefix}-{start + k:04d}", None if pos is None else (float(pos[k, 0]), float(pos[k, 1])))
+            for k in range(bins.n)]
+
+
+def _origin_note(track: route.Track | None) -> dict:
+    return {} if track is None or track.origin is None else {"positions_origin": list(track.origin)}
+
+
+def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+              every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = 10,
+              min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
+              progress: Callable | None = None) -> tuple[PlaceMap, dict]:
+    """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
+    fit or the drive is too short) and a report dict (places, spacing, events, seconds)."""
+    pre = resolve_hot_pixels(source, pre, hot_pixel_hz)
+    drive = read_drive(source, pre)
+    bins = drive_places(drive, track, every_s, every_m)
+    need = max(2, int(sequence_length) if min_places is None else int(min_places))
+    if bins.n < need:
+        what = f"{bins.spacing:g} m" if bins.kind == "distance" else f"{bins.spacing:g} s"
+        raise TeachError(f"the drive is too short: {bins.n} places (one every {what}), need at least {need}")
+    counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, pre.bin_us)
+    if not counts.any():
+        raise TeachError("no events reach the network input (wrong sensor size, ROI, or everything muted as hot?)")
+    if features == "auto":
+        try:
+            features = chipmod.max_features(drive.n_inputs, bins.n, pre)
+        except ValueError:
+            most = pipeline.max_places(drive.n_inputs, 1, pre)
+            raise TeachError(f"{bins.n} places do not fit on Speck2f with any feature layer: at most {most} places fit; "
+                             "use a larger place spacing or a shorter drive") from None
+    cfg = replace(cfg, features=int(features))
+    fit = chipmod.check_network_fit(drive.n_inputs, cfg.features, bins.n, pre)
+    if not fit.fits:
+        raise TeachError(f"{drive.n_inputs}-{cfg.features}-{bins.n} does not fit on Speck2f: " + "; ".join(fit.problems))
+    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=_places(bins, 0, name),
+                          sequence_length=sequence_length, source=source_note, progress=progress)
+    pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
+    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(track)})
+    return m, _report(drive, bins, m)
+
+
+def _report(drive: Drive, bins: route.PlaceBins, m: PlaceMap) -> dict:
+    return {"places": bins.n, "place_kind": bins.kind, "spacing": bins.spacing, "input_events": int(len(drive.t)),
+            "seconds": round((drive.t_last - drive.t_first) / 1e6, 3), "shape": list(m.shape),
+            "hot_pixel_hz": m.preprocessing.hot_pixel_hz}
+
+
+def map_origin(m: PlaceMap) -> tuple[float, float] | None:
+    o = m.training.get("positions_origin")
+    return (float(o[0]), float(o[1])) if isinstance(o, list) and len(o) == 2 else None
+
+
+def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: float | None = None,
+           every_m: float | None = None, name: str = "place", min_places: int = 1,
+           progress: Callable | None = None) -> tuple[PlaceMap, dict]:
+    """``m`` with the places of a new drive added (see :func:`lensd.pipeline.extend_map`).
+    The place spacing defaults to the map's own (``places_from``); the drive goes through
+    the map's front end, hot-pixel limit included."""
+    how = m.training.get("places_from") or {}
+    if every_s is None and every_m is None:
+        if how.get("kind") == "distance" and track is not None:
+            every_m = float(how["spacing"])
+        else:
+            every_s = float(how.get("spacing", 1.0)) if how.get("kind") == "time" else 1.0
+    drive = read_drive(source, m.preprocessing)
+    bins = drive_places(drive, track, every_s, every_m)
+    if bins.n < max(1, min_places):
+        raise TeachError(f"the new drive is too short: {bins.n} places, need at least {max(1, min_places)}")
+    counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us)
+    try:
+        out = pipeline.extend_map(m, counts, places=_places(bins, m.shape[2], name),
+                                  calibration_responses=drive.chip_responses, progress=progress)
+    except pipeline.ExtendError as e:
+        raise TeachError(str(e)) from None
+    return out, _report(drive, bins, out)
+
+
+def query_bins(m: PlaceMap, source, track: route.Track | None = None) -> tuple[Drive, np.ndarray, np.ndarray | None]:
+    """A query drive as the daemon sees it: its input events, (bins, inputs) counts of the
+    device's 1 s bins, and each bin's position (at its centre) where a track is given."""
+    drive = read_drive(source, m.preprocessing)
+    counts = drive.bin_counts()
+    pos = None
+    if track is not None:
+        centres = drive.t0 + drive.bin_us * (np.arange(drive.n_bins) + 0.5)
+        pos = track.at(centres)
+    return drive, counts, pos
+
+
+def place_positions(m: PlaceMap) -> np.ndarray:
+    """(places, 2) positions of the map's places; TeachError if any has none."""
+    missing = sum(p.position is None for p in m.places)
+    if missing:
+        raise TeachError(f"{missing} of the map's {len(m.places)} places have no position: "
+                         "ground truth from positions needs a map trained with --positions")
+    return np.array([p.position for p in m.places], dtype=np.float64)
+
+
+def truth_from_positions(m: PlaceMap, query_xy: np.ndarray, tolerance_m: float | None = None) -> tuple[np.ndarray, float]:
+    """(queries, places) ground truth within ``tolerance_m`` (default: 3 x the map's median
+    place spacing) and the tolerance used."""
+    pxy = place_positions(m)
+    tol = route.default_tolerance_m(pxy) if tolerance_m is None else float(tolerance_m)
+    if not (tol >= 0 and math.isfinite(tol)):
+        raise TeachError(f"tolerance must be >= 0 metres, got {tolerance_m}")
+    return route.position_truth(query_xy, pxy, tol), tol
+
+
+def read_positions(path, *, origin: tuple[float, float] | None = None) -> route.Track:
+    """A positions CSV file (see :func:`lensd.route.parse_positions`)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except (OSError, UnicodeDecodeError) as e:
+        raise route.PositionsError(f"{path}: cannot read ({e})") from None
+    return route.parse_positions(text, origin=origin, where=str(path))

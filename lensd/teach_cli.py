@@ -1,0 +1,295 @@
+"""Command line of teach and repeat: ``lensd record``, ``train --events``, ``eval --events``,
+``map extend`` and the ``lensd teach`` client of a daemon's ``map/teach``."""
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lensd.errors import EX_FAILURE, EX_USAGE, LensdError, UsageError, describe
+
+
+def _errors(fn):
+    """A LensdError ends the command with one line and its exit code."""
+
+    @functools.wraps(fn)
+    def run(a) -> int:
+        try:
+            return int(fn(a) or 0)
+        except LensdError as e:
+            print(f"lensd: {describe(e)}", file=sys.stderr)
+            return e.exit_code
+
+    return run
+
+
+def _progress(a):
+    from lensd.cli import Progress
+
+    return Progress(None if not getattr(a, "quiet", False) else False)
+
+
+def _track(path, origin=None):
+    from lensd.teach import read_positions
+
+    return None if not path else read_positions(path, origin=origin)
+
+
+def _spacing(a) -> dict:
+    if a.place_every is not None and a.place_every_m is not None:
+        raise UsageError("give --place-every SECONDS or --place-every-m METRES, not both")
+    for name, v in (("--place-every", a.place_every), ("--place-every-m", a.place_every_m)):
+        if v is not None and not v > 0:
+            raise UsageError(f"{name} must be > 0, got {v}")
+    return {"every_s": a.place_every, "every_m": a.place_every_m}
+
+
+def _hot(v: str):
+    if v in ("auto", "off"):
+        return v
+    try:
+        return float(v)
+    except ValueError:
+        raise UsageError(f"--hot-pixel-hz must be a number, 'auto' or 'off', got {v!r}") from None
+
+
+# --- record ---------------------------------------------------------------------------------
+
+@_errors
+def cmd_record(a) -> int:
+    """Stream the device's sensor events to an appendable .npy until --seconds of device
+    time have passed, the source ends, or Ctrl-C."""
+    from lensd import mapfile
+    from lensd.config import load_config
+    from lensd.devices import open_device
+    from lensd.recording import EventRecorder
+
+    overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
+                                   ("device.sim.path", a.source_path), ("device.sim.speed", a.speed)) if v is not None}
+    cfg = load_config(a.config, overrides)
+    dev = open_device(cfg)
+    n0 = 0
+    try:
+        if a.map:
+            dev.load_map(mapfile.load(a.map))
+        rec = EventRecorder(a.out, append=a.append)
+        n0 = rec.count
+        anchor = {"wall_time_s": time.time(), "device": dev.info()}
+        try:
+            dev.set_event_tap(rec)
+            start = None
+            end = None
+            while True:
+                try:
+                    _, mark = dev.read(0.2)
+                except KeyboardInterrupt:
+                    break
+                if start is None:
+                    start = mark
+                    anchor["device_t_us_at_wall_time"] = int(mark)
+                    end = None if a.seconds is None else start + int(a.seconds * 1e6)
+                if (end is not None and mark >= end) or dev.finished:
+                    break
+        finally:
+            dev.set_event_tap(None)
+            rec.close()
+    finally:
+        dev.close()
+    Path(str(a.out) + ".json").write_text(json.dumps({"format": "lensd appendable .npy events (t µs device time, x, y, p)",
+                                                      "events": rec.count, **anchor}, indent=2) + "\n")
+    span = (rec.t_last or 0) / 1e6
+    print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
+          f"(appendable .npy; numpy.load and lensd read it)")
+    return 0
+
+
+# --- train --events -----------------------------------------------------------------------------
+
+@_errors
+def cmd_train_events(a) -> int:
+    from lensd import mapfile, teach
+    from lensd.chip import check_network_fit
+    from lensd.network import TrainConfig
+
+    if a.features != "auto":
+        try:
+            if int(a.features) < 1:
+                raise ValueError
+        except ValueError:
+            raise UsageError(f"--features must be 'auto' or an integer >= 1, got {a.features!r}") from None
+    track = _track(a.positions)
+    cfg = TrainConfig(seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
+    m, rep = teach.build_map(
+        a.events, track=track, hot_pixel_hz=_hot(a.hot_pixel_hz), features=a.features, cfg=cfg,
+        sequence_length=a.sequence_length, source_note=f"lensd train --events {Path(a.events).name}",
+        progress=_progress(a), **_spacing(a))
+    mapfile.save(m, a.out)
+    fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
+    what = f"every {rep['spacing']:g} {'m' if rep['place_kind'] == 'distance' else 's'}"
+    print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} from {rep['seconds']:.1f} s of events ({rep['places']} places, "
+          f"one {what}{', with positions' if track is not None else ''}) in {m.training['train_seconds']:.2f} s; "
+          f"map {m.map_id} -> {a.out}; {'fits' if fit.fits else 'does NOT fit'} on Speck2f")
+    return 0
+
+
+# --- eval --events ----------------------------------------------------------------------------
+
+@_errors
+def cmd_eval_events(a) -> int:
+    from lensd import dataset, mapfile, pipeline, teach
+    from lensd.cli import evaluate_all, print_evaluation
+
+    m = mapfile.load(a.map)
+    track = _track(a.positions, origin=teach.map_origin(m))
+    drive, q, qpos = teach.query_bins(m, a.events, track)
+    if a.ground_truth:
+        gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
+        tol, tol_note = a.tolerance, {"tolerance": a.tolerance}
+    elif qpos is not None:
+        gt, tol_m = teach.truth_from_positions(m, qpos, a.tolerance_m)
+        tol, tol_note = 0, {"tolerance_m": round(tol_m, 3), "ground_truth": "positions"}
+    else:
+        raise UsageError("eval --events needs --positions CSV (ground truth from positions) or --ground-truth GT.npy")
+    resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
+    L = a.sequence_length or int(m.matching.get("sequence_length", 10))
+    res = evaluate_all(m, q, gt, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
+                       tolerance_mode=a.tolerance_mode, responses=resp)
+    head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "
+            + (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note else
+               f"tolerance ±{a.tolerance} ({a.tolerance_mode})") + f", {a.matcher} matcher, {a.numerics} numerics"
+            + (" (software Speck on the events)" if a.numerics == "chip" else ""))
+    extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
+             "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
+    print_evaluation(a, head, res, extra, L, sad_hint=False)
+    return 0
+
+
+# --- map extend ---------------------------------------------------------------------------------
+
+@_errors
+def cmd_map_extend(a) -> int:
+    from lensd import mapfile, teach
+
+    m = mapfile.load(a.map)
+    track = _track(a.positions, origin=teach.map_origin(m))
+    t0 = time.perf_counter()
+    out, rep = teach.extend(m, a.events, track=track, progress=_progress(a), **_spacing(a))
+    dt = time.perf_counter() - t0
+    mapfile.save(out, a.out)
+    n_old = m.shape[2]
+    same = bool(np.array_equal(out.chip.w_out[:n_old], m.chip.w_out) and np.array_equal(out.network.w_out[:n_old], m.network.w_out))
+    print(f"extended map {m.map_id} ({n_old} places) with {rep['places']} new places -> {out.map_id} "
+          f"({out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old places' weights "
+          f"{'unchanged' if same else 'CHANGED'}; fits on Speck2f -> {a.out}")
+    return 0 if same else EX_FAILURE
+
+
+# --- teach client -------------------------------------------------------------------------------
+
+@_errors
+def cmd_teach(a) -> int:
+    """``lensd teach start|stop|status ROBOT``: a daemon's map/teach queryable."""
+    from lensd import protocol
+    from lensd.bus import Bus
+    from lensd.config import ZenohConfig
+
+    params = {"action": a.action}
+    if a.action == "start":
+        if a.extend:
+            params["extend"] = "1"
+        if a.place_every is not None:
+            params["place_every"] = str(a.place_every)
+        if a.place_every_m is not None:
+            params["place_every_m"] = str(a.place_every_m)
+        if a.no_load:
+            params["load"] = "0"
+        if a.name:
+            params["name"] = a.name
+    payload = None
+    if a.action == "stop" and a.positions:
+        payload = Path(a.positions).read_bytes()
+    zc = ZenohConfig(mode="client" if a.connect else "peer", listen=(), connect=tuple(a.connect or ()),
+                     scouting=not a.connect)
+    with Bus.open(zc) as bus:
+        replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_TEACH), payload=payload,
+                          timeout=a.timeout, params=params)
+    if not replies:
+        print(f"lensd: no reply from {a.robot_id} (is it up, and is map.allow_teach on?)", file=sys.stderr)
+        return EX_FAILURE
+    r = replies[0]
+    try:
+        msg = r.decode(protocol.SCHEMA_TEACH)
+    except Exception:  # noqa: BLE001 - an error reply
+        reason = r.error_reason() if hasattr(r, "error_reason") else str(r)
+        print(f"lensd: {a.robot_id} refused: {reason}", file=sys.stderr)
+        return EX_FAILURE
+    if a.json:
+        print(json.dumps(msg))
+    else:
+        print(f"{a.robot_id}: teach {msg.get('state')}" + "".join(
+            f", {k} {msg[k]}" for k in ("seconds", "events", "places", "map_id", "reason") if msg.get(k) not in (None, "")))
+    return 0
+
+
+# --- parsers ----------------------------------------------------------------------------------
+
+def add_train_arguments(t) -> None:
+    """``train --events`` options (the train parser is lensd.cli's)."""
+    t.add_argument("--events", metavar="FILE", help="train from an event recording instead of frames")
+    t.add_argument("--positions", metavar="CSV", help="t,x,y (or t,lat,lon) of the recording; places carry positions")
+    t.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default 1 s)")
+    t.add_argument("--place-every-m", type=float, metavar="METRES", help="one place every METRES of travel (needs --positions)")
+    t.add_argument("--hot-pixel-hz", default="auto", metavar="HZ|auto|off",
+                   help="mute pixels above this rate (auto: from the recording)")
+
+
+def add_eval_arguments(e) -> None:
+    e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
+    e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
+    e.add_argument("--tolerance-m", type=float, metavar="METRES",
+                   help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
+
+
+def add_arguments(sub, map_sub) -> None:
+    r = sub.add_parser("record", help="record the device's DVS events to an appendable .npy")
+    r.add_argument("--out", required=True, metavar="FILE.npy")
+    r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
+    r.add_argument("--append", action="store_true", help="continue an existing recording")
+    r.add_argument("--config", help="TOML configuration (the device section is used)")
+    r.add_argument("--device", choices=("auto", "sim", "speck"))
+    r.add_argument("--source", choices=("synthetic", "events"), help="sim: event source")
+    r.add_argument("--source-path", help="sim: event file")
+    r.add_argument("--speed", type=float, help="sim: times real time")
+    r.add_argument("--map", help="a map to run meanwhile (devices that need one to stream)")
+    r.set_defaults(func=cmd_record)
+
+    x = map_sub.add_parser("extend", help="add the places of a new drive to a map (old places kept bit-identical)")
+    x.add_argument("map")
+    x.add_argument("--events", required=True, metavar="NEW")
+    x.add_argument("--positions", metavar="CSV")
+    x.add_argument("--place-every", type=float, metavar="SECONDS")
+    x.add_argument("--place-every-m", type=float, metavar="METRES")
+    x.add_argument("--out", required=True, metavar="MAP2")
+    x.add_argument("--quiet", action="store_true")
+    x.set_defaults(func=cmd_map_extend)
+
+    c = sub.add_parser("teach", help="teach a running daemon a route: start, stop (build and load), status")
+    c.add_argument("action", choices=("start", "stop", "status", "cancel"))
+    c.add_argument("robot_id")
+    c.add_argument("--extend", action="store_true", help="start: extend the serving map instead of a new map")
+    c.add_argument("--place-every", type=float, metavar="SECONDS")
+    c.add_argument("--place-every-m", type=float, metavar="METRES")
+    c.add_argument("--positions", metavar="CSV", help="stop: the drive's positions, sent with the request")
+    c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
+    c.add_argument("--name", help="start: file name of the new map in the map directory")
+    c.add_argument("--connect", action="append", metavar="ENDPOINT")
+    c.add_argument("--timeout", type=float, default=10.0)
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_teach)
+
+
+__all__ = ["EX_USAGE", "add_arguments", "add_eval_arguments", "add_train_arguments"]
