@@ -238,7 +238,7 @@ _RUN_OVERRIDES = {
 }
 #: flags that set a configuration key to a fixed value when given
 _RUN_FLAGS = {"no_scouting": ("zenoh.scouting", False), "allow_remote_load": ("map.allow_remote_load", True),
-              "loop": ("device.sim.loop", True)}
+              "loop": ("device.sim.loop", True), "allow_teach": ("map.allow_teach", True)}
 
 
 def _run_overrides(a) -> dict:
@@ -321,6 +321,7 @@ def _add_run_arguments(sub, map_sub) -> None:
     r.add_argument("--source-path", help="sim: event file or frame directory")
     r.add_argument("--loop", action="store_true", help="sim: replay the event source forever")
     r.add_argument("--allow-remote-load", action="store_true", help="serve map/load")
+    r.add_argument("--allow-teach", action="store_true", help="serve map/teach (teach and repeat)")
     r.set_defaults(func=cmd_run)
     p = map_sub.add_parser("push", help="send a map to a running daemon (needs map.allow_remote_load)")
     p.add_argument("file", metavar="MAP")

@@ -230,6 +230,10 @@ class MapConfig:
     poll_s: float = field(default=1.0, metadata=_c(_positive))
     allow_remote_load: bool = field(default=False, metadata=_c())
     max_bytes: int = field(default=64 * 1024 * 1024, metadata=_c(_int_range(1)))
+    # teach and repeat (map/teach): off by default, like map/load
+    allow_teach: bool = field(default=False, metadata=_c())
+    teach_dir: str = field(default="/var/lib/lensd/teach", metadata=_c())
+    teach_max_s: float = field(default=3600.0, metadata=_c(_positive))
 
 
 @dataclass(frozen=True)

@@ -203,6 +203,25 @@ class MapLoader:
         self.inbox.put(MapCandidate("remote", data=data, reply=reply))
         return True
 
+    def offer_install(self, tmp: Path, final: Path, load: bool, reply: queue.Queue) -> None:
+        """A taught map written at ``tmp``: rename it to ``final`` and (``load``) load it, on
+        the loader thread, so that the watcher does not offer the same file a second time.
+        ``reply`` gets the map event body, or ``{"event": "written"}`` without ``load``."""
+        self.inbox.put(("install", tmp, final, load, reply))
+
+    def _install(self, tmp: Path, final: Path, load: bool, reply: queue.Queue) -> None:
+        try:
+            os.replace(tmp, final)
+            st = final.stat()
+        except OSError as e:
+            reply.put({"event": "rejected", "reason": f"cannot install {final}: {e.strerror or e}"})
+            return
+        self.watcher._seen[final] = (st.st_size, st.st_mtime_ns)
+        if load:
+            self._handle(MapCandidate(str(final), path=final, reply=reply))
+        else:
+            reply.put({"event": "written", "reason": None})
+
     def rescan(self, directory: Path) -> None:
         """SIGHUP: watch ``directory`` (perhaps new) and offer its newest map again."""
         self.inbox.put(("rescan", directory))
@@ -228,7 +247,9 @@ class MapLoader:
                 item = self.inbox.get(timeout=max(0.01, min(0.2, t_poll + poll_s - time.monotonic())))
             except queue.Empty:
                 item = None
-            if isinstance(item, tuple):  # ("rescan", directory)
+            if isinstance(item, tuple) and item[0] == "install":  # a taught map (teacher.py)
+                self._install(*item[1:])
+            elif isinstance(item, tuple):  # ("rescan", directory)
                 self.watcher = MapWatcher(item[1])
                 for p in self.watcher.prime()[:1]:
                     self._handle(MapCandidate(str(p), path=p))
@@ -283,6 +304,12 @@ class Daemon:
         self._t_status = 0.0
         self._inputs_mark = 0  # device input events counted up to the last closed bin
         self._rate_snap = (self.t_start, 0, 0, 0)  # (time, bins, inputs, spikes) at the last status
+        self.teacher = None  # map/teach (lensd/teacher.py), with map.allow_teach
+        if cfg.map.allow_teach:
+            from lensd.teacher import Teacher
+
+            self.teacher = Teacher(self)
+            self.outputs.append(self.teacher)
 
     @property
     def loaded(self) -> LoadedMap | None:
@@ -311,9 +338,9 @@ class Daemon:
                 self._error(f"output {out.name}: {type(e).__name__}: {describe(e, 200)}", output=out.name)
 
     def _publish_map_event(self, event: str, origin: str, map_id: str | None, reason: str | None,
-                           swap_ms: float | None, summary: dict | None = None) -> dict:
+                           swap_ms: float | None, summary: dict | None = None, **extra: Any) -> dict:
         body = protocol.map_event_body(event=event, origin=origin, map_id=map_id, reason=reason, swap_ms=swap_ms,
-                                       **({"map": summary} if summary else {}))
+                                       **({"map": summary} if summary else {}), **extra)
         self._safe_put(getattr(self, "pub_map_event", None), body)
         return body
 
@@ -407,6 +434,8 @@ class Daemon:
         b.queryable(protocol.KEY_MAP, on_map)
         if self.cfg.map.allow_remote_load:
             b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
+        if self.teacher is not None:  # positions CSV as the payload of a stop
+            b.queryable(protocol.KEY_MAP_TEACH, self.teacher.on_query, max_payload=self.cfg.map.max_bytes)
         self.token = b.liveliness_token()
 
     # -- maps ------------------------------------------------------------------------------

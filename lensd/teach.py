@@ -103,16 +103,18 @@ def drive_places(drive: Drive, track: route.Track | None, every_s: float | None 
                  every_m: float | None = None) -> route.PlaceBins:
     """The drive's places: every ``every_m`` metres of travel (needs a track), else every
     ``every_s`` seconds (default 1 s, the device's bin)."""
-    if every_m is not None:
-        if track is None:
-            raise TeachError("places every N metres need positions (--positions CSV)")
+    if every_m is not None and track is None:
+        raise TeachError("places every N metres need positions (--positions CSV)")
+    lo, hi = drive.t_first, drive.t_last + 1
+    if track is not None:  # places only where both events and positions are
         if drive.t_last < track.t[0] or drive.t_first > track.t[-1]:
             raise TeachError(
                 f"the positions ({track.t[0] / 1e6:.1f}..{track.t[-1] / 1e6:.1f} s) do not overlap the events "
-                f"({drive.t_first / 1e6:.1f}..{drive.t_last / 1e6:.1f} s): are both on the same clock?")
-        return route.distance_places(track, every_m, drive.t_first, drive.t_last + 1)
-    return route.time_places(drive.t_first, drive.t_last + 1, 1.0 if every_s is None else every_s, track,
-                             align_us=1_000_000)
+                f"({drive.t_first / 1e6:.1f}..{drive.t_last / 1e6:.1f} s): are both on the device's clock?")
+        lo, hi = max(lo, int(track.t[0])), min(hi, int(track.t[-1]) + 1)
+    if every_m is not None:
+        return route.distance_places(track, every_m, lo, hi)
+    return route.time_places(lo, hi, 1.0 if every_s is None else every_s, track, align_us=1_000_000)
 
 
 def _places(bins: route.PlaceBins, start: int, prefix: str) -> list[Place]:
