@@ -1,0 +1,292 @@
+"""Teach and repeat: recording, positions, places from events, eval from positions, extend."""
+from __future__ import annotations
+
+import json
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from lensd import cli, mapfile, pipeline, route, synth, teach
+from lensd.devices.sim import SimDevice, source_from_events
+from lensd.network import TrainConfig
+from lensd.events import EVENT_DTYPE, EventError, read_events, slice_time
+from lensd.recording import HEADER_BYTES, EventRecorder, iter_event_chunks, open_events
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def random_events(n, t_span_us, seed=0, size=(128, 128)):
+    rng = np.random.default_rng(seed)
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["t"] = np.sort(rng.integers(0, t_span_us, n))
+    ev["x"] = rng.integers(0, size[0], n)
+    ev["y"] = rng.integers(0, size[1], n)
+    ev["p"] = rng.integers(0, 2, n)
+    return ev
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    """A 20 s synthetic route: both traverses as recordings with positions CSVs."""
+    d = tmp_path_factory.mktemp("drive")
+    pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=20.0))
+    for name, trav in (("reference", pair.reference), ("query", pair.query)):
+        with EventRecorder(d / f"{name}.npy") as rec:
+            for i in range(0, len(trav.events), 200_000):
+                rec.append(trav.events[i : i + 200_000])
+        (d / f"{name}_positions.csv").write_text(synth.positions_csv(trav))
+    return d, pair
+
+
+# --- recording ----------------------------------------------------------------------------------
+
+def test_sim_device_records_its_sensor_events_bit_exact(tmp_path):
+    ev = random_events(50_000, 3_000_000, seed=1)
+    clock = FakeClock()
+    dev = SimDevice(source_from_events(ev, loop=False), speed=1.0, clock=clock)
+    path = tmp_path / "rec.npy"
+    with EventRecorder(path) as rec:
+        dev.set_event_tap(rec)  # no map loaded: recording only
+        while not dev.finished:
+            clock.t += 0.37
+            dev.read(0.0)
+    back = np.load(path)  # numpy reads the layout as it is
+    assert back.dtype == EVENT_DTYPE and np.array_equal(back, ev)  # source starts at 0 s: same times
+    assert np.array_equal(read_events(path), ev)
+    assert np.array_equal(np.concatenate(list(iter_event_chunks(path, 7_001))), ev)
+
+
+def test_the_tap_sees_what_the_map_runs_on_and_stops(tmp_path):
+    from tests.test_device import events_for, sensor_map
+
+    m, counts = sensor_map()
+    ev = events_for(counts, m.preprocessing)
+    got = []
+    clock = FakeClock()
+    dev = SimDevice(source_from_events(ev, loop=False), clock=clock)
+    dev.load_map(m)
+    dev.set_event_tap(got.append)
+    clock.t += 2.0
+    spikes, _ = dev.read(0.0)
+    dev.set_event_tap(None)
+    clock.t += 10.0
+    dev.read(0.0)
+    seen = np.concatenate(got)
+    assert np.array_equal(seen, slice_time(ev, 0, 2_000_000))
+    assert len(spikes) > 0  # localising went on meanwhile
+
+
+def test_recording_memory_stays_bounded_over_a_long_source(tmp_path):
+    chunk = random_events(20_000, 100_000, seed=2)
+
+    def record(n_chunks):
+        path = tmp_path / f"long{n_chunks}.npy"
+        tracemalloc.start()
+        with EventRecorder(path) as rec:
+            for k in range(n_chunks):
+                c = chunk.copy()
+                c["t"] += k * 100_000
+                rec.append(c)
+                del c
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return peak, path
+
+    short_peak, _ = record(10)
+    long_peak, path = record(200)  # 4 M events, 52 MB on disk
+    assert path.stat().st_size == HEADER_BYTES + 200 * chunk.nbytes
+    assert len(open_events(path)) == 200 * len(chunk)
+    # memory does not grow with the length of the recording: a few chunks at most
+    assert long_peak < 4 * chunk.nbytes
+    assert long_peak < short_peak + chunk.nbytes
+
+
+def test_recorder_refuses_disorder_and_appends_after_a_crash(tmp_path):
+    path = tmp_path / "r.npy"
+    ev = random_events(1000, 1_000_000, seed=3)
+    rec = EventRecorder(path)
+    rec.append(ev[:500])
+    with pytest.raises(EventError, match="out of time order"):
+        rec.append(ev[:10])
+    rec._f.write(b"\x01" * 20)  # a chunk cut off by a crash: past the header's count
+    rec._f.flush()
+    assert np.array_equal(np.load(path), ev[:500])
+    with EventRecorder(path, append=True) as rec2:
+        rec2.append(ev[500:])
+    assert np.array_equal(np.load(path), ev)
+    with pytest.raises(EventError, match=r"\.npy"):
+        EventRecorder(tmp_path / "r.npz")
+
+
+# --- positions and places -------------------------------------------------------------------
+
+def test_positions_csv_local_and_geographic():
+    tr = route.parse_positions("t,x,y\n0,0,0\n1,3,4\n2,3,4\n")
+    assert tr.distance[-1] == pytest.approx(5.0)
+    assert np.allclose(tr.at([500_000]), [[1.5, 2.0]])
+    # 0.001 deg of latitude is ~111.2 m north; longitude shrinks with cos(lat)
+    geo = route.parse_positions("time,lat,lon\n0,-27.0,153.0\n10,-26.999,153.0\n20,-26.999,153.001\n")
+    assert geo.origin == (-27.0, 153.0)
+    assert geo.xy[1] == pytest.approx([0.0, 111.195], abs=0.01)
+    assert geo.xy[2, 0] - geo.xy[1, 0] == pytest.approx(111.195 * math.cos(math.radians(-27.0)), rel=1e-3)
+    fixed = route.parse_positions("t_us,latitude,longitude\n0,-26.999,153.0\n5,-26.998,153.0\n", origin=(-27.0, 153.0))
+    assert fixed.t.tolist() == [0, 5] and fixed.xy[0, 1] == pytest.approx(111.195, abs=0.01)
+    with pytest.raises(route.PositionsError, match="line 3"):
+        route.parse_positions("t,x,y\n0,0,0\n1,a,4\n")
+    with pytest.raises(route.PositionsError, match="at least 2"):
+        route.parse_positions("t,x,y\n0,0,0\n")
+    with pytest.raises(route.PositionsError, match="x,y or lat,lon"):
+        route.parse_positions("t,east,north\n0,0,0\n1,1,1\n")
+
+
+def test_distance_places_make_no_places_while_stopped():
+    # 10 m at 1 m/s, a 20 s stop, 10 m more
+    t = np.arange(41) * 1_000_000
+    x = np.concatenate([np.arange(11), np.full(20, 10.0), 10 + np.arange(1, 11)])
+    tr = route.Track(t, np.column_stack([x, np.zeros_like(x)]))
+    bins = route.distance_places(tr, 2.0)
+    assert bins.n == 10
+    assert np.allclose(bins.positions[:, 0], np.arange(1, 20, 2))
+    stop = np.argmax(bins.durations_us)  # the place holding the stop lasts the stop
+    assert bins.durations_us[stop] >= 20_000_000
+    timed = route.time_places(0, 40_000_000, 1.0, tr)
+    assert timed.n == 40
+
+
+def test_place_counts_are_events_per_bin():
+    bins = route.PlaceBins(np.array([0, 1_000_000, 3_000_000]), None, "distance", 5.0)
+    t = np.array([10, 20, 1_500_000, 2_500_000])
+    idx = np.array([0, 0, 1, 1])
+    c = route.place_counts(t, idx, 2, bins)
+    assert c.tolist() == [[2.0, 0.0], [0.0, 1.0]]  # 2 events in a 2 s place: 1 per second
+
+
+def test_distance_places_do_not_depend_on_speed(drive):
+    d, pair = drive
+    pre = mapfile.Preprocessing()
+    n = {}
+    for name in ("reference", "query"):
+        dr = teach.read_drive(d / f"{name}.npy", pre)
+        tr = teach.read_positions(d / f"{name}_positions.csv")
+        n[name] = (teach.drive_places(dr, tr, every_m=4.0).n, teach.drive_places(dr, tr).n)
+    # the query drives the same street at its own pace, with two stops instead of one
+    assert n["query"][1] - n["reference"][1] >= 2  # so time places differ by more than 1,
+    assert abs(n["reference"][0] - n["query"][0]) <= 1  # distance places do not
+    # the same drive at half the speed: twice the time places, the same distance places
+    dr = teach.read_drive(d / "reference.npy", pre)
+    tr = teach.read_positions(d / "reference_positions.csv")
+    slow = teach.Drive(dr.t * 2, dr.idx, dr.t_first * 2, dr.t_last * 2, dr.n_inputs, dr.bin_us)
+    slow_tr = route.Track(tr.t * 2, tr.xy)
+    assert teach.drive_places(slow, slow_tr).n >= 2 * n["reference"][1] - 1
+    assert abs(teach.drive_places(slow, slow_tr, every_m=4.0).n - n["reference"][0]) <= 1
+
+
+def test_position_truth_within_tolerance():
+    places = np.array([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0]])
+    q = np.array([[4.0, 0.0], [100.0, 0.0]])
+    gt = route.position_truth(q, places, 3.0)
+    assert gt.tolist() == [[0, 1, 0], [0, 0, 0]]
+    assert route.default_tolerance_m(places) == pytest.approx(15.0)
+
+
+# --- train / eval --events ------------------------------------------------------------------
+
+def test_train_and_eval_from_events(drive, tmp_path, capsys):
+    d, pair = drive
+    ref, q = d / "reference.npy", d / "query.npy"
+    rp, qp = d / "reference_positions.csv", d / "query_positions.csv"
+    out_t, out_d = tmp_path / "time.lensmap", tmp_path / "dist.lensmap"
+    assert cli.main(["train", "--events", str(ref), "--positions", str(rp), "--sequence-length", "3",
+                     "--out", str(out_t), "--quiet"]) == 0
+    assert cli.main(["train", "--events", str(ref), "--positions", str(rp), "--place-every-m", "4",
+                     "--sequence-length", "3", "--out", str(out_d), "--quiet"]) == 0
+    capsys.readouterr()
+    mt, md = mapfile.load(out_t), mapfile.load(out_d)
+    assert mt.shape[2] == pair.reference.n_places
+    assert all(p.position is not None for p in mt.places + md.places)
+    assert mt.training["places_from"] == {"kind": "time", "spacing": 1.0}
+    assert md.training["places_from"] == {"kind": "distance", "spacing": 4.0}
+    # time places sit where the synthetic route says the camera was at each bin centre
+    err = np.hypot(*(np.array([p.position for p in mt.places]) - pair.reference.place_positions).T)
+    assert err.max() < 0.5
+    from lensd.chip import check_network_fit
+
+    assert check_network_fit(*md.shape, preprocessing=md.preprocessing).fits
+    for m_path in (out_t, out_d):
+        assert cli.main(["eval", "--map", str(m_path), "--events", str(q), "--positions", str(qp),
+                         "--tolerance-m", "8", "--json"]) == 0
+        res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert res["tolerance_m"] == 8.0 and res["ground_truth"] == "positions"
+        assert res["queries"] == pair.query.n_places
+        assert res["lens"]["recall"]["1"] > 0.3  # chance is ~0.1 at +-8 m on a ~150 m route
+    # no positions, no truth: says why
+    assert cli.main(["eval", "--map", str(out_t), "--events", str(q)]) == 2
+    assert "--positions" in capsys.readouterr().err
+
+
+def test_train_from_events_refuses_a_drive_that_is_too_short(tmp_path, capsys):
+    ev = random_events(5000, 2_500_000, seed=4)
+    p = tmp_path / "short.npy"
+    with EventRecorder(p) as rec:
+        rec.append(ev)
+    assert cli.main(["train", "--events", str(p), "--out", str(tmp_path / "x.lensmap"), "--quiet"]) == 65
+    assert "too short" in capsys.readouterr().err
+    assert not (tmp_path / "x.lensmap").exists()
+
+
+# --- extend ---------------------------------------------------------------------------------
+
+def test_extend_keeps_old_places_bit_identical_and_adds_new_ones(drive, tmp_path, capsys):
+    d, pair = drive
+    ev = open_events(d / "reference.npy")
+    half = 10_000_000
+    tr = teach.read_positions(d / "reference_positions.csv")
+    part, _ = teach.build_map(np.array(slice_time(ev, 0, half)), track=tr, sequence_length=3)
+    first = tmp_path / "first.lensmap"
+    mapfile.save(part, first)
+    rest = tmp_path / "rest.npy"
+    with EventRecorder(rest) as rec:
+        rec.append(np.array(slice_time(ev, half, 1 << 62)))
+    out = tmp_path / "both.lensmap"
+    assert cli.main(["map", "extend", str(first), "--events", str(rest), "--positions",
+                     str(d / "reference_positions.csv"), "--out", str(out), "--quiet"]) == 0
+    assert "unchanged" in capsys.readouterr().out
+    ext = mapfile.load(out)
+    n = part.shape[2]
+    assert ext.shape[:2] == part.shape[:2] and ext.shape[2] == pair.reference.n_places
+    for a, b in ((ext.network.w_feat, part.network.w_feat), (ext.chip.w_feat, part.chip.w_feat),
+                 (ext.network.w_out[:n], part.network.w_out), (ext.chip.w_out[:n], part.chip.w_out),
+                 (ext.network.thr_out[:n], part.network.thr_out), (ext.chip.thr_out[:n], part.chip.thr_out)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert ext.chip.scale_out == part.chip.scale_out and ext.chip.thr_feat.tolist() == part.chip.thr_feat.tolist()
+    assert [p.index for p in ext.places] == list(range(ext.shape[2]))
+    assert ext.places[:n] == part.places
+    assert ext.places[n].position[0] > ext.places[n - 1].position[0] - 1.0  # the route goes on
+    assert not np.array_equal(ext.chip.w_out[n:], np.zeros_like(ext.chip.w_out[n:]))  # new ones learnt
+    assert ext.training["extended"][0]["from_map"] == part.map_id
+
+
+def test_extend_refuses_saying_how_many_places_fit():
+    rng = np.random.default_rng(0)
+    counts = rng.poisson(20 * rng.gamma(2.0, 0.5, (6, 100))).astype(float)
+    m = pipeline.make_map(counts, TrainConfig(features=256, epochs_feat=4, epochs_out=8),
+                          preprocessing=mapfile.Preprocessing())
+    most = pipeline.max_places(*m.shape[:2], m.preprocessing)
+    assert most >= 6
+    from lensd.chip import check_network_fit
+
+    assert check_network_fit(m.shape[0], m.shape[1], most, m.preprocessing).fits
+    assert not check_network_fit(m.shape[0], m.shape[1], most + 1, m.preprocessing).fits
+    new = np.tile(counts, (-(-(most - 5) // 6), 1))[: most - 5]
+    with pytest.raises(pipeline.ExtendError, match=f"at most {most} places fit \\({most - 6} new\\)"):
+        pipeline.extend_map(m, new)
+    ok = pipeline.extend_map(m, new[: most - 6])
+    assert ok.shape[2] == most
