@@ -166,7 +166,7 @@ def _pooled(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.ndarray) -> tupl
     return mean, np.sqrt(np.maximum(var, 0.0))
 
 
-def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration_responses, progress):
+def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, progress):
     c = np.asarray(new_counts, dtype=np.float64)
     n_inputs, n_feat, n_old = m.shape
     n_new = len(c)
@@ -203,42 +203,66 @@ def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calib
                       {"from_map": m.map_id, "old_places": n_old, "new_places": n_new,
                        "train_seconds": round(t_train, 3), "clipped_weights": clipped}]},
         source=m.source)
-    # recalibrate: old places pool their stored statistics over the earlier traverse with
-    # their responses on the new one; new places have only the new traverse
+    window = int(m.matching.get("sequence_length", 10)) if isinstance(m.matching.get("sequence_length"), int) else 10
     n_cal_new = n_new
     for numerics, prefix in (("chip", ""), ("float", "float_")):
-        if numerics == "chip" and calibration_responses is not None:
-            r = np.asarray(calibration_responses(out), dtype=np.float64)
-            n_cal_new = len(r)
-        else:
-            r = responses(out, c, numerics)
         mean0, std0 = m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std")
         if mean0 is None or std0 is None:
             continue
-        mu_old, sd_old = _pooled(mean0, std0, n_cal, r[:, :n_old])
-        mu = np.concatenate([mu_old, r[:, n_old:].mean(axis=0)])
-        sd = np.concatenate([sd_old, r[:, n_old:].std(axis=0)])
+        if numerics == "chip" and calibration is not None:
+            r, bin_places = calibration(out)
+            r = np.asarray(r, dtype=np.float64)
+            n_cal_new = len(r)
+        else:
+            r, bin_places = responses(out, c, numerics), np.arange(n_new)
+        mu, sd = extended_calibration(mean0, std0, n_cal, r, n_old, np.asarray(bin_places), window)
         out.calibration[prefix + "place_mean"] = mu.astype(np.float32)
         out.calibration[prefix + "place_std"] = np.maximum(sd, 1e-3).astype(np.float32)
     out.training["calibration_bins"] = n_cal + n_cal_new
     return out
 
 
-#: map kind -> extender(map, new_counts, places, calibration_responses, progress) -> new map
+def extended_calibration(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.ndarray, n_old: int,
+                         bin_places: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Place response statistics of an extended map over the old and the new traverse.
+
+    Old places pool their stored statistics (``n0`` bins of the earlier traverse) with their
+    responses ``r[:, :n_old]`` on the new one: exact. A new place was never shown the earlier
+    traverse; its responses there are estimated by its responses on the new traverse's bins
+    *away from* itself (``bin_places``: the new place each bin lies in, -1 for none; away =
+    more than ``window`` places, the matcher's sequence length), which is what the earlier
+    traverse is to it: other places. Without that, its statistics come from a stretch where
+    it is itself a good part of the time, and it loses to the old places everywhere.
+    """
+    mu_old, sd_old = _pooled(mean0, std0, n0, r[:, :n_old])
+    new = r[:, n_old:]
+    j = np.arange(new.shape[1])
+    far = (bin_places[:, None] < 0) | (np.abs(bin_places[:, None] - j[None, :]) > window)
+    enough = far.sum(axis=0) >= 2
+    far = np.where(enough[None, :], far, True)  # too short to tell: all bins
+    k = far.sum(axis=0)
+    bg_mu = (new * far).sum(axis=0) / k
+    bg_sd = np.sqrt(np.maximum((new ** 2 * far).sum(axis=0) / k - bg_mu ** 2, 0.0))
+    mu_new, sd_new = _pooled(bg_mu, bg_sd, n0, new)
+    return np.concatenate([mu_old, mu_new]), np.concatenate([sd_old, sd_new])
+
+
+#: map kind -> extender(map, new_counts, places, calibration, progress) -> new map
 EXTENDERS = {"stdp": _extend_stdp}
 
 
 def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | None = None,
-               calibration_responses=None, progress=None) -> PlaceMap:
+               calibration=None, progress=None) -> PlaceMap:
     """A new map: ``m``'s places (their weights bit-identical) followed by one new place per
     row of ``new_counts`` (event counts per input per bin, as the map's front end makes
     them). Only the new places' output neurons are trained; the feature layer, the chip's
     weight scale and threshold stay. Refuses with :class:`ExtendError` (saying how many
     places would fit) when the result does not fit on Speck2f.
 
-    ``calibration_responses(new_map)`` may return the new map's chip responses (bins, P) on
-    the new traverse as the device sees it (e.g. :func:`lensd.chip.run_events` on its input
-    events); otherwise the frame path on ``new_counts`` is used. Dispatches on
+    ``calibration(new_map)`` may return the new map's chip responses (bins, P) on the new
+    traverse as the device sees it (e.g. :func:`lensd.chip.run_events` on its input events)
+    and the new place each bin lies in (-1: none); otherwise the frame path on
+    ``new_counts`` is used, one bin per new place (see :func:`extended_calibration`). Dispatches on
     :func:`map_kind` through :data:`EXTENDERS`.
     """
     c = np.asarray(new_counts, dtype=np.float64)
@@ -264,4 +288,4 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     if len(places) != len(c):
         raise ExtendError(f"{len(places)} places given for {len(c)} new count rows")
     places = [Place(n_old + i, p.name, p.position) for i, p in enumerate(places)]
-    return ext(m, c, places, calibration_responses, progress)
+    return ext(m, c, places, calibration, progress)

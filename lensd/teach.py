@@ -70,6 +70,12 @@ class Drive:
         flat = b * self.n_inputs + self.idx
         return np.bincount(flat, minlength=self.n_bins * self.n_inputs).reshape(self.n_bins, self.n_inputs).astype(np.float64)
 
+    def bin_places(self, bins: route.PlaceBins) -> np.ndarray:
+        """For each device bin, the place of ``bins`` its centre lies in (-1: none)."""
+        centres = self.t0 + self.bin_us * (np.arange(self.n_bins) + 0.5)
+        k = np.searchsorted(bins.edges, centres, side="right") - 1
+        return np.where((k >= 0) & (k < bins.n), k, -1)
+
     def chip_responses(self, m: PlaceMap) -> np.ndarray:
         """The chip's place counts per device bin, on the software Speck (event path)."""
         return chipmod.run_events(m.chip, self.t - self.t0, self.idx, self.n_bins, self.bin_us).astype(np.float64)
@@ -192,7 +198,8 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
     counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us)
     try:
         out = pipeline.extend_map(m, counts, places=_places(bins, m.shape[2], name),
-                                  calibration_responses=drive.chip_responses, progress=progress)
+                                  calibration=lambda new: (drive.chip_responses(new), drive.bin_places(bins)),
+                                  progress=progress)
     except pipeline.ExtendError as e:
         raise TeachError(str(e)) from None
     return out, _report(drive, bins, out)

@@ -1,0 +1,174 @@
+#!/usr/bin/env python3
+"""Benchmark map extension (teach and repeat): teach the first part of a route, extend with the rest.
+
+    python tools/bench_teach.py [--data DIR] [--seeds N] [--split F] [--json] [--skip-brisbane]
+
+For each route, per seed:
+
+* **full**: a map trained on the whole reference traverse (the full retrain);
+* **part**: a map trained on its first ``--split`` (default 0.5) of places only;
+* **extended**: ``part`` extended with the rest (:func:`lensd.pipeline.extend_map`: the
+  feature layer and the old places stay bit-identical, only the new places' output neurons
+  are trained, then recalibrated).
+
+Queries are split by where they truly are: *old* queries have their true reference place
+among the first part's places, *new* ones among the rest. Reported: Recall@1 of *part* and
+*extended* on old queries (the change extension causes there), of *full* and *extended* on
+new queries (extension against a full retrain), and the wall time of the full retrain
+against the extension. Online matcher, chip numerics.
+
+Routes: the synthetic route (``lensd.synth``, default 180 s, seed 0; events through the
+software Speck front end and chip, places every 1 s; tolerance ±2 places) and Brisbane
+Event VPR sunset2 -> sunset1 (49-63-641, frames, tolerance ±3 places, strict), read from
+``../shared/data`` (or ``--data``), skipped with a note when absent.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from lensd import metrics, pipeline, synth, teach  # noqa: E402
+from lensd.events import slice_time  # noqa: E402
+from lensd.mapfile import Place, Preprocessing  # noqa: E402
+from lensd.network import TrainConfig  # noqa: E402
+
+DEFAULT_DATA = ROOT.parent / "shared" / "data"
+
+
+def recall1(m, resp, truth, length, rows):
+    single = pipeline.scores(m, resp, "chip")
+    seq = pipeline.sequence_scores(single, length, "online")
+    best = seq.argmax(axis=1)
+    ok = truth[np.arange(len(best)), best]
+    sel = rows.copy()
+    sel[: length - 1] = False  # the matcher's warm-up
+    return float(ok[sel].mean()) if sel.any() else float("nan")
+
+
+def split_rows(gt, n_old):
+    """Queries whose (nearest) true reference place is old / new."""
+    has = gt.any(axis=1)
+    first = np.argmax(gt > 0, axis=1)
+    return has & (first < n_old), has & (first >= n_old)
+
+
+def synthetic(seeds, split, seconds):
+    pair = synth.generate_route(synth.RouteConfig(seed=0, duration_s=seconds))
+    ref, qry = pair.reference, pair.query
+    n = ref.n_places
+    n_old = int(round(n * split))
+    cut = n_old * 1_000_000
+    pre = Preprocessing()
+    length = 4
+    truth = metrics.tolerance_truth(pair.ground_truth, 2, "strict")
+    old_rows, new_rows = split_rows(pair.ground_truth, n_old)
+    q_drive = teach.read_drive(qry.events, pre)
+    out = []
+    for seed in range(seeds):
+        cfg = TrainConfig(seed=seed)
+        t0 = time.perf_counter()
+        full, _ = teach.build_map(ref.events, pre=pre, sequence_length=length, cfg=cfg)
+        t_full = time.perf_counter() - t0
+        part, _ = teach.build_map(np.array(slice_time(ref.events, 0, cut)), pre=pre, sequence_length=length, cfg=cfg,
+                                  features=full.shape[1])
+        rest = np.array(slice_time(ref.events, cut, 1 << 62))
+        t0 = time.perf_counter()
+        ext, _ = teach.extend(part, rest)
+        t_ext = time.perf_counter() - t0
+        assert np.array_equal(ext.chip.w_out[:n_old], part.chip.w_out)
+        r = {name: q_drive.chip_responses(m) for name, m in (("full", full), ("part", part), ("ext", ext))}
+        out.append({
+            "old_part": recall1(part, r["part"], truth[:, :n_old], length, old_rows),
+            "old_ext": recall1(ext, r["ext"], truth, length, old_rows),
+            "old_full": recall1(full, r["full"], truth, length, old_rows),
+            "new_full": recall1(full, r["full"], truth, length, new_rows),
+            "new_ext": recall1(ext, r["ext"], truth, length, new_rows),
+            "full_s": t_full, "extend_s": t_ext,
+        })
+    return summarise("synthetic", out, n, n_old, length, "±2 places", int(old_rows.sum()), int(new_rows.sum()),
+                     f"{full.shape[0]}-{full.shape[1]}-{n}")
+
+
+def brisbane(data_dir, seeds, split):
+    sys.path.insert(0, str(ROOT / "tools"))
+    from bench_brisbane import load_brisbane
+
+    data = load_brisbane(data_dir)
+    n = len(data.reference)
+    n_old = int(round(n * split))
+    length = 10
+    truth = metrics.tolerance_truth(data.gt, 3, "strict")
+    old_rows, new_rows = split_rows(data.gt, n_old)
+    out = []
+    for seed in range(seeds):
+        cfg = TrainConfig(features=63, seed=seed)
+        t0 = time.perf_counter()
+        full = pipeline.make_map(data.reference, cfg, input_scale=1.0 / 255.0, sequence_length=length)
+        t_full = time.perf_counter() - t0
+        part = pipeline.make_map(data.reference[:n_old], cfg, input_scale=1.0 / 255.0, sequence_length=length)
+        t0 = time.perf_counter()
+        ext = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)])
+        t_ext = time.perf_counter() - t0
+        assert np.array_equal(ext.chip.w_out[:n_old], part.chip.w_out)
+        r = {name: pipeline.responses(m, data.query, "chip") for name, m in (("full", full), ("part", part), ("ext", ext))}
+        out.append({
+            "old_part": recall1(part, r["part"], truth[:, :n_old], length, old_rows),
+            "old_ext": recall1(ext, r["ext"], truth, length, old_rows),
+            "old_full": recall1(full, r["full"], truth, length, old_rows),
+            "new_full": recall1(full, r["full"], truth, length, new_rows),
+            "new_ext": recall1(ext, r["ext"], truth, length, new_rows),
+            "full_s": t_full, "extend_s": t_ext,
+        })
+    return summarise("Brisbane sunset2 -> sunset1", out, n, n_old, length, "±3 places (strict)",
+                     int(old_rows.sum()), int(new_rows.sum()), f"49-63-{n}")
+
+
+def summarise(name, runs, n, n_old, length, tol, q_old, q_new, shape):
+    keys = runs[0].keys()
+    mean = {k: float(np.mean([r[k] for r in runs])) for k in keys}
+    return {"route": name, "shape": shape, "places": n, "old_places": n_old, "new_places": n - n_old,
+            "queries_old": q_old, "queries_new": q_new, "sequence_length": length, "tolerance": tol,
+            "seeds": len(runs), "mean": mean, "runs": runs,
+            "old_change": mean["old_ext"] - mean["old_part"], "new_vs_full": mean["new_ext"] - mean["new_full"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--split", type=float, default=0.5)
+    ap.add_argument("--seconds", type=float, default=180.0, help="synthetic route length")
+    ap.add_argument("--skip-brisbane", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    results = [synthetic(a.seeds, a.split, a.seconds)]
+    if a.skip_brisbane:
+        pass
+    elif (a.data / "brisbane-event-vpr").is_dir():
+        results.append(brisbane(a.data, a.seeds, a.split))
+    else:
+        print(f"(Brisbane skipped: {a.data / 'brisbane-event-vpr'} not found)")
+    print("| route | map | L | old places: part -> extended (change) | new places: full retrain vs extended (diff) "
+          "| full retrain s | extend s |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in results:
+        m = r["mean"]
+        print(f"| {r['route']} ({r['old_places']} + {r['new_places']} places, {r['seeds']} seeds) | {r['shape']} | "
+              f"{r['sequence_length']} | {m['old_part']:.3f} -> {m['old_ext']:.3f} ({r['old_change']:+.3f}) | "
+              f"{m['new_full']:.3f} vs {m['new_ext']:.3f} ({r['new_vs_full']:+.3f}) | {m['full_s']:.2f} | {m['extend_s']:.2f} |")
+    if a.json:
+        print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
