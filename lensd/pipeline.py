@@ -166,7 +166,7 @@ def _pooled(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.ndarray) -> tupl
     return mean, np.sqrt(np.maximum(var, 0.0))
 
 
-def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, progress):
+def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, earlier, progress):
     c = np.asarray(new_counts, dtype=np.float64)
     n_inputs, n_feat, n_old = m.shape
     n_new = len(c)
@@ -205,6 +205,7 @@ def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calib
         source=m.source)
     window = int(m.matching.get("sequence_length", 10)) if isinstance(m.matching.get("sequence_length"), int) else 10
     n_cal_new = n_new
+    old = earlier(out) if earlier is not None else None
     for numerics, prefix in (("chip", ""), ("float", "float_")):
         mean0, std0 = m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std")
         if mean0 is None or std0 is None:
@@ -215,7 +216,13 @@ def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calib
             n_cal_new = len(r)
         else:
             r, bin_places = responses(out, c, numerics), np.arange(n_new)
-        mu, sd = extended_calibration(mean0, std0, n_cal, r, n_old, np.asarray(bin_places), window)
+        if old is not None:  # the earlier traverse itself: exact statistics for every place
+            both = np.vstack([np.asarray(old[numerics], dtype=np.float64), r])
+            mu, sd = both.mean(axis=0), both.std(axis=0)
+            if numerics == "chip":
+                n_cal = len(old[numerics])
+        else:
+            mu, sd = extended_calibration(mean0, std0, n_cal, r, n_old, np.asarray(bin_places), window)
         out.calibration[prefix + "place_mean"] = mu.astype(np.float32)
         out.calibration[prefix + "place_std"] = np.maximum(sd, 1e-3).astype(np.float32)
     out.training["calibration_bins"] = n_cal + n_cal_new
@@ -247,12 +254,12 @@ def extended_calibration(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.nda
     return np.concatenate([mu_old, mu_new]), np.concatenate([sd_old, sd_new])
 
 
-#: map kind -> extender(map, new_counts, places, calibration, progress) -> new map
+#: map kind -> extender(map, new_counts, places, calibration, earlier, progress) -> new map
 EXTENDERS = {"stdp": _extend_stdp}
 
 
 def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | None = None,
-               calibration=None, progress=None) -> PlaceMap:
+               calibration=None, earlier=None, progress=None) -> PlaceMap:
     """A new map: ``m``'s places (their weights bit-identical) followed by one new place per
     row of ``new_counts`` (event counts per input per bin, as the map's front end makes
     them). Only the new places' output neurons are trained; the feature layer, the chip's
@@ -262,7 +269,11 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     ``calibration(new_map)`` may return the new map's chip responses (bins, P) on the new
     traverse as the device sees it (e.g. :func:`lensd.chip.run_events` on its input events)
     and the new place each bin lies in (-1: none); otherwise the frame path on
-    ``new_counts`` is used, one bin per new place (see :func:`extended_calibration`). Dispatches on
+    ``new_counts`` is used, one bin per new place (see :func:`extended_calibration`).
+    ``earlier(new_map)``, where the earlier traverse(s) the map was made from are at hand,
+    returns the new map's responses there, ``{"chip": (bins, P), "float": (bins, P)}``:
+    then every place is calibrated exactly on the old and the new traverse together, instead
+    of estimating the new places' statistics over the old one. Dispatches on
     :func:`map_kind` through :data:`EXTENDERS`.
     """
     c = np.asarray(new_counts, dtype=np.float64)
@@ -288,4 +299,4 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     if len(places) != len(c):
         raise ExtendError(f"{len(places)} places given for {len(c)} new count rows")
     places = [Place(n_old + i, p.name, p.position) for i, p in enumerate(places)]
-    return ext(m, c, places, calibration, progress)
+    return ext(m, c, places, calibration, earlier, progress)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -164,8 +165,24 @@ def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Trac
     m = pipeline.make_map(counts, cfg, preprocessing=pre, places=_places(bins, 0, name),
                           sequence_length=sequence_length, source=source_note, progress=progress)
     pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
-    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(track)})
+    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(track),
+                       **_recordings([], source)})
     return m, _report(drive, bins, m)
+
+
+def _recordings(before: list, source) -> dict:
+    """The recordings a map was made from (for an exact recalibration when extending)."""
+    if isinstance(source, np.ndarray):
+        return {"recordings": list(before) + ["<array>"]}
+    return {"recordings": list(before) + [str(Path(source).resolve())]}
+
+
+def earlier_recordings(m: PlaceMap) -> list[str] | None:
+    """The recordings ``m`` was made from, if every one is still on disk (else None)."""
+    rec = m.training.get("recordings")
+    if not isinstance(rec, list) or not rec or not all(isinstance(r, str) and Path(r).is_file() for r in rec):
+        return None
+    return rec
 
 
 def _report(drive: Drive, bins: route.PlaceBins, m: PlaceMap) -> dict:
@@ -180,11 +197,14 @@ def map_origin(m: PlaceMap) -> tuple[float, float] | None:
 
 
 def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: float | None = None,
-           every_m: float | None = None, name: str = "place", min_places: int = 1,
+           every_m: float | None = None, name: str = "place", min_places: int = 1, earlier="auto",
            progress: Callable | None = None) -> tuple[PlaceMap, dict]:
     """``m`` with the places of a new drive added (see :func:`lensd.pipeline.extend_map`).
     The place spacing defaults to the map's own (``places_from``); the drive goes through
-    the map's front end, hot-pixel limit included."""
+    the map's front end, hot-pixel limit included. ``earlier``: the drives ``m`` was made
+    from (a list of sources), ``"auto"`` (its recorded recordings, when all are still on
+    disk) or None: with them every place is recalibrated exactly on all drives; without,
+    the new places' statistics over the earlier drives are estimated."""
     how = m.training.get("places_from") or {}
     if every_s is None and every_m is None:
         if how.get("kind") == "distance" and track is not None:
@@ -196,13 +216,25 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
     if bins.n < max(1, min_places):
         raise TeachError(f"the new drive is too short: {bins.n} places, need at least {max(1, min_places)}")
     counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us)
+    if earlier == "auto":
+        earlier = earlier_recordings(m)
+    old_drives = [read_drive(src, m.preprocessing) for src in earlier] if earlier else None
+
+    def earlier_responses(new: PlaceMap) -> dict:
+        return {"chip": np.vstack([d.chip_responses(new) for d in old_drives]),
+                "float": np.vstack([pipeline.responses(new, d.bin_counts(), "float") for d in old_drives])}
+
     try:
         out = pipeline.extend_map(m, counts, places=_places(bins, m.shape[2], name),
                                   calibration=lambda new: (drive.chip_responses(new), drive.bin_places(bins)),
-                                  progress=progress)
+                                  earlier=earlier_responses if old_drives else None, progress=progress)
     except pipeline.ExtendError as e:
         raise TeachError(str(e)) from None
-    return out, _report(drive, bins, out)
+    prev = m.training.get("recordings") if isinstance(m.training.get("recordings"), list) else []
+    out.training.update(_recordings(prev, source))
+    rep = _report(drive, bins, out)
+    rep["recalibrated_on"] = "all drives" if old_drives else "the new drive (earlier drives estimated)"
+    return out, rep
 
 
 def query_bins(m: PlaceMap, source, track: route.Track | None = None) -> tuple[Drive, np.ndarray, np.ndarray | None]:

@@ -177,14 +177,15 @@ def cmd_map_extend(a) -> int:
     m = mapfile.load(a.map)
     track = _track(a.positions, origin=teach.map_origin(m))
     t0 = time.perf_counter()
-    out, rep = teach.extend(m, a.events, track=track, progress=_progress(a), **_spacing(a))
+    earlier = a.earlier_events or ("auto" if not a.no_earlier else None)
+    out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a), **_spacing(a))
     dt = time.perf_counter() - t0
     mapfile.save(out, a.out)
     n_old = m.shape[2]
     same = bool(np.array_equal(out.chip.w_out[:n_old], m.chip.w_out) and np.array_equal(out.network.w_out[:n_old], m.network.w_out))
     print(f"extended map {m.map_id} ({n_old} places) with {rep['places']} new places -> {out.map_id} "
           f"({out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old places' weights "
-          f"{'unchanged' if same else 'CHANGED'}; fits on Speck2f -> {a.out}")
+          f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}; fits on Speck2f -> {a.out}")
     return 0 if same else EX_FAILURE
 
 
@@ -214,25 +215,36 @@ def cmd_teach(a) -> int:
         payload = Path(a.positions).read_bytes()
     zc = ZenohConfig(mode="client" if a.connect else "peer", listen=(), connect=tuple(a.connect or ()),
                      scouting=not a.connect)
+    key = protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_TEACH)
     with Bus.open(zc) as bus:
-        replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_TEACH), payload=payload,
-                          timeout=a.timeout, params=params)
-    if not replies:
-        print(f"lensd: no reply from {a.robot_id} (is it up, and is map.allow_teach on?)", file=sys.stderr)
-        return EX_FAILURE
-    r = replies[0]
-    try:
-        msg = r.decode(protocol.SCHEMA_TEACH)
-    except Exception:  # noqa: BLE001 - an error reply
-        reason = r.error_reason() if hasattr(r, "error_reason") else str(r)
-        print(f"lensd: {a.robot_id} refused: {reason}", file=sys.stderr)
+        replies = bus.get(key, payload=payload, timeout=a.timeout, params=params)
+        if not replies:
+            print(f"lensd: no reply from {a.robot_id} (is it up, and is map.allow_teach on?)", file=sys.stderr)
+            return EX_FAILURE
+        msg = _teach_reply(a, replies[0])
+        t_end = time.monotonic() + a.wait
+        while msg is not None and msg.get("state") == "building" and time.monotonic() < t_end:
+            time.sleep(0.5)  # --wait: follow the build to its outcome
+            replies = bus.get(key, timeout=a.timeout, params={"action": "status"})
+            msg = _teach_reply(a, replies[0]) if replies else msg
+    if msg is None:
         return EX_FAILURE
     if a.json:
         print(json.dumps(msg))
     else:
         print(f"{a.robot_id}: teach {msg.get('state')}" + "".join(
-            f", {k} {msg[k]}" for k in ("seconds", "events", "places", "map_id", "reason") if msg.get(k) not in (None, "")))
-    return 0
+            f", {k} {msg[k]}" for k in ("seconds", "events", "places", "stage", "map_id", "file", "reason")
+            if msg.get(k) not in (None, "")))
+    return EX_FAILURE if msg.get("state") == "failed" else 0
+
+
+def _teach_reply(a, r):
+    from lensd import protocol
+
+    if not r.ok:
+        print(f"lensd: {a.robot_id} refused: {r.error_reason()}", file=sys.stderr)
+        return None
+    return r.decode(protocol.SCHEMA_TEACH)
 
 
 # --- parsers ----------------------------------------------------------------------------------
@@ -274,6 +286,10 @@ def add_arguments(sub, map_sub) -> None:
     x.add_argument("--place-every", type=float, metavar="SECONDS")
     x.add_argument("--place-every-m", type=float, metavar="METRES")
     x.add_argument("--out", required=True, metavar="MAP2")
+    x.add_argument("--earlier-events", action="append", metavar="FILE",
+                   help="the drive(s) MAP was made from, for an exact recalibration (default: the recordings "
+                        "the map names, if they are all still there)")
+    x.add_argument("--no-earlier", action="store_true", help="estimate instead of reading earlier drives")
     x.add_argument("--quiet", action="store_true")
     x.set_defaults(func=cmd_map_extend)
 
@@ -288,6 +304,8 @@ def add_arguments(sub, map_sub) -> None:
     c.add_argument("--name", help="start: file name of the new map in the map directory")
     c.add_argument("--connect", action="append", metavar="ENDPOINT")
     c.add_argument("--timeout", type=float, default=10.0)
+    c.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="stop: follow the build until it is done or failed, at most SECONDS")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_teach)
 

@@ -249,7 +249,11 @@ def test_extend_keeps_old_places_bit_identical_and_adds_new_ones(drive, tmp_path
     ev = open_events(d / "reference.npy")
     half = 10_000_000
     tr = teach.read_positions(d / "reference_positions.csv")
-    part, _ = teach.build_map(np.array(slice_time(ev, 0, half)), track=tr, sequence_length=3)
+    head = tmp_path / "head.npy"
+    with EventRecorder(head) as rec:
+        rec.append(np.array(slice_time(ev, 0, half)))
+    part, _ = teach.build_map(head, track=tr, sequence_length=3)
+    assert part.training["recordings"] == [str(head.resolve())]
     first = tmp_path / "first.lensmap"
     mapfile.save(part, first)
     rest = tmp_path / "rest.npy"
@@ -258,8 +262,13 @@ def test_extend_keeps_old_places_bit_identical_and_adds_new_ones(drive, tmp_path
     out = tmp_path / "both.lensmap"
     assert cli.main(["map", "extend", str(first), "--events", str(rest), "--positions",
                      str(d / "reference_positions.csv"), "--out", str(out), "--quiet"]) == 0
-    assert "unchanged" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "unchanged" in said and "recalibrated on all drives" in said  # the map names its recording
     ext = mapfile.load(out)
+    assert ext.training["recordings"] == [str(head.resolve()), str(rest.resolve())]
+    assert ext.training["calibration_bins"] == 20
+    est, rep = teach.extend(part, rest, earlier=None)  # without the earlier drive: estimated
+    assert rep["recalibrated_on"].startswith("the new drive") and np.array_equal(est.chip.w_out, ext.chip.w_out)
     n = part.shape[2]
     assert ext.shape[:2] == part.shape[:2] and ext.shape[2] == pair.reference.n_places
     for a, b in ((ext.network.w_feat, part.network.w_feat), (ext.chip.w_feat, part.chip.w_feat),

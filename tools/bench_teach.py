@@ -9,7 +9,9 @@ For each route, per seed:
 * **part**: a map trained on its first ``--split`` (default 0.5) of places only;
 * **extended**: ``part`` extended with the rest (:func:`lensd.pipeline.extend_map`: the
   feature layer and the old places stay bit-identical, only the new places' output neurons
-  are trained, then recalibrated).
+  are trained, then recalibrated), twice: recalibrated on both drives (the earlier drive
+  at hand, as a robot that keeps its teach recordings has it; timed) and on the new drive
+  only (the new places' statistics over the earlier drive estimated).
 
 Queries are split by where they truly are: *old* queries have their true reference place
 among the first part's places, *new* ones among the rest. Reported: Recall@1 of *part* and
@@ -82,18 +84,13 @@ def synthetic(seeds, split, seconds):
                                   features=full.shape[1])
         rest = np.array(slice_time(ref.events, cut, 1 << 62))
         t0 = time.perf_counter()
-        ext, _ = teach.extend(part, rest)
+        ext, _ = teach.extend(part, rest, earlier=[np.array(slice_time(ref.events, 0, cut))])
         t_ext = time.perf_counter() - t0
+        est, _ = teach.extend(part, rest, earlier=None)
         assert np.array_equal(ext.chip.w_out[:n_old], part.chip.w_out)
-        r = {name: q_drive.chip_responses(m) for name, m in (("full", full), ("part", part), ("ext", ext))}
-        out.append({
-            "old_part": recall1(part, r["part"], truth[:, :n_old], length, old_rows),
-            "old_ext": recall1(ext, r["ext"], truth, length, old_rows),
-            "old_full": recall1(full, r["full"], truth, length, old_rows),
-            "new_full": recall1(full, r["full"], truth, length, new_rows),
-            "new_ext": recall1(ext, r["ext"], truth, length, new_rows),
-            "full_s": t_full, "extend_s": t_ext,
-        })
+        maps = (("full", full), ("part", part), ("ext", ext), ("est", est))
+        r = {name: q_drive.chip_responses(m) for name, m in maps}
+        out.append(figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext))
     return summarise("synthetic", out, n, n_old, length, "±2 places", int(old_rows.sum()), int(new_rows.sum()),
                      f"{full.shape[0]}-{full.shape[1]}-{n}")
 
@@ -115,21 +112,32 @@ def brisbane(data_dir, seeds, split):
         full = pipeline.make_map(data.reference, cfg, input_scale=1.0 / 255.0, sequence_length=length)
         t_full = time.perf_counter() - t0
         part = pipeline.make_map(data.reference[:n_old], cfg, input_scale=1.0 / 255.0, sequence_length=length)
+        old = data.reference[:n_old]
         t0 = time.perf_counter()
-        ext = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)])
+        ext = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)],
+                                  earlier=lambda new: {k: pipeline.responses(new, old, k) for k in ("chip", "float")})
         t_ext = time.perf_counter() - t0
+        est = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)])
         assert np.array_equal(ext.chip.w_out[:n_old], part.chip.w_out)
-        r = {name: pipeline.responses(m, data.query, "chip") for name, m in (("full", full), ("part", part), ("ext", ext))}
-        out.append({
-            "old_part": recall1(part, r["part"], truth[:, :n_old], length, old_rows),
-            "old_ext": recall1(ext, r["ext"], truth, length, old_rows),
-            "old_full": recall1(full, r["full"], truth, length, old_rows),
-            "new_full": recall1(full, r["full"], truth, length, new_rows),
-            "new_ext": recall1(ext, r["ext"], truth, length, new_rows),
-            "full_s": t_full, "extend_s": t_ext,
-        })
+        maps = (("full", full), ("part", part), ("ext", ext), ("est", est))
+        r = {name: pipeline.responses(m, data.query, "chip") for name, m in maps}
+        out.append(figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext))
     return summarise("Brisbane sunset2 -> sunset1", out, n, n_old, length, "±3 places (strict)",
                      int(old_rows.sum()), int(new_rows.sum()), f"49-63-{n}")
+
+
+def figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext):
+    m = dict(maps)
+    return {
+        "old_part": recall1(m["part"], r["part"], truth[:, :n_old], length, old_rows),
+        "old_ext": recall1(m["ext"], r["ext"], truth, length, old_rows),
+        "old_est": recall1(m["est"], r["est"], truth, length, old_rows),
+        "old_full": recall1(m["full"], r["full"], truth, length, old_rows),
+        "new_full": recall1(m["full"], r["full"], truth, length, new_rows),
+        "new_ext": recall1(m["ext"], r["ext"], truth, length, new_rows),
+        "new_est": recall1(m["est"], r["est"], truth, length, new_rows),
+        "full_s": t_full, "extend_s": t_ext,
+    }
 
 
 def summarise(name, runs, n, n_old, length, tol, q_old, q_new, shape):
@@ -138,7 +146,8 @@ def summarise(name, runs, n, n_old, length, tol, q_old, q_new, shape):
     return {"route": name, "shape": shape, "places": n, "old_places": n_old, "new_places": n - n_old,
             "queries_old": q_old, "queries_new": q_new, "sequence_length": length, "tolerance": tol,
             "seeds": len(runs), "mean": mean, "runs": runs,
-            "old_change": mean["old_ext"] - mean["old_part"], "new_vs_full": mean["new_ext"] - mean["new_full"]}
+            "old_change": mean["old_ext"] - mean["old_part"], "new_vs_full": mean["new_ext"] - mean["new_full"],
+            "old_change_est": mean["old_est"] - mean["old_part"], "new_vs_full_est": mean["new_est"] - mean["new_full"]}
 
 
 def main(argv=None) -> int:
@@ -157,14 +166,16 @@ def main(argv=None) -> int:
         results.append(brisbane(a.data, a.seeds, a.split))
     else:
         print(f"(Brisbane skipped: {a.data / 'brisbane-event-vpr'} not found)")
-    print("| route | map | L | old places: part -> extended (change) | new places: full retrain vs extended (diff) "
-          "| full retrain s | extend s |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| route | map | L | recalibration | old places: part -> extended (change) | new places: full retrain vs "
+          "extended (diff) | full retrain s | extend s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         m = r["mean"]
-        print(f"| {r['route']} ({r['old_places']} + {r['new_places']} places, {r['seeds']} seeds) | {r['shape']} | "
-              f"{r['sequence_length']} | {m['old_part']:.3f} -> {m['old_ext']:.3f} ({r['old_change']:+.3f}) | "
+        head = f"| {r['route']} ({r['old_places']} + {r['new_places']} places, {r['seeds']} seeds) | {r['shape']} | {r['sequence_length']} "
+        print(f"{head}| on both drives | {m['old_part']:.3f} -> {m['old_ext']:.3f} ({r['old_change']:+.3f}) | "
               f"{m['new_full']:.3f} vs {m['new_ext']:.3f} ({r['new_vs_full']:+.3f}) | {m['full_s']:.2f} | {m['extend_s']:.2f} |")
+        print(f"{head}| new drive only (estimated) | {m['old_part']:.3f} -> {m['old_est']:.3f} ({r['old_change_est']:+.3f}) | "
+              f"{m['new_full']:.3f} vs {m['new_est']:.3f} ({r['new_vs_full_est']:+.3f}) | | |")
     if a.json:
         print(json.dumps(results))
     return 0
