@@ -205,7 +205,14 @@ def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calib
         source=m.source)
     window = int(m.matching.get("sequence_length", 10)) if isinstance(m.matching.get("sequence_length"), int) else 10
     n_cal_new = n_new
-    old = earlier(out) if earlier is not None else None
+    old = None
+    if earlier is not None:
+        # the new place neurons alone on the earlier traverse(s): the layers are feed-forward
+        # and place neurons independent, so this is exactly their part of the whole network
+        only_new = PlaceMap(network=dataclasses.replace(new_net, w_out=new_net.w_out[n_old:], thr_out=new_net.thr_out[n_old:]),
+                            chip=dataclasses.replace(new_chip, w_out=new_chip.w_out[n_old:], thr_out=new_chip.thr_out[n_old:]),
+                            preprocessing=m.preprocessing, places=list(places))
+        old = earlier(only_new)
     for numerics, prefix in (("chip", ""), ("float", "float_")):
         mean0, std0 = m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std")
         if mean0 is None or std0 is None:
@@ -216,11 +223,11 @@ def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calib
             n_cal_new = len(r)
         else:
             r, bin_places = responses(out, c, numerics), np.arange(n_new)
-        if old is not None:  # the earlier traverse itself: exact statistics for every place
-            both = np.vstack([np.asarray(old[numerics], dtype=np.float64), r])
-            mu, sd = both.mean(axis=0), both.std(axis=0)
-            if numerics == "chip":
-                n_cal = len(old[numerics])
+        if old is not None:  # the earlier traverse itself: exact statistics for the new places too
+            prior = np.asarray(old[numerics], dtype=np.float64)
+            mu_old, sd_old = _pooled(mean0, std0, n_cal, r[:, :n_old])
+            both = np.vstack([prior, r[:, n_old:]])
+            mu, sd = np.concatenate([mu_old, both.mean(axis=0)]), np.concatenate([sd_old, both.std(axis=0)])
         else:
             mu, sd = extended_calibration(mean0, std0, n_cal, r, n_old, np.asarray(bin_places), window)
         out.calibration[prefix + "place_mean"] = mu.astype(np.float32)
@@ -270,10 +277,13 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     traverse as the device sees it (e.g. :func:`lensd.chip.run_events` on its input events)
     and the new place each bin lies in (-1: none); otherwise the frame path on
     ``new_counts`` is used, one bin per new place (see :func:`extended_calibration`).
-    ``earlier(new_map)``, where the earlier traverse(s) the map was made from are at hand,
-    returns the new map's responses there, ``{"chip": (bins, P), "float": (bins, P)}``:
-    then every place is calibrated exactly on the old and the new traverse together, instead
-    of estimating the new places' statistics over the old one. Dispatches on
+    ``earlier(net)``, where the earlier traverse(s) the map was made from are at hand,
+    returns the responses of ``net`` (a map holding only the new place neurons) there,
+    ``{"chip": (bins, new), "float": (bins, new)}``: then the new places are calibrated
+    exactly on the old and the new traverse together (the old ones always are, from their
+    stored statistics), instead of estimating their statistics over the old one. Only the
+    new neurons run over the earlier traverse, so this costs a fraction of a calibration
+    of the whole map. Dispatches on
     :func:`map_kind` through :data:`EXTENDERS`.
     """
     c = np.asarray(new_counts, dtype=np.float64)

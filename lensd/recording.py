@@ -104,8 +104,11 @@ class EventRecorder:
         if not len(ev):
             return
         t = ev["t"]
-        if (t[0] < 0) or (self.t_last is not None and t[0] < self.t_last) or (len(t) > 1 and np.any(t[1:] < t[:-1])):
-            raise EventError(f"{self.path}: events out of time order (recordings are sorted)")
+        if self.t_last is not None and t[0] < self.t_last:
+            raise EventError(f"{self.path}: events out of time order: this chunk starts at {t[0] / 1e6:.3f} s, the "
+                             f"recording already reaches {self.t_last / 1e6:.3f} s (appending needs the same device clock)")
+        if (t[0] < 0) or (len(t) > 1 and np.any(t[1:] < t[:-1])):
+            raise EventError(f"{self.path}: events out of time order within a chunk (recordings are sorted)")
         if self.sensor_size is not None:
             w, h = self.sensor_size
             if int(ev["x"].max()) >= w or int(ev["y"].max()) >= h:
