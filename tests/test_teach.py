@@ -299,3 +299,20 @@ def test_extend_refuses_saying_how_many_places_fit():
         pipeline.extend_map(m, new)
     ok = pipeline.extend_map(m, new[: most - 6])
     assert ok.shape[2] == most
+
+
+def test_lensd_record_from_the_sim_device(tmp_path, capsys):
+    from lensd.events import write_events_npz
+
+    ev = random_events(20_000, 2_000_000, seed=6)
+    src = tmp_path / "src.npz"
+    write_events_npz(src, ev)
+    out = tmp_path / "rec.npy"
+    args = ["record", "--device", "sim", "--source", "events", "--source-path", str(src), "--speed", "100", "--out", str(out)]
+    assert cli.main(args) == 0
+    assert np.array_equal(np.load(out), ev)
+    meta = json.loads((tmp_path / "rec.npy.json").read_text())
+    assert meta["events"] == len(ev) and meta["device"]["backend"] == "sim"
+    assert cli.main(args + ["--append"]) == 65  # the device clock restarted: refused, says why
+    assert "same device clock" in capsys.readouterr().err
+    assert np.array_equal(np.load(out), ev)  # and the recording is intact
