@@ -199,7 +199,7 @@ def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calib
         network=new_net, chip=new_chip, preprocessing=m.preprocessing, places=list(m.places) + list(places),
         matching=dict(m.matching), calibration={},
         training={**m.training, "places": n_old + n_new,
-                  "extended": list(m.training.get("extended", [])) + [
+                  "extended": list(m.training.get("extended", []))[-31:] + [
                       {"from_map": m.map_id, "old_places": n_old, "new_places": n_new,
                        "train_seconds": round(t_train, 3), "clipped_weights": clipped}]},
         source=m.source)

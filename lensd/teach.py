@@ -25,6 +25,7 @@ from lensd.mapfile import Place, PlaceMap, Preprocessing
 from lensd.network import TrainConfig
 
 CHUNK_EVENTS = 1 << 20
+MAX_RECORDINGS = 32
 
 
 class TeachError(DataError):
@@ -171,10 +172,10 @@ def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Trac
 
 
 def _recordings(before: list, source) -> dict:
-    """The recordings a map was made from (for an exact recalibration when extending)."""
-    if isinstance(source, np.ndarray):
-        return {"recordings": list(before) + ["<array>"]}
-    return {"recordings": list(before) + [str(Path(source).resolve())]}
+    """The recordings a map was made from (for an exact recalibration when extending); past
+    :data:`MAX_RECORDINGS` the list is dropped (the map's description must fit a message)."""
+    rec = list(before) + ["<array>" if isinstance(source, np.ndarray) else str(Path(source).resolve())]
+    return {"recordings": rec if len(rec) <= MAX_RECORDINGS else []}
 
 
 def earlier_recordings(m: PlaceMap) -> list[str] | None:

@@ -17,7 +17,8 @@ Queries are split by where they truly are: *old* queries have their true referen
 among the first part's places, *new* ones among the rest. Reported: Recall@1 of *part* and
 *extended* on old queries (the change extension causes there), of *full* and *extended* on
 new queries (extension against a full retrain), and the wall time of the full retrain
-against the extension. Online matcher, chip numerics.
+against the extension (and of the network training alone within each). Online matcher,
+chip numerics.
 
 Routes: the synthetic route (``lensd.synth``, default 180 s, seed 0; events through the
 software Speck front end and chip, places every 1 s; tolerance ±2 places) and Brisbane
@@ -137,6 +138,9 @@ def figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext):
         "new_ext": recall1(m["ext"], r["ext"], truth, length, new_rows),
         "new_est": recall1(m["est"], r["est"], truth, length, new_rows),
         "full_s": t_full, "extend_s": t_ext,
+        # the network training alone: STDP + delta rule vs the new place neurons' delta rule
+        "full_train_s": float(m["full"].training["train_seconds"]),
+        "extend_train_s": float(m["ext"].training["extended"][-1]["train_seconds"]),
     }
 
 
@@ -167,13 +171,14 @@ def main(argv=None) -> int:
     else:
         print(f"(Brisbane skipped: {a.data / 'brisbane-event-vpr'} not found)")
     print("| route | map | L | recalibration | old places: part -> extended (change) | new places: full retrain vs "
-          "extended (diff) | full retrain s | extend s |")
+          "extended (diff) | full retrain s (training) | extend s (training) |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         m = r["mean"]
         head = f"| {r['route']} ({r['old_places']} + {r['new_places']} places, {r['seeds']} seeds) | {r['shape']} | {r['sequence_length']} "
         print(f"{head}| on both drives | {m['old_part']:.3f} -> {m['old_ext']:.3f} ({r['old_change']:+.3f}) | "
-              f"{m['new_full']:.3f} vs {m['new_ext']:.3f} ({r['new_vs_full']:+.3f}) | {m['full_s']:.2f} | {m['extend_s']:.2f} |")
+              f"{m['new_full']:.3f} vs {m['new_ext']:.3f} ({r['new_vs_full']:+.3f}) | {m['full_s']:.2f} ({m['full_train_s']:.2f}) | "
+              f"{m['extend_s']:.2f} ({m['extend_train_s']:.3f}) |")
         print(f"{head}| new drive only (estimated) | {m['old_part']:.3f} -> {m['old_est']:.3f} ({r['old_change_est']:+.3f}) | "
               f"{m['new_full']:.3f} vs {m['new_est']:.3f} ({r['new_vs_full_est']:+.3f}) | | |")
     if a.json:
