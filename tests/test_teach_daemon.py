@@ -70,6 +70,14 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
             assert any(m["event"] == "teach_progress" for m in map_events(c.got))
             loaded = [m for m in map_events(c.got) if m["event"] == "loaded"]
             assert loaded and loaded[-1]["map_id"] == new_id
+            # a teach that extends the serving map
+            assert teach(bus, "start", extend="1", name="route-b2")["extend"] is True
+            n1 = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n1 + 6)
+            teach(bus, "stop")
+            assert c.wait(lambda g: len([m for m in map_events(g) if m["event"] == "teach_built"]) >= 2, timeout=60)
+            ext_id = [m for m in map_events(c.got) if m["event"] == "teach_built"][-1]["map_id"]
+            assert c.wait(lambda g: any(m["map_id"] == ext_id for m in places(g)))
             got = list(c.got)
     finally:
         rc, _, out = stop(p)
@@ -80,7 +88,12 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
     assert np.all(np.diff([m["bin"] for m in pl]) == 1), "a bin was lost while teaching"
     m = mapfile.load(maps / "route-b.lensmap")
     assert m.map_id == new_id and m.shape[2] >= 11
-    assert sorted(x.name for x in maps.iterdir()) == ["route-b.lensmap"]  # no temporary left
+    e = mapfile.load(maps / "route-b2.lensmap")
+    n = m.shape[2]
+    assert e.map_id == ext_id and e.shape[2] >= n + 5
+    assert np.array_equal(e.chip.w_out[:n], m.chip.w_out) and np.array_equal(e.chip.w_feat, m.chip.w_feat)
+    assert len(e.training["recordings"]) == 2  # recalibrated on both recordings, still on disk
+    assert sorted(x.name for x in maps.iterdir()) == ["route-b.lensmap", "route-b2.lensmap"]  # no temporary left
     assert list((tmp_path / "teach").glob("*.npy"))  # the recording is kept beside
 
 
