@@ -10,8 +10,8 @@ import time
 import numpy as np
 
 from lensd import chip as chipmod
-from lensd.errors import DataError
 from lensd import matching, network
+from lensd.errors import DataError
 from lensd.mapfile import Place, PlaceMap, Preprocessing
 from lensd.network import TrainConfig, infer, train
 
@@ -168,7 +168,7 @@ def _pooled(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.ndarray) -> tupl
 
 def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, earlier, progress):
     c = np.asarray(new_counts, dtype=np.float64)
-    n_inputs, n_feat, n_old = m.shape
+    _, n_feat, n_old = m.shape
     n_new = len(c)
     kept = {f.name for f in dataclasses.fields(TrainConfig)}
     cfg = TrainConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in m.training.items() if k in kept})

@@ -134,7 +134,7 @@ class EventRecorder:
             self._f.close()
             self.closed = True
 
-    def __enter__(self) -> "EventRecorder":
+    def __enter__(self) -> EventRecorder:
         return self
 
     def __exit__(self, *exc) -> None:

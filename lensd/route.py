@@ -18,7 +18,6 @@ Pure functions on arrays (the CSV parser takes text), used by ``lensd train --ev
 from __future__ import annotations
 
 import csv
-import io
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass

@@ -166,7 +166,7 @@ class Teacher:
                 res = getattr(self, f"_do_{action}")(params, payload)
             except (ValueError, LensdError) as e:
                 res = describe(e)
-            except Exception as e:  # noqa: BLE001 - a bug here must not stop localisation
+            except Exception as e:
                 log.exception("teach request failed", action=action)
                 res = f"internal error: {type(e).__name__}: {describe(e, 200)}"
             try:
@@ -181,7 +181,7 @@ class Teacher:
         try:
             self._recorder.append(ev)
             self.events = self._recorder.count
-        except Exception as e:  # noqa: BLE001 - disk full, bad chunk: end this teach, keep localising
+        except Exception as e:
             self._tap_error = describe(e, 200)
 
     def _do_start(self, params: dict[str, str], payload) -> dict:
@@ -339,7 +339,7 @@ class Teacher:
             self._event("teach_built", map_id=m.map_id)
         except (ValueError, LensdError) as e:
             self._fail_build(describe(e))
-        except Exception as e:  # noqa: BLE001 - a builder bug must not touch the serving map
+        except Exception as e:
             log.exception("teach build failed unexpectedly")
             self._fail_build(f"internal error: {type(e).__name__}: {describe(e, 200)}")
 

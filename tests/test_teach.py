@@ -10,8 +10,8 @@ import pytest
 
 from lensd import cli, mapfile, pipeline, route, synth, teach
 from lensd.devices.sim import SimDevice, source_from_events
-from lensd.network import TrainConfig
 from lensd.events import EVENT_DTYPE, EventError, read_events, slice_time
+from lensd.network import TrainConfig
 from lensd.recording import HEADER_BYTES, EventRecorder, iter_event_chunks, open_events
 
 
@@ -170,7 +170,7 @@ def test_place_counts_are_events_per_bin():
 
 
 def test_distance_places_do_not_depend_on_speed(drive):
-    d, pair = drive
+    d, _ = drive
     pre = mapfile.Preprocessing()
     n = {}
     for name in ("reference", "query"):

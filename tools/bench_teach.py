@@ -116,7 +116,7 @@ def brisbane(data_dir, seeds, split):
         old = data.reference[:n_old]
         t0 = time.perf_counter()
         ext = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)],
-                                  earlier=lambda new: {k: pipeline.responses(new, old, k) for k in ("chip", "float")})
+                                  earlier=lambda new, old=old: {k: pipeline.responses(new, old, k) for k in ("chip", "float")})
         t_ext = time.perf_counter() - t0
         est = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)])
         assert np.array_equal(ext.chip.w_out[:n_old], part.chip.w_out)
