@@ -68,6 +68,13 @@ class Output:
     def on_config(self, cfg: Config) -> None:
         """The configuration was reloaded (SIGHUP)."""
 
+    def on_bus(self, bus) -> None:
+        """The bus is open: declare publishers on it."""
+
+    def status(self) -> dict[str, Any] | None:
+        """A field for the status message, under the output's ``name`` (None: none)."""
+        return None
+
     def close(self) -> None:
         """The daemon stops."""
 
@@ -286,6 +293,10 @@ class Daemon:
         self.overrides = overrides or {}
         self.device_factory = device_factory
         self.outputs: list[Output] = list(outputs or [])
+        if cfg.ros.enabled and not any(o.name == "ros" for o in self.outputs):  # after the track: it reads its pose
+            from lensd.rosout import RosOutput
+
+            self.outputs.append(RosOutput.for_daemon(cfg, self.outputs))
         self.stop_requested = threading.Event()
         self.reload_requested = threading.Event()
         self.state = "starting"
@@ -378,7 +389,19 @@ class Daemon:
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
             bus=self.bus.stats.as_dict() if self.bus is not None else {},
+            **self._output_status(),
         )
+
+    def _output_status(self) -> dict[str, Any]:
+        out = {}
+        for o in self.outputs:
+            try:
+                st = o.status()
+            except Exception:  # noqa: BLE001 - status must go out whatever an output does
+                st = None
+            if st is not None:
+                out[o.name] = st
+        return out
 
     def _publish_status(self) -> None:
         body = self.status_body()
@@ -393,16 +416,39 @@ class Daemon:
         if self.bus is not None:
             self._publish_status()
 
+    def _refuse_a_taken_robot_id(self, b) -> None:
+        """A second daemon under one robot id would interleave its messages with the first's
+        on the same keys: ask the bus (liveliness) before declaring anything, and refuse."""
+        from lensd.bus import BusError
+
+        key = b.key(protocol.KEY_ALIVE)
+        try:
+            taken = b.alive_tokens(key, timeout=1.0)
+        except BusError as e:
+            log.warning("could not check whether the robot id is taken", robot_id=self.cfg.robot_id, error=describe(e))
+            return
+        if taken:
+            b.close()
+            self.bus = None
+            raise ConfigError(f"robot id {self.cfg.robot_id!r} is already on the bus ({key} is alive): another lensd "
+                              "runs under it; give this one its own (--robot-id, or robot_id in the configuration)",
+                              key="robot_id", value=self.cfg.robot_id)
+
     def _open_bus(self) -> None:
         from lensd.bus import Bus, QueryError
 
-        self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id)
+        # the largest thing the daemon accepts from the network is a map (when remote loads
+        # are on); anything larger is dropped by zenoh's transport before it is buffered
+        biggest = self.cfg.map.max_bytes if self.cfg.map.allow_remote_load else 0
+        self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id, max_message_bytes=max(biggest, 1 << 20) + (1 << 16))
         b = self.bus
+        self._refuse_a_taken_robot_id(b)
         # express: a place message goes out at once, not batched with what follows
         self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
         self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
         self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
+        self._each_output("on_bus", b)  # outputs declare their own publishers (the pose track)
 
         def on_status(params, payload):
             # built fresh, but without touching the rate snapshot the published status keeps

@@ -42,9 +42,11 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -56,6 +58,7 @@ from lensd.mapfile import Preprocessing
 # 8 puts the default route's 99th percentile (~29 events) near 232, like the Brisbane
 # frames' (~237); under 1% of pixels saturate.
 FRAME_SCALE = 8
+QUERY_PROFILES = ("random", "steady", "stop-and-go", "speed-change")
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,14 @@ class RouteConfig:
     reference_stops: int = 1
     query_stops: int = 2
     stop_s: float = 3.0
+    # How the query is driven (the mapping traverse keeps its random profile unless steady):
+    # "random" (speed targets in speed_range_mps, query_stops stops), "steady" (both drives at
+    # one constant speed, no stops), "stop-and-go" (the random profile with a stop every
+    # ~stop_every_s), "speed-change" (alternating half and double the reference's mean speed
+    # every speed_change_s, no stops).
+    query_profile: str = "random"
+    stop_every_s: float = 15.0
+    speed_change_s: float = 12.0
     lateral_offset_m: float = 0.4  # query relative to reference, towards the facades
     lateral_wobble_m: float = 0.1
     heading_offset_deg: float = 1.5  # query relative to reference
@@ -585,12 +596,14 @@ def simulate(
     *,
     camera_rng: np.random.Generator | None = None,
     block_steps: int = 100,
+    on_block: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
     """Render the motion through the world and return the sorted DVS + noise events.
 
     ``camera_rng`` draws the sensor's fixed pattern (threshold mismatch, per-pixel noise
     rates, hot pixels): pass generators from one seed to drive the same camera twice.
     ``rng`` draws everything that differs from run to run (the noise events).
+    ``on_block(done, total)`` is called after each block of ``block_steps`` steps (progress).
     """
     cam = Camera(tuple(config.sensor_size), config.fov_deg, config.camera_height_m)
     camera_rng = rng if camera_rng is None else camera_rng
@@ -624,6 +637,8 @@ def simulate(
         chunks.append(
             _assemble(np.concatenate([t, tn]), np.concatenate([pix, pn]), np.concatenate([on, on_n]), w, t_lo)
         )
+        if on_block is not None:
+            on_block(a // block_steps + 1, -(-n // block_steps))
     return np.concatenate(chunks) if chunks else empty_events()
 
 
@@ -682,14 +697,19 @@ def ground_truth(s_query: np.ndarray, s_ref: np.ndarray, tolerance_m: float = 0.
     return gt
 
 
-def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> RoutePair:
+def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
+                   progress: Callable[[int, int, str], None] | None = None) -> RoutePair:
     """A mapping and a localisation traverse of one synthetic street (deterministic).
 
     ``workers`` > 1 simulates the two traverses in threads (numpy releases the GIL in
     the heavy array work); each has its own generators, so the bytes do not depend on it.
+    ``progress(done, total, "route")`` reports rendered blocks of both traverses together
+    (called from the worker threads, one at a time).
     """
     if config.bin_us % config.step_us:
         raise ValueError("bin_us must be a multiple of step_us")
+    if config.query_profile not in QUERY_PROFILES:
+        raise ValueError(f"query_profile must be one of {QUERY_PROFILES}, got {config.query_profile!r}")
     root = np.random.SeedSequence(config.seed)
     s_world, s_ref, s_query, s_line, s_noise_ref, s_noise_q, s_camera = root.spawn(7)
     r_world, r_ref, r_query, r_line = (np.random.default_rng(x) for x in (s_world, s_ref, s_query, s_line))
@@ -697,14 +717,31 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> 
     steps_per_bin = config.bin_us // config.step_us
     n_ref_bins = max(1, int(round(config.duration_s * 1e6 / config.bin_us)))
     n_ref = n_ref_bins * steps_per_bin
-    v_ref = speed_profile(r_ref, n_ref, config, config.reference_stops)
+    profile = config.query_profile
+    if profile == "steady":
+        v_ref = np.full(n_ref, float(np.mean(config.speed_range_mps)))
+    else:
+        v_ref = speed_profile(r_ref, n_ref, config, config.reference_stops)
     m_ref = _motion(r_ref, v_ref, config, query=False)
     length = float(m_ref.s[-1] + v_ref[-1] * dt)
 
     # The query drives the same length at its own pace (in whole bins).
     lo = max(config.speed_range_mps[0], 0.5)
-    n_max = int((length / lo + config.query_stops * (config.stop_s + 3.0) + 2) / dt) + steps_per_bin
-    v_q = speed_profile(r_query, n_max, config, config.query_stops, stops_within_m=length)
+    n_stops = config.query_stops
+    if profile == "stop-and-go":
+        n_stops = max(n_stops, int(config.duration_s // max(config.stop_every_s, 1.0)))
+    if profile == "speed-change":
+        lo = max(0.5 * float(np.mean(v_ref)), 0.5)
+        n_stops = 0
+    n_max = int((length / lo + n_stops * (config.stop_s + 3.0) + 2) / dt) + steps_per_bin
+    if profile == "steady":
+        v_q = np.full(n_max, float(v_ref[0]))
+    elif profile == "speed-change":
+        seg = max(1, int(config.speed_change_s / dt))
+        factor = np.where((np.arange(n_max) // seg) % 2 == 0, 0.5, 2.0)
+        v_q = np.clip(_smooth(float(np.mean(v_ref)) * factor, 1.0 / dt), lo, None)
+    else:
+        v_q = speed_profile(r_query, n_max, config, n_stops, stops_within_m=length)
     s_q = np.cumsum(v_q * dt)
     steps = int(np.searchsorted(s_q, length)) + 1  # steps until the route's end is reached
     n_q_bins = min(max(1, -(-steps // steps_per_bin)), n_max // steps_per_bin)
@@ -715,11 +752,21 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2) -> 
     line = _centreline(config, r_line, max(length, float(m_q.s[-1])) + 20.0)
     # One camera, two drives: the same fixed pattern, fresh noise.
     jobs = [(m_ref, s_noise_ref), (m_q, s_noise_q)]
+    block = 100
+    total = sum(-(-m.s.size // block) for m, _ in jobs)
+    done = [0]
+    lock = threading.Lock()
+
+    def tick(_i: int, _n: int) -> None:
+        with lock:
+            done[0] += 1
+            progress(done[0], total, "route")
 
     def run(job) -> np.ndarray:
         motion, noise_seed = job
         rng, cam_rng = np.random.default_rng(noise_seed), np.random.default_rng(s_camera)
-        return simulate(world, motion, config, rng, camera_rng=cam_rng)
+        return simulate(world, motion, config, rng, camera_rng=cam_rng, block_steps=block,
+                        on_block=tick if progress is not None else None)
 
     if workers > 1:
         with ThreadPoolExecutor(max_workers=min(workers, 2)) as pool:
@@ -750,7 +797,8 @@ def counts_to_uint8(counts: np.ndarray, scale: float = FRAME_SCALE) -> np.ndarra
     return np.minimum(np.asarray(counts, dtype=np.float64) * scale, 255).astype(np.uint8)
 
 
-def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRAME_SCALE) -> Path:
+def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRAME_SCALE,
+                progress: Callable[[int, int, str], None] | None = None) -> Path:
     """Write a route as a dataset directory, laid out like Brisbane-Event-VPR::
 
         route.json             config, frame scale, sizes
@@ -760,10 +808,14 @@ def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRA
         reference_positions.csv query_positions.csv   t,x,y every 100 ms (odometry)
         ground_truth.npy       (n_query, n_ref), queries x references
         places.csv             index,x,y of the reference places
+
+    ``progress(done, total, "frames")`` counts the PNG frames written.
     """
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = pair.config
+    n_frames = pair.reference.n_places + pair.query.n_places
+    written = 0
     for name, trav in (("reference", pair.reference), ("query", pair.query)):
         write_events_npz(out / f"{name}.npz", trav.events)
         frames = counts_to_uint8(input_frames(trav, cfg), frame_scale)
@@ -773,6 +825,9 @@ def write_route(pair: RoutePair, outdir: str | Path, *, frame_scale: float = FRA
             fname = f"images_{k:05d}.png"
             write_png_gray(out / name / fname, fr)
             rows.append(f"{fname},{k}")
+            written += 1
+            if progress is not None:
+                progress(written, n_frames, "frames")
         (out / f"{name}.csv").write_text("\n".join(rows) + "\n")
         (out / f"{name}_positions.csv").write_text(positions_csv(trav))
     np.save(out / "ground_truth.npy", pair.ground_truth)

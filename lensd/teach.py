@@ -139,7 +139,7 @@ def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Trac
               every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
               features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = 10,
               min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
-              progress: Callable | None = None) -> tuple[PlaceMap, dict]:
+              model: str = "stdp", progress: Callable | None = None) -> tuple[PlaceMap, dict]:
     """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
     fit or the drive is too short) and a report dict (places, spacing, events, seconds)."""
     pre = resolve_hot_pixels(source, pre, hot_pixel_hz)
@@ -152,19 +152,21 @@ def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Trac
     counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, pre.bin_us)
     if not counts.any():
         raise TeachError("no events reach the network input (wrong sensor size, ROI, or everything muted as hot?)")
-    if features == "auto":
-        try:
-            features = chipmod.max_features(drive.n_inputs, bins.n, pre)
-        except ValueError:
-            most = pipeline.max_places(drive.n_inputs, 1, pre)
-            raise TeachError(f"{bins.n} places do not fit on Speck2f with any feature layer: at most {most} places fit; "
-                             "use a larger place spacing or a shorter drive") from None
-    cfg = replace(cfg, features=int(features))
-    fit = chipmod.check_network_fit(drive.n_inputs, cfg.features, bins.n, pre)
-    if not fit.fits:
-        raise TeachError(f"{drive.n_inputs}-{cfg.features}-{bins.n} does not fit on Speck2f: " + "; ".join(fit.problems))
+    if model == "stdp":
+        if features == "auto":
+            try:
+                features = chipmod.max_features(drive.n_inputs, bins.n, pre)
+            except ValueError:
+                most = pipeline.max_places(drive.n_inputs, 1, pre)
+                raise TeachError(f"{bins.n} places do not fit on Speck2f with any feature layer: at most {most} places "
+                                 "fit; use a larger place spacing or a shorter drive") from None
+        cfg = replace(cfg, features=int(features))
     m = pipeline.make_map(counts, cfg, preprocessing=pre, places=_places(bins, 0, name),
-                          sequence_length=sequence_length, source=source_note, progress=progress)
+                          sequence_length=sequence_length, source=source_note, progress=progress, model=model)
+    fit = chipmod.check_chip_fit(m.chip, pre)
+    if not fit.fits:
+        raise TeachError(f"a {'-'.join(map(str, m.shape))} map of this drive does not fit on Speck2f: "
+                         + "; ".join(fit.problems))
     pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
     m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(track),
                        **_recordings([], source)})

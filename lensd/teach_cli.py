@@ -141,7 +141,7 @@ def cmd_train_events(a) -> int:
 @_errors
 def cmd_eval_events(a) -> int:
     from lensd import dataset, mapfile, pipeline, teach
-    from lensd.cli import evaluate_all, print_evaluation
+    from lensd.cli import evaluate_all
 
     m = mapfile.load(a.map)
     track = _track(a.positions, origin=teach.map_origin(m))
@@ -164,8 +164,26 @@ def cmd_eval_events(a) -> int:
             + (" (software Speck on the events)" if a.numerics == "chip" else ""))
     extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
              "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
-    print_evaluation(a, head, res, extra, L, sad_hint=False)
+    _print_evaluation(a, head, res, extra)
     return 0
+
+
+def _print_evaluation(a, head, res, extra) -> None:
+    """The eval table (on stderr with --json, so stdout is the JSON alone) and --json."""
+    ns = (1, 5, 10, 15, 20, 25)
+    table = sys.stderr if a.json else sys.stdout
+    print(head, file=table)
+    print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}", file=table)
+    for name, (ev, _, _) in res.items():
+        print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}",
+              file=table)
+    if a.save_similarity:
+        for name, (_, seq, _) in res.items():
+            np.save(f"{a.save_similarity}.{name}.npy", seq)
+    if a.json:
+        obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
+        obj.update(extra)
+        print(json.dumps(obj))
 
 
 # --- map extend ---------------------------------------------------------------------------------
@@ -196,7 +214,7 @@ def cmd_teach(a) -> int:
     """``lensd teach start|stop|status ROBOT``: a daemon's map/teach queryable."""
     from lensd import protocol
     from lensd.bus import Bus
-    from lensd.config import ZenohConfig
+    from lensd.config import client_zenoh_from_file
 
     params = {"action": a.action}
     if a.action == "start":
@@ -213,8 +231,8 @@ def cmd_teach(a) -> int:
     payload = None
     if a.action == "stop" and a.positions:
         payload = Path(a.positions).read_bytes()
-    zc = ZenohConfig(mode="client" if a.connect else "peer", listen=(), connect=tuple(a.connect or ()),
-                     scouting=not a.connect)
+    # the daemon's default endpoint, no scouting; TLS and user/password from --config
+    zc = client_zenoh_from_file(getattr(a, "config", None), tuple(a.connect or ()))
     key = protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_TEACH)
     with Bus.open(zc) as bus:
         replies = bus.get(key, payload=payload, timeout=a.timeout, params=params)
@@ -302,7 +320,9 @@ def add_arguments(sub, map_sub) -> None:
     c.add_argument("--positions", metavar="CSV", help="stop: the drive's positions, sent with the request")
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
     c.add_argument("--name", help="start: file name of the new map in the map directory")
-    c.add_argument("--connect", action="append", metavar="ENDPOINT")
+    c.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="the daemon's zenoh endpoint (default: tcp/127.0.0.1:7447)")
+    c.add_argument("--config", metavar="FILE", help="a lensd.toml whose [zenoh] section (connect, tls, auth) is used")
     c.add_argument("--timeout", type=float, default=10.0)
     c.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                    help="stop: follow the build until it is done or failed, at most SECONDS")

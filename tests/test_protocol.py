@@ -264,7 +264,9 @@ def test_table_has_one_row_per_robot() -> None:
     assert lines[1].split()[:3] == ["ROBOT", "ALIVE", "STATE"]
     r1 = next(line for line in lines if line.startswith("r1"))
     r2 = next(line for line in lines if line.startswith("r2"))
-    assert "yes" in r1 and "running" in r1 and "42 corridor-3" in r1 and "0.912 +0.134" in r1
+    assert "yes" in r1 and "running" in r1 and "42 corridor-3" in r1
+    # score and margin: each under its own labelled header
+    assert r1[lines[1].index("SCORE"):].startswith("0.912") and r1[lines[1].index("MARGIN"):].startswith("0.134")
     assert "(12.4, -3.1)" in r1 and "1.38" in r1 and "9f2c01ab" in r1 and "1.5s" in r1
     assert "GONE" in r2 and "warming 2/4" in r2 and "12s" in r2
     assert lines[-1] == "2 robots, 5 messages"
@@ -314,3 +316,29 @@ def test_status_report() -> None:
     assert "18250 events/s" in text and "errors 0" in text and "last error -" in text
     text = "\n".join(W.render_status(stamped(status_body(map=None, last_error="usb gone"), P.SCHEMA_STATUS)))
     assert "map        none" in text and "usb gone" in text
+
+
+# ----- the document's examples are what the decoder accepts -----------------------------------
+
+def _doc_examples():
+    import json
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    out = []
+    for block in re.findall(r"```\n(.*?)```", text, flags=re.S):
+        for chunk in re.split(r"\n\s*\n", block.strip()):
+            if chunk.lstrip().startswith("{") and '"schema"' in chunk and "..." not in chunk:
+                out.append(json.loads(chunk))
+    return out
+
+
+def test_every_full_example_in_the_protocol_document_decodes():
+    import msgpack
+
+    examples = _doc_examples()
+    assert len(examples) >= 5  # place, power, status, mapinfo, error at least
+    for msg in examples:
+        decoded = P.decode(msgpack.packb(msg, use_bin_type=True), msg["schema"])
+        assert decoded["schema"] == msg["schema"]
