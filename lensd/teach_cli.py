@@ -285,48 +285,59 @@ def add_eval_arguments(e) -> None:
 
 
 def add_arguments(sub, map_sub) -> None:
-    r = sub.add_parser("record", help="record the device's DVS events to an appendable .npy")
-    r.add_argument("--out", required=True, metavar="FILE.npy")
+    from lensd.cli import command
+
+    r = command(sub, "record", "record the device's DVS events to an appendable .npy",
+                "Stream the device's sensor events (on a Speck the raw sensor monitor; in sim the source) to an "
+                "appendable .npy that numpy.load and lensd read, in bounded memory, until --seconds of device time, "
+                "the end of the source, or Ctrl-C. FILE.json beside it anchors device time to wall time.")
+    r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
-    r.add_argument("--append", action="store_true", help="continue an existing recording")
-    r.add_argument("--config", help="TOML configuration (the device section is used)")
-    r.add_argument("--device", choices=("auto", "sim", "speck"))
-    r.add_argument("--source", choices=("synthetic", "events"), help="sim: event source")
-    r.add_argument("--source-path", help="sim: event file")
-    r.add_argument("--speed", type=float, help="sim: times real time")
-    r.add_argument("--map", help="a map to run meanwhile (devices that need one to stream)")
+    r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
+    r.add_argument("--config", help="TOML configuration (its [device] section is used)")
+    r.add_argument("--device", choices=("auto", "sim", "speck"), help="device backend (device.backend)")
+    r.add_argument("--source", choices=("synthetic", "events"), help="sim: event source (device.sim.source)")
+    r.add_argument("--source-path", help="sim: the event file (device.sim.path)")
+    r.add_argument("--speed", type=float, help="sim: times real time (device.sim.speed)")
+    r.add_argument("--map", help="a map to run meanwhile (for devices that need one to stream)")
     r.set_defaults(func=cmd_record)
 
-    x = map_sub.add_parser("extend", help="add the places of a new drive to a map (old places kept bit-identical)")
-    x.add_argument("map")
-    x.add_argument("--events", required=True, metavar="NEW")
-    x.add_argument("--positions", metavar="CSV")
-    x.add_argument("--place-every", type=float, metavar="SECONDS")
-    x.add_argument("--place-every-m", type=float, metavar="METRES")
-    x.add_argument("--out", required=True, metavar="MAP2")
+    x = command(map_sub, "extend", "add the places of a new drive to a map (old places kept bit-identical)",
+                "Train output neurons for the places of a new drive and append them to MAP: the feature layer and "
+                "every old place stay bit-identical; recalibrated (exactly when the drives MAP was made from are "
+                "at hand); refused, saying how many places would fit, when the result does not fit on Speck2f.")
+    x.add_argument("map", help="the map to extend")
+    x.add_argument("--events", required=True, metavar="NEW", help="the new drive's event recording")
+    x.add_argument("--positions", metavar="CSV", help="the new drive's positions (t,x,y or t,lat,lon)")
+    x.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default: the map's spacing)")
+    x.add_argument("--place-every-m", type=float, metavar="METRES", help="distance places (needs --positions)")
+    x.add_argument("--out", required=True, metavar="MAP2", help="the extended map to write")
     x.add_argument("--earlier-events", action="append", metavar="FILE",
                    help="the drive(s) MAP was made from, for an exact recalibration (default: the recordings "
                         "the map names, if they are all still there)")
     x.add_argument("--no-earlier", action="store_true", help="estimate instead of reading earlier drives")
-    x.add_argument("--quiet", action="store_true")
+    x.add_argument("--quiet", action="store_true", help="no progress bar")
     x.set_defaults(func=cmd_map_extend)
 
-    c = sub.add_parser("teach", help="teach a running daemon a route: start, stop (build and load), status")
-    c.add_argument("action", choices=("start", "stop", "status", "cancel"))
-    c.add_argument("robot_id")
+    c = command(sub, "teach", "teach a running daemon a route: start, stop (build and load), status, cancel",
+                "A daemon's map/teach (map.allow_teach): start records what the device sees, stop builds the map in "
+                "the background (the daemon keeps localising), writes it into map.dir and loads it; status says "
+                "where it is; cancel drops the recording. Exit 1 when the daemon refused or the teach failed.")
+    c.add_argument("action", choices=("start", "stop", "status", "cancel"), help="what to do")
+    c.add_argument("robot_id", help="the daemon's robot id")
     c.add_argument("--extend", action="store_true", help="start: extend the serving map instead of a new map")
-    c.add_argument("--place-every", type=float, metavar="SECONDS")
-    c.add_argument("--place-every-m", type=float, metavar="METRES")
+    c.add_argument("--place-every", type=float, metavar="SECONDS", help="start: time places (default 1 s)")
+    c.add_argument("--place-every-m", type=float, metavar="METRES", help="start: distance places (needs positions)")
     c.add_argument("--positions", metavar="CSV", help="stop: the drive's positions, sent with the request")
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
     c.add_argument("--name", help="start: file name of the new map in the map directory")
     c.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="the daemon's zenoh endpoint (default: tcp/127.0.0.1:7447)")
     c.add_argument("--config", metavar="FILE", help="a lensd.toml whose [zenoh] section (connect, tls, auth) is used")
-    c.add_argument("--timeout", type=float, default=10.0)
+    c.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the reply")
     c.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                    help="stop: follow the build until it is done or failed, at most SECONDS")
-    c.add_argument("--json", action="store_true")
+    c.add_argument("--json", action="store_true", help="print the reply as JSON")
     c.set_defaults(func=cmd_teach)
 
 
