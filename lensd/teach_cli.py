@@ -126,7 +126,7 @@ def cmd_train_events(a) -> int:
     m, rep = teach.build_map(
         a.events, track=track, hot_pixel_hz=_hot(a.hot_pixel_hz), features=a.features, cfg=cfg,
         sequence_length=a.sequence_length, source_note=f"lensd train --events {Path(a.events).name}",
-        progress=_progress(a), **_spacing(a))
+        model=getattr(a, "model", "stdp"), progress=_progress(a), **_spacing(a))
     mapfile.save(m, a.out)
     fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
     what = f"every {rep['spacing']:g} {'m' if rep['place_kind'] == 'distance' else 's'}"

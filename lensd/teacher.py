@@ -304,8 +304,10 @@ class Teacher:
             else:
                 pre = serving.map.preprocessing if serving is not None else Preprocessing()
                 length = sequence_length(serving.map, cfg.matcher) if serving is not None else 10
+                kind = serving.map.kind if serving is not None else "stdp"  # a map like the serving one
                 m, rep = teach.build_map(path, pre=pre, track=track, every_s=every_s, every_m=every_m,
-                                         sequence_length=length, source_note=note, progress=self._progress)
+                                         sequence_length=length, source_note=note, model=kind,
+                                         progress=self._progress)
             self._set(places=int(m.shape[2]), stage="validating", done=None, total=None)
             data = mapfile.dumps(m)
             prepare_map(data, "teach", cfg.matcher, max_bytes=cfg.map.max_bytes)  # what the loader will check
