@@ -464,7 +464,8 @@ def access_control(prefix: str, robot_id: str, map_loaders: tuple[str, ...] | li
     - ``read-query`` (ingress, everyone): queries included in :data:`READ_QUERY_KEYS`
       -- ``lensd/r1/status``, ``lensd/*/*`` yes; ``lensd/*/map/load``, ``lensd/**`` no;
     - ``map-load`` (ingress, the named users / certificate common names only): the
-      exact key ``<prefix>/<robot>/map/load`` (``lensd map push`` asks it so).
+      exact keys ``<prefix>/<robot>/map/load`` (``lensd map push`` asks it so) and
+      ``<prefix>/<robot>/map/teach`` (``lensd teach``).
 
     Everything else is denied: no other session may publish, answer queries or hold
     a liveliness token under this robot's keys through this session, and traffic
@@ -492,7 +493,8 @@ def access_control(prefix: str, robot_id: str, map_loaders: tuple[str, ...] | li
         loaders.append("map-loader-certs")
     if loaders:
         rules.append({"id": "map-load", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-                      "key_exprs": [f"{base}/{protocol.KEY_MAP_LOAD}"]})
+                      # teaching replaces the map too: the same users may (map.allow_teach)
+                      "key_exprs": [f"{base}/{protocol.KEY_MAP_LOAD}", f"{base}/{protocol.KEY_MAP_TEACH}"]})
         policies.append({"id": "map-loaders", "rules": ["map-load"], "subjects": loaders})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 

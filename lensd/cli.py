@@ -170,6 +170,12 @@ def cmd_train(a) -> int:
     from lensd import dataset, mapfile, pipeline
     from lensd.network import TrainConfig
 
+    if a.events:  # teach and repeat: a map from an event recording (lensd/teach_cli.py)
+        if a.loop:
+            raise UsageError("--loop is for maps from frames so far (with --events it would be ignored)")
+        return _teach_cli().cmd_train_events(a)
+    if not a.reference:
+        raise UsageError("train needs --reference DIR (frames) or --events FILE (a recording)")
     progress = Progress(False if a.quiet else None)
     progress.stage(1, 3, f"loading frames from {a.reference}")
     frames = dataset.load_frames(a.reference, a.csv)
@@ -228,15 +234,17 @@ def _input_counts(m, directory, csv_path):
 
 
 def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",
-                 numerics="chip", tolerance_mode="strict", progress=None):
-    """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices."""
+                 numerics="chip", tolerance_mode="strict", progress=None, responses=None):
+    """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices.
+    ``responses`` (Q, P) stands in for the map's responses to ``q_counts`` (e.g. the
+    software Speck's counts on a query's events)."""
     from lensd import matching, metrics, pipeline
 
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
     out = {}
     if progress:
         progress.stage(3, 4, f"LENS responses of {len(q_counts)} queries ({numerics} numerics)")
-    resp = pipeline.responses(m, q_counts, numerics)
+    resp = pipeline.responses(m, q_counts, numerics) if responses is None else responses
     singles = {"lens": pipeline.scores(m, resp, numerics)}
     if r_counts is not None:
         singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
@@ -272,6 +280,12 @@ def matcher_kind(m, matcher: str) -> str:
 def cmd_eval(a) -> int:
     from lensd import dataset, mapfile
 
+    if a.events:  # a query recording, ground truth from positions (lensd/teach_cli.py)
+        if a.track:
+            raise UsageError("--track evaluates frame queries so far (with --events it would be ignored)")
+        return _teach_cli().cmd_eval_events(a)
+    if not a.query or not a.ground_truth:
+        raise UsageError("eval needs --query DIR and --ground-truth GT.npy (frames), or --events FILE (a recording)")
     if a.plots:
         _matplotlib()  # before the work: --plots without matplotlib fails at once (69)
     progress = Progress()
@@ -591,6 +605,7 @@ _RUN_OVERRIDES = {
 }
 #: flags that set a configuration key to a fixed value when given
 _RUN_FLAGS = {"no_scouting": ("zenoh.scouting", False), "allow_remote_load": ("map.allow_remote_load", True),
+              "allow_teach": ("map.allow_teach", True),
               "loop": ("device.sim.loop", True)}
 
 
@@ -782,6 +797,8 @@ def _add_run_arguments(sub, map_sub) -> None:
                         "exit 0, at the end of the recording")
     r.add_argument("--allow-remote-load", action="store_true",
                    help="serve map/load, so 'lensd map push' can swap maps (map.allow_remote_load)")
+    r.add_argument("--allow-teach", action="store_true",
+                   help="serve map/teach, so 'lensd teach' can record a route and build its map (map.allow_teach)")
     r.set_defaults(func=cmd_run)
     p = command(map_sub, "push", "send a map to a running daemon (needs map.allow_remote_load)",
                 "Send a .lensmap to ROBOT_ID's map/load queryable and wait for the daemon's answer: exit 0 when "
@@ -993,7 +1010,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = command(sub, "train", "train a place map from a directory of event frames",
                 "Train a LENS place map (one output neuron per frame = place) from a directory of event frames "
                 "(8-bit PNG, one per place), quantise it for Speck2f and say whether it fits the chip.")
-    t.add_argument("--reference", required=True, metavar="DIR", help="directory of the reference traverse's frames")
+    t.add_argument("--reference", metavar="DIR", help="directory of the reference traverse's frames (or --events FILE)")
     t.add_argument("--csv", metavar="FILE", help="frame order (Image_name,index); default: name order")
     t.add_argument("--features", default="auto", type=_features, metavar="N|auto",
                    help="feature neurons; 'auto' (default): as many as fit on Speck2f, up to 200 (641 places: 64)")
@@ -1011,6 +1028,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
     t.add_argument("--loop", action="store_true",
                    help="the route is closed (its end joins its start): stored in the map for the pose track")
+    _teach_cli().add_train_arguments(t)
     t.set_defaults(func=cmd_train)
 
     e = command(sub, "eval", "evaluate a map on a query traverse (LENS and SAD)",
@@ -1019,11 +1037,11 @@ def build_parser() -> argparse.ArgumentParser:
                 "the SAD baseline on the same frames. --json puts the figures alone on stdout (the table "
                 "goes to stderr).")
     e.add_argument("--map", required=True, metavar="MAP", help="the .lensmap to evaluate")
-    e.add_argument("--query", required=True, metavar="DIR", help="directory of the query traverse's frames")
+    e.add_argument("--query", metavar="DIR", help="directory of the query traverse's frames (or --events FILE)")
     e.add_argument("--csv", metavar="FILE", help="frame order of --query (Image_name,index); default: name order")
     e.add_argument("--reference", metavar="DIR", help="reference frames, for the SAD baseline")
     e.add_argument("--reference-csv", metavar="FILE", help="frame order of --reference")
-    e.add_argument("--ground-truth", required=True, metavar="GT.npy",
+    e.add_argument("--ground-truth", metavar="GT.npy",
                    help="(queries x references) matrix, non-zero where a query was taken at a reference place")
     e.add_argument("--tolerance", type=_int_at_least(0), default=3, metavar="PLACES",
                    help="a match within this many places of a true one counts as correct")
@@ -1045,6 +1063,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--track", action="store_true",
                    help="also run the pose track over the queries (needs lensd[track]): Recall@1 and along-route "
                         "error with and without it, and the fraction of queries without a track")
+    _teach_cli().add_eval_arguments(e)
     e.set_defaults(func=cmd_eval)
 
     mp = command(sub, "map", "inspect, import, check or push place maps",
@@ -1125,7 +1144,14 @@ def _register_optional(sub, map_sub) -> None:
     _add_run_arguments(sub, map_sub)
     _register_ros(sub)
     _register_install(sub)
+    _teach_cli().add_arguments(sub, map_sub)
 
+
+def _teach_cli():
+    """Teach and repeat: record, train/eval --events, map extend, teach (lensd/teach_cli.py)."""
+    from lensd import teach_cli
+
+    return teach_cli
 
 def _register_install(sub) -> None:
     """``lensd install`` / ``lensd uninstall`` (lensd/install.py)."""
