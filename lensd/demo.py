@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from lensd import mapfile, pipeline, synth
-from lensd.events import FrontEnd, write_events_npz
+from lensd.events import EventError, FrontEnd, open_events, write_events_npy
 from lensd.mapfile import Place, Preprocessing
 from lensd.network import TrainConfig
 
@@ -55,18 +55,28 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
 
 
 def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> tuple[Path, Path]:
-    """(map path, query events path) of the demo route, generated on first use."""
+    """(map path, query events path) of the demo route, generated on first use.
+
+    The query events are cached as a plain ``query_events.npy``, which the software Speck
+    streams with no decompression; a cache written by an earlier version (a compressed
+    ``query_events.npz``) is converted once, chunk by chunk, and then removed.
+    """
     d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"  # v2: features as many as fit
-    mp, qp = d / "demo.lensmap", d / "query_events.npz"
-    if mp.is_file() and qp.is_file():
+    mp, qp, old = d / "demo.lensmap", d / "query_events.npy", d / "query_events.npz"
+    if mp.is_file() and (qp.is_file() or old.is_file()):
         try:
             mapfile.load(mp)
+            if not qp.is_file():
+                f = open_events(old)
+                write_events_npy(qp, f.chunks(), n=f.n_events)
+                old.unlink()
+            open_events(qp)  # the header at least is sound
             return mp, qp
-        except mapfile.MapError:
+        except (mapfile.MapError, EventError):
             pass  # a damaged cache is rebuilt
     d.mkdir(parents=True, exist_ok=True)
     pair = synth.generate_route(route_config(seconds, seed))
-    write_events_npz(qp, pair.query.events)
+    write_events_npy(qp, pair.query.events)
     mapfile.save(train_route_map(pair), mp)
     return mp, qp
 

@@ -9,7 +9,7 @@ import pytest
 from lensd import pipeline
 from lensd.chip import SoftSpeck, count_spikes
 from lensd.devices.sim import (
-    DeviceError, EventSource, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
+    ArraySource, DeviceError, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
 )
 from lensd.events import EVENT_DTYPE
 from lensd.mapfile import Preprocessing
@@ -97,17 +97,17 @@ def test_sim_device_localises_its_own_reference():
 
 def test_looped_source_repeats_with_shifted_times():
     t = np.array([0, 500_000, 999_999], np.int64)
-    src = EventSource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=True)
+    src = ArraySource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=True)
     tt, ii, _ = src.window(0, 3_000_000)
     assert list(tt) == [0, 500_000, 999_999, 1_000_000, 1_500_000, 1_999_999, 2_000_000, 2_500_000, 2_999_999]
     assert list(ii) == [0, 1, 2] * 3
-    once = EventSource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=False)
+    once = ArraySource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=False)
     assert len(once.window(0, 3_000_000)[0]) == 3
 
 
 def test_load_map_refuses_a_map_that_does_not_fit_or_does_not_match():
     m, counts = sensor_map()
-    dev = SimDevice(EventSource(t=np.zeros(0, np.int64), idx=np.zeros(0, int), duration_us=1, n_inputs=49), clock=FakeClock())
+    dev = SimDevice(ArraySource(t=np.zeros(0, np.int64), idx=np.zeros(0, int), duration_us=1, n_inputs=49), clock=FakeClock())
     with pytest.raises(DeviceError, match="49 inputs"):
         dev.load_map(m)  # a 7x7 frame source and a 100-input map
     with pytest.raises(DeviceError, match="no map loaded"):

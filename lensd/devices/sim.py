@@ -19,23 +19,36 @@ if TYPE_CHECKING:
 
 
 # --- event sources for the software Speck -------------------------------------------------
+#
+# A source hands the device the events of a stretch of device time, ``window(t0, t1)``.
+# Sources from files stream: they hold a chunk or two of the file, never the recording, so
+# the daemon's memory does not grow with the recording's length (a replayed hour costs what
+# a replayed minute does). Only sources built from arrays a caller already holds keep them.
 
-@dataclass
+IN_MEMORY_MAX_EVENTS = 1 << 22
+"""An event file out of time order by more than a few chunks cannot be streamed; up to this
+many events (~55 MB) it is sorted in memory instead, beyond it refused with the reason."""
+
+
 class EventSource:
-    """Input events for the software Speck, either sensor events (through the front end)
-    or input-index events already at the network input (frames turned into events).
+    """Input events for the software Speck: sensor events (``kind = "sensor"``, through the
+    front end) or input-index events already at the network input (``kind = "input"``).
 
-    ``duration_us`` is one pass; with ``loop`` the source repeats, shifted in time.
+    ``duration_us`` is one pass, in whole seconds so that laps keep bins aligned; with
+    ``loop`` the source repeats, shifted in time. ``extent`` is (max x + 1, max y + 1) of a
+    sensor source's events (a map whose sensor is smaller cannot run on it).
     """
 
-    t: np.ndarray  # int64 µs, sorted
-    x: np.ndarray | None = None  # sensor events: x, y (uint16)
-    y: np.ndarray | None = None
-    idx: np.ndarray | None = None  # or input indices directly
-    duration_us: int = 0
+    kind = "sensor"
+    duration_us: int = 1
     loop: bool = True
     description: str = ""
     n_inputs: int | None = None
+    extent: tuple[int, int] | None = None
+
+    def _segment(self, off0: int, off1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Events with offsets in [off0, off1) of one pass, times as offsets."""
+        raise NotImplementedError
 
     def window(self, t0: int, t1: int):
         """Events in [t0, t1) of the (looped) stream, with times in stream time."""
@@ -47,27 +60,128 @@ class EventSource:
             if lap > 0 and not self.loop:
                 break
             off1 = min(d, off0 + (t1 - start))
-            a, b = np.searchsorted(self.t, [off0, off1])
-            out_t.append(self.t[a:b] + lap * d)
-            if self.idx is not None:
-                out_a.append(self.idx[a:b])
-            else:
-                out_a.append(self.x[a:b])
-                out_b.append(self.y[a:b])
+            t, a, b = self._segment(off0, off1)
+            out_t.append(t + lap * d)
+            out_a.append(a)
+            out_b.append(b)
             start += off1 - off0
         t = np.concatenate(out_t) if out_t else np.zeros(0, np.int64)
-        if self.idx is not None:
+        if self.kind == "input":
             return t, (np.concatenate(out_a) if out_a else np.zeros(0, np.int64)), None
-        return t, np.concatenate(out_a) if out_a else np.zeros(0, np.uint16), np.concatenate(out_b) if out_b else np.zeros(0, np.uint16)
+        return (t, np.concatenate(out_a) if out_a else np.zeros(0, np.uint16),
+                np.concatenate(out_b) if out_b else np.zeros(0, np.uint16))
 
 
-def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "") -> EventSource:
+def _whole_seconds(last_offset_us: int) -> int:
+    return int(-(-(int(last_offset_us) + 1) // 1_000_000) * 1_000_000)
+
+
+class ArraySource(EventSource):
+    """A source over arrays the caller holds (tests, a recording already in memory)."""
+
+    def __init__(self, t: np.ndarray, x: np.ndarray | None = None, y: np.ndarray | None = None,
+                 idx: np.ndarray | None = None, duration_us: int = 0, loop: bool = True,
+                 description: str = "", n_inputs: int | None = None) -> None:
+        self.t = np.asarray(t, np.int64)
+        self.x, self.y, self.idx = x, y, idx
+        self.kind = "input" if idx is not None else "sensor"
+        self.duration_us, self.loop, self.description, self.n_inputs = int(duration_us), loop, description, n_inputs
+        if self.kind == "sensor":
+            self.extent = (int(x.max()) + 1, int(y.max()) + 1) if len(self.t) else (0, 0)
+
+    def _segment(self, off0, off1):
+        a, b = np.searchsorted(self.t, [off0, off1])
+        if self.idx is not None:
+            return self.t[a:b], self.idx[a:b], None
+        return self.t[a:b], self.x[a:b], self.y[a:b]
+
+
+def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "") -> ArraySource:
+    """A source over an event array already in memory."""
     # start device time at the recording's first whole second, so its bins stay its bins
     t0 = (int(ev["t"][0]) // 1_000_000) * 1_000_000 if len(ev) else 0
     t = ev["t"].astype(np.int64) - t0
-    dur = int(t[-1]) + 1 if len(t) else 1
-    dur = int(np.ceil(dur / 1_000_000) * 1_000_000)  # whole bins, so laps keep bins aligned
-    return EventSource(t=t, x=ev["x"], y=ev["y"], duration_us=dur, loop=loop, description=description)
+    dur = _whole_seconds(t[-1]) if len(t) else 1_000_000
+    return ArraySource(t=t, x=ev["x"], y=ev["y"], duration_us=dur, loop=loop, description=description)
+
+
+class StreamSource(EventSource):
+    """Sensor events streamed from an event file: one pass over the file at open checks
+    every record and finds its span and extent; windows are then read forward through a
+    one-chunk buffer (a new lap, or a step back in time, reopens the file)."""
+
+    def __init__(self, file, *, loop: bool = True, description: str = "") -> None:
+        self.file = file
+        info = file.scan()
+        self.n_events = info.n_events
+        self.t0 = (info.t_first // 1_000_000) * 1_000_000
+        self.duration_us = _whole_seconds(info.t_last - self.t0) if info.n_events else 1_000_000
+        self.extent = info.extent
+        self.loop, self.description = loop, description
+        self._rewind()
+
+    def _rewind(self) -> None:
+        self._chunks = self.file.chunks()
+        self._bt = np.zeros(0, np.int64)
+        self._bx = self._by = np.zeros(0, np.uint16)
+        self._pos = 0  # every event before this offset has been handed out
+        self._done = False
+
+    def _segment(self, off0, off1):
+        if off0 < self._pos:
+            self._rewind()
+        ts, xs, ys = [], [], []
+        while True:
+            if not len(self._bt):
+                if self._done:
+                    break
+                c = next(self._chunks, None)
+                if c is None:
+                    self._done = True
+                    break
+                self._bt, self._bx, self._by = c["t"] - self.t0, c["x"], c["y"]
+            a, b = np.searchsorted(self._bt, [off0, off1])
+            if b > a:
+                ts.append(self._bt[a:b])
+                xs.append(self._bx[a:b])
+                ys.append(self._by[a:b])
+            if b < len(self._bt):
+                self._bt, self._bx, self._by = self._bt[b:], self._bx[b:], self._by[b:]
+                break
+            self._bt = self._bt[:0]
+        self._pos = off1
+        if not ts:
+            return np.zeros(0, np.int64), np.zeros(0, np.uint16), np.zeros(0, np.uint16)
+        if len(ts) == 1:
+            return ts[0], xs[0], ys[0]
+        return np.concatenate(ts), np.concatenate(xs), np.concatenate(ys)
+
+
+def source_from_file(path: str | Path, *, loop: bool = True, description: str = "") -> EventSource:
+    """A streamed source over an event file (EventError, naming the file, if it is unusable).
+
+    A file out of time order by more than a few chunks cannot be streamed: a small one is
+    sorted in memory instead, a large one refused with the reason.
+    """
+    from lensd.events import EventOrderError, open_events
+
+    f = open_events(path)
+    try:
+        return StreamSource(f, loop=loop, description=description)
+    except EventOrderError:
+        if f.n_events is not None and f.n_events > IN_MEMORY_MAX_EVENTS:
+            raise
+        ev = f.read_all()
+        if len(ev) > IN_MEMORY_MAX_EVENTS:
+            raise
+        return source_from_events(ev, loop=loop, description=description + " (sorted in memory)")
+
+
+def _rate_code_bin(f: np.ndarray, steps: int, bin_us: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One bin of the rate code: (t offsets within the bin, input index), time-sorted."""
+    hit = rng.random((steps, f.shape[0])) < f
+    s, p = np.nonzero(hit)
+    return s.astype(np.int64) * (bin_us // steps), p
 
 
 def rate_coded_events(frames01: np.ndarray, steps: int = 1000, bin_us: int = 1_000_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -77,16 +191,48 @@ def rate_coded_events(frames01: np.ndarray, steps: int = 1000, bin_us: int = 1_0
     probability equal to its intensity. Returns (t µs, input index), time-sorted.
     """
     f = np.clip(np.asarray(frames01, dtype=np.float64), 0, 1)
-    n, i_ = f.shape
     rng = np.random.default_rng(seed)
     ts, idx = [], []
-    dt = bin_us // steps
-    for b in range(n):  # one bin at a time keeps memory at steps x inputs
-        hit = rng.random((steps, i_)) < f[b]
-        s, p = np.nonzero(hit)
-        ts.append(b * bin_us + s.astype(np.int64) * dt)
+    for b in range(f.shape[0]):  # one bin at a time keeps memory at steps x inputs
+        t, p = _rate_code_bin(f[b], steps, bin_us, rng)
+        ts.append(b * bin_us + t)
         idx.append(p)
+    if not ts:
+        return np.zeros(0, np.int64), np.zeros(0, np.intp)
     return np.concatenate(ts), np.concatenate(idx)
+
+
+class FrameSource(EventSource):
+    """Frames turned into input events by the rate code, one bin at a time when asked for
+    (bin ``b`` is drawn from its own seeded generator, so any window is reproducible)."""
+
+    kind = "input"
+
+    def __init__(self, frames01: np.ndarray, *, steps: int = 1000, bin_us: int = 1_000_000, seed: int = 0,
+                 loop: bool = True, description: str = "") -> None:
+        self.frames = np.clip(np.asarray(frames01, dtype=np.float64), 0, 1)
+        self.steps, self.bin_us, self.seed = int(steps), int(bin_us), int(seed)
+        self.n_inputs = self.frames.shape[1]
+        self.duration_us = max(len(self.frames), 1) * self.bin_us
+        self.loop, self.description = loop, description
+        self._cached: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def _bin(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._cached is None or self._cached[0] != b:
+            t, p = _rate_code_bin(self.frames[b], self.steps, self.bin_us, np.random.default_rng([self.seed, b]))
+            self._cached = (b, t + b * self.bin_us, p)
+        return self._cached[1], self._cached[2]
+
+    def _segment(self, off0, off1):
+        ts, ps = [], []
+        for b in range(off0 // self.bin_us, min(len(self.frames), -(-off1 // self.bin_us))):
+            t, p = self._bin(b)
+            lo, hi = np.searchsorted(t, [off0, off1])
+            ts.append(t[lo:hi])
+            ps.append(p[lo:hi])
+        if not ts:
+            return np.zeros(0, np.int64), np.zeros(0, np.intp), None
+        return np.concatenate(ts), np.concatenate(ps), None
 
 
 # --- power -------------------------------------------------------------------------------
@@ -168,32 +314,32 @@ class SimDevice(Device):
     @classmethod
     def open(cls, cfg: "Config") -> "SimDevice":
         """The software Speck on the configured source (``device.sim``)."""
-        from lensd.events import read_events
-
         sim = cfg.device.sim
         if sim.source == "synthetic":
             from lensd import demo
 
             _, qpath = demo.demo_assets(seed=sim.seed)
-            src = source_from_events(read_events(qpath), loop=True, description="synthetic demo route")
+            src = source_from_file(qpath, loop=True, description="synthetic demo route")
         elif sim.source == "events":
-            src = source_from_events(read_events(sim.path), loop=sim.loop, description=f"events {Path(sim.path).name}")
+            src = source_from_file(sim.path, loop=sim.loop, description=f"events {Path(sim.path).name}")
         elif sim.source == "frames":
             from lensd import dataset
 
             frames = dataset.load_frames(sim.path)
             flat = frames.reshape(len(frames), -1) / 255.0
-            t, idx = rate_coded_events(flat, seed=sim.seed)
-            src = EventSource(t=t, idx=idx, duration_us=len(frames) * 1_000_000, loop=sim.loop,
-                              description=f"frames {Path(sim.path).name}", n_inputs=flat.shape[1])
+            src = FrameSource(flat, seed=sim.seed, loop=sim.loop, description=f"frames {Path(sim.path).name}")
         else:  # config validation already refuses this
             raise DeviceError(f"unknown sim source {sim.source!r}")
         return cls(src, speed=sim.speed, power_trace=sim.power_trace or None)
 
     def load_map(self, m: "PlaceMap") -> None:
         inputs = m.shape[0]
-        if self.source.idx is None:
+        if self.source.kind == "sensor":
             front = FrontEnd.from_preprocessing(m.preprocessing)
+            ext, (w, h) = self.source.extent, m.preprocessing.sensor_size
+            if ext is not None and (ext[0] > w or ext[1] > h):
+                raise DeviceMapError(f"the map's sensor is {w}x{h}, the source's events reach "
+                                     f"x = {ext[0] - 1}, y = {ext[1] - 1}")
             if front.n_inputs != inputs:
                 raise DeviceMapError(f"map input grid {front.input_shape} gives {front.n_inputs} inputs, network has {inputs}")
         else:
