@@ -49,12 +49,14 @@ RESERVED_ROBOT_IDS = frozenset({"all"})
 
 
 class ConfigError(LensdError, ValueError):
-    """A configuration value (or the file itself) is not acceptable.
+    """A configuration value (or the file itself) is not acceptable (exit 78).
 
     ``key`` is the dotted key (``"matcher.top_k"``) or ``None`` for a file-level error,
     ``value`` the offending value, ``allowed`` a human phrase for what would be accepted,
     ``origin`` the file path or ``"command line"`` where the value came from.
     """
+
+    exit_code = EX_CONFIG
 
     def __init__(
         self,
@@ -65,7 +67,7 @@ class ConfigError(LensdError, ValueError):
         allowed: str | None = None,
         origin: str | None = None,
     ) -> None:
-        super().__init__(message)
+        super().__init__(_cap(message, MAX_MESSAGE))
         self.key = key
         self.value = value
         self.allowed = allowed
@@ -73,7 +75,7 @@ class ConfigError(LensdError, ValueError):
 
     @classmethod
     def bad_value(cls, key: str, value: object, allowed: str, origin: str | None = None) -> ConfigError:
-        msg = f"config key {key!r} = {show_value(value)}: {allowed}" + _where(origin)
+        msg = f"config key {_cap(key, MAX_SHOWN)!r} = {show_value(value)}: {allowed}" + _where(origin)
         return cls(msg, key=key, value=value, allowed=allowed, origin=origin)
 
 
@@ -82,20 +84,61 @@ def _where(origin: str | None) -> str:
         return ""
     if origin == "command line":
         return " (from the command line)"
-    return f" (in {origin})"
+    return f" (in {_cap(origin, 300)})"
 
 
-def show_value(value: object) -> str:
-    """Render a value the way it would be written in TOML, for error messages."""
+MAX_MESSAGE = 1000
+"""The longest configuration error message; a value or key echoed in one is at most
+:data:`MAX_SHOWN` characters, so a 1 MB value cannot make a 1 MB error."""
+MAX_SHOWN = 120
+MAX_CONFIG_BYTES = 1 << 20
+"""A configuration file is a few kB; reading stops (and refuses) past this."""
+MAX_KEY_DEPTH = 16
+"""The schema nests three deep; tomllib takes quadratic time in a key's depth, so a file
+with a key of more parts than this is refused before it is parsed."""
+_DEEP_KEY_RE = re.compile(
+    # linear: a bare key part is only tried where a word starts, and taken whole
+    r"""(?:(?:(?<![A-Za-z0-9_-])[A-Za-z0-9_-]++|"[^"\n]*+"|'[^'\n]*+')[ \t]*+\.[ \t]*+){%d,}""" % MAX_KEY_DEPTH
+)
+
+
+def _cap(text: str, limit: int) -> str:
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def show_value(value: object, limit: int = MAX_SHOWN) -> str:
+    """Render a value the way it would be written in TOML, for error messages (at most
+    ``limit`` characters: long values are cut, with "…")."""
+    return _cap(_show(value, limit + 1, 0), limit)
+
+
+def _show(value: object, budget: int, depth: int) -> str:
+    # renders no more than about ``budget`` characters, however large or deep ``value`` is
+    if depth > 8:
+        return "…"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(show_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {show_value(v)}" for k, v in value.items()) + "}"
-    return repr(value)
+        v = value[:budget]
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + ('"' if len(v) == len(value) else "…")
+    if isinstance(value, int):
+        if value.bit_length() > 4 * budget:  # str() of a huge int is slow and long
+            return f"<an integer of {value.bit_length()} bits>"
+        return _cap(str(value), budget)
+    if isinstance(value, (list, tuple, dict)):
+        items = list(value.items()) if isinstance(value, dict) else list(value)
+        parts, used = [], 2
+        for item in items:
+            if used >= budget:
+                parts.append("…")
+                break
+            s = (f"{_cap(str(item[0]), budget)} = {_show(item[1], budget - used, depth + 1)}"
+                 if isinstance(value, dict) else _show(item, budget - used, depth + 1))
+            parts.append(s)
+            used += len(s) + 2
+        o, c = ("{", "}") if isinstance(value, dict) else ("[", "]")
+        return o + ", ".join(parts) + c
+    return _cap(repr(value), budget)
 
 
 # --- constraints ---------------------------------------------------------------------
@@ -111,6 +154,8 @@ def _choice(*options: str) -> Check:
     def check(v: str) -> str | None:
         if v in options:
             return None
+        if len(v) > 80:
+            return phrase
         close = difflib.get_close_matches(v, options, n=1)
         return phrase + (f" (did you mean {show_value(close[0])}?)" if close else "")
 
@@ -329,6 +374,8 @@ def _field_for(key: str) -> Any:
 
 
 def _suggest(key: str) -> str:
+    if len(key) > 80:
+        return ""
     close = difflib.get_close_matches(key, all_keys() + _section_keys(), n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
@@ -365,7 +412,10 @@ def _coerce(key: str, t: Any, value: object, origin: str) -> object:
     elif t is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         if ok:
-            value = float(value)  # type: ignore[arg-type]
+            try:
+                value = float(value)  # type: ignore[arg-type]
+            except OverflowError:
+                raise ConfigError.bad_value(key, value, "must be a number within the float range", origin) from None
     elif t is str:
         ok = isinstance(value, str)
     else:  # tuple[str, ...]
@@ -382,7 +432,7 @@ def _build(cls: Any, table: Mapping[str, Any], prefix: str, origins: Mapping[str
     names = {f.name: f for f in fields(cls)}
     for k in table:
         if k not in names:
-            key = prefix + k
+            key = _cap(prefix + k, MAX_SHOWN)
             where = origins.get(key) or next(
                 (o for ok, o in origins.items() if ok.startswith(key + ".")), origins.get("", "")
             )
@@ -451,18 +501,28 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, object] 
     origins: dict[str, str] = {}
     if path is not None:
         p = Path(path)
+        name = show_value(str(p))
         try:
-            raw = p.read_bytes()
+            with open(p, "rb") as f:
+                raw = f.read(MAX_CONFIG_BYTES + 1)
         except FileNotFoundError:
-            raise ConfigError(f"config file {str(p)!r} does not exist", origin=str(p)) from None
+            raise ConfigError(f"config file {name} does not exist", origin=str(p)) from None
         except OSError as exc:
-            raise ConfigError(f"config file {str(p)!r} cannot be read: {exc.strerror or exc}", origin=str(p)) from None
+            raise ConfigError(f"config file {name} cannot be read: {exc.strerror or exc}", origin=str(p)) from None
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config file {name} is over {MAX_CONFIG_BYTES} bytes", origin=str(p))
+        if _DEEP_KEY_RE.search(raw.decode("utf-8", "replace")):
+            raise ConfigError(f"config file {name} has a key of more than {MAX_KEY_DEPTH} parts", origin=str(p))
         try:
             table = tomllib.loads(raw.decode("utf-8"))
         except UnicodeDecodeError as exc:
-            raise ConfigError(f"config file {str(p)!r} is not UTF-8: {exc}", origin=str(p)) from None
+            raise ConfigError(f"config file {name} is not UTF-8: {exc.reason} at byte {exc.start}", origin=str(p)) from None
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}", origin=str(p)) from None
+            raise ConfigError(f"config file {name} is not valid TOML: {_cap(str(exc), 300)}", origin=str(p)) from None
+        except RecursionError:
+            raise ConfigError(f"config file {name} is not valid TOML: nested too deeply", origin=str(p)) from None
+        except (ValueError, OverflowError, MemoryError) as exc:  # e.g. an integer of 5000 digits
+            raise ConfigError(f"config file {name} has an unreadable value: {_cap(str(exc), 200)}", origin=str(p)) from None
         origins[""] = str(p)
         for key in _leaf_keys(table):
             origins[key] = str(p)
@@ -475,13 +535,15 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, object] 
 
 
 def _leaf_keys(table: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Every dotted key of ``table`` (iterative: a hostile file may nest tables deeply)."""
     out: list[str] = []
-    for k, v in table.items():
-        if isinstance(v, Mapping):
-            out.append(prefix + k)
-            out.extend(_leaf_keys(v, prefix + k + "."))
-        else:
-            out.append(prefix + k)
+    todo: list[tuple[Mapping[str, Any], str, int]] = [(table, prefix, 0)]
+    while todo:
+        t, pre, depth = todo.pop()
+        for k, v in t.items():
+            out.append(pre + k)
+            if isinstance(v, Mapping) and depth < MAX_KEY_DEPTH:  # deeper is unknown anyway
+                todo.append((v, pre + k + ".", depth + 1))
     return out
 
 
@@ -491,10 +553,10 @@ def parse_override(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise ConfigError(f"override {text!r} is not KEY=VALUE", origin="command line")
+        raise ConfigError(f"override {show_value(text)} is not KEY=VALUE", origin="command line")
     try:
         parsed: object = tomllib.loads("v = " + value.strip())["v"]
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError, ValueError, OverflowError, MemoryError, KeyError):
         parsed = value.strip()
     return key, parsed
 

@@ -112,11 +112,22 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+_ZIP_METHODS = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)  # torch.save writes stored records
+
+
 def _read_member(zf: zipfile.ZipFile, name: str, limit: int) -> bytes:
+    """At most ``limit`` bytes of a record. Only stored and deflate records are read (a
+    bzip2 or LZMA record can expand a few kB into gigabytes before any limit bites), and a
+    record whose declared size is over the limit is refused before it is decompressed."""
     try:
         info = zf.getinfo(name)
     except KeyError:
-        raise PthError(f"missing zip record {name!r}") from None
+        raise PthError(f"missing zip record {name[:120]!r}") from None
+    if info.compress_type not in _ZIP_METHODS:
+        raise PthError(f"zip record {name[:120]!r} uses compression method {info.compress_type}; "
+                       "only stored or deflate records (what torch.save writes) are read")
+    if info.file_size > limit:
+        raise PthError(f"zip record {name[:120]!r} declares {info.file_size} bytes, over the {limit}-byte limit")
     with zf.open(info) as f:
         return f.read(limit)
 
