@@ -160,3 +160,41 @@ def test_default_config_path(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) ->
 def test_config_constructor_defaults_are_valid() -> None:
     assert Config().zenoh.listen == (C.DEFAULT_LISTEN,)
     assert set(C.all_keys()) >= {"robot_id", "device.sim.power_trace", "zenoh.status_period_s", "power.period_s"}
+
+
+@pytest.mark.parametrize(
+    "text, reason",
+    [
+        ("a = " + "[" * 50_000 + "]" * 50_000, "nested too deeply"),
+        ("x = " + "{a = " * 3000 + "1" + "}" * 3000, "nested too deeply"),
+        (".".join(["a"] * 20_000) + " = 1", "a key of more than"),
+        ("[device.sim]\nseed = " + "9" * 5000, "unreadable value"),
+        ("[device.sim]\nspeed = " + "9" * 400, "within the float range"),
+        ("robot_id = '" + "x" * 500_000 + "'", "robot_id"),
+        ("x" * 100_000 + " = 1", "is unknown"),
+        ("[log]\nlevel = '" + "q" * 500_000 + "'", "must be one of"),
+        ("[zenoh]\nlisten = [" + ",".join(["'tcp/1.2.3.4:1'"] * 70_000) + "]", "over 1048576 bytes"),
+    ],
+)
+def test_hostile_files_are_config_errors_with_short_messages(tmp_path, text, reason):
+    p = tmp_path / "hostile.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=reason) as e:
+        load_config(p)
+    assert e.value.exit_code == 78
+    assert len(str(e.value)) <= C.MAX_MESSAGE and len(str(e.value)) < 400
+
+
+@pytest.mark.parametrize("arg", ["robot_id=" + "[" * 10_000, "device.sim.seed=" + "9" * 5000, "device.sim.speed=" + "9" * 400])
+def test_hostile_overrides_are_config_errors(arg):
+    with pytest.raises(ConfigError) as e:
+        load_config(None, dict([C.parse_override(arg)]))
+    assert len(str(e.value)) < 400
+
+
+def test_show_value_is_capped_for_any_value():
+    deep: object = 1
+    for _ in range(5000):
+        deep = [deep]
+    for v in (deep, "x" * 10**6, 10**4000, {"k" * 1000: list(range(10**5))}):
+        assert len(C.show_value(v)) <= C.MAX_SHOWN

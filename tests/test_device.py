@@ -144,3 +144,78 @@ def test_power_trace_rejects_a_wrong_shape(tmp_path):
     np.save(p, np.zeros((3, 10, 2)))
     with pytest.raises(DeviceError, match="5 tracks"):
         PowerTrace(p)
+
+
+# --- streamed sources ------------------------------------------------------------------------
+
+
+def _windows(src, t_end, step):
+    out = [src.window(t, min(t + step, t_end)) for t in range(0, t_end, step)]
+    return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+
+@pytest.mark.parametrize("loop", [True, False])
+def test_a_streamed_file_source_gives_what_the_in_memory_one_gives(tmp_path, loop):
+    from lensd.devices.sim import StreamSource, source_from_file
+    from lensd.events import open_events
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing, seed=2)
+    ev["t"] += 2_345_678  # a recording that does not start at 0
+    np.save(tmp_path / "rec.npy", ev)
+    mem = source_from_events(ev, loop=loop)
+    streamed = StreamSource(open_events(tmp_path / "rec.npy", chunk_events=97), loop=loop)
+    assert streamed.duration_us == mem.duration_us and streamed.extent == mem.extent
+    for step in (20_000, 100_000, 730_000):  # laps and chunk edges fall anywhere in a window
+        a, b = _windows(mem, 3 * mem.duration_us, step), _windows(streamed, 3 * mem.duration_us, step)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    assert isinstance(source_from_file(tmp_path / "rec.npy"), StreamSource)
+
+
+def test_a_source_far_out_of_order_is_sorted_in_memory_when_small(tmp_path):
+    from lensd.devices.sim import ArraySource, source_from_file
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    np.save(tmp_path / "rev.npy", ev[::-1].copy())
+    src = source_from_file(tmp_path / "rev.npy", description="rev", chunk_events=100)
+    assert isinstance(src, ArraySource) and "sorted in memory" in src.description
+    assert np.array_equal(src.t, np.sort(ev["t"]))
+
+
+def test_a_map_whose_sensor_is_smaller_than_the_source_is_refused():
+    m, counts = sensor_map()
+    ev = events_for(counts, m.preprocessing)
+    ev["x"][0] = 300  # the source reaches beyond the map's 128x128 sensor
+    dev = SimDevice(source_from_events(ev), clock=FakeClock())
+    with pytest.raises(DeviceError, match=r"sensor is 128x128, the source's events reach x = 300"):
+        dev.load_map(m)
+
+
+def test_frame_source_draws_each_bin_the_same_whatever_the_windows():
+    from lensd.devices.sim import FrameSource
+
+    f = np.random.default_rng(0).random((5, 9))
+    a = _windows(FrameSource(f, seed=4), 5_000_000, 1_000_000)
+    b = _windows(FrameSource(f, seed=4), 5_000_000, 60_000)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    per = np.bincount(a[1], minlength=9) / 5
+    assert np.all(np.abs(per - 1000 * f.mean(axis=0)) < 120)  # the rate code: p(spike) = intensity
+
+
+def test_the_demo_cache_streams_and_an_old_npz_cache_is_converted(tmp_path):
+    from lensd import demo, mapfile
+    from lensd.events import read_events, write_events_npz
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    d = tmp_path / "demo-v2-0-90s"
+    d.mkdir()
+    mapfile.save(m, d / "demo.lensmap")
+    write_events_npz(d / "query_events.npz", ev)  # what an earlier version cached
+    mp, qp = demo.demo_assets(directory=tmp_path)
+    assert qp.suffix == ".npy" and not (d / "query_events.npz").exists()
+    assert np.array_equal(read_events(qp), ev)
+    assert demo.demo_assets(directory=tmp_path) == (mp, qp)  # the converted cache is used as is

@@ -390,3 +390,129 @@ def test_frames_sum_matches_selected(n, seed):
     fr = fe.frames(ev, 500_000, t0=0, n_bins=4)
     assert fr.sum() == idx.size
     assert np.all((idx >= 0) & (idx < 100))
+
+
+# ----------------------------------------------------------------------------- streamed readers
+
+
+def _npy(header: str, data: bytes = b"") -> bytes:
+    hb = header.encode("latin1")
+    return b"\x93NUMPY\x01\x00" + len(hb).to_bytes(2, "little") + hb + data
+
+
+@pytest.mark.parametrize(
+    "blob, reason",
+    [
+        (_npy("{'descr': [('t', '<i8'), ('x', '<u2'), ('y', '<u2'), ('p', '|u1')], 'fortran_order': False, "
+              "'shape': (1099511627776,), }\n", b"\0" * 13), "truncated: the header says 1099511627776 records"),
+        (_npy("{'descr': '<i8', 'shape': (3,"), "malformed .npy header"),
+        (_npy("{'descr': '<i8', 'fortran_order': False, 'shape': (" + "(" * 500 + "),}"), "malformed .npy header"),
+        (_npy("{'descr': 'not a dtype', 'fortran_order': False, 'shape': (1,), }"), "unusable dtype"),
+        (_npy("{'descr': '<i8', 'fortran_order': False, 'shape': (-4,), }"), "malformed .npy shape"),
+        (_npy("['descr', 'fortran_order', 'shape']"), "need descr, fortran_order, shape"),
+        (b"\x93NUMPY\x01\x00\xff\xff" + b" " * 10, "truncated .npy header"),
+        (b"\x93NUMPY\x02\x00\xff\xff\xff\x7f", "at most 65536 accepted"),
+        (_npy("{'descr': [('t', '<i8', (3,)), ('x', '<u2'), ('y', '<u2'), ('p', '|u1')], 'fortran_order': False, "
+              "'shape': (0,), }"), "numeric scalar"),
+    ],
+)
+def test_npy_headers_are_checked_before_anything_is_allocated(tmp_path, blob, reason):
+    path = tmp_path / "h.npy"
+    path.write_bytes(blob)
+    with pytest.raises(EventError, match=reason) as e:
+        read_events(path)
+    assert str(path) in str(e.value) and len(str(e.value)) < 600
+
+
+def test_npz_members_must_be_stored_or_deflate_and_fit_the_file(tmp_path):
+    import io
+    import zipfile
+
+    ev = random_events(100)
+    buf = io.BytesIO()
+    np.save(buf, ev)
+    for method, ok in ((zipfile.ZIP_STORED, True), (zipfile.ZIP_DEFLATED, True), (zipfile.ZIP_BZIP2, False),
+                       (zipfile.ZIP_LZMA, False)):
+        path = tmp_path / f"m{method}.npz"
+        with zipfile.ZipFile(path, "w", compression=method) as z:
+            z.writestr("events.npy", buf.getvalue())
+        if ok:
+            assert np.array_equal(read_events(path), ev)
+        else:
+            with pytest.raises(EventError, match="compression method"):
+                read_events(path)
+
+
+def test_csv_lines_are_bounded(tmp_path):
+    from lensd.events import MAX_CSV_LINE
+
+    path = tmp_path / "long.csv"
+    path.write_text("t,x,y,p\n1,2,3," + "1" * (MAX_CSV_LINE + 10) + "\n")
+    with pytest.raises(EventError, match="line 2 is longer than"):
+        read_events(path)
+    (tmp_path / "ov.csv").write_text("t,x,y,p\n1,2,3,1\n99999999999999999999999,2,3,1\n")
+    with pytest.raises(EventError, match="line 3: integer out of range"):
+        read_events(tmp_path / "ov.csv")
+
+
+def test_only_regular_files_are_read(tmp_path):
+    import os
+
+    fifo = tmp_path / "pipe.npy"
+    os.mkfifo(fifo)
+    with pytest.raises(EventError, match="not a regular file"):
+        read_events(fifo)
+
+
+@pytest.mark.parametrize("fmt", ["npy", "npz", "csv"])
+def test_streamed_chunks_equal_the_whole_file_sorted(tmp_path, fmt):
+    from lensd.events import open_events, write_events_npy
+
+    ev = random_events(3000, seed=4)
+    # a file slightly out of order (as merged USB packets are): neighbours swapped
+    jitter = ev.copy()
+    jitter["t"] = jitter["t"] + np.random.default_rng(1).integers(0, 3000, len(ev))
+    raw = jitter  # file order = as generated, i.e. locally out of order
+    path = tmp_path / f"e.{fmt}"
+    if fmt == "npy":
+        np.save(path, raw)
+    elif fmt == "npz":
+        np.savez_compressed(path, events=raw)
+    else:
+        cols = np.column_stack([raw["t"], raw["x"], raw["y"], raw["p"]]).astype(np.int64)
+        np.savetxt(path, cols, fmt="%d", delimiter=",", header="t,x,y,p", comments="")
+    f = open_events(path, chunk_events=128)
+    streamed = np.concatenate(list(f.chunks()))
+    whole = read_events(path)
+    assert np.array_equal(streamed, whole) and is_sorted_fields(streamed)
+    info = f.scan()
+    assert info.n_events == len(ev) and info.t_first == int(whole["t"][0]) and info.t_last == int(whole["t"][-1])
+    assert info.extent == (int(whole["x"].max()) + 1, int(whole["y"].max()) + 1)
+    write_events_npy(tmp_path / "w.npy", f.chunks(), n=len(whole))
+    assert np.array_equal(read_events(tmp_path / "w.npy"), whole)
+
+
+def is_sorted_fields(ev):
+    return bool(np.all(np.diff(ev["t"]) >= 0))
+
+
+def test_a_file_far_out_of_order_cannot_stream_but_still_reads(tmp_path):
+    from lensd.events import EventOrderError, open_events
+
+    ev = random_events(2000, seed=2)
+    np.save(tmp_path / "rev.npy", ev[::-1].copy())
+    with pytest.raises(EventOrderError, match="out of time order"):
+        open_events(tmp_path / "rev.npy", chunk_events=100).scan()
+    assert np.array_equal(read_events(tmp_path / "rev.npy")["t"], ev["t"])  # sorted in memory
+
+
+def test_a_defect_deep_in_a_file_names_the_record(tmp_path):
+    from lensd.events import open_events
+
+    ev = random_events(1000, seed=3)
+    bad = ev.astype([("t", "<i8"), ("x", "<i4"), ("y", "<u2"), ("p", "u1")])
+    bad["x"][700] = -5
+    np.save(tmp_path / "deep.npy", bad)
+    f = open_events(tmp_path / "deep.npy", chunk_events=256)  # the header is fine
+    with pytest.raises(EventError, match=r"records from 512\): negative x"):
+        f.scan()

@@ -392,3 +392,31 @@ def test_fuzz_zip(tmp_path: Path, good_parts, ops, truncate: bool) -> None:
     path = tmp_path / "z.pth"
     path.write_bytes(blob)
     _read_or_error(path)
+
+
+@pytest.mark.parametrize("method", [zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA])
+def test_bzip2_and_lzma_records_are_refused_before_decompressing(tmp_path, monkeypatch, method):
+    """A few kB of bzip2/LZMA can expand to gigabytes: such records are not read at all."""
+    good = lens_like(tmp_path, monkeypatch)
+    bomb = tmp_path / "bomb.pth"
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(bomb, "w", compression=method) as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename.endswith("/data.pkl"):
+                data += b"\0" * (64 << 20)  # 64 MB of nothing behind the pickle
+            dst.writestr(info.filename, data)
+    assert bomb.stat().st_size < 2 << 20
+    with pytest.raises(PthError, match="compression method .* only stored or deflate"):
+        read_state_dict(bomb)
+    import_lens_pth(good)  # the same content, stored, is fine
+
+
+def test_a_record_declaring_more_than_its_tensor_is_refused_unread(tmp_path, monkeypatch):
+    good = lens_like(tmp_path, monkeypatch)
+    big = tmp_path / "big.pth"
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(big, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            dst.writestr(info.filename, data + b"\0" * (32 << 20) if info.filename.endswith("/data/0") else data)
+    with pytest.raises(PthError, match="declares 335544.. bytes, over the"):
+        read_state_dict(big)

@@ -157,15 +157,16 @@ class StreamSource(EventSource):
         return np.concatenate(ts), np.concatenate(xs), np.concatenate(ys)
 
 
-def source_from_file(path: str | Path, *, loop: bool = True, description: str = "") -> EventSource:
+def source_from_file(path: str | Path, *, loop: bool = True, description: str = "",
+                     chunk_events: int | None = None) -> EventSource:
     """A streamed source over an event file (EventError, naming the file, if it is unusable).
 
     A file out of time order by more than a few chunks cannot be streamed: a small one is
     sorted in memory instead, a large one refused with the reason.
     """
-    from lensd.events import EventOrderError, open_events
+    from lensd.events import CHUNK_EVENTS, EventOrderError, open_events
 
-    f = open_events(path)
+    f = open_events(path, chunk_events=chunk_events or CHUNK_EVENTS)
     try:
         return StreamSource(f, loop=loop, description=description)
     except EventOrderError:
