@@ -219,3 +219,14 @@ def test_the_demo_cache_streams_and_an_old_npz_cache_is_converted(tmp_path):
     assert qp.suffix == ".npy" and not (d / "query_events.npz").exists()
     assert np.array_equal(read_events(qp), ev)
     assert demo.demo_assets(directory=tmp_path) == (mp, qp)  # the converted cache is used as is
+
+
+def test_a_device_that_fell_behind_catches_up_in_bounded_reads():
+    m, counts = sensor_map()
+    ev = events_for(counts, m.preprocessing)
+    clock = FakeClock()
+    dev = SimDevice(source_from_events(ev, loop=True), speed=1.0, clock=clock, max_read_us=500_000)
+    dev.load_map(m)
+    clock.t += 60.0  # a minute of device time is due at once
+    marks = [dev.read(0.0)[1] for _ in range(4)]
+    assert marks == [500_000, 1_000_000, 1_500_000, 2_000_000]  # never more than max_read_us per call

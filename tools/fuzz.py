@@ -29,7 +29,6 @@ import collections
 import hashlib
 import io
 import json
-import math
 import os
 import pickle
 import resource
@@ -580,11 +579,12 @@ class EventsTarget(Target):
         return Case(mut.text(text).encode("utf-8", "surrogatepass"), ".csv", "csv text")
 
     def run(self, case: Case) -> None:
-        from lensd.events import open_events, read_events
+        from lensd import events
 
         p = self.file(case)
-        read_events(p)
-        open_events(p, chunk_events=64).scan()
+        events.read_events(p)
+        if hasattr(events, "open_events"):  # the streamed reader (absent before it existed)
+            events.open_events(p, chunk_events=64).scan()
 
 
 # --- config

@@ -289,7 +289,8 @@ class SimDevice(Device):
     backend = "sim"
 
     def __init__(self, source: EventSource, *, speed: float = 1.0, chunk_us: int = 100_000,
-                 power_trace: str | Path | None = None, clock: Callable[[], float] = time.monotonic):
+                 power_trace: str | Path | None = None, clock: Callable[[], float] = time.monotonic,
+                 max_read_us: int = 2_000_000):
         if speed <= 0:
             raise DeviceError(f"speed must be > 0, got {speed}")
         self.source = source
@@ -299,6 +300,7 @@ class SimDevice(Device):
         self.chunk_us = int(chunk_us)
         if self.chunk_us % 20_000:
             raise DeviceError(f"chunk_us must be a multiple of the 20 ms chip step, got {chunk_us}")
+        self.max_read_us = max(self.chunk_us, int(max_read_us))
         self._clock = clock
         self._t_wall0 = clock()
         self._t_dev = 0  # processed up to here
@@ -373,6 +375,10 @@ class SimDevice(Device):
             target = self.now_us()
         if not self.source.loop and self._t_dev >= self.source.duration_us:
             target = self._t_dev  # a finished recording: time stops
+        # at most ``max_read_us`` of device time per call: a device that fell behind (a busy
+        # host, a high speed) catches up over several reads instead of gathering the whole
+        # backlog in one, so memory stays bounded and the caller keeps control
+        target = min(target, self._t_dev + self.max_read_us)
         parts = []
         while self._t_dev < target:
             t1 = min(target, self._t_dev + self.chunk_us)
