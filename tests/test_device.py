@@ -189,7 +189,7 @@ def test_a_map_whose_sensor_is_smaller_than_the_source_is_refused():
     ev = events_for(counts, m.preprocessing)
     ev["x"][0] = 300  # the source reaches beyond the map's 128x128 sensor
     dev = SimDevice(source_from_events(ev), clock=FakeClock())
-    with pytest.raises(DeviceError, match=r"sensor is 128x128, the source's events reach x = 300"):
+    with pytest.raises(DeviceError, match=r"map sensor 128x128 is smaller than the source's events \(they reach 301x"):
         dev.load_map(m)
 
 

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_network_fit
+from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_chip_fit
 from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
 from lensd.events import FrontEnd, HotPixelTracker
 
@@ -46,9 +46,23 @@ class EventSource:
     n_inputs: int | None = None
     extent: tuple[int, int] | None = None
 
+    def sensor_extent(self) -> tuple[int, int] | None:
+        """(width, height) the sensor events need at least; None for input-index sources."""
+        return self.extent if self.kind == "sensor" else None
+
     def _segment(self, off0: int, off1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Events with offsets in [off0, off1) of one pass, times as offsets."""
         raise NotImplementedError
+
+    def sensor_extent(self) -> tuple[int, int] | None:
+        """(width, height) the sensor events need at least; None for input-index sources."""
+        if self.x is None or self.y is None:
+            return None
+        ext = getattr(self, "_extent", None)
+        if ext is None:
+            ext = (int(self.x.max()) + 1 if len(self.x) else 0, int(self.y.max()) + 1 if len(self.y) else 0)
+            object.__setattr__(self, "_extent", ext)
+        return ext
 
     def window(self, t0: int, t1: int):
         """Events in [t0, t1) of the (looped) stream, with times in stream time."""
@@ -338,18 +352,19 @@ class SimDevice(Device):
     def load_map(self, m: "PlaceMap") -> None:
         inputs = m.shape[0]
         if self.source.kind == "sensor":
+            ext = self.source.sensor_extent()
+            sw, sh = m.preprocessing.sensor_size
+            if ext is not None and (ext[0] > sw or ext[1] > sh):
+                raise DeviceMapError(f"map sensor {sw}x{sh} is smaller than the source's events "
+                                     f"(they reach {ext[0]}x{ext[1]}: {self.source.description or 'this source'})")
             front = FrontEnd.from_preprocessing(m.preprocessing)
-            ext, (w, h) = self.source.extent, m.preprocessing.sensor_size
-            if ext is not None and (ext[0] > w or ext[1] > h):
-                raise DeviceMapError(f"the map's sensor is {w}x{h}, the source's events reach "
-                                     f"x = {ext[0] - 1}, y = {ext[1] - 1}")
             if front.n_inputs != inputs:
                 raise DeviceMapError(f"map input grid {front.input_shape} gives {front.n_inputs} inputs, network has {inputs}")
         else:
             front = None
             if self.source.n_inputs is not None and self.source.n_inputs != inputs:
                 raise DeviceMapError(f"the frame source has {self.source.n_inputs} inputs, the map's network {inputs}")
-        fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
+        fit = check_chip_fit(m.chip, m.preprocessing)
         if not fit.fits:
             raise DeviceMapError("map does not fit on Speck2f: " + "; ".join(fit.problems))
         self._front, self._chip = front, SoftSpeck(m.chip)
