@@ -295,6 +295,9 @@ class MapTarget(Target):
         self.seeds = _small_maps()
         self.parts = [_split_map(s) for s in self.seeds]
         self.swap = _localiser_swap()
+        self.stages: collections.Counter = collections.Counter()
+        if self.swap is None:
+            print("fuzz: lensd.localiser absent: maps go through mapfile.loads only", file=sys.stderr)
 
     def case(self, mut: Mutator) -> Case:
         op = mut.randint(0, 10)
@@ -311,9 +314,13 @@ class MapTarget(Target):
     def run(self, case: Case) -> None:
         from lensd import mapfile
 
-        m = mapfile.loads(case.data)
+        try:
+            m = mapfile.loads(case.data)
+        except mapfile.MapError:
+            self.stages["refused by mapfile.loads"] += 1
+            raise
         if self.swap is not None:
-            self.swap(m, case.data)
+            self.swap(m, case.data, self.stages)
 
 
 def _join_map_text(text: str, payload: bytes) -> bytes:
@@ -333,8 +340,75 @@ def _localiser_swap() -> Callable[[Any, bytes], None] | None:
     return _swap_hook(localiser)
 
 
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
 def _swap_hook(localiser: types.ModuleType) -> Callable[[Any, bytes], None] | None:
-    return None  # wired once the Localiser API is on main
+    """What the daemon does with a map it accepted: ``prepare_map`` (MapError if unusable),
+    the device's ``load_map`` (DeviceMapError if it cannot run it), the swap on a live
+    Localiser (one that has been localising with another map), then bins closed on the
+    device's output and each estimate encoded as the place message the daemon would send.
+    Anything raised after the map was accepted is a bug: that map would stop the loop
+    (or, since the split, be rolled back after failing in use)."""
+    from lensd import protocol
+    from lensd.config import MatcherConfig
+    from lensd.devices.base import DeviceMapError
+    from lensd.devices.sim import SimDevice, source_from_events
+    from lensd.events import EVENT_DTYPE
+
+    rng = np.random.default_rng(0)
+    n = 40_000
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["t"] = np.sort(rng.integers(0, 2_000_000, n))
+    ev["x"], ev["y"], ev["p"] = rng.integers(0, 128, n), rng.integers(0, 128, n), rng.integers(0, 2, n)
+    small = ev.copy()
+    small["x"] %= 7
+    small["y"] %= 7
+    cfg = MatcherConfig()
+    previous = localiser.prepare_map(_small_maps()[0], "previous", cfg)
+
+    def swap(m, data: bytes, stages: collections.Counter) -> None:
+        try:
+            lm = localiser.prepare_map(data, "fuzz", cfg)
+        except MapErrorType:
+            stages["refused by prepare_map"] += 1
+            raise
+        side = tuple(m.preprocessing.sensor_size)
+        clock = _Clock()
+        dev = SimDevice(source_from_events(ev if min(side) >= 128 else small, loop=True), speed=1.0, clock=clock)
+        try:
+            dev.load_map(lm.map)
+        except DeviceMapError as e:
+            stages["refused by the device's load_map"] += 1
+            raise MapErrorType(f"device refused it: {e}") from None
+        # accepted: from here on nothing may raise
+        try:
+            loc = localiser.Localiser(cfg)
+            loc.swap(previous)
+            loc.swap(lm)
+            for b in range(3):
+                clock.t += 1.0
+                spikes, wm = dev.read(0.0)
+                est = loc.close_bin(spikes, b * 1_000_000, 1_000_000, bin_index=b, input_events=len(spikes))
+                protocol.encode(protocol.stamp(est.body(closed_mono=1.0, latency_ms=0.1), protocol.SCHEMA_PLACE,
+                                               "r" * 64, 2**63 - 1))
+        except Exception as e:
+            stages["failed in use (bug)"] += 1
+            raise AcceptedMapFailed(f"accepted map failed in use: {type(e).__name__}: {e}") from e
+        stages["swapped and localised"] += 1
+
+    from lensd.mapfile import MapError as MapErrorType
+
+    return swap
+
+
+class AcceptedMapFailed(Exception):
+    """A map that prepare_map and load_map accepted failed in use (a bug)."""
 
 
 # --- .pth
@@ -730,6 +804,7 @@ class Report:
     bugs: list[str] = field(default_factory=list)
     seconds: float = 0.0
     slowest_ms: float = 0.0
+    stages: collections.Counter | None = None
 
     def line(self) -> str:
         c = self.counts
@@ -746,6 +821,7 @@ def fuzz(name: str, cases: int, seed: int, out: Path | None, *, slow_s: float = 
     target = TARGETS[name](work)
     mut = Mutator(np.random.default_rng([seed, sum(map(ord, name))]))
     rep = Report(name)
+    rep.stages = getattr(target, "stages", None)
     use_alarm = hasattr(signal, "SIGALRM") and timeout_s > 0
     if use_alarm:
         old = signal.signal(signal.SIGALRM, _alarm)
@@ -820,11 +896,14 @@ def main(argv: list[str] | None = None) -> int:
     for name in a.target or list(TARGETS):
         rep = fuzz(name, a.cases, a.seed, a.out, slow_s=a.slow_s)
         print(rep.line(), flush=True)
+        if rep.stages:
+            print("        " + ", ".join(f"{k}: {v}" for k, v in sorted(rep.stages.items())), flush=True)
         reports.append(rep)
     bugs = sum(r.counts["bug"] for r in reports)
     if a.json:
         print(json.dumps({r.target: {"cases": r.cases, **dict(r.counts), "seconds": round(r.seconds, 1),
-                                      "slowest_ms": round(r.slowest_ms, 1)} for r in reports}))
+                                      "slowest_ms": round(r.slowest_ms, 1), **({"stages": dict(r.stages)} if r.stages else {})}
+                          for r in reports}))
     return 1 if bugs else 0
 
 
