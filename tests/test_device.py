@@ -170,7 +170,18 @@ def test_a_streamed_file_source_gives_what_the_in_memory_one_gives(tmp_path, loo
         a, b = _windows(mem, 3 * mem.duration_us, step), _windows(streamed, 3 * mem.duration_us, step)
         np.testing.assert_array_equal(a[0], b[0])
         np.testing.assert_array_equal(a[1], b[1])
-    assert isinstance(source_from_file(tmp_path / "rec.npy"), StreamSource)
+    src = source_from_file(tmp_path / "rec.npy", loop=loop)
+    assert isinstance(src, StreamSource)
+    # and the device runs on it as on the in-memory source
+    outs = []
+    for s in (src, source_from_events(ev, loop=loop)):
+        clock = FakeClock()
+        dev = SimDevice(s, speed=1.0, clock=clock)
+        dev.load_map(m)
+        clock.t += 5.0
+        outs.append(np.concatenate([dev.read(0.0)[0] for _ in range(3)]))
+    np.testing.assert_array_equal(outs[0], outs[1])
+    assert len(outs[0]) > 0
 
 
 def test_a_source_far_out_of_order_is_sorted_in_memory_when_small(tmp_path):
@@ -230,3 +241,17 @@ def test_a_device_that_fell_behind_catches_up_in_bounded_reads():
     clock.t += 60.0  # a minute of device time is due at once
     marks = [dev.read(0.0)[1] for _ in range(4)]
     assert marks == [500_000, 1_000_000, 1_500_000, 2_000_000]  # never more than max_read_us per call
+
+
+def test_the_configured_event_file_is_streamed_by_the_opened_device(tmp_path):
+    from lensd.config import load_config
+    from lensd.devices.sim import StreamSource
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    np.savez_compressed(tmp_path / "rec.npz", events=ev)
+    cfg = load_config(None, {"device.sim.source": "events", "device.sim.path": str(tmp_path / "rec.npz")})
+    dev = SimDevice.open(cfg)
+    assert isinstance(dev.source, StreamSource) and dev.source.n_events == len(ev)
+    dev.load_map(m)
+    dev.close()

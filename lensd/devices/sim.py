@@ -54,16 +54,6 @@ class EventSource:
         """Events with offsets in [off0, off1) of one pass, times as offsets."""
         raise NotImplementedError
 
-    def sensor_extent(self) -> tuple[int, int] | None:
-        """(width, height) the sensor events need at least; None for input-index sources."""
-        if self.x is None or self.y is None:
-            return None
-        ext = getattr(self, "_extent", None)
-        if ext is None:
-            ext = (int(self.x.max()) + 1 if len(self.x) else 0, int(self.y.max()) + 1 if len(self.y) else 0)
-            object.__setattr__(self, "_extent", ext)
-        return ext
-
     def window(self, t0: int, t1: int):
         """Events in [t0, t1) of the (looped) stream, with times in stream time."""
         out_t, out_a, out_b = [], [], []
