@@ -499,7 +499,16 @@ def _get(d: dict[str, Any], key: str, kind: str, where: str, *, optional: bool =
         return None
     if isinstance(v, bool) or not isinstance(v, _KINDS[kind]):
         raise MapError(f"header: key '{label}' must be of type {kind}, got {type(v).__name__}")
+    if kind == "number" and not _is_number(v):
+        raise MapError(f"header: key '{label}' is beyond the range of a float")
     return v
+
+
+def _is_number(v: Any) -> bool:
+    """A JSON number that converts to a float (JSON integers have no size limit)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    return not isinstance(v, int) or -(2**1023) < v < 2**1023
 
 
 def _only(d: dict[str, Any], allowed: Iterable[str], where: str) -> None:
@@ -610,7 +619,7 @@ def _from_header(header: Any, payload: memoryview) -> PlaceMap:
             raise MapError(f"header: {where} must be of type dict, got {type(entry).__name__}")
         _only(entry, ("index", "name", "position"), where)
         pos = _get(entry, "position", "list", where, optional=True)
-        numbers = pos is not None and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pos)
+        numbers = pos is not None and all(_is_number(v) for v in pos)
         if pos is not None and (len(pos) != 2 or not numbers):
             raise MapError(f"header: {where}.position must be a pair of numbers, got {pos!r:.80}")
         places.append(
@@ -947,7 +956,7 @@ def _places_from_header(header: dict[str, Any]) -> list[Place]:
             raise MapError(f"header: {where} must be of type dict, got {type(entry).__name__}")
         _only(entry, ("index", "name", "position"), where)
         pos = _get(entry, "position", "list", where, optional=True)
-        numbers = pos is not None and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pos)
+        numbers = pos is not None and all(_is_number(v) for v in pos)
         if pos is not None and (len(pos) != 2 or not numbers):
             raise MapError(f"header: {where}.position must be a pair of numbers, got {pos!r:.80}")
         places.append(Place(_get(entry, "index", "int", where), _get(entry, "name", "str", where, optional=True),

@@ -587,3 +587,16 @@ def test_fuzz_header_leaf_replaced(valid: bytes, data: st.DataObject) -> None:
     else:
         parent.pop(path[-1])
     loads_or_maperror(build(header, payload))
+
+
+@pytest.mark.parametrize("where", ["position", "input_scale"])
+def test_integers_beyond_the_float_range_are_map_errors(valid: bytes, where: str) -> None:
+    """JSON integers have no size limit; float() of 10**400 raises OverflowError (found by tools/fuzz.py)."""
+    def edit(h):
+        if where == "position":
+            h["places"][0]["position"] = [10**400, 0]
+        else:
+            h["network"]["input_scale"] = 10**400
+
+    with pytest.raises(MapError, match="position must be a pair of numbers|beyond the range of a float"):
+        mf.loads(edited(valid, edit))
