@@ -437,7 +437,8 @@ class _NpzReader:
                     yield done, cols
                     done += k
                 for f in streams:
-                    f.read()  # to the end: zipfile checks the CRC there
+                    while f.read(1 << 20):  # to the end (zipfile checks the CRC there), in bounded reads
+                        pass
                     f.close()
         except EventError:
             raise
@@ -630,13 +631,18 @@ class EventFile:
         if not stat.S_ISREG(st.st_mode):
             raise EventError(f"{p}: not a regular file")
         self.chunk_events = max(1, int(chunk_events))
+        self._cls = cls
+        self._reader = self._open()
+        self._used = False
+        self.sensor_size = sensor_size or getattr(self._reader, "sensor_size", None)
+
+    def _open(self):
         try:
-            self._reader = cls(p, self.where)
+            return self._cls(self.path, self.where)
         except EventError:
             raise
         except OSError as e:
-            raise EventError(f"{p}: cannot read ({e.strerror or e})") from None
-        self.sensor_size = sensor_size or getattr(self._reader, "sensor_size", None)
+            raise EventError(f"{self.path}: cannot read ({e.strerror or e})") from None
 
     @property
     def n_events(self) -> int | None:
@@ -644,7 +650,11 @@ class EventFile:
         return self._reader.n
 
     def raw_chunks(self) -> Iterator[np.ndarray]:
-        """Validated chunks in file order (not sorted)."""
+        """Validated chunks in file order (not sorted). Each pass after the first reads the
+        header again: a file replaced between passes is read as what it now is."""
+        if self._used:
+            self._reader = self._open()
+        self._used = True
         for start, cols in self._reader.raw(self.chunk_events):
             where = self.where if start == 0 else f"{self.where} (records from {start})"
             yield _columns(*cols, where, self.sensor_size)
@@ -698,6 +708,8 @@ class EventFile:
 
     def read_all(self) -> np.ndarray:
         """The whole file as one sorted array (any order in the file is fine here)."""
+        if self._used:  # the count and the records must come from one reading of the header
+            self._reader, self._used = self._open(), False
         n = self.n_events
         try:
             if n is not None:

@@ -255,3 +255,22 @@ def test_the_configured_event_file_is_streamed_by_the_opened_device(tmp_path):
     assert isinstance(dev.source, StreamSource) and dev.source.n_events == len(ev)
     dev.load_map(m)
     dev.close()
+
+
+def test_a_recording_that_breaks_under_a_streamed_source_is_a_lost_device(tmp_path):
+    from lensd.devices.base import DeviceLostError
+    from lensd.devices.sim import source_from_file
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    np.save(tmp_path / "rec.npy", ev)
+    clock = FakeClock()
+    dev = SimDevice(source_from_file(tmp_path / "rec.npy"), clock=clock)
+    dev.load_map(m)
+    bad = ev.astype([("t", "<i8"), ("x", "<i4"), ("y", "<u2"), ("p", "u1")])
+    bad["x"] = -1
+    np.save(tmp_path / "rec.npy", bad)  # overwritten while replayed: the next lap reads it
+    clock.t += 10.0
+    with pytest.raises(DeviceLostError, match="event source failed: .*negative x"):
+        for _ in range(10):
+            dev.read(0.0)

@@ -11,7 +11,7 @@ import numpy as np
 
 from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_chip_fit
 from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
-from lensd.events import FrontEnd, HotPixelTracker
+from lensd.events import EventError, FrontEnd, HotPixelTracker
 
 if TYPE_CHECKING:
     from lensd.config import Config
@@ -387,7 +387,10 @@ class SimDevice(Device):
         parts = []
         while self._t_dev < target:
             t1 = min(target, self._t_dev + self.chunk_us)
-            t, a, b = self.source.window(self._t_dev, t1)
+            try:
+                t, a, b = self.source.window(self._t_dev, t1)
+            except EventError as e:  # the recording changed or broke under a streamed source
+                raise DeviceLostError(f"event source failed: {e}") from None
             if self._front is not None and len(t):
                 ev = np.empty(len(t), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
                 ev["t"], ev["x"], ev["y"], ev["p"] = t, a, b, 0
