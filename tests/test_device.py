@@ -9,7 +9,7 @@ import pytest
 from lensd import pipeline
 from lensd.chip import SoftSpeck, count_spikes
 from lensd.devices.sim import (
-    DeviceError, EventSource, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
+    ArraySource, DeviceError, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
 )
 from lensd.events import EVENT_DTYPE
 from lensd.mapfile import Preprocessing
@@ -97,17 +97,17 @@ def test_sim_device_localises_its_own_reference():
 
 def test_looped_source_repeats_with_shifted_times():
     t = np.array([0, 500_000, 999_999], np.int64)
-    src = EventSource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=True)
+    src = ArraySource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=True)
     tt, ii, _ = src.window(0, 3_000_000)
     assert list(tt) == [0, 500_000, 999_999, 1_000_000, 1_500_000, 1_999_999, 2_000_000, 2_500_000, 2_999_999]
     assert list(ii) == [0, 1, 2] * 3
-    once = EventSource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=False)
+    once = ArraySource(t=t, idx=np.array([0, 1, 2]), duration_us=1_000_000, loop=False)
     assert len(once.window(0, 3_000_000)[0]) == 3
 
 
 def test_load_map_refuses_a_map_that_does_not_fit_or_does_not_match():
     m, counts = sensor_map()
-    dev = SimDevice(EventSource(t=np.zeros(0, np.int64), idx=np.zeros(0, int), duration_us=1, n_inputs=49), clock=FakeClock())
+    dev = SimDevice(ArraySource(t=np.zeros(0, np.int64), idx=np.zeros(0, int), duration_us=1, n_inputs=49), clock=FakeClock())
     with pytest.raises(DeviceError, match="49 inputs"):
         dev.load_map(m)  # a 7x7 frame source and a 100-input map
     with pytest.raises(DeviceError, match="no map loaded"):
@@ -144,3 +144,133 @@ def test_power_trace_rejects_a_wrong_shape(tmp_path):
     np.save(p, np.zeros((3, 10, 2)))
     with pytest.raises(DeviceError, match="5 tracks"):
         PowerTrace(p)
+
+
+# --- streamed sources ------------------------------------------------------------------------
+
+
+def _windows(src, t_end, step):
+    out = [src.window(t, min(t + step, t_end)) for t in range(0, t_end, step)]
+    return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+
+@pytest.mark.parametrize("loop", [True, False])
+def test_a_streamed_file_source_gives_what_the_in_memory_one_gives(tmp_path, loop):
+    from lensd.devices.sim import StreamSource, source_from_file
+    from lensd.events import open_events
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing, seed=2)
+    ev["t"] += 2_345_678  # a recording that does not start at 0
+    np.save(tmp_path / "rec.npy", ev)
+    mem = source_from_events(ev, loop=loop)
+    streamed = StreamSource(open_events(tmp_path / "rec.npy", chunk_events=97), loop=loop)
+    assert streamed.duration_us == mem.duration_us and streamed.extent == mem.extent
+    for step in (20_000, 100_000, 730_000):  # laps and chunk edges fall anywhere in a window
+        a, b = _windows(mem, 3 * mem.duration_us, step), _windows(streamed, 3 * mem.duration_us, step)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    src = source_from_file(tmp_path / "rec.npy", loop=loop)
+    assert isinstance(src, StreamSource)
+    # and the device runs on it as on the in-memory source
+    outs = []
+    for s in (src, source_from_events(ev, loop=loop)):
+        clock = FakeClock()
+        dev = SimDevice(s, speed=1.0, clock=clock)
+        dev.load_map(m)
+        clock.t += 5.0
+        outs.append(np.concatenate([dev.read(0.0)[0] for _ in range(3)]))
+    np.testing.assert_array_equal(outs[0], outs[1])
+    assert len(outs[0]) > 0
+
+
+def test_a_source_far_out_of_order_is_sorted_in_memory_when_small(tmp_path):
+    from lensd.devices.sim import ArraySource, source_from_file
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    np.save(tmp_path / "rev.npy", ev[::-1].copy())
+    src = source_from_file(tmp_path / "rev.npy", description="rev", chunk_events=100)
+    assert isinstance(src, ArraySource) and "sorted in memory" in src.description
+    assert np.array_equal(src.t, np.sort(ev["t"]))
+
+
+def test_a_map_whose_sensor_is_smaller_than_the_source_is_refused():
+    m, counts = sensor_map()
+    ev = events_for(counts, m.preprocessing)
+    ev["x"][0] = 300  # the source reaches beyond the map's 128x128 sensor
+    dev = SimDevice(source_from_events(ev), clock=FakeClock())
+    with pytest.raises(DeviceError, match=r"map sensor 128x128 is smaller than the source's events \(they reach 301x"):
+        dev.load_map(m)
+
+
+def test_frame_source_draws_each_bin_the_same_whatever_the_windows():
+    from lensd.devices.sim import FrameSource
+
+    f = np.random.default_rng(0).random((5, 9))
+    a = _windows(FrameSource(f, seed=4), 5_000_000, 1_000_000)
+    b = _windows(FrameSource(f, seed=4), 5_000_000, 60_000)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    per = np.bincount(a[1], minlength=9) / 5
+    assert np.all(np.abs(per - 1000 * f.mean(axis=0)) < 120)  # the rate code: p(spike) = intensity
+
+
+def test_the_demo_cache_streams_and_an_old_npz_cache_is_converted(tmp_path):
+    from lensd import demo, mapfile
+    from lensd.events import read_events, write_events_npz
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    d = tmp_path / "demo-v2-0-90s"
+    d.mkdir()
+    mapfile.save(m, d / "demo.lensmap")
+    write_events_npz(d / "query_events.npz", ev)  # what an earlier version cached
+    mp, qp = demo.demo_assets(directory=tmp_path)
+    assert qp.suffix == ".npy" and not (d / "query_events.npz").exists()
+    assert np.array_equal(read_events(qp), ev)
+    assert demo.demo_assets(directory=tmp_path) == (mp, qp)  # the converted cache is used as is
+
+
+def test_a_device_that_fell_behind_catches_up_in_bounded_reads():
+    m, counts = sensor_map()
+    ev = events_for(counts, m.preprocessing)
+    clock = FakeClock()
+    dev = SimDevice(source_from_events(ev, loop=True), speed=1.0, clock=clock, max_read_us=500_000)
+    dev.load_map(m)
+    clock.t += 60.0  # a minute of device time is due at once
+    marks = [dev.read(0.0)[1] for _ in range(4)]
+    assert marks == [500_000, 1_000_000, 1_500_000, 2_000_000]  # never more than max_read_us per call
+
+
+def test_the_configured_event_file_is_streamed_by_the_opened_device(tmp_path):
+    from lensd.config import load_config
+    from lensd.devices.sim import StreamSource
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    np.savez_compressed(tmp_path / "rec.npz", events=ev)
+    cfg = load_config(None, {"device.sim.source": "events", "device.sim.path": str(tmp_path / "rec.npz")})
+    dev = SimDevice.open(cfg)
+    assert isinstance(dev.source, StreamSource) and dev.source.n_events == len(ev)
+    dev.load_map(m)
+    dev.close()
+
+
+def test_a_recording_that_breaks_under_a_streamed_source_is_a_lost_device(tmp_path):
+    from lensd.devices.base import DeviceLostError
+    from lensd.devices.sim import source_from_file
+
+    m, counts = sensor_map(places=3)
+    ev = events_for(counts, m.preprocessing)
+    np.save(tmp_path / "rec.npy", ev)
+    clock = FakeClock()
+    dev = SimDevice(source_from_file(tmp_path / "rec.npy"), clock=clock)
+    dev.load_map(m)
+    bad = ev.astype([("t", "<i8"), ("x", "<i4"), ("y", "<u2"), ("p", "u1")])
+    bad["x"] = -1
+    np.save(tmp_path / "rec.npy", bad)  # overwritten while replayed: the next lap reads it
+    clock.t += 10.0
+    with pytest.raises(DeviceLostError, match="event source failed: .*negative x"):
+        for _ in range(10):
+            dev.read(0.0)
