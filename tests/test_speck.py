@@ -46,7 +46,7 @@ def open_on(standin, clock, **kw):
 def soft_spikes(m, ev, upto_us):
     src = source_from_events(ev, loop=False)
     ticks = itertools.count(0.0, src.duration_us / 1e6)
-    sim = SimDevice(src, clock=lambda: next(ticks))
+    sim = SimDevice(src, clock=lambda: next(ticks), max_read_us=src.duration_us)  # all of it in one read
     sim.load_map(m)
     s, _ = sim.read(0.0)
     return s[s["t"] < upto_us]

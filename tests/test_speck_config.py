@@ -147,7 +147,7 @@ def _run_both(m, ev):
     """Output spikes of the software Speck from the map, and from the configuration read back."""
     src = source_from_events(ev, loop=False)
     ticks = itertools.count(0.0, src.duration_us / 1e6)  # each look at the clock: the whole recording later
-    sim = SimDevice(src, clock=lambda: next(ticks))
+    sim = SimDevice(src, clock=lambda: next(ticks), max_read_us=src.duration_us)  # all of it in one read
     sim.load_map(m)
     a, _ = sim.read(0.0)
     lut, layers = read_back(build_config(m))

@@ -411,12 +411,13 @@ class SimDevice(Device):
             try:
                 if self._tap is not None:
                     ev = self.source.window_events(self._t_dev, t1)
-                    self._tap(ev)  # the sensor's events, before the front end (recording)
                     t, a, b = ev["t"], ev["x"], ev["y"]
                 else:
                     t, a, b = self.source.window(self._t_dev, t1)
             except EventError as e:  # the recording changed or broke under a streamed source
                 raise DeviceLostError(f"event source failed: {e}") from None
+            if self._tap is not None:
+                self._tap(ev)  # the sensor's events, before the front end (recording); its errors are its own
             if self._chip is None:
                 self._t_dev = t1
                 continue  # recording only: no network to run
