@@ -176,9 +176,83 @@ class OnlineMatcher:
 GATE_MARGIN = 1.1
 #: Largest place step per bin the flexible matcher allows (the query up to 4x map speed).
 MAX_STEP = 4
-#: Cost per place of departing from one place per bin, in units of the z-scored single-bin
-#: score (so independent of the route's count scale).
-STEP_COST = 1.0
+#: The speed prior's starting belief, as a cost per place of departing from one place per
+#: bin in units of the z-scored single-bin score (so independent of the route's count scale);
+#: it is worth only ``PRIOR_BINS`` bins of evidence and is replaced by the query's own steps.
+STEP_COST = 0.5
+#: How many bins of evidence the starting belief is worth (Dirichlet pseudo-counts).
+PRIOR_BINS = 5.0
+#: Forgetting factor per counted step: the speed prior remembers about 1/(1 - DECAY) = 50
+#: steps, so it follows a robot that changes its pace over a minute, not over a second.
+DECAY = 0.98
+#: A bin's answer is confident (its step counts, its score is a match-score sample) when its
+#: margin exceeds this many standard deviations of the bin's sequence scores.
+CONFIDENT_MARGIN = 0.5
+#: Match-score (mu) samples kept for the running median, and the number needed before the
+#: median replaces the starting value.
+MU_WINDOW, MU_MIN = 50, 5
+#: Starting value of mu, the mean z-score of a true match, before the query has given any:
+#: what the benchmark's routes show at one bin (1.4-2.6, Brisbane and the synthetic street).
+MU_START = 1.75
+
+
+class SpeedPrior:
+    """The flexible matcher's step costs, estimated online from the query itself.
+
+    Model: the query advances ``k`` map places per bin with probability ``p_k``; a true
+    match's z-scored single-bin score has mean ``mu`` (non-matches 0, both of unit spread).
+    Then a path's log-likelihood ratio is ``mu * sum(scores) + sum(log p_step)``, i.e. in
+    score units ``sum(scores) - sum(cost_step)`` with
+
+        cost_k = (log max_j p_j - log p_k) / mu.
+
+    ``p`` is the posterior mean of a Dirichlet: ``PRIOR_BINS`` pseudo-counts shaped as the
+    starting belief (``STEP_COST * |k - 1|`` at ``MU_START``) plus the steps between
+    consecutive confident answers, exponentially forgotten (``DECAY``); ``mu`` is the running
+    median of the single-bin score at confident answers. A steady drive piles its counts on
+    k = 1 and the costs of other steps grow (towards the diagonal matcher, which is what a
+    steady traverse wants); a query at twice the map's pace makes k = 2 as cheap as k = 1.
+    Nothing here is a property of one route: the counts and mu come from the query, the
+    starting belief is outweighed after a few confident bins.
+    """
+
+    def __init__(self, max_step: int = 4, start_cost: float = STEP_COST, prior_bins: float = PRIOR_BINS,
+                 decay: float = DECAY, mu_start: float = MU_START):
+        self.max_step = int(max_step)
+        self.decay = float(decay)
+        self.mu_start = float(mu_start)
+        base = np.exp(-self.mu_start * float(start_cost) * np.abs(np.arange(self.max_step + 1) - 1.0))
+        self.pseudo = float(prior_bins) * base / base.sum()
+        self.reset()
+
+    def reset(self) -> None:
+        self.counts = np.zeros(self.max_step + 1)
+        self._mus: list[float] = []
+
+    @property
+    def mu(self) -> float:
+        if len(self._mus) < MU_MIN:
+            return self.mu_start
+        return max(float(np.median(self._mus[-MU_WINDOW:])), 0.25)
+
+    def probabilities(self) -> np.ndarray:
+        h = self.pseudo + self.counts
+        return h / h.sum()
+
+    def costs(self) -> np.ndarray:
+        lp = np.log(self.probabilities())
+        return (lp.max() - lp) / self.mu
+
+    def observe(self, step: int | None, match_score: float) -> None:
+        """One confident answer: its single-bin score and the step from the previous
+        confident answer (None when the previous bin was not confident)."""
+        self._mus.append(float(match_score))
+        if len(self._mus) > 2 * MU_WINDOW:
+            del self._mus[:-MU_WINDOW]
+        if step is not None:
+            self.counts *= self.decay
+            if 0 <= step <= self.max_step:
+                self.counts[step] += 1.0
 
 
 def activity_gate(place_activity: np.ndarray | None) -> tuple[float, np.ndarray | None]:
@@ -203,12 +277,17 @@ class FlexibleMatcher:
     """Causal sequence matcher that follows speed changes and stops.
 
     Per bin it finds the best monotone path through the last L (non-held) bins' single-bin
-    scores, advancing 0..``max_step`` places per bin at a cost of ``step_cost * |step - 1|``
-    (so one place per bin is free and a traverse at the map's own pace loses nothing
-    against the diagonal), and scores each place by the mean score of the best path ending
-    there. A dynamic programme over the window: O(L x R x steps) per bin, vectorised over
-    places. Paths may enter the window from before the map's start with score 0, as the
-    diagonal matcher counts missing bins.
+    scores, advancing 0..``max_step`` places per bin at a cost per step size, and scores
+    each place by the mean score of the best path ending there (minus its step costs). A
+    dynamic programme over the window: O(L x R x steps) per bin, vectorised over places.
+    Paths may enter the window from before the map's start with score 0, as the diagonal
+    matcher counts missing bins.
+
+    Step costs: by default (``step_cost=None``) they are the :class:`SpeedPrior`'s, learnt
+    online from the query's own confident answers (how fast it drives relative to the map,
+    in units of its own match scores); a number fixes them to ``step_cost * |step - 1|``
+    (one place per bin free, so a traverse at the map's pace loses nothing against the
+    diagonal).
 
     Standing still: a bin whose activity (the place layer's spike total, what the chip
     reads out) is at or below ``gate`` is *held*: it is not pushed, and the previous answer
@@ -220,18 +299,20 @@ class FlexibleMatcher:
     kind = "flexible"
 
     def __init__(self, n_places: int, length: int, top_k: int = 5, exclusion: int = 2, *,
-                 max_step: int = MAX_STEP, step_cost: float = STEP_COST, gate: float = 0.0,
+                 max_step: int = MAX_STEP, step_cost: float | None = None, gate: float = 0.0,
                  usable: np.ndarray | None = None):
         if n_places < 1:
             raise ValueError("a matcher needs at least one place")
         if length < 1:
             raise ValueError(f"sequence length must be >= 1, got {length}")
+        if max_step < 1:
+            raise ValueError(f"max_step must be >= 1, got {max_step}")
         self.n_places = int(n_places)
         self.length = int(length)
         self.top_k = max(1, min(int(top_k), self.n_places))
         self.exclusion = int(exclusion)
         self.max_step = int(max_step)
-        self.step_cost = float(step_cost)
+        self.step_cost = None if step_cost is None else float(step_cost)
         self.gate = float(gate)
         if usable is None:
             usable = np.ones(self.n_places, bool)
@@ -239,14 +320,24 @@ class FlexibleMatcher:
         if usable.shape != (self.n_places,) or not usable.any():
             raise ValueError("usable must mark at least one of the map's places")
         self._cols = np.nonzero(usable)[0]
-        self._cost = self.step_cost * np.abs(np.arange(self.max_step + 1) - 1.0)
+        self.speed = SpeedPrior(self.max_step) if self.step_cost is None else None
         self.reset()
 
     def reset(self) -> None:
         self._ring = np.zeros((self.length, len(self._cols)))
         self._seen = 0
         self._last: np.ndarray | None = None
+        self._prev_best: int | None = None
         self.held = 0
+        if self.speed is not None:
+            self.speed.reset()
+        self._cost = self.costs()
+
+    def costs(self) -> np.ndarray:
+        """The cost of each step size 0..max_step, in score units, as used for the next bin."""
+        if self.speed is None:
+            return self.step_cost * np.abs(np.arange(self.max_step + 1) - 1.0)
+        return self.speed.costs()
 
     @property
     def bins_seen(self) -> int:
@@ -261,7 +352,8 @@ class FlexibleMatcher:
             if self._last is not None:
                 return self._last
             return np.zeros(self.n_places)
-        self._ring[self._seen % self.length] = s[self._cols]
+        sc = s[self._cols]
+        self._ring[self._seen % self.length] = sc
         self._seen += 1
         n = min(self._seen, self.length)
         r, m = len(self._cols), self.max_step
@@ -271,14 +363,37 @@ class FlexibleMatcher:
             # P[k, i] = D[i - k]: a strided view of the padded D, one row per step size
             view = np.lib.stride_tricks.as_strided(pad[m:], shape=(m + 1, r), strides=(-pad.strides[0], pad.strides[0]))
             cost = self._cost[:, None]
+            buf = np.empty((m + 1, r))
             for j in range(n - 2, -1, -1):
                 pad[m:] = d
-                d = (view - cost).max(axis=0)
+                np.subtract(view, cost, out=buf)
+                buf.max(axis=0, out=d)
                 d += self._ring[(self._seen - 1 - j) % self.length]
         out = np.full(self.n_places, float(d.min()) / n - 1.0)
         out[self._cols] = d / n
         self._last = out
+        if self.speed is not None:
+            self._learn(out, sc, n)
         return out
+
+    def _learn(self, seq: np.ndarray, sc: np.ndarray, n: int) -> None:
+        """Feed the speed prior from this bin's answer if it is confident (full window,
+        margin over the runner-up outside the exclusion zone > CONFIDENT_MARGIN x spread)."""
+        j = int(np.argmax(seq[self._cols]))
+        best = int(self._cols[j])
+        if n < self.length:
+            self._prev_best = None
+            return
+        lo, hi = max(0, best - self.exclusion), best + self.exclusion + 1
+        runner = max(seq[:lo].max(initial=-np.inf), seq[hi:].max(initial=-np.inf))
+        sd = float(seq.std())
+        ok = np.isfinite(runner) and sd > 0 and seq[best] - runner > CONFIDENT_MARGIN * sd
+        if ok:
+            prev = self._prev_best
+            step = None if prev is None else int(np.searchsorted(self._cols, best) - np.searchsorted(self._cols, prev))
+            self.speed.observe(step, float(sc[j]))
+            self._cost = self.speed.costs()
+        self._prev_best = best if ok else None
 
     def push(self, scores: np.ndarray, activity: float | None = None) -> Match:
         return self.decide(self.push_scores(scores, activity))
