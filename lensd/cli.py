@@ -349,8 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs-out", type=int, default=128)
     t.add_argument("--input-size", type=int, default=10, help="side of the input grid for frames larger than it")
     t.add_argument("--sequence-length", type=int, default=10, help="matcher sequence length stored in the map")
-    t.add_argument("--model", choices=("stdp", "template"), default="stdp",
-                   help="map kind: the paper's STDP network, or fixed knee features with one-shot place templates")
+    t.add_argument("--model", choices=("stdp", "template"), default="template",  # models.DEFAULT_KIND
+                   help="map kind: fixed knee features with one-shot place templates (default), or the paper's STDP network")
     t.add_argument("--out", required=True, metavar="MAP")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)

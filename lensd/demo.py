@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lensd import mapfile, pipeline, synth
+from lensd import mapfile, models, pipeline, synth
 from lensd.events import FrontEnd, write_events_npz
 from lensd.mapfile import Place, Preprocessing
 from lensd.network import TrainConfig
@@ -35,8 +35,13 @@ def route_config(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED) -> synth.
     return synth.RouteConfig(seed=seed, duration_s=seconds)
 
 
-def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: int = DEMO_SEQUENCE_LENGTH) -> mapfile.PlaceMap:
-    """A map of the route's reference traverse, with place positions."""
+def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: int = DEMO_SEQUENCE_LENGTH,
+                    model: str = models.DEFAULT_KIND) -> mapfile.PlaceMap:
+    """A map of the route's reference traverse, with place positions.
+
+    ``model``: the map kind (:data:`lensd.models.DEFAULT_KIND`, or ``stdp``). ``seed`` is the
+    STDP training seed; a template map has no random start, so there it is only recorded
+    (two seeds still give two distinct maps, which the swap tests rely on)."""
     pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
     front = FrontEnd.from_preprocessing(pre)
     frames = synth.input_frames(pair.reference, pair.config, front)
@@ -46,8 +51,10 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
     from lensd.chip import max_features
 
     cfg = TrainConfig(seed=seed, features=max_features(counts.shape[1], len(counts), pre))
-    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=places,
+    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=places, model=model,
                           sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}")
+    if model != "stdp":
+        m.training["seed"] = int(seed)
     t, idx = front(pair.reference.events)  # the daemon sees events: calibrate on them
     t0 = (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000 if len(t) else 0
     pipeline.calibrate_events(m, t - t0, idx, len(counts))
@@ -56,7 +63,9 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
 
 def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> tuple[Path, Path]:
     """(map path, query events path) of the demo route, generated on first use."""
-    d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"  # v2: features as many as fit
+    # the name changes with what the map is built from: v2 features as many as fit, v3 the
+    # map kind in the name (a cache of another kind is rebuilt, never reused)
+    d = (directory or cache_dir()) / f"demo-v3-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
     mp, qp = d / "demo.lensmap", d / "query_events.npz"
     if mp.is_file() and qp.is_file():
         try:

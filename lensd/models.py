@@ -36,7 +36,7 @@ import numpy as np
 from lensd import chip as chipmod
 
 KINDS = ("stdp", "template")
-DEFAULT_KIND = "stdp"
+DEFAULT_KIND = "template"  # the paper's stdp stays selectable (`lensd train --model stdp`)
 KNEE_CS = (0.5, 1.0, 2.0)
 KNEE_WEIGHTS = (0.4, 0.3, 0.2)
 

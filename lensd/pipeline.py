@@ -84,12 +84,15 @@ def make_map(
     sequence_length: int = 10,
     source: str = "lensd train",
     progress=None,
-    model: str = models.DEFAULT_KIND,
+    model: str = "stdp",
 ) -> PlaceMap:
     """Train, quantise and calibrate a map from one count vector per place.
 
     ``model``: ``stdp`` (the paper's network, trained with ``cfg``) or ``template`` (the
     fixed feature chain with one-shot place templates, :mod:`lensd.models`; ``cfg`` unused).
+    This function's default stays ``stdp`` (callers that hand a TrainConfig mean it); the
+    product's default kind, :data:`lensd.models.DEFAULT_KIND`, is what ``lensd train`` and
+    the demo maps pass.
     """
     c = np.asarray(reference_counts, dtype=np.float64)
     if model not in models.KINDS:

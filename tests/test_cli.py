@@ -16,7 +16,7 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 BRISBANE = DATA / "brisbane-event-vpr"
 
 R, Q = 20, 24  # query q was taken at reference q % 20 (the route loops back at the end)
-FAST = ["--features", "16", "--epochs-feat", "8", "--epochs-out", "16", "--quiet"]
+FAST = ["--model", "stdp", "--features", "16", "--epochs-feat", "8", "--epochs-out", "16", "--quiet"]
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +44,14 @@ def trained(frames, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("map") / "tiny.lensmap"
     assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), *FAST]) == 0
     return out
+
+
+def test_train_default_is_a_template_map_with_the_flexible_matcher(frames, tmp_path):
+    out = tmp_path / "t.lensmap"
+    assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), "--quiet"]) == 0
+    m = mapfile.load(out)
+    assert m.kind == "template" and m.matching["kind"] == "flexible"
+    assert [l.name for l in m.chip.layers] == ["knee", "compress", "place"] and m.shape[2] == R
 
 
 def _eval_args(frames, map_path, *extra):
@@ -193,7 +201,7 @@ def test_brisbane_train_and_eval_reach_the_papers_recall(tmp_path, capsys):
     """49-63-641 on sunset2 -> sunset1, L=30, ±3 strict, online matcher, chip numerics (~20 s)."""
     out = tmp_path / "brisbane.lensmap"
     assert main(["train", "--reference", str(BRISBANE / "sunset2"), "--csv", str(BRISBANE / "sunset2.csv"),
-                 "--features", "63", "--out", str(out), "--quiet"]) == 0
+                 "--model", "stdp", "--features", "63", "--out", str(out), "--quiet"]) == 0
     assert mapfile.load(out).shape == (49, 63, 641)
     capsys.readouterr()
     assert main(["eval", "--map", str(out), "--query", str(BRISBANE / "sunset1"), "--csv", str(BRISBANE / "sunset1.csv"),
@@ -202,6 +210,22 @@ def test_brisbane_train_and_eval_reach_the_papers_recall(tmp_path, capsys):
     obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (obj["queries"], obj["references"], obj["tolerance_mode"]) == (724, 641, "strict")
     assert obj["lens"]["recall"]["1"] >= 0.85, obj["lens"]
+
+
+@pytest.mark.skipif(not BRISBANE.is_dir(), reason=f"Brisbane data not available ({BRISBANE} absent)")
+def test_brisbane_default_template_map_beats_sad_with_the_maps_own_matcher(tmp_path, capsys):
+    """The default map kind on sunset2 -> sunset1, L=10, chip numerics, matcher auto (flexible)."""
+    out = tmp_path / "t.lensmap"
+    assert main(["train", "--reference", str(BRISBANE / "sunset2"), "--csv", str(BRISBANE / "sunset2.csv"),
+                 "--out", str(out), "--quiet"]) == 0
+    assert mapfile.load(out).kind == "template"
+    capsys.readouterr()
+    assert main(["eval", "--map", str(out), "--query", str(BRISBANE / "sunset1"), "--csv", str(BRISBANE / "sunset1.csv"),
+                 "--reference", str(BRISBANE / "sunset2"), "--reference-csv", str(BRISBANE / "sunset2.csv"),
+                 "--ground-truth", str(BRISBANE / "ground_truth_sunset2_sunset1.npy"),
+                 "--sequence-length", "10", "--json"]) == 0
+    obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert obj["lens"]["recall"]["1"] >= 0.9 and obj["lens"]["recall"]["1"] > obj["sad"]["recall"]["1"], obj
 
 
 @pytest.mark.skipif(not (DATA / "lens-models").is_dir() or not BRISBANE.is_dir(),
