@@ -409,13 +409,15 @@ class FlexibleMatcher:
 MATCHER_KINDS = ("diagonal", "flexible")
 
 
-def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, numerics: str = "chip"):
+def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, numerics: str = "chip",
+                    step_cost: float | None = None):
     """The one constructor of a map's online matcher (daemon, ``lensd eval``, benchmarks).
 
     ``kind`` "auto" takes the map's own choice (``matching.kind``; maps without one:
     diagonal); ``length`` 0 takes the map's sequence length. The flexible matcher's gate
     and usable map bins come from the map's ``place_activity`` calibration
-    (:func:`activity_gate`), i.e. from the map traverse itself.
+    (:func:`activity_gate`), i.e. from the map traverse itself; its step costs from the
+    query (:class:`SpeedPrior`) unless ``step_cost`` fixes them.
     """
     if kind == "auto":
         kind = str(m.matching.get("kind", "diagonal"))
@@ -427,4 +429,4 @@ def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, n
         return OnlineMatcher(places, length, top_k=top_k)
     prefix = "" if numerics == "chip" else "float_"
     gate, usable = activity_gate(m.calibration.get(prefix + "place_activity"))
-    return FlexibleMatcher(places, length, top_k=top_k, gate=gate, usable=usable)
+    return FlexibleMatcher(places, length, top_k=top_k, gate=gate, usable=usable, step_cost=step_cost)

@@ -207,3 +207,44 @@ def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
     m.matching["kind"] = "zigzag"
     with pytest.raises(DataError, match="matcher"):
         localiser.new_matcher(m, MatcherConfig())
+
+
+# ----- the default map kind end to end: software Speck events through the in-process daemon -----
+
+
+@pytest.fixture(scope="module")
+def template_route(tmp_path_factory):
+    from lensd import synth
+    from lensd.demo import train_route_map
+    from lensd.events import write_events_npz
+
+    d = tmp_path_factory.mktemp("troute")
+    pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=40.0))
+    m = train_route_map(pair, sequence_length=4)  # the default kind
+    mapfile.save(m, d / "a.lensmap")
+    write_events_npz(d / "query.npz", pair.query.events)
+    return d, m, pair
+
+
+def test_the_daemon_localises_with_a_template_map_on_the_software_speck(template_route, tmp_path):
+    from lensd.devices.sim import SimDevice, source_from_events
+    from lensd.events import read_events
+    from test_daemon import places
+    from test_daemon_hardening import live
+
+    d, m, pair = template_route
+    assert m.kind == models.DEFAULT_KIND == "template" and m.matching["kind"] == "flexible"
+    n_q, n_r = pair.ground_truth.shape
+    ev = read_events(d / "query.npz")
+    factory = lambda cfg: SimDevice(source_from_events(ev, loop=False, description="template"), speed=20.0)  # noqa: E731
+    with live((d, m), tmp_path, robot="t1", factory=factory) as (dmn, bus, c, maps):
+        assert c.wait(lambda g: len(places(g)) >= n_q - 2, timeout=60)
+        assert isinstance(dmn.localiser.loaded.matcher, matching.FlexibleMatcher)
+    got = [p for p in places(c.got) if p["bin"] < n_q]
+    assert {p["map_id"] for p in got} == {m.map_id}
+    truth = metrics.tolerance_truth(pair.ground_truth, 2)
+    ok = [p for p in got if p["status"] == "ok" and not p["warmup"]]
+    assert len(ok) >= n_q // 2
+    recall = float(np.mean([truth[p["bin"], p["place"]] > 0 for p in ok]))
+    print(f"daemon, template map, software Speck: Recall@1 {recall:.3f} over {len(ok)} bins (chance {5 / n_r:.3f})")
+    assert recall > max(0.5, 3 * 5 / n_r), recall

@@ -165,7 +165,8 @@ def test_an_oversize_remote_payload_is_refused_before_it_is_copied(route, tmp_pa
     with live(route, tmp_path, overrides={"map.allow_remote_load": True, "map.max_bytes": size + 1000}) as (
             dmn, bus, c, maps):
         assert c.wait(lambda g: len(places(g)) >= 1)
-        replies = bus.get("lensd/h1/map/load", payload=b"\0" * (size * 4), timeout=5)
+        # over map.max_bytes, under the transport's cap (max(biggest map, 1 MiB) + 64 KiB)
+        replies = bus.get("lensd/h1/map/load", payload=b"\0" * (size + 5000), timeout=5)
         assert replies and not replies[0].ok
         err = protocol.decode(replies[0].payload, protocol.SCHEMA_ERROR)
         assert err["error"] == "too_large" and "over the limit" in err["reason"]

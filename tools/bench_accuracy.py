@@ -9,9 +9,10 @@ synthetic street (:mod:`lensd.synth`, 90 s) over route seeds and query driving p
 (``random`` = the default, ``steady``, ``stop-and-go``, ``speed-change``), tolerance +/-2.
 Methods: ``stdp`` (the paper's network, chip numerics; Brisbane 49-63-641 as the paper,
 synthetic as many features as fit), ``template`` (:mod:`lensd.models`, chip numerics) and
-``SAD`` (pixels); matchers ``diagonal`` (the paper's, online) and ``flexible``
-(:class:`lensd.matching.FlexibleMatcher`, gate from each method's own map traverse: place
-layer spike totals for the models, pixel totals for SAD). Recall@1 at L = 1, 4, 10, 30
+``SAD`` (pixels); matchers ``diagonal`` (the paper's, online), ``flexible``
+(:class:`lensd.matching.FlexibleMatcher` with its online speed prior, gate from each
+method's own map traverse: place layer spike totals for the models, pixel totals for SAD)
+and ``flex-c1`` (the same with round 1's fixed step cost 1.0, for comparison). Recall@1 at L = 1, 4, 10, 30
 (synthetic: up to half the query length). Synthetic rows are means over the seeds.
 Also measured: the flexible matcher's time per bin at 641 places, L = 30.
 
@@ -38,7 +39,7 @@ DEFAULT_DATA = ROOT.parent / "shared" / "data"
 LENGTHS = (1, 4, 10, 30)
 PROFILES = ("random", "steady", "stop-and-go", "speed-change")
 METHODS = ("SAD", "stdp", "template")
-MATCHERS = ("diagonal", "flexible")
+MATCHERS = ("diagonal", "flexible", "flex-c1")  # flex-c1: round 1's fixed step cost 1.0
 SYNTH_SECONDS = 90.0
 
 
@@ -103,13 +104,15 @@ def evaluate_route(route: dict, tolerance: int, lengths, brisbane_route: bool, s
             act = query.sum(axis=1)
             gate, usable = matching.activity_gate(ref.sum(axis=1))
             make = {"diagonal": lambda L: matching.OnlineMatcher(len(ref), L),
-                    "flexible": lambda L: matching.FlexibleMatcher(len(ref), L, gate=gate, usable=usable)}
+                    "flexible": lambda L: matching.FlexibleMatcher(len(ref), L, gate=gate, usable=usable),
+                    "flex-c1": lambda L: matching.FlexibleMatcher(len(ref), L, gate=gate, usable=usable, step_cost=1.0)}
         else:
             m = build_map(method, ref, brisbane_route, seed)
             resp = pipeline.responses(m, query, "chip")
             single = pipeline.scores(m, resp, "chip")
             act = resp.sum(axis=1)
-            make = {k: (lambda L, k=k: matching.matcher_for_map(m, kind=k, length=L)) for k in MATCHERS}
+            make = {k: (lambda L, k=k: matching.matcher_for_map(m, kind=k, length=L)) for k in ("diagonal", "flexible")}
+            make["flex-c1"] = lambda L: matching.matcher_for_map(m, kind="flexible", length=L, step_cost=1.0)
         res[method] = {}
         for mt in MATCHERS:
             res[method][mt] = {}
@@ -119,13 +122,13 @@ def evaluate_route(route: dict, tolerance: int, lengths, brisbane_route: bool, s
     return res
 
 
-def matcher_time(places: int = 641, length: int = 30, bins: int = 200) -> float:
-    """Milliseconds per bin of the flexible matcher (push + decide)."""
+def matcher_time(places: int = 641, length: int = 30, bins: int = 200, step_cost=None) -> float:
+    """Milliseconds per bin of the flexible matcher (push + decide; default: speed prior)."""
     from lensd.matching import FlexibleMatcher
 
     rng = np.random.default_rng(0)
     s = rng.normal(size=(bins, places))
-    mt = FlexibleMatcher(places, length)
+    mt = FlexibleMatcher(places, length, step_cost=step_cost)
     for row in s[:length]:
         mt.push(row)
     t0 = time.perf_counter()
@@ -189,11 +192,12 @@ def run(data_dir: Path, quick: bool, seeds: int, out=print) -> dict:
             per_seed.append(evaluate_route(route, 2, lengths, False, seed))
         table[f"synth-{profile} (x{len(per_seed)})"] = mean_of(per_seed)
         out(f"synth-{profile}: done ({time.perf_counter() - t0:.0f} s)")
-    ms = matcher_time()
+    ms = min(matcher_time() for _ in range(3))  # best of 3: the machine is shared
+    ms_fixed = min(matcher_time(step_cost=1.0) for _ in range(3))
     out("")
     out("Recall@1 (Brisbane: tolerance ±3 places; synthetic: ±2, mean over route seeds); chip numerics")
     out(format_table(table))
-    out(f"flexible matcher: {ms:.3f} ms per bin at 641 places, L = 30")
+    out(f"flexible matcher: {ms:.3f} ms per bin at 641 places, L = 30 (fixed cost: {ms_fixed:.3f} ms; best of 3 runs)")
     short = verdict(table)
     out("template + flexible vs SAD + flexible and stdp + diagonal: " +
         ("at least both everywhere" if not short else f"short in {len(short)} cells:"))
@@ -204,7 +208,7 @@ def run(data_dir: Path, quick: bool, seeds: int, out=print) -> dict:
     out(f"total {time.perf_counter() - t0:.0f} s")
     return {"table": {r: {m: {k: {str(L): round(v, 4) for L, v in d.items()} for k, d in res[m].items()} for m in res}
                       for r, res in table.items()},
-            "flexible_ms_per_bin_641_L30": round(ms, 4), "short": short, "notes": notes}
+            "flexible_ms_per_bin_641_L30": round(ms, 4), "flex_c1_ms_per_bin_641_L30": round(ms_fixed, 4), "short": short, "notes": notes}
 
 
 def main(argv=None) -> int:
