@@ -107,6 +107,64 @@ def test_activity_gate_from_the_map_traverse():
     assert held.place == first.place == 4 and mt.held == 1 and mt.bins_seen == 1
 
 
+def test_speed_prior_learns_the_querys_pace_from_its_steps():
+    sp = matching.SpeedPrior(4)
+    start = sp.costs()
+    np.testing.assert_allclose(start, matching.STEP_COST * np.abs(np.arange(5) - 1.0), atol=1e-9)
+    for _ in range(40):
+        sp.observe(2, 2.0)  # a query at twice the map's pace, match scores ~2
+    c = sp.costs()
+    assert int(np.argmin(c)) == 2 and c[2] == 0.0 and c[1] > 0
+    assert sp.mu == pytest.approx(2.0)
+    steady = matching.SpeedPrior(4)
+    for _ in range(40):
+        steady.observe(1, 1.75)
+    c = steady.costs()
+    assert int(np.argmin(c)) == 1 and np.all(np.delete(c, 1) > np.delete(start, 1))  # towards the diagonal
+    steady.observe(None, 1.75)  # no previous confident answer: mu sample only, no step
+    np.testing.assert_allclose(steady.costs(), c)
+
+
+def _drive(ref, pos, rng, noise=0.8):
+    q = _query(ref, pos, rng, noise=noise)
+    return _scores(q, ref), _truth(pos, len(ref))
+
+
+def test_the_flexible_matcher_adapts_its_step_costs_to_the_query():
+    rng = np.random.default_rng(7)
+    ref = rng.normal(size=(200, 40))  # distinct places: confident answers (a smooth route gives
+    # few, and then the prior just keeps its starting belief)
+    single, truth = _drive(ref, np.arange(0, 190, 2.0), rng)
+    mt = matching.FlexibleMatcher(len(ref), 10)
+    seq = mt.score_matrix(single)
+    assert int(np.argmin(mt.costs())) == 2  # it learnt the double pace
+    fixed = matching.FlexibleMatcher(len(ref), 10, step_cost=1.0)
+    assert _recall(seq, truth, 10) >= _recall(fixed.score_matrix(single), truth, 10)
+    np.testing.assert_allclose(fixed.costs(), np.abs(np.arange(5) - 1.0))
+    single, truth = _drive(ref, np.arange(0, 190, 1.0), rng, noise=1.5)
+    seq = mt.score_matrix(single)  # score_matrix resets: a new query, a new prior
+    c = mt.costs()
+    assert int(np.argmin(c)) == 1 and c[0] > matching.STEP_COST and c[2] > matching.STEP_COST
+    diag = matching.OnlineMatcher(len(ref), 10).score_matrix(single)
+    assert _recall(seq, truth, 10) >= _recall(diag, truth, 10) - 1e-9
+
+
+def test_held_bins_teach_the_speed_prior_nothing():
+    rng = np.random.default_rng(9)
+    ref = rng.normal(size=(100, 40))
+    single, _ = _drive(ref, np.arange(0, 95, 1.0), rng)
+    mt = matching.FlexibleMatcher(len(ref), 5, gate=1.0)
+    for row in single[:40]:
+        mt.push(row, activity=5.0)
+    before = (mt.speed.counts.copy(), len(mt.speed._mus))
+    assert before[0].sum() > 0  # it was learning
+    for row in single[40:60]:
+        mt.push(row, activity=0.5)  # standing still: held
+    assert mt.held == 20
+    np.testing.assert_array_equal(mt.speed.counts, before[0])
+    assert len(mt.speed._mus) == before[1]
+
+
 def _template_map(n=40, inputs=49, seed=0, peaky=True):
     rng = np.random.default_rng(seed)
     base = rng.gamma(0.4 if peaky else 8.0, 20.0, size=(n, inputs))

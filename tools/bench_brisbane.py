@@ -11,7 +11,9 @@ baseline (pixel-wise sum of absolute differences) goes through the same matchers
 original LENS model shipped with the paper is evaluated twice: run exactly the original's way
 (:func:`original_inference`: random rate code, sinabs-style IAF layers, raw spike counts as
 the scores, offline matcher) and imported into lensd (``lensd.pth.import_lens_pth``) and run
-through lensd's pipeline (calibrated, float and chip numerics).
+through lensd's pipeline (calibrated, float and chip numerics). The default map kind
+(template, :mod:`lensd.models`) is evaluated with its own flexible matcher, on the frames
+(chip numerics) and on the event path (software Speck, rate-coded events).
 
 Data: ``../shared/data/brisbane-event-vpr`` relative to the project root (or ``--data``);
 nothing is copied into the project. ``--json`` prints every figure as one JSON object on the
@@ -224,7 +226,7 @@ def train_map(data: Brisbane, seed: int = 0):
     from lensd.network import TrainConfig
 
     t0 = time.perf_counter()
-    m = pipeline.make_map(data.reference, TrainConfig(features=63, seed=seed), input_scale=1.0 / 255.0)
+    m = pipeline.make_map(data.reference, TrainConfig(features=63, seed=seed), input_scale=1.0 / 255.0, model="stdp")
     return m, time.perf_counter() - t0
 
 
@@ -318,6 +320,53 @@ def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
     return [evaluate_single("LENS software Speck, events", "chip", "online", single, ctx)]
 
 
+def evaluate_made(method: str, numerics: str, label: str, single: np.ndarray, ctx: Context, make, activity) -> Row:
+    """As :func:`evaluate_single` for a matcher object per length (``make(L)``), fed the
+    per-bin ``activity`` (the flexible matcher's gate)."""
+    from lensd import pipeline
+
+    recall: dict[str, dict[int, float]] = {}
+    auc: dict[str, float] = {}
+    for mode in TOLERANCE_MODES:
+        recall[mode] = {}
+        for length in sorted(set(ctx.lengths) | {PR_AUC_LENGTH}):
+            ev = pipeline.evaluate_sequence(single, ctx.truth(mode), length, make(length), activity=activity)[0]
+            if length in ctx.lengths:
+                recall[mode][length] = ev.recall[1]
+            if length == PR_AUC_LENGTH:
+                auc[mode] = ev.pr_auc
+    return Row(method, numerics, label, recall, auc)
+
+
+def template_rows(ctx: Context, times: dict) -> list[Row]:
+    """The default map kind (:mod:`lensd.models` template) with its own (flexible) matcher:
+    chip numerics on the frames, and the event path as :func:`softspeck_rows` (the paper's
+    rate code, the chain quantised for that input rate and calibrated on the reference
+    traverse's events through the same software Speck, query events run with state carried
+    across bins)."""
+    from lensd import chip, matching, models, pipeline
+    from lensd.devices.sim import rate_coded_events
+
+    t0 = time.perf_counter()
+    m = pipeline.make_map(ctx.data.reference, model="template")
+    times["template_make_map_s"] = round(time.perf_counter() - t0, 3)
+    resp = pipeline.responses(m, ctx.data.query, "chip")
+    rows = [evaluate_made("template (default kind)", "chip", "flexible", pipeline.scores(m, resp, "chip"), ctx,
+                          lambda L: matching.matcher_for_map(m, kind="flexible", length=L), resp.sum(axis=1))]
+    scale = 1000.0 / 255.0
+    net = models.train_template(ctx.data.reference * scale)
+    m.network, m.chip = net, models.quantize_chain(net, ctx.data.reference * scale)
+    tr, ir = rate_coded_events(ctx.data.reference / 255.0, steps=1000, seed=1)
+    tq, iq = rate_coded_events(ctx.data.query / 255.0, steps=1000, seed=2)
+    t0 = time.perf_counter()
+    pipeline.calibrate_events(m, tr, ir, len(ctx.data.reference))
+    out_q = chip.run_events(m.chip, tq, iq, len(ctx.data.query)).astype(np.float64)
+    times["template_softspeck_s"] = round(time.perf_counter() - t0, 3)
+    rows.append(evaluate_made("template software Speck, events", "chip", "flexible", pipeline.scores(m, out_q, "chip"),
+                              ctx, lambda L: matching.matcher_for_map(m, kind="flexible", length=L), out_q.sum(axis=1)))
+    return rows
+
+
 #: Hook for more rows: callables ``f(ctx: Context) -> list[Row]``, run after the built-in
 #: rows, each row appearing in the table and the JSON like the others.
 EXTRA_ROWS: list[Callable[[Context], list[Row]]] = []
@@ -372,6 +421,7 @@ def run(data_dir: Path, seeds: int = 1, out=print) -> dict:
     ctx = Context(data, m)
     rows = trained_rows(ctx, times) + sad_rows(ctx, times) + original_rows(ctx, times, extra)
     rows += softspeck_rows(ctx, times)
+    rows += template_rows(ctx, times)
     for fn in EXTRA_ROWS:
         rows += fn(ctx)
     out(format_table(rows))
