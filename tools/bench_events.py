@@ -88,6 +88,12 @@ def route_localisation(pair, tolerance: int = 2, lengths=(1, 4, 10)) -> dict:
     for name, single in singles.items():
         out[f"route_recall1_{name}"] = {
             str(L): pipeline.evaluate_sequence(single, truth, L, "online", ns=(1,))[0].recall[1] for L in lengths}
+    # the map with its own matcher (template maps: flexible, gated on place-layer totals)
+    out["route_map_kind"] = m.kind
+    out["route_recall1_lens_own_matcher"] = {
+        str(L): pipeline.evaluate_sequence(single_l, truth, L, matching.matcher_for_map(m, length=L), ns=(1,),
+                                           activity=counts.sum(axis=1))[0].recall[1]
+        for L in lengths for single_l in [singles["lens"]]}
     return out
 
 
@@ -189,9 +195,10 @@ def _table(results: dict) -> str:
                      f"{results['route_reference_events_per_s'] / 1e3:.0f}k/"
                      f"{results['route_query_events_per_s'] / 1e3:.0f}k events/s"))
     if results.get("route_recall1_lens") is not None:
-        for name in ("lens", "sad"):
+        for name, label in (("lens", "LENS diagonal"), ("lens_own_matcher", f"LENS {results['route_map_kind']} map's own"),
+                            ("sad", "SAD diagonal")):
             rr = results[f"route_recall1_{name}"]
-            rows.append((f"route Recall@1 {name.upper()}", "  ".join(f"L{k} {v:.3f}" for k, v in rr.items()),
+            rows.append((f"route Recall@1 {label}", "  ".join(f"L{k} {v:.3f}" for k, v in rr.items()),
                          f"tolerance ±{results['route_recall1_tolerance']}, chance {results['route_chance_recall1']:.3f}"))
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{a:<{width}}  {b:<22}  {c}" for a, b, c in rows)
@@ -215,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     print(_table(results))
     if args.json:
         keys = ("frontend_events_per_s", "chip_realtime_factor", "input_events_per_s", "route_generation_s",
-                "route_recall1_lens", "route_recall1_sad", "route_chance_recall1")
+                "route_recall1_lens", "route_recall1_lens_own_matcher", "route_map_kind", "route_recall1_sad",
+                "route_chance_recall1")
         print(json.dumps({k: results[k] for k in keys if k in results}))
     return 0
 
