@@ -43,6 +43,9 @@ def cmd_train(a) -> int:
     from lensd import dataset, mapfile, pipeline
     from lensd.network import TrainConfig
 
+    if a.model != "stdp" and a.features != "auto":
+        print(f"note: --features sets the STDP network's feature layer; the {a.model} map ignores it "
+              "(--model stdp for the paper's network)", file=sys.stderr)
     frames = dataset.load_frames(a.reference, a.csv)
     pre = None
     scale = 1.0 / 255.0  # PNG event frames are 8-bit

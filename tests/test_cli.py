@@ -54,6 +54,12 @@ def test_train_default_is_a_template_map_with_the_flexible_matcher(frames, tmp_p
     assert [l.name for l in m.chip.layers] == ["knee", "compress", "place"] and m.shape[2] == R
 
 
+def test_train_says_when_features_do_not_apply_to_the_map_kind(frames, tmp_path, capsys):
+    out = tmp_path / "t.lensmap"
+    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), "--features", "16", "--quiet"]) == 0
+    assert "--model stdp" in capsys.readouterr().err and mapfile.load(out).kind == "template"
+
+
 def _eval_args(frames, map_path, *extra):
     return ["eval", "--map", str(map_path), "--query", str(frames["qry"]), "--reference", str(frames["ref"]),
             "--ground-truth", str(frames["gt"]), *extra]
@@ -243,7 +249,7 @@ def test_map_import_with_reference_frames_calibrates_the_imported_map(tmp_path, 
 
 def test_train_with_auto_features_takes_as_many_as_fit(frames, tmp_path, capsys):
     out = tmp_path / "auto.lensmap"
-    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), "--epochs-feat", "4",
+    assert main(["train", "--reference", str(frames["ref"]), "--out", str(out), "--model", "stdp", "--epochs-feat", "4",
                  "--epochs-out", "8", "--quiet"]) == 0
     m = mapfile.load(out)
     assert m.shape[1] == 200  # few places: the 200-feature cap binds, not the chip
