@@ -210,6 +210,25 @@ class MapLoader:
         self.inbox.put(MapCandidate("remote", data=data, reply=reply))
         return True
 
+    def offer_install(self, tmp: Path, final: Path, load: bool, reply: queue.Queue) -> None:
+        """A taught map written at ``tmp``: rename it to ``final`` and (``load``) load it, on
+        the loader thread, so that the watcher does not offer the same file a second time.
+        ``reply`` gets the map event body, or ``{"event": "written"}`` without ``load``."""
+        self.inbox.put(("install", tmp, final, load, reply))
+
+    def _install(self, tmp: Path, final: Path, load: bool, reply: queue.Queue) -> None:
+        try:
+            os.replace(tmp, final)
+            st = final.stat()
+        except OSError as e:
+            reply.put({"event": "rejected", "reason": f"cannot install {final}: {e.strerror or e}"})
+            return
+        self.watcher._seen[final] = (st.st_size, st.st_mtime_ns)
+        if load:
+            self._handle(MapCandidate(str(final), path=final, reply=reply))
+        else:
+            reply.put({"event": "written", "reason": None})
+
     def rescan(self, directory: Path) -> None:
         """SIGHUP: watch ``directory`` (perhaps new) and offer its newest map again."""
         self.inbox.put(("rescan", directory))
@@ -235,7 +254,9 @@ class MapLoader:
                 item = self.inbox.get(timeout=max(0.01, min(0.2, t_poll + poll_s - time.monotonic())))
             except queue.Empty:
                 item = None
-            if isinstance(item, tuple):  # ("rescan", directory)
+            if isinstance(item, tuple) and item[0] == "install":  # a taught map (teacher.py)
+                self._install(*item[1:])
+            elif isinstance(item, tuple):  # ("rescan", directory)
                 self.watcher = MapWatcher(item[1])
                 for p in self.watcher.prime()[:1]:
                     self._handle(MapCandidate(str(p), path=p))
@@ -294,6 +315,12 @@ class Daemon:
         self._t_status = 0.0
         self._inputs_mark = 0  # device input events counted up to the last closed bin
         self._rate_snap = (self.t_start, 0, 0, 0)  # (time, bins, inputs, spikes) at the last status
+        self.teacher = None  # map/teach (lensd/teacher.py), with map.allow_teach
+        if cfg.map.allow_teach:
+            from lensd.teacher import Teacher
+
+            self.teacher = Teacher(self)
+            self.outputs.append(self.teacher)
 
     @property
     def loaded(self) -> LoadedMap | None:
@@ -322,9 +349,9 @@ class Daemon:
                 self._error(f"output {out.name}: {type(e).__name__}: {describe(e, 200)}", output=out.name)
 
     def _publish_map_event(self, event: str, origin: str, map_id: str | None, reason: str | None,
-                           swap_ms: float | None, summary: dict | None = None) -> dict:
+                           swap_ms: float | None, summary: dict | None = None, **extra: Any) -> dict:
         body = protocol.map_event_body(event=event, origin=origin, map_id=map_id, reason=reason, swap_ms=swap_ms,
-                                       **({"map": summary} if summary else {}))
+                                       **({"map": summary} if summary else {}), **extra)
         self._safe_put(getattr(self, "pub_map_event", None), body)
         return body
 
@@ -389,6 +416,24 @@ class Daemon:
         if self.bus is not None:
             self._publish_status()
 
+    def _refuse_a_taken_robot_id(self, b) -> None:
+        """A second daemon under one robot id would interleave its messages with the first's
+        on the same keys: ask the bus (liveliness) before declaring anything, and refuse."""
+        from lensd.bus import BusError
+
+        key = b.key(protocol.KEY_ALIVE)
+        try:
+            taken = b.alive_tokens(key, timeout=1.0)
+        except BusError as e:
+            log.warning("could not check whether the robot id is taken", robot_id=self.cfg.robot_id, error=describe(e))
+            return
+        if taken:
+            b.close()
+            self.bus = None
+            raise ConfigError(f"robot id {self.cfg.robot_id!r} is already on the bus ({key} is alive): another lensd "
+                              "runs under it; give this one its own (--robot-id, or robot_id in the configuration)",
+                              key="robot_id", value=self.cfg.robot_id)
+
     def _open_bus(self) -> None:
         from lensd.bus import Bus, QueryError
 
@@ -397,6 +442,7 @@ class Daemon:
         biggest = self.cfg.map.max_bytes if self.cfg.map.allow_remote_load else 0
         self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id, max_message_bytes=max(biggest, 1 << 20) + (1 << 16))
         b = self.bus
+        self._refuse_a_taken_robot_id(b)
         # express: a place message goes out at once, not batched with what follows
         self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
@@ -434,6 +480,8 @@ class Daemon:
         b.queryable(protocol.KEY_MAP, on_map)
         if self.cfg.map.allow_remote_load:
             b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
+        if self.teacher is not None:  # positions CSV as the payload of a stop
+            b.queryable(protocol.KEY_MAP_TEACH, self.teacher.on_query, max_payload=self.cfg.map.max_bytes)
         self.token = b.liveliness_token()
 
     # -- maps ------------------------------------------------------------------------------

@@ -4,12 +4,14 @@ Everything here works on arrays; the command line, the benchmarks and the daemon
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
 from lensd import chip as chipmod
-from lensd import matching, models
+from lensd import matching, models, network
+from lensd.errors import DataError
 from lensd.mapfile import Place, PlaceMap, Preprocessing
 from lensd.network import TrainConfig, infer, train
 
@@ -53,6 +55,7 @@ def store_calibration(m: PlaceMap, r: np.ndarray, prefix: str = "") -> None:
         m.calibration[prefix + "place_std"] = np.maximum(r.std(axis=0), 1e-3).astype(np.float32)
     if len(r) == r.shape[1]:  # one bin per place: the traverse the map was made from
         m.calibration[prefix + "place_activity"] = r.sum(axis=1).astype(np.float32)
+    m.training["calibration_bins"] = int(len(r))
 
 
 def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, bin_us: int = 1_000_000) -> np.ndarray:
@@ -162,3 +165,194 @@ def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matche
         aligned = truth[length - 1 :, length - 1 :]
     ev = metrics.evaluate(seq, aligned) if ns is None else metrics.evaluate(seq, aligned, ns=ns)
     return ev, seq, aligned
+
+
+# --- extending a map with new places ----------------------------------------------------------
+
+class ExtendError(DataError):
+    """A map cannot be extended as asked (does not fit, wrong input size, unknown kind)."""
+
+
+def max_places(inputs: int, features: int, preprocessing=None, upper: int = 1 << 16) -> int:
+    """The most place neurons a network with this input and feature layer can have on
+    Speck2f (0 if none): the fit check is monotone in places, so a bisection finds it."""
+    fits = lambda p: chipmod.check_network_fit(inputs, features, p, preprocessing).fits  # noqa: E731
+    if not fits(1):
+        return 0
+    lo, hi = 1, 2
+    while hi <= upper and fits(hi):
+        lo, hi = hi, hi * 2
+    hi = min(hi, upper + 1)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    return lo
+
+
+def map_kind(m: PlaceMap) -> str:
+    """The kind of network a map holds ("stdp": LENS's STDP features + delta-rule places).
+    Other kinds register an extender in :data:`EXTENDERS` under their name."""
+    return str(getattr(m, "kind", None) or m.training.get("kind") or "stdp")
+
+
+def _pooled(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and spread over n0 earlier bins (given by their mean/std) plus the rows of r."""
+    n1 = len(r)
+    m0, s0 = mean0.astype(np.float64), std0.astype(np.float64)
+    mean = (n0 * m0 + r.sum(axis=0)) / (n0 + n1)
+    var = (n0 * (s0 ** 2 + m0 ** 2) + (r ** 2).sum(axis=0)) / (n0 + n1) - mean ** 2
+    return mean, np.sqrt(np.maximum(var, 0.0))
+
+
+def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, earlier, progress):
+    c = np.asarray(new_counts, dtype=np.float64)
+    _, n_feat, n_old = m.shape
+    n_new = len(c)
+    kept = {f.name for f in dataclasses.fields(TrainConfig)}
+    cfg = TrainConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in m.training.items() if k in kept})
+    cfg = dataclasses.replace(cfg, features=n_feat, seed=int(cfg.seed) + n_old)
+    net = m.network
+    x = c * net.input_scale
+    f = network.feature_response(net.w_feat.astype(np.float64), x)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    w_new, thr_new = network.train_output_layer(f, cfg, rng, network._rates(cfg.rate_feat, n_feat), progress)
+    t_train = time.perf_counter() - t0
+    # the chip's place layer keeps its weight step and its one threshold: the old rows stay
+    # bit-identical and the new ones are quantised on the same scale
+    ch = m.chip
+    q = np.rint(w_new / ch.scale_out)
+    clipped = int(np.count_nonzero(np.abs(q) > 127))
+    q_new = np.clip(q, *chipmod.INT8).astype(np.int8)
+    thr_val = int(np.median(ch.thr_out)) if len(ch.thr_out) else 1
+    new_net = network.LensNetwork(
+        w_feat=net.w_feat, w_out=np.vstack([net.w_out, w_new.astype(np.float32)]),
+        thr_feat=net.thr_feat, thr_out=np.concatenate([net.thr_out, thr_new.astype(np.float32)]),
+        input_scale=net.input_scale)
+    new_chip = dataclasses.replace(
+        ch, w_out=np.vstack([ch.w_out, q_new]),
+        thr_out=np.concatenate([ch.thr_out, np.full(n_new, thr_val, dtype=ch.thr_out.dtype)]))
+    n_cal = int(m.training.get("calibration_bins") or m.training.get("places") or n_old)
+    out = PlaceMap(
+        network=new_net, chip=new_chip, preprocessing=m.preprocessing, places=list(m.places) + list(places),
+        matching=dict(m.matching), calibration={},
+        training={**m.training, "places": n_old + n_new,
+                  "extended": list(m.training.get("extended", []))[-31:] + [
+                      {"from_map": m.map_id, "old_places": n_old, "new_places": n_new,
+                       "train_seconds": round(t_train, 3), "clipped_weights": clipped}]},
+        source=m.source)
+    window = int(m.matching.get("sequence_length", 10)) if isinstance(m.matching.get("sequence_length"), int) else 10
+    n_cal_new = n_new
+    old = None
+    if earlier is not None:
+        # the new place neurons alone on the earlier traverse(s): the layers are feed-forward
+        # and place neurons independent, so this is exactly their part of the whole network
+        only_new = PlaceMap(network=dataclasses.replace(new_net, w_out=new_net.w_out[n_old:], thr_out=new_net.thr_out[n_old:]),
+                            chip=dataclasses.replace(new_chip, w_out=new_chip.w_out[n_old:], thr_out=new_chip.thr_out[n_old:]),
+                            preprocessing=m.preprocessing, places=list(places))
+        old = earlier(only_new)
+    for numerics, prefix in (("chip", ""), ("float", "float_")):
+        mean0, std0 = m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std")
+        if mean0 is None or std0 is None:
+            continue
+        if numerics == "chip" and calibration is not None:
+            r, bin_places = calibration(out)
+            r = np.asarray(r, dtype=np.float64)
+            n_cal_new = len(r)
+        else:
+            r, bin_places = responses(out, c, numerics), np.arange(n_new)
+        if old is not None:  # the earlier traverse itself: exact statistics for the new places too
+            prior = np.asarray(old[numerics], dtype=np.float64)
+            mu_old, sd_old = _pooled(mean0, std0, n_cal, r[:, :n_old])
+            both = np.vstack([prior, r[:, n_old:]])
+            mu, sd = np.concatenate([mu_old, both.mean(axis=0)]), np.concatenate([sd_old, both.std(axis=0)])
+        else:
+            mu, sd = extended_calibration(mean0, std0, n_cal, r, n_old, np.asarray(bin_places), window)
+        out.calibration[prefix + "place_mean"] = mu.astype(np.float32)
+        out.calibration[prefix + "place_std"] = np.maximum(sd, 1e-3).astype(np.float32)
+        act0 = m.calibration.get(prefix + "place_activity")
+        if act0 is not None:  # the place layer's spike total per map bin (flexible matcher's gate)
+            one_per_place = numerics == "float" or calibration is None  # r is then one row per new place
+            per_place = r if one_per_place else responses(out, c, numerics)
+            # old bins: their stored totals, scaled by what the new neurons add on the new drive
+            grow = float(r.sum() / max(r[:, :n_old].sum(), 1e-9))
+            out.calibration[prefix + "place_activity"] = np.concatenate(
+                [np.asarray(act0, dtype=np.float64) * grow, per_place.sum(axis=1)]).astype(np.float32)
+    out.training["calibration_bins"] = n_cal + n_cal_new
+    return out
+
+
+def extended_calibration(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.ndarray, n_old: int,
+                         bin_places: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Place response statistics of an extended map over the old and the new traverse.
+
+    Old places pool their stored statistics (``n0`` bins of the earlier traverse) with their
+    responses ``r[:, :n_old]`` on the new one: exact. A new place was never shown the earlier
+    traverse; its responses there are estimated by its responses on the new traverse's bins
+    *away from* itself (``bin_places``: the new place each bin lies in, -1 for none; away =
+    more than ``window`` places, the matcher's sequence length), which is what the earlier
+    traverse is to it: other places. Without that, its statistics come from a stretch where
+    it is itself a good part of the time, and it loses to the old places everywhere.
+    """
+    mu_old, sd_old = _pooled(mean0, std0, n0, r[:, :n_old])
+    new = r[:, n_old:]
+    j = np.arange(new.shape[1])
+    far = (bin_places[:, None] < 0) | (np.abs(bin_places[:, None] - j[None, :]) > window)
+    enough = far.sum(axis=0) >= 2
+    far = np.where(enough[None, :], far, True)  # too short to tell: all bins
+    k = far.sum(axis=0)
+    bg_mu = (new * far).sum(axis=0) / k
+    bg_sd = np.sqrt(np.maximum((new ** 2 * far).sum(axis=0) / k - bg_mu ** 2, 0.0))
+    mu_new, sd_new = _pooled(bg_mu, bg_sd, n0, new)
+    return np.concatenate([mu_old, mu_new]), np.concatenate([sd_old, sd_new])
+
+
+#: map kind -> extender(map, new_counts, places, calibration, earlier, progress) -> new map
+EXTENDERS = {"stdp": _extend_stdp}
+
+
+def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | None = None,
+               calibration=None, earlier=None, progress=None) -> PlaceMap:
+    """A new map: ``m``'s places (their weights bit-identical) followed by one new place per
+    row of ``new_counts`` (event counts per input per bin, as the map's front end makes
+    them). Only the new places' output neurons are trained; the feature layer, the chip's
+    weight scale and threshold stay. Refuses with :class:`ExtendError` (saying how many
+    places would fit) when the result does not fit on Speck2f.
+
+    ``calibration(new_map)`` may return the new map's chip responses (bins, P) on the new
+    traverse as the device sees it (e.g. :func:`lensd.chip.run_events` on its input events)
+    and the new place each bin lies in (-1: none); otherwise the frame path on
+    ``new_counts`` is used, one bin per new place (see :func:`extended_calibration`).
+    ``earlier(net)``, where the earlier traverse(s) the map was made from are at hand,
+    returns the responses of ``net`` (a map holding only the new place neurons) there,
+    ``{"chip": (bins, new), "float": (bins, new)}``: then the new places are calibrated
+    exactly on the old and the new traverse together (the old ones always are, from their
+    stored statistics), instead of estimating their statistics over the old one. Only the
+    new neurons run over the earlier traverse, so this costs a fraction of a calibration
+    of the whole map. Dispatches on
+    :func:`map_kind` through :data:`EXTENDERS`.
+    """
+    c = np.asarray(new_counts, dtype=np.float64)
+    n_inputs, n_feat, n_old = m.shape
+    if c.ndim != 2 or c.shape[1] != n_inputs:
+        raise ExtendError(f"new places need counts of shape (places, {n_inputs}), got {c.shape}")
+    if len(c) < 1:
+        raise ExtendError("no new places to add")
+    if not np.isfinite(c).all() or (c < 0).any():
+        raise ExtendError("new counts must be finite and non-negative")
+    total = n_old + len(c)
+    if not chipmod.check_network_fit(n_inputs, n_feat, total, m.preprocessing).fits:
+        most = max_places(n_inputs, n_feat, m.preprocessing)
+        raise ExtendError(
+            f"{n_old} + {len(c)} = {total} places do not fit on Speck2f with {n_feat} features: at most {most} "
+            f"places fit ({max(most - n_old, 0)} new); add fewer places (e.g. a larger place spacing) or retrain")
+    kind = map_kind(m)
+    ext = EXTENDERS.get(kind)
+    if ext is None:
+        raise ExtendError(f"maps of kind {kind!r} cannot be extended (know {', '.join(sorted(EXTENDERS))})")
+    if places is None:
+        places = [Place(n_old + i) for i in range(len(c))]
+    if len(places) != len(c):
+        raise ExtendError(f"{len(places)} places given for {len(c)} new count rows")
+    places = [Place(n_old + i, p.name, p.position) for i, p in enumerate(places)]
+    return ext(m, c, places, calibration, earlier, progress)
