@@ -105,6 +105,8 @@ def make_map(
         net = models.train_template(c)
         chip = models.quantize_chain(net, c)
         t_train = time.perf_counter() - t0
+        if progress:  # one shot: the templates are made all at once
+            progress(1, 1, "templates")
         training = {"model": "template", **net.params, "train_seconds": round(t_train, 4), "places": c.shape[0]}
     else:
         net = train(c, cfg, input_scale, progress)
@@ -307,8 +309,58 @@ def extended_calibration(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.nda
     return np.concatenate([mu_old, mu_new]), np.concatenate([sd_old, sd_new])
 
 
+def _extend_template(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, earlier, progress):
+    """Template maps: one new template row per new place (:func:`lensd.models.extend_places`:
+    same features and compression, the place layer's weight step and threshold kept, the
+    old rows bit-identical). Template places need no per-place statistics; what is
+    recalibrated is ``place_activity`` (the flexible matcher's gate): for the old map bins
+    their stored totals plus what the new neurons add there (exact where the earlier
+    traverse is at hand, ``earlier``; else scaled as the new neurons add on the new bins),
+    for the new bins the whole place layer's totals on them."""
+    c = np.asarray(new_counts, dtype=np.float64)
+    n_old, n_new = m.shape[2], len(c)
+    t0 = time.perf_counter()
+    net, chip = models.extend_places(m.network, m.chip, c)
+    t_train = time.perf_counter() - t0
+    fit = chipmod.check_chip_fit(chip, m.preprocessing)
+    if not fit.fits:
+        raise ExtendError(f"{n_old} + {n_new} places do not fit on Speck2f: {fit.describe()}")
+    if progress:
+        progress(1, 1, "templates")
+    out = PlaceMap(
+        network=net, chip=chip, preprocessing=m.preprocessing, places=list(m.places) + list(places),
+        matching=dict(m.matching), calibration={},
+        training={**m.training, "places": n_old + n_new,
+                  "extended": list(m.training.get("extended", []))[-31:] + [
+                      {"from_map": m.map_id, "old_places": n_old, "new_places": n_new,
+                       "train_seconds": round(t_train, 4)}]},
+        source=m.source)
+    old = None
+    if earlier is not None:
+        only_new = PlaceMap(network=models.ChainNetwork(net.kind, list(net.layers[:-1]) + [models.FloatLayer(
+            net.layers[-1].name, net.layers[-1].w[n_old:], net.layers[-1].thr[n_old:])], net.input_scale, dict(net.params)),
+            chip=chipmod.ChipNetwork.from_layers(list(chip.layers[:-1]) + [chipmod.ChipLayer(
+                chip.layers[-1].name, chip.layers[-1].w[n_old:], chip.layers[-1].thr[n_old:], chip.layers[-1].vmin,
+                chip.layers[-1].leak, chip.layers[-1].scale)]),
+            preprocessing=m.preprocessing, places=list(places))
+        old = earlier(only_new)
+    for numerics, prefix in (("chip", ""), ("float", "float_")):
+        act0 = m.calibration.get(prefix + "place_activity")
+        if act0 is None:
+            continue
+        r = responses(out, c, numerics)  # one row per new place
+        if old is not None and len(old[numerics]) == len(act0):
+            old_bins = np.asarray(act0, np.float64) + np.asarray(old[numerics], np.float64).sum(axis=1)
+        else:
+            grow = float(r.sum() / max(r[:, :n_old].sum(), 1e-9))
+            old_bins = np.asarray(act0, np.float64) * grow
+        out.calibration[prefix + "place_activity"] = np.concatenate([old_bins, r.sum(axis=1)]).astype(np.float32)
+    out.training["calibration_bins"] = int(m.training.get("calibration_bins") or n_old) + n_new
+    return out
+
+
 #: map kind -> extender(map, new_counts, places, calibration, earlier, progress) -> new map
-EXTENDERS = {"stdp": _extend_stdp}
+EXTENDERS = {"stdp": _extend_stdp, "template": _extend_template}
 
 
 def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | None = None,

@@ -306,3 +306,22 @@ def test_the_daemon_localises_with_a_template_map_on_the_software_speck(template
     recall = float(np.mean([truth[p["bin"], p["place"]] > 0 for p in ok]))
     print(f"daemon, template map, software Speck: Recall@1 {recall:.3f} over {len(ok)} bins (chance {5 / n_r:.3f})")
     assert recall > max(0.5, 3 * 5 / n_r), recall
+
+
+def test_a_template_map_extends_through_the_map_kind_extenders():
+    counts, m = _template_map(n=40)
+    old, new = counts[:30], counts[30:]
+    m30 = pipeline.make_map(old, model="template")
+    seen = []
+    ext = pipeline.extend_map(m30, new, progress=lambda d, t, w="": seen.append((d, t, w)))
+    assert ext.kind == "template" and ext.shape[2] == 40 and seen
+    np.testing.assert_array_equal(ext.chip.layers[-1].w[:30], m30.chip.layers[-1].w)
+    for a, b in zip(ext.chip.layers[:-1], m30.chip.layers[:-1]):
+        np.testing.assert_array_equal(a.w, b.w)
+    act = ext.calibration["place_activity"]
+    assert act.shape == (40,) and np.all(act > 0)
+    # the new places are found: their own frames pick them
+    resp = pipeline.responses(ext, new, "chip")
+    assert np.mean(pipeline.scores(ext, resp, "chip").argmax(axis=1) == np.arange(30, 40)) >= 0.9
+    back = mapfile.loads(mapfile.dumps(ext))
+    assert back.map_id == ext.map_id and len(back.training["extended"]) == 1
