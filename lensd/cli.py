@@ -176,6 +176,9 @@ def cmd_train(a) -> int:
         return _teach_cli().cmd_train_events(a)
     if not a.reference:
         raise UsageError("train needs --reference DIR (frames) or --events FILE (a recording)")
+    if a.model != "stdp" and a.features != "auto":
+        print(f"note: --features sets the STDP network's feature layer; the {a.model} map ignores it "
+              "(--model stdp for the paper's network)", file=sys.stderr)
     progress = Progress(False if a.quiet else None)
     progress.stage(1, 3, f"loading frames from {a.reference}")
     frames = dataset.load_frames(a.reference, a.csv)
@@ -1021,8 +1024,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="side of the input grid, in pixels, for frames larger than it")
     t.add_argument("--sequence-length", type=_int_at_least(1), default=10, metavar="PLACES",
                    help="matcher sequence length stored in the map, in places (bins)")
-    t.add_argument("--model", choices=("stdp", "template"), default="stdp",
-                   help="map kind: the paper's STDP network, or fixed knee features with one-shot place templates")
+    t.add_argument("--model", choices=("stdp", "template"), default="template",  # lensd.models.DEFAULT_KIND
+                   help="map kind: fixed knee features with one-shot place templates (default), "
+                        "or the paper's STDP network")
     t.add_argument("--out", required=True, metavar="MAP", type=_out_file,
                    help="the .lensmap to write (its directory must exist)")
     t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
