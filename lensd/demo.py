@@ -80,15 +80,11 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
     from (v2: features as many as fit; v3: the map kind in the name), so a cache of another
     kind is rebuilt, never reused.
     """
-    d = (directory or cache_dir()) / f"demo-v3-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
-    mp, qp, old = d / "demo.lensmap", d / "query_events.npy", d / "query_events.npz"
-    if mp.is_file() and (qp.is_file() or old.is_file()):
+    mp, qp = _cache_paths(seconds, seed, directory)
+    d = mp.parent
+    if mp.is_file() and qp.is_file():
         try:
             mapfile.load(mp)
-            if not qp.is_file():
-                f = open_events(old)
-                write_events_npy(qp, f.chunks(), n=f.n_events)
-                old.unlink()
             open_events(qp)  # the header at least is sound
             return mp, qp
         except (mapfile.MapError, EventError):
@@ -102,5 +98,9 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
 
 def is_cached(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> bool:
     """Whether :func:`demo_assets` would return at once (nothing to build)."""
-    d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"
-    return (d / "demo.lensmap").is_file() and (d / "query_events.npz").is_file()
+    return all(p.is_file() for p in _cache_paths(seconds, seed, directory))
+
+
+def _cache_paths(seconds: float, seed: int, directory: Path | None) -> tuple[Path, Path]:
+    d = (directory or cache_dir()) / f"demo-v3-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
+    return d / "demo.lensmap", d / "query_events.npy"

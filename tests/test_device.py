@@ -216,20 +216,20 @@ def test_frame_source_draws_each_bin_the_same_whatever_the_windows():
     assert np.all(np.abs(per - 1000 * f.mean(axis=0)) < 120)  # the rate code: p(spike) = intensity
 
 
-def test_the_demo_cache_streams_and_an_old_npz_cache_is_converted(tmp_path):
-    from lensd import demo, mapfile
-    from lensd.events import read_events, write_events_npz
+def test_the_demo_cache_is_a_streamable_npy_named_by_map_kind(tmp_path):
+    from lensd import demo, mapfile, models
+    from lensd.events import read_events, write_events_npy
 
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing)
-    d = tmp_path / "demo-v2-0-90s"
+    d = tmp_path / f"demo-v3-{models.DEFAULT_KIND}-0-90s"  # a cache of another kind has another name
     d.mkdir()
     mapfile.save(m, d / "demo.lensmap")
-    write_events_npz(d / "query_events.npz", ev)  # what an earlier version cached
+    write_events_npy(d / "query_events.npy", ev)
     mp, qp = demo.demo_assets(directory=tmp_path)
-    assert qp.suffix == ".npy" and not (d / "query_events.npz").exists()
+    assert (mp, qp) == (d / "demo.lensmap", d / "query_events.npy")  # used as is, not rebuilt
     assert np.array_equal(read_events(qp), ev)
-    assert demo.demo_assets(directory=tmp_path) == (mp, qp)  # the converted cache is used as is
+    assert np.array_equal(np.load(qp, mmap_mode="r"), ev)  # plain .npy: memory-mapped, streamed
 
 
 def test_a_device_that_fell_behind_catches_up_in_bounded_reads():
