@@ -276,10 +276,12 @@ class ExtendError(DataError):
     """A map cannot be extended as asked (does not fit, wrong input size, unknown kind)."""
 
 
-def max_places(inputs: int, features: int, preprocessing=None, upper: int = 1 << 16) -> int:
+def max_places(inputs: int, features: int, preprocessing=None, upper: int = 1 << 16, fits=None) -> int:
     """The most place neurons a network with this input and feature layer can have on
-    Speck2f (0 if none): the fit check is monotone in places, so a bisection finds it."""
-    fits = lambda p: chipmod.check_network_fit(inputs, features, p, preprocessing).fits  # noqa: E731
+    Speck2f (0 if none): the fit check is monotone in places, so a bisection finds it.
+    ``fits(places) -> bool`` replaces the two-layer LENS check (e.g. :func:`chain_fits`)."""
+    if fits is None:
+        fits = lambda p: chipmod.check_network_fit(inputs, features, p, preprocessing).fits  # noqa: E731
     if not fits(1):
         return 0
     lo, hi = 1, 2
@@ -290,6 +292,18 @@ def max_places(inputs: int, features: int, preprocessing=None, upper: int = 1 <<
         mid = (lo + hi) // 2
         lo, hi = (mid, hi) if fits(mid) else (lo, mid)
     return lo
+
+
+def place_fit(m: PlaceMap, places: int):
+    """The fit report of ``m``'s network with its place layer grown (or shrunk) to
+    ``places`` neurons, every other layer as it is: the LENS two-layer check for the paper's
+    kind, the chain's own layers (:func:`lensd.chip.chain_layer_specs`) for a chain kind."""
+    if not isinstance(m.network, models.ChainNetwork):
+        n_inputs, n_feat, _ = m.shape
+        return chipmod.check_network_fit(n_inputs, n_feat, places, m.preprocessing)
+    specs = chipmod.chain_layer_specs(m.chip, m.preprocessing)
+    specs[-1] = dataclasses.replace(specs[-1], f=int(places))
+    return chipmod.check_fit(specs)
 
 
 def map_kind(m: PlaceMap) -> str:
@@ -410,8 +424,78 @@ def extended_calibration(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.nda
     return np.concatenate([mu_old, mu_new]), np.concatenate([sd_old, sd_new])
 
 
+def _only_places(m: PlaceMap, lo: int, places: list[Place]) -> PlaceMap:
+    """A map holding only place neurons ``lo:`` of chain map ``m`` (the place layer's
+    neurons are independent and the chain feed-forward, so their responses are exactly
+    their part of the whole map's)."""
+    net, ch = m.network, m.chip
+    fl = net.layers[-1]
+    cl = ch.layers[-1]
+    net2 = models.ChainNetwork(net.kind, list(net.layers[:-1]) + [models.FloatLayer(fl.name, fl.w[lo:], fl.thr[lo:])],
+                               net.input_scale, dict(net.params))
+    ch2 = chipmod.ChipNetwork.from_layers(list(ch.layers[:-1]) + [dataclasses.replace(cl, w=cl.w[lo:], thr=cl.thr[lo:])])
+    return PlaceMap(network=net2, chip=ch2, preprocessing=m.preprocessing, places=list(places))
+
+
+def _extend_template(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, earlier, progress):
+    """Template maps: each new place's template appended (:func:`lensd.models.extend_places`:
+    the map's feature layers and compression strength, the place layer's weight scale and
+    threshold), the old rows untouched. Template places need no per-neuron statistics;
+    what is recalibrated is ``place_activity``, the place layer's total in each map bin (the
+    flexible matcher's gate, :func:`lensd.matching.activity_gate`), which the new neurons
+    raise everywhere: on the new bins it is measured (the device's own bins via
+    ``calibration`` where they are one per place, else the frame path), on the old bins the
+    new neurons' responses over the earlier traverse are added where it is at hand
+    (``earlier``: exact), else the old totals are scaled by how much the new neurons add on
+    the new drive's bins (estimated)."""
+    c = np.asarray(new_counts, dtype=np.float64)
+    _, _, n_old = m.shape
+    n_new = len(c)
+    t0 = time.perf_counter()
+    net, chip = models.extend_places(m.network, m.chip, c)
+    t_train = time.perf_counter() - t0
+    if progress is not None:
+        progress(1, 1, "place")
+    last = chip.layers[-1]
+    w_new = np.asarray(net.layers[-1].w[n_old:], np.float64)
+    clipped = int(np.count_nonzero(np.abs(np.rint(w_new / last.scale)) > 127))
+    out = PlaceMap(
+        network=net, chip=chip, preprocessing=m.preprocessing, places=list(m.places) + list(places),
+        matching=dict(m.matching), calibration={},
+        training={**m.training, "places": n_old + n_new,
+                  "extended": list(m.training.get("extended", []))[-31:] + [
+                      {"from_map": m.map_id, "old_places": n_old, "new_places": n_new,
+                       "train_seconds": round(t_train, 4), "clipped_weights": clipped}]},
+        source=m.source)
+    old = earlier(_only_places(out, n_old, places)) if earlier is not None else None
+    n_cal = int(m.training.get("calibration_bins") or n_old)
+    exact = False
+    for numerics, prefix in (("chip", ""), ("float", "float_")):
+        act0 = m.calibration.get(prefix + "place_activity")
+        if act0 is None or len(act0) != n_old:
+            continue
+        r = None
+        if numerics == "chip" and calibration is not None:
+            r = np.asarray(calibration(out)[0], dtype=np.float64)
+            if len(r) != n_new:  # the device's bins are not the places (distance places)
+                r = None
+        if r is None:
+            r = responses(out, c, numerics)  # one row per new place
+        if old is not None and len(old[numerics]) == n_old:  # the earlier traverse, one bin per old place
+            add = np.asarray(old[numerics], dtype=np.float64).sum(axis=1)
+            act_old = np.asarray(act0, dtype=np.float64) + add
+            exact = True
+        else:
+            grow = float(r.sum() / max(r[:, :n_old].sum(), 1e-9))
+            act_old = np.asarray(act0, dtype=np.float64) * grow
+        out.calibration[prefix + "place_activity"] = np.concatenate([act_old, r.sum(axis=1)]).astype(np.float32)
+    out.training["calibration_bins"] = n_cal + n_new
+    out.training["extended"][-1]["old_activity"] = "measured" if exact else "estimated"
+    return out
+
+
 #: map kind -> extender(map, new_counts, places, calibration, earlier, progress) -> new map
-EXTENDERS = {"stdp": _extend_stdp}
+EXTENDERS = {"stdp": _extend_stdp, "template": _extend_template}
 
 
 def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | None = None,
@@ -444,10 +528,11 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     if not np.isfinite(c).all() or (c < 0).any():
         raise ExtendError("new counts must be finite and non-negative")
     total = n_old + len(c)
-    if not chipmod.check_network_fit(n_inputs, n_feat, total, m.preprocessing).fits:
-        most = max_places(n_inputs, n_feat, m.preprocessing)
+    if not place_fit(m, total).fits:
+        most = max_places(n_inputs, n_feat, m.preprocessing, fits=lambda p: place_fit(m, p).fits)
+        feat = f"{n_feat} features" if map_kind(m) == "stdp" else f"this {map_kind(m)} map's {n_feat}-input place layer"
         raise ExtendError(
-            f"{n_old} + {len(c)} = {total} places do not fit on Speck2f with {n_feat} features: at most {most} "
+            f"{n_old} + {len(c)} = {total} places do not fit on Speck2f with {feat}: at most {most} "
             f"places fit ({max(most - n_old, 0)} new); add fewer places (e.g. a larger place spacing) or retrain")
     kind = map_kind(m)
     ext = EXTENDERS.get(kind)
