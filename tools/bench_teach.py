@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Benchmark map extension (teach and repeat): teach the first part of a route, extend with the rest.
 
-    python tools/bench_teach.py [--data DIR] [--seeds N] [--split F] [--json] [--skip-brisbane]
+    python tools/bench_teach.py [--data DIR] [--seeds N] [--split F] [--model stdp|template|both]
+                                [--json] [--skip-brisbane]
 
 For each route, per seed:
 
@@ -17,8 +18,11 @@ Queries are split by where they truly are: *old* queries have their true referen
 among the first part's places, *new* ones among the rest. Reported: Recall@1 of *part* and
 *extended* on old queries (the change extension causes there), of *full* and *extended* on
 new queries (extension against a full retrain), and the wall time of the full retrain
-against the extension (and of the network training alone within each). Online matcher,
-chip numerics.
+against the extension (and of the network training alone within each). Each map's own
+online matcher (:func:`lensd.matching.matcher_for_map`: the diagonal one for ``stdp``, the
+flexible one gated by the map's ``place_activity`` for ``template``), chip numerics.
+``--model``: the map kind (``both``, the default, runs each; ``template`` is
+deterministic, so it runs one seed).
 
 Routes: the synthetic route (``lensd.synth``, default 180 s, seed 0; events through the
 software Speck front end and chip, places every 1 s; tolerance ±2 places) and Brisbane
@@ -39,7 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from lensd import metrics, pipeline, synth, teach  # noqa: E402
+from lensd import matching, metrics, pipeline, synth, teach  # noqa: E402
 from lensd.events import slice_time  # noqa: E402
 from lensd.mapfile import Place, Preprocessing  # noqa: E402
 from lensd.network import TrainConfig  # noqa: E402
@@ -49,7 +53,7 @@ DEFAULT_DATA = ROOT.parent / "shared" / "data"
 
 def recall1(m, resp, truth, length, rows):
     single = pipeline.scores(m, resp, "chip")
-    seq = pipeline.sequence_scores(single, length, "online")
+    seq = pipeline.sequence_scores(single, length, matching.matcher_for_map(m, length=length), resp.sum(axis=1))
     best = seq.argmax(axis=1)
     ok = truth[np.arange(len(best)), best]
     sel = rows.copy()
@@ -64,7 +68,7 @@ def split_rows(gt, n_old):
     return has & (first < n_old), has & (first >= n_old)
 
 
-def synthetic(seeds, split, seconds):
+def synthetic(seeds, split, seconds, model="stdp"):
     pair = synth.generate_route(synth.RouteConfig(seed=0, duration_s=seconds))
     ref, qry = pair.reference, pair.query
     n = ref.n_places
@@ -79,24 +83,34 @@ def synthetic(seeds, split, seconds):
     for seed in range(seeds):
         cfg = TrainConfig(seed=seed)
         t0 = time.perf_counter()
-        full, _ = teach.build_map(ref.events, pre=pre, sequence_length=length, cfg=cfg)
+        full, _ = teach.build_map(ref.events, pre=pre, sequence_length=length, cfg=cfg, model=model)
         t_full = time.perf_counter() - t0
         part, _ = teach.build_map(np.array(slice_time(ref.events, 0, cut)), pre=pre, sequence_length=length, cfg=cfg,
-                                  features=full.shape[1])
+                                  model=model, **({"features": full.shape[1]} if model == "stdp" else {}))
         rest = np.array(slice_time(ref.events, cut, 1 << 62))
         t0 = time.perf_counter()
         ext, _ = teach.extend(part, rest, earlier=[np.array(slice_time(ref.events, 0, cut))])
         t_ext = time.perf_counter() - t0
         est, _ = teach.extend(part, rest, earlier=None)
-        assert np.array_equal(ext.chip.w_out[:n_old], part.chip.w_out)
+        old_rows_intact(part, ext)
         maps = (("full", full), ("part", part), ("ext", ext), ("est", est))
         r = {name: q_drive.chip_responses(m) for name, m in maps}
         out.append(figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext))
     return summarise("synthetic", out, n, n_old, length, "±2 places", int(old_rows.sum()), int(new_rows.sum()),
-                     f"{full.shape[0]}-{full.shape[1]}-{n}")
+                     shape_of(full), model)
 
 
-def brisbane(data_dir, seeds, split):
+def old_rows_intact(part, ext):
+    """Every layer of ``ext`` starts with ``part``'s rows, bit for bit."""
+    for a, b in zip(part.chip.layers, ext.chip.layers):
+        assert np.array_equal(b.w[: len(a.w)], a.w) and np.array_equal(b.thr[: len(a.thr)], a.thr), a.name
+
+
+def shape_of(m):
+    return "-".join([str(m.chip.layers[0].w.shape[1])] + [str(l.w.shape[0]) for l in m.chip.layers])
+
+
+def brisbane(data_dir, seeds, split, model="stdp"):
     sys.path.insert(0, str(ROOT / "tools"))
     from bench_brisbane import load_brisbane
 
@@ -110,21 +124,22 @@ def brisbane(data_dir, seeds, split):
     for seed in range(seeds):
         cfg = TrainConfig(features=63, seed=seed)
         t0 = time.perf_counter()
-        full = pipeline.make_map(data.reference, cfg, input_scale=1.0 / 255.0, sequence_length=length)
+        full = pipeline.make_map(data.reference, cfg, input_scale=1.0 / 255.0, sequence_length=length, model=model)
         t_full = time.perf_counter() - t0
-        part = pipeline.make_map(data.reference[:n_old], cfg, input_scale=1.0 / 255.0, sequence_length=length)
+        part = pipeline.make_map(data.reference[:n_old], cfg, input_scale=1.0 / 255.0, sequence_length=length,
+                                 model=model)
         old = data.reference[:n_old]
         t0 = time.perf_counter()
         ext = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)],
                                   earlier=lambda new, old=old: {k: pipeline.responses(new, old, k) for k in ("chip", "float")})
         t_ext = time.perf_counter() - t0
         est = pipeline.extend_map(part, data.reference[n_old:], places=[Place(0) for _ in range(n - n_old)])
-        assert np.array_equal(ext.chip.w_out[:n_old], part.chip.w_out)
+        old_rows_intact(part, ext)
         maps = (("full", full), ("part", part), ("ext", ext), ("est", est))
         r = {name: pipeline.responses(m, data.query, "chip") for name, m in maps}
         out.append(figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext))
     return summarise("Brisbane sunset2 -> sunset1", out, n, n_old, length, "±3 places (strict)",
-                     int(old_rows.sum()), int(new_rows.sum()), f"49-63-{n}")
+                     int(old_rows.sum()), int(new_rows.sum()), shape_of(full), model)
 
 
 def figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext):
@@ -144,10 +159,10 @@ def figures(maps, r, truth, length, old_rows, new_rows, n_old, t_full, t_ext):
     }
 
 
-def summarise(name, runs, n, n_old, length, tol, q_old, q_new, shape):
+def summarise(name, runs, n, n_old, length, tol, q_old, q_new, shape, model="stdp"):
     keys = runs[0].keys()
     mean = {k: float(np.mean([r[k] for r in runs])) for k in keys}
-    return {"route": name, "shape": shape, "places": n, "old_places": n_old, "new_places": n - n_old,
+    return {"route": name, "model": model, "shape": shape, "places": n, "old_places": n_old, "new_places": n - n_old,
             "queries_old": q_old, "queries_new": q_new, "sequence_length": length, "tolerance": tol,
             "seeds": len(runs), "mean": mean, "runs": runs,
             "old_change": mean["old_ext"] - mean["old_part"], "new_vs_full": mean["new_ext"] - mean["new_full"],
@@ -160,22 +175,25 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--split", type=float, default=0.5)
     ap.add_argument("--seconds", type=float, default=180.0, help="synthetic route length")
+    ap.add_argument("--model", choices=("stdp", "template", "both"), default="both", help="map kind(s) to run")
     ap.add_argument("--skip-brisbane", action="store_true")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    results = [synthetic(a.seeds, a.split, a.seconds)]
+    kinds = ("stdp", "template") if a.model == "both" else (a.model,)
+    seeds = {k: (1 if k == "template" else a.seeds) for k in kinds}  # templates are deterministic
+    results = [synthetic(seeds[k], a.split, a.seconds, k) for k in kinds]
     if a.skip_brisbane:
         pass
     elif (a.data / "brisbane-event-vpr").is_dir():
-        results.append(brisbane(a.data, a.seeds, a.split))
+        results += [brisbane(a.data, seeds[k], a.split, k) for k in kinds]
     else:
         print(f"(Brisbane skipped: {a.data / 'brisbane-event-vpr'} not found)")
-    print("| route | map | L | recalibration | old places: part -> extended (change) | new places: full retrain vs "
+    print("| route | kind | map | L | recalibration | old places: part -> extended (change) | new places: full retrain vs "
           "extended (diff) | full retrain s (training) | extend s (training) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         m = r["mean"]
-        head = f"| {r['route']} ({r['old_places']} + {r['new_places']} places, {r['seeds']} seeds) | {r['shape']} | {r['sequence_length']} "
+        head = f"| {r['route']} ({r['old_places']} + {r['new_places']} places, {r['seeds']} seeds) | {r['model']} | {r['shape']} | {r['sequence_length']} "
         print(f"{head}| on both drives | {m['old_part']:.3f} -> {m['old_ext']:.3f} ({r['old_change']:+.3f}) | "
               f"{m['new_full']:.3f} vs {m['new_ext']:.3f} ({r['new_vs_full']:+.3f}) | {m['full_s']:.2f} ({m['full_train_s']:.2f}) | "
               f"{m['extend_s']:.2f} ({m['extend_train_s']:.3f}) |")
