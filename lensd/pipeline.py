@@ -494,6 +494,29 @@ def _extend_template(m: PlaceMap, new_counts: np.ndarray, places: list[Place], c
     return out
 
 
+def old_rows_unchanged(old: PlaceMap, new: PlaceMap) -> bool:
+    """Whether every layer of ``new`` (chip integers and float weights) starts with ``old``'s
+    rows bit for bit: what extending promises the old places."""
+    def same(a, b):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.dtype == b.dtype and a.shape[1:] == b.shape[1:] and np.array_equal(b[: len(a)], a)
+
+    if len(old.chip.layers) != len(new.chip.layers):
+        return False
+    for a, b in zip(old.chip.layers, new.chip.layers):
+        if not (same(a.w, b.w) and same(a.thr, b.thr) and a.scale == b.scale and a.vmin == b.vmin and a.leak == b.leak):
+            return False
+    if isinstance(old.network, models.ChainNetwork):
+        if not isinstance(new.network, models.ChainNetwork) or new.network.params != old.network.params:
+            return False
+        pairs = [(a.w, b.w) for a, b in zip(old.network.layers, new.network.layers)] + \
+                [(a.thr, b.thr) for a, b in zip(old.network.layers, new.network.layers)]
+    else:
+        pairs = [(old.network.w_feat, new.network.w_feat), (old.network.w_out, new.network.w_out),
+                 (old.network.thr_feat, new.network.thr_feat), (old.network.thr_out, new.network.thr_out)]
+    return all(same(a, b) for a, b in pairs)
+
+
 #: map kind -> extender(map, new_counts, places, calibration, earlier, progress) -> new map
 EXTENDERS = {"stdp": _extend_stdp, "template": _extend_template}
 

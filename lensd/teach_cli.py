@@ -200,7 +200,9 @@ def cmd_map_extend(a) -> int:
     dt = time.perf_counter() - t0
     mapfile.save(out, a.out)
     n_old = m.shape[2]
-    same = bool(np.array_equal(out.chip.w_out[:n_old], m.chip.w_out) and np.array_equal(out.network.w_out[:n_old], m.network.w_out))
+    from lensd import pipeline
+
+    same = pipeline.old_rows_unchanged(m, out)
     print(f"extended map {m.map_id} ({n_old} places) with {rep['places']} new places -> {out.map_id} "
           f"({out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old places' weights "
           f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}; fits on Speck2f -> {a.out}")

@@ -316,3 +316,72 @@ def test_lensd_record_from_the_sim_device(tmp_path, capsys):
     assert cli.main(args + ["--append"]) == 65  # the device clock restarted: refused, says why
     assert "same device clock" in capsys.readouterr().err
     assert np.array_equal(np.load(out), ev)  # and the recording is intact
+
+
+# --- extend a template map ---------------------------------------------------------------------
+
+def test_template_map_extended_keeps_old_rows_and_round_trips(drive, tmp_path, capsys):
+    from lensd import chip as chipmod
+    from lensd import matching
+
+    d, pair = drive
+    ev = open_events(d / "reference.npy")
+    half = 10_000_000
+    head, rest = tmp_path / "head.npy", tmp_path / "rest.npy"
+    for path, lo, hi in ((head, 0, half), (rest, half, 1 << 62)):
+        with EventRecorder(path) as rec:
+            rec.append(np.array(slice_time(ev, lo, hi)))
+    part, _ = teach.build_map(head, every_s=1.0, sequence_length=3, model="template")
+    assert part.kind == "template"
+    first, out = tmp_path / "first.lensmap", tmp_path / "both.lensmap"
+    mapfile.save(part, first)
+    assert cli.main(["map", "extend", str(first), "--events", str(rest), "--out", str(out), "--quiet"]) == 0
+    said = capsys.readouterr().out
+    assert "unchanged" in said and "recalibrated on all drives" in said
+    ext = mapfile.load(out)
+    n, total = part.shape[2], ext.shape[2]
+    assert ext.kind == "template" and total > n and ext.shape[:2] == part.shape[:2]
+    assert pipeline.old_rows_unchanged(part, ext)
+    for a, b in zip(part.chip.layers, ext.chip.layers):  # the feature layers whole, the place layer's old rows
+        assert a.name == b.name and a.scale == b.scale and b.w.dtype == a.w.dtype
+        assert np.array_equal(b.w[: len(a.w)], a.w) and np.array_equal(b.thr[: len(a.thr)], a.thr)
+    assert [len(l.w) for l in ext.chip.layers[:-1]] == [len(l.w) for l in part.chip.layers[:-1]]
+    assert ext.network.params["strength"] == part.network.params["strength"]  # compression kept
+    assert not np.array_equal(ext.chip.layers[-1].w[n:], np.zeros_like(ext.chip.layers[-1].w[n:]))
+    assert ext.matching == part.matching and ext.training["extended"][-1]["old_activity"] == "measured"
+    # the file format: saving the loaded map again gives the same bytes; the fit check passes
+    again = tmp_path / "again.lensmap"
+    mapfile.save(ext, again)
+    assert again.read_bytes() == out.read_bytes()
+    assert chipmod.check_chip_fit(ext.chip, ext.preprocessing).fits
+    # the matcher's gate: every bin calibrated, the old bins' totals raised by the new neurons
+    act, act0 = ext.calibration["place_activity"], part.calibration["place_activity"]
+    assert len(act) == total and len(ext.calibration["float_place_activity"]) == total
+    assert np.all(act[:n] >= act0) and act[:n].sum() > act0.sum()
+    gate, usable = matching.activity_gate(act)
+    assert usable is not None and len(usable) == total and usable.sum() >= total // 2
+    assert gate > matching.activity_gate(act0)[0]  # query totals include the new neurons: so does the gate
+    q = teach.read_drive(d / "query.npy", ext.preprocessing)
+    resp = q.chip_responses(ext)
+    got = pipeline.online_matches(pipeline.scores(ext, resp), 3, matcher=matching.matcher_for_map(ext),
+                                  activity=resp.sum(axis=1))
+    assert len(got) == len(resp) and {int(g.place) for g in got} & set(range(n, total))  # new places are answers
+    # without the earlier drive: the same weights, the old bins' totals estimated
+    est, rep = teach.extend(part, rest, earlier=None)
+    assert rep["recalibrated_on"].startswith("the new drive")
+    assert est.training["extended"][-1]["old_activity"] == "estimated"
+    assert all(np.array_equal(a.w, b.w) for a, b in zip(est.chip.layers, ext.chip.layers))
+
+
+def test_template_extend_refuses_saying_how_many_places_fit():
+    rng = np.random.default_rng(0)
+    counts = rng.poisson(20 * rng.gamma(2.0, 0.5, (6, 100))).astype(float)
+    m = pipeline.make_map(counts, preprocessing=mapfile.Preprocessing(), model="template")
+    most = pipeline.max_places(*m.shape[:2], m.preprocessing, fits=lambda p: pipeline.place_fit(m, p).fits)
+    assert 6 <= most < 1 << 16
+    assert pipeline.place_fit(m, most).fits and not pipeline.place_fit(m, most + 1).fits
+    new = np.tile(counts, (-(-(most - 5) // 6), 1))[: most - 5]
+    with pytest.raises(pipeline.ExtendError, match=f"at most {most} places fit \\({most - 6} new\\)"):
+        pipeline.extend_map(m, new)
+    ok = pipeline.extend_map(m, new[: most - 6])
+    assert ok.shape[2] == most and ok.kind == "template" and pipeline.old_rows_unchanged(m, ok)

@@ -102,8 +102,7 @@ def synthetic(seeds, split, seconds, model="stdp"):
 
 def old_rows_intact(part, ext):
     """Every layer of ``ext`` starts with ``part``'s rows, bit for bit."""
-    for a, b in zip(part.chip.layers, ext.chip.layers):
-        assert np.array_equal(b.w[: len(a.w)], a.w) and np.array_equal(b.thr[: len(a.thr)], a.thr), a.name
+    assert pipeline.old_rows_unchanged(part, ext)
 
 
 def shape_of(m):
