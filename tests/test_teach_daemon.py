@@ -107,3 +107,50 @@ def test_teach_is_off_unless_allowed(route, tmp_path):
             assert bus.get(KEY, params={"action": "status"}, timeout=2) == []
     finally:
         stop(p)
+
+
+@pytest.fixture(scope="module")
+def template_route(tmp_path_factory):
+    """The 12 s route with a template map serving (a.lensmap), calibrated on its events."""
+    from lensd import pipeline
+    from lensd.events import FrontEnd
+    from lensd.mapfile import Place, Preprocessing
+
+    d = tmp_path_factory.mktemp("teachtemplate")
+    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
+    pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
+    front = FrontEnd.from_preprocessing(pre)
+    counts = synth.input_frames(pair.reference, pair.config, front).reshape(pair.reference.n_places, -1).astype(float)
+    m = pipeline.make_map(counts, preprocessing=pre, places=[Place(i) for i in range(len(counts))],
+                          sequence_length=3, model="template")
+    t, idx = front(pair.reference.events)
+    pipeline.calibrate_events(m, t - (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000, idx, len(counts))
+    mapfile.save(m, d / "a.lensmap")
+    write_events_npz(d / "query.npz", pair.query.events)
+    return d, m
+
+
+def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_path):
+    from lensd import pipeline
+
+    d, served = template_route
+    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach",))
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 1)
+            assert teach(bus, "start", extend="1", name="grown")["extend"] is True
+            n0 = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n0 + 6)
+            teach(bus, "stop")
+            assert c.wait(lambda g: any(m["event"] in ("teach_built", "teach_failed") for m in map_events(g)), timeout=60)
+            done = [m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed")][0]
+            assert done["event"] == "teach_built", done
+            assert c.wait(lambda g: any(m["map_id"] == done["map_id"] for m in places(g)))
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out
+    e = mapfile.load(maps / "grown.lensmap")
+    assert e.map_id == done["map_id"] and e.kind == "template" and e.shape[2] >= served.shape[2] + 5
+    assert pipeline.old_rows_unchanged(served, e)
+    assert len(e.calibration["place_activity"]) == e.shape[2]
