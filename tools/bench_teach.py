@@ -16,7 +16,8 @@ For each route, per seed:
 
 Queries are split by where they truly are: *old* queries have their true reference place
 among the first part's places, *new* ones among the rest. Reported: Recall@1 of *part* and
-*extended* on old queries (the change extension causes there), of *full* and *extended* on
+*extended* on old queries (the change extension causes there) beside *full* on them (what
+the new places' competition alone costs a map of the whole route), of *full* and *extended* on
 new queries (extension against a full retrain), and the wall time of the full retrain
 against the extension (and of the network training alone within each). Each map's own
 online matcher (:func:`lensd.matching.matcher_for_map`: the diagonal one for ``stdp``, the
@@ -187,16 +188,16 @@ def main(argv=None) -> int:
         results += [brisbane(a.data, seeds[k], a.split, k) for k in kinds]
     else:
         print(f"(Brisbane skipped: {a.data / 'brisbane-event-vpr'} not found)")
-    print("| route | kind | map | L | recalibration | old places: part -> extended (change) | new places: full retrain vs "
-          "extended (diff) | full retrain s (training) | extend s (training) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| route | kind | map | L | recalibration | old places: part -> extended (change) | old places: full retrain "
+          "| new places: full retrain vs extended (diff) | full retrain s (training) | extend s (training) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         m = r["mean"]
         head = f"| {r['route']} ({r['old_places']} + {r['new_places']} places, {r['seeds']} seeds) | {r['model']} | {r['shape']} | {r['sequence_length']} "
         print(f"{head}| on both drives | {m['old_part']:.3f} -> {m['old_ext']:.3f} ({r['old_change']:+.3f}) | "
-              f"{m['new_full']:.3f} vs {m['new_ext']:.3f} ({r['new_vs_full']:+.3f}) | {m['full_s']:.2f} ({m['full_train_s']:.2f}) | "
+              f"{m['old_full']:.3f} | {m['new_full']:.3f} vs {m['new_ext']:.3f} ({r['new_vs_full']:+.3f}) | {m['full_s']:.2f} ({m['full_train_s']:.2f}) | "
               f"{m['extend_s']:.2f} ({m['extend_train_s']:.3f}) |")
-        print(f"{head}| new drive only (estimated) | {m['old_part']:.3f} -> {m['old_est']:.3f} ({r['old_change_est']:+.3f}) | "
+        print(f"{head}| new drive only (estimated) | {m['old_part']:.3f} -> {m['old_est']:.3f} ({r['old_change_est']:+.3f}) | | "
               f"{m['new_full']:.3f} vs {m['new_est']:.3f} ({r['new_vs_full_est']:+.3f}) | | |")
     if a.json:
         print(json.dumps(results))
