@@ -527,7 +527,10 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     row of ``new_counts`` (event counts per input per bin, as the map's front end makes
     them). Only the new places' output neurons are trained; the feature layer, the chip's
     weight scale and threshold stay. Refuses with :class:`ExtendError` (saying how many
-    places would fit) when the result does not fit on Speck2f.
+    places would fit) when the result does not fit on Speck2f (the map's own chain:
+    :func:`place_fit`). ``stdp`` maps train the new place neurons by the delta rule on the
+    kept feature layer; ``template`` maps append the new places' templates
+    (:func:`_extend_template`); the result is of the map's kind.
 
     ``calibration(new_map)`` may return the new map's chip responses (bins, P) on the new
     traverse as the device sees it (e.g. :func:`lensd.chip.run_events` on its input events)
