@@ -324,7 +324,7 @@ def test_template_map_extended_keeps_old_rows_and_round_trips(drive, tmp_path, c
     from lensd import chip as chipmod
     from lensd import matching
 
-    d, pair = drive
+    d, _ = drive
     ev = open_events(d / "reference.npy")
     half = 10_000_000
     head, rest = tmp_path / "head.npy", tmp_path / "rest.npy"

@@ -144,7 +144,7 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
             assert c.wait(lambda g: len(places(g)) >= n0 + 6)
             teach(bus, "stop")
             assert c.wait(lambda g: any(m["event"] in ("teach_built", "teach_failed") for m in map_events(g)), timeout=60)
-            done = [m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed")][0]
+            done = next(m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed"))
             assert done["event"] == "teach_built", done
             assert c.wait(lambda g: any(m["map_id"] == done["map_id"] for m in places(g)))
     finally:
