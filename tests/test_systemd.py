@@ -324,8 +324,12 @@ def test_the_installed_unit_runs_under_a_real_systemd(installed: Path, tmp_path:
         udir = rt / "config/systemd/user"
         (udir / "lensd.service.d").mkdir(parents=True)
         (udir / "lensd.service").write_text("\n".join(text) + "\n")
+        # PrivateTmp= hides /tmp: the test's files, and the checkout or interpreter when a
+        # CI clone or a venv lives there, are bound back in read-only
+        binds = [str(data)] + sorted({str(x) for x in (ROOT, Path(sys.prefix), Path(sys.base_prefix))
+                                      if str(x).startswith("/tmp/")})
         (udir / "lensd.service.d/test.conf").write_text(
-            f"[Service]\nEnvironment=PYTHONPATH={ROOT}\nBindReadOnlyPaths={data}\n"
+            f"[Service]\nEnvironment=PYTHONPATH={ROOT}\nBindReadOnlyPaths={' '.join(binds)}\n"
             f"StandardOutput=append:{rt}/out.log\nTimeoutStartSec=60\n")
         env = {"PYTHON": sys.executable, "ROBOT": "unit", "ENDPOINT": f"tcp/127.0.0.1:{port}",
                "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
