@@ -325,8 +325,10 @@ def soak(a) -> dict:
     lat = np.array(direct.latency_ms[50:]) if len(direct.latency_ms) > 50 else np.array(direct.latency_ms)
     r_t = np.array([t for t, _ in rss])
     r_v = np.array([v for _, v in rss])
-    warm = r_t >= min(60.0, r_t.max() / 4) if len(r_t) else r_t
-    slope = float(np.polyfit(r_t[warm] / 3600, r_v[warm], 1)[0]) if warm.sum() >= 3 else float("nan")
+    # the trend over the second half: the first minutes fill allocator arenas and zenoh's
+    # buffers once (a step, not a leak); a leak shows as a slope that stays
+    late = r_t >= r_t.max() / 2 if len(r_t) else r_t
+    slope = float(np.polyfit(r_t[late] / 3600, r_v[late], 1)[0]) if late.sum() >= 3 else float("nan")
     slow_got = int(slow_report.read_text()) if slow_report.exists() else None
     bins = direct.n
     out = {
@@ -391,7 +393,7 @@ def readme_line(r: dict, minutes_arg: float) -> str:
         f"{ev.get('loaded', 0)} loaded, {ev.get('rejected', 0)} rejected), {r['hups']} SIGHUPs, "
         f"{len(r['router_restarts'])} router restarts (via-router subscriber {rec_txt or 'n/a'}), a slow subscriber "
         f"attached throughout; RSS {r['rss_mb']['first']} -> {r['rss_mb']['last']} MB (max {r['rss_mb']['max']}, "
-        f"slope {r['rss_mb']['slope_mb_per_h']:+.1f} MB/h); bin close -> subscriber p50 {r['latency_ms']['p50']} ms, "
+        f"second-half slope {r['rss_mb']['slope_mb_per_h']:+.1f} MB/h); bin close -> subscriber p50 {r['latency_ms']['p50']} ms, "
         f"p99 {r['latency_ms']['p99']} ms; daemon errors {r['daemon_errors']}, exit {r['exit_code']} on SIGTERM."
     )
 
