@@ -253,6 +253,7 @@ def test_the_configured_event_file_is_streamed_by_the_opened_device(tmp_path):
     cfg = load_config(None, {"device.sim.source": "events", "device.sim.path": str(tmp_path / "rec.npz")})
     dev = SimDevice.open(cfg)
     assert isinstance(dev.source, StreamSource) and dev.source.n_events == len(ev)
+    assert dev.max_read_us is not None  # the daemon's device catches up in bounded reads
     dev.load_map(m)
     dev.close()
 

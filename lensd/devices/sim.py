@@ -25,6 +25,8 @@ if TYPE_CHECKING:
 # the daemon's memory does not grow with the recording's length (a replayed hour costs what
 # a replayed minute does). Only sources built from arrays a caller already holds keep them.
 
+DAEMON_MAX_READ_US = 2_000_000
+"""Device time one ``read`` of the daemon's sim device processes at most."""
 IN_MEMORY_MAX_EVENTS = 1 << 22
 """An event file out of time order by more than a few chunks cannot be streamed; up to this
 many events (~55 MB) it is sorted in memory instead, beyond it refused with the reason."""
@@ -294,7 +296,7 @@ class SimDevice(Device):
 
     def __init__(self, source: EventSource, *, speed: float = 1.0, chunk_us: int = 100_000,
                  power_trace: str | Path | None = None, clock: Callable[[], float] = time.monotonic,
-                 max_read_us: int = 2_000_000):
+                 max_read_us: int | None = None):
         if speed <= 0:
             raise DeviceError(f"speed must be > 0, got {speed}")
         self.source = source
@@ -304,7 +306,8 @@ class SimDevice(Device):
         self.chunk_us = int(chunk_us)
         if self.chunk_us % 20_000:
             raise DeviceError(f"chunk_us must be a multiple of the 20 ms chip step, got {chunk_us}")
-        self.max_read_us = max(self.chunk_us, int(max_read_us))
+        # None: everything due in one read (tools that replay a recording in one call)
+        self.max_read_us = None if max_read_us is None else max(self.chunk_us, int(max_read_us))
         self._clock = clock
         self._t_wall0 = clock()
         self._t_dev = 0  # processed up to here
@@ -337,7 +340,7 @@ class SimDevice(Device):
             src = FrameSource(flat, seed=sim.seed, loop=sim.loop, description=f"frames {Path(sim.path).name}")
         else:  # config validation already refuses this
             raise DeviceError(f"unknown sim source {sim.source!r}")
-        return cls(src, speed=sim.speed, power_trace=sim.power_trace or None)
+        return cls(src, speed=sim.speed, power_trace=sim.power_trace or None, max_read_us=DAEMON_MAX_READ_US)
 
     def load_map(self, m: "PlaceMap") -> None:
         inputs = m.shape[0]
@@ -380,10 +383,12 @@ class SimDevice(Device):
             target = self.now_us()
         if not self.source.loop and self._t_dev >= self.source.duration_us:
             target = self._t_dev  # a finished recording: time stops
-        # at most ``max_read_us`` of device time per call: a device that fell behind (a busy
-        # host, a high speed) catches up over several reads instead of gathering the whole
-        # backlog in one, so memory stays bounded and the caller keeps control
-        target = min(target, self._t_dev + self.max_read_us)
+        # at most ``max_read_us`` of device time per call (the daemon's device, see open()):
+        # a device that fell behind (a busy host, a high speed) catches up over several
+        # reads instead of gathering the whole backlog in one, so memory stays bounded and
+        # the loop keeps control (a stop is seen, bins close as they come)
+        if self.max_read_us is not None:
+            target = min(target, self._t_dev + self.max_read_us)
         parts = []
         while self._t_dev < target:
             t1 = min(target, self._t_dev + self.chunk_us)
