@@ -22,6 +22,7 @@ from lensd.errors import DataError
 import bisect
 import math
 import os
+import warnings
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -319,7 +320,9 @@ def _npy_header(f, where: str) -> _NpyHeader:
     raw = _read_exact(f, hlen, where, ".npy header")
     try:
         text = raw.decode("latin1" if major < 3 else "utf-8")
-        d = ast.literal_eval(text)
+        with warnings.catch_warnings():  # a mangled header must not print SyntaxWarnings
+            warnings.simplefilter("ignore")
+            d = ast.literal_eval(text)
     except Exception as e:  # SyntaxError, ValueError, RecursionError, MemoryError, ...: all a bad header
         raise EventError(f"{where}: malformed .npy header ({type(e).__name__})") from None
     if not isinstance(d, dict) or set(d) != {"descr", "fortran_order", "shape"}:
