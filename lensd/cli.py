@@ -170,6 +170,15 @@ def cmd_train(a) -> int:
     from lensd import dataset, mapfile, pipeline
     from lensd.network import TrainConfig
 
+    if a.events:  # teach and repeat: a map from an event recording (lensd/teach_cli.py)
+        if a.loop:
+            raise UsageError("--loop is for maps from frames so far (with --events it would be ignored)")
+        return _teach_cli().cmd_train_events(a)
+    if not a.reference:
+        raise UsageError("train needs --reference DIR (frames) or --events FILE (a recording)")
+    if a.model != "stdp" and a.features != "auto":
+        print(f"note: --features sets the STDP network's feature layer; the {a.model} map ignores it "
+              "(--model stdp for the paper's network)", file=sys.stderr)
     progress = Progress(False if a.quiet else None)
     progress.stage(1, 3, f"loading frames from {a.reference}")
     frames = dataset.load_frames(a.reference, a.csv)
@@ -200,6 +209,8 @@ def cmd_train(a) -> int:
         source=f"lensd train {Path(a.reference).name}", progress=progress,
         model=a.model,
     )
+    if a.loop:  # a closed route: the pose track wraps from the last place to the first
+        m.matching["loop"] = True
     fit = _fit(m)
     _save("the map", a.out, lambda: mapfile.save(m, a.out))
     if not a.quiet:
@@ -226,15 +237,17 @@ def _input_counts(m, directory, csv_path):
 
 
 def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",
-                 numerics="chip", tolerance_mode="strict", progress=None):
-    """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices."""
+                 numerics="chip", tolerance_mode="strict", progress=None, responses=None):
+    """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices.
+    ``responses`` (Q, P) stands in for the map's responses to ``q_counts`` (e.g. the
+    software Speck's counts on a query's events)."""
     from lensd import matching, metrics, pipeline
 
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
     out = {}
     if progress:
         progress.stage(3, 4, f"LENS responses of {len(q_counts)} queries ({numerics} numerics)")
-    resp = pipeline.responses(m, q_counts, numerics)
+    resp = pipeline.responses(m, q_counts, numerics) if responses is None else responses
     singles = {"lens": pipeline.scores(m, resp, numerics)}
     if r_counts is not None:
         singles["sad"] = matching.standardise_rows(-matching.sad_distance(q_counts, r_counts))
@@ -270,6 +283,12 @@ def matcher_kind(m, matcher: str) -> str:
 def cmd_eval(a) -> int:
     from lensd import dataset, mapfile
 
+    if a.events:  # a query recording, ground truth from positions (lensd/teach_cli.py)
+        if a.track:
+            raise UsageError("--track evaluates frame queries so far (with --events it would be ignored)")
+        return _teach_cli().cmd_eval_events(a)
+    if not a.query or not a.ground_truth:
+        raise UsageError("eval needs --query DIR and --ground-truth GT.npy (frames), or --events FILE (a recording)")
     if a.plots:
         _matplotlib()  # before the work: --plots without matplotlib fails at once (69)
     progress = Progress()
@@ -308,12 +327,51 @@ def cmd_eval(a) -> int:
         title = _dataset_title(a, m)
         written = _plots(a.plots, res, L, matcher=a.matcher, tolerance=a.tolerance, mode=a.tolerance_mode, title=title)
         print(printable(f"plots: {', '.join(str(w) for w in written)}"), file=table)
+    trk = _eval_track(a, m, q, gt, L, table) if a.track else None
     if a.json:
         obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
         obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
                    numerics=a.numerics, queries=len(q), references=m.shape[2])
+        if trk is not None:
+            obj["lens"].update({k: v for k, v in trk["raw"].items() if k.startswith("error")})
+            obj["track"] = trk["track"]
         print(json.dumps(obj))
     return 0
+
+
+def _eval_track(a, m, q_counts, gt, L, table=sys.stdout) -> dict:
+    """``lensd eval --track``: the pose track over the query sequence, fed by the map's own
+    online matcher as the daemon runs it (an offline ``--matcher`` is not causal: the
+    diagonal one then), beside that matcher's raw answers; prints a table, returns the figures."""
+    from lensd import matching, pipeline, track
+
+    track.filterpy_factory()  # MissingPackageError (exit 69) with the install line, before the work
+    resp = pipeline.responses(m, q_counts, a.numerics)
+    single = pipeline.scores(m, resp, a.numerics)
+    spikes = resp.sum(axis=1) if a.numerics == "chip" else np.full(len(resp), np.inf)
+    kind = matcher_kind(m, a.matcher)
+    mt = matching.matcher_for_map(m, kind="diagonal" if kind == "offline" else kind, length=L, numerics=a.numerics)
+    r = pipeline.evaluate_track(m, single, spikes, gt, L, tolerance=a.tolerance, matcher=mt, activity=resp.sum(axis=1))
+    raw, t = r["raw"], r["track"]
+    metres = "error_m" in t
+
+    def err(d, key):
+        e = d.get(key) or {}
+        return f"{e.get('mean') if e.get('mean') is not None else '-':>8}{e.get('p95') if e.get('p95') is not None else '-':>8}"
+
+    out = [f"pose track ({mt.kind if hasattr(mt, 'kind') else 'diagonal'} matcher, L={L}, tolerance ±{a.tolerance}; "
+           "lost/initialising queries use the bin's estimate)",
+           f"{'':8s}{'R@1':>8s}{'mean':>8s}{'p95':>8s}" + (f"{'mean m':>8s}{'p95 m':>8s}" if metres else "") + f"{'lost':>8s}",
+           f"{'raw':8s}{raw['recall_at_1']:8.3f}{err(raw, 'error_places')}" + (err(raw, "error_m") if metres else ""),
+           f"{'track':8s}{t['recall_at_1']:8.3f}{err(t, 'error_places')}" + (err(t, "error_m") if metres else "")
+           + f"{t['lost_fraction']:8.3f}"]
+    tk = t["tracked"]
+    out.append(f"while tracking ({tk['queries']} queries): R@1 {tk['recall_at_1']} (raw {tk['raw_recall_at_1']}), "
+               f"p95 {tk['error_places']['p95']} places (raw {tk['raw_error_places']['p95']}), "
+               f"true place within 2 sigma {tk['within_2_sigma']}")
+    for line in out:
+        print(line, file=table)
+    return r
 
 
 def _dataset_title(a, m) -> str:
@@ -550,6 +608,7 @@ _RUN_OVERRIDES = {
 }
 #: flags that set a configuration key to a fixed value when given
 _RUN_FLAGS = {"no_scouting": ("zenoh.scouting", False), "allow_remote_load": ("map.allow_remote_load", True),
+              "allow_teach": ("map.allow_teach", True),
               "loop": ("device.sim.loop", True)}
 
 
@@ -646,17 +705,6 @@ def cmd_run(a) -> int:
     return d.run()
 
 
-def client_zenoh(connect: list[str] | None, config: str | None = None):
-    """The zenoh settings of lensd's clients (push, watch, status): the same endpoint the
-    daemon listens on by default, no multicast scouting — so a client finds a daemon
-    started with defaults, and never a stranger on the LAN. With ``config`` (a lensd.toml),
-    its ``[zenoh]`` connect endpoints, TLS and user/password settings are used
-    (:func:`lensd.config.client_zenoh`)."""
-    from lensd.config import client_zenoh_from_file
-
-    return client_zenoh_from_file(config, tuple(connect or ()))
-
-
 def cmd_push(a) -> int:
     """``lensd map push MAP ROBOT_ID``: send a map to a daemon's map/load queryable."""
     from lensd import mapfile as mf
@@ -672,7 +720,10 @@ def cmd_push(a) -> int:
         mf.loads(data)  # refuse locally what the daemon would refuse
     except mf.MapError as e:
         raise mf.MapError(f"{a.file}: {e}") from None
-    zc = client_zenoh(a.connect, getattr(a, "config", None))
+    from lensd.config import client_zenoh_from_file
+
+    # the daemon's default endpoint, no scouting; TLS and user/password from --config
+    zc = client_zenoh_from_file(getattr(a, "config", None), tuple(a.connect or ()))
     where = ", ".join(zc.connect)
     with Bus.open(zc) as bus:
         replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_LOAD), payload=data, timeout=a.timeout)
@@ -749,6 +800,8 @@ def _add_run_arguments(sub, map_sub) -> None:
                         "exit 0, at the end of the recording")
     r.add_argument("--allow-remote-load", action="store_true",
                    help="serve map/load, so 'lensd map push' can swap maps (map.allow_remote_load)")
+    r.add_argument("--allow-teach", action="store_true",
+                   help="serve map/teach, so 'lensd teach' can record a route and build its map (map.allow_teach)")
     r.set_defaults(func=cmd_run)
     p = command(map_sub, "push", "send a map to a running daemon (needs map.allow_remote_load)",
                 "Send a .lensmap to ROBOT_ID's map/load queryable and wait for the daemon's answer: exit 0 when "
@@ -960,7 +1013,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = command(sub, "train", "train a place map from a directory of event frames",
                 "Train a LENS place map (one output neuron per frame = place) from a directory of event frames "
                 "(8-bit PNG, one per place), quantise it for Speck2f and say whether it fits the chip.")
-    t.add_argument("--reference", required=True, metavar="DIR", help="directory of the reference traverse's frames")
+    t.add_argument("--reference", metavar="DIR", help="directory of the reference traverse's frames (or --events FILE)")
     t.add_argument("--csv", metavar="FILE", help="frame order (Image_name,index); default: name order")
     t.add_argument("--features", default="auto", type=_features, metavar="N|auto",
                    help="feature neurons; 'auto' (default): as many as fit on Speck2f, up to 200 (641 places: 64)")
@@ -971,11 +1024,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="side of the input grid, in pixels, for frames larger than it")
     t.add_argument("--sequence-length", type=_int_at_least(1), default=10, metavar="PLACES",
                    help="matcher sequence length stored in the map, in places (bins)")
-    t.add_argument("--model", choices=("stdp", "template"), default="stdp",
-                   help="map kind: the paper's STDP network, or fixed knee features with one-shot place templates")
+    t.add_argument("--model", choices=("stdp", "template"), default="template",  # lensd.models.DEFAULT_KIND
+                   help="map kind: fixed knee features with one-shot place templates (default), "
+                        "or the paper's STDP network")
     t.add_argument("--out", required=True, metavar="MAP", type=_out_file,
                    help="the .lensmap to write (its directory must exist)")
     t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
+    t.add_argument("--loop", action="store_true",
+                   help="the route is closed (its end joins its start): stored in the map for the pose track")
+    _teach_cli().add_train_arguments(t)
     t.set_defaults(func=cmd_train)
 
     e = command(sub, "eval", "evaluate a map on a query traverse (LENS and SAD)",
@@ -984,11 +1041,11 @@ def build_parser() -> argparse.ArgumentParser:
                 "the SAD baseline on the same frames. --json puts the figures alone on stdout (the table "
                 "goes to stderr).")
     e.add_argument("--map", required=True, metavar="MAP", help="the .lensmap to evaluate")
-    e.add_argument("--query", required=True, metavar="DIR", help="directory of the query traverse's frames")
+    e.add_argument("--query", metavar="DIR", help="directory of the query traverse's frames (or --events FILE)")
     e.add_argument("--csv", metavar="FILE", help="frame order of --query (Image_name,index); default: name order")
     e.add_argument("--reference", metavar="DIR", help="reference frames, for the SAD baseline")
     e.add_argument("--reference-csv", metavar="FILE", help="frame order of --reference")
-    e.add_argument("--ground-truth", required=True, metavar="GT.npy",
+    e.add_argument("--ground-truth", metavar="GT.npy",
                    help="(queries x references) matrix, non-zero where a query was taken at a reference place")
     e.add_argument("--tolerance", type=_int_at_least(0), default=3, metavar="PLACES",
                    help="a match within this many places of a true one counts as correct")
@@ -1007,6 +1064,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write similarity matrices, PR and Recall@N curves as PNGs here (needs matplotlib: lensd[tools])")
     e.add_argument("--save-similarity", metavar="PREFIX", type=_out_prefix,
                    help="save the sequence score matrices as PREFIX.lens.npy (and PREFIX.sad.npy)")
+    e.add_argument("--track", action="store_true",
+                   help="also run the pose track over the queries (needs lensd[track]): Recall@1 and along-route "
+                        "error with and without it, and the fraction of queries without a track")
+    _teach_cli().add_eval_arguments(e)
     e.set_defaults(func=cmd_eval)
 
     mp = command(sub, "map", "inspect, import, check or push place maps",
@@ -1087,7 +1148,14 @@ def _register_optional(sub, map_sub) -> None:
     _add_run_arguments(sub, map_sub)
     _register_ros(sub)
     _register_install(sub)
+    _teach_cli().add_arguments(sub, map_sub)
 
+
+def _teach_cli():
+    """Teach and repeat: record, train/eval --events, map extend, teach (lensd/teach_cli.py)."""
+    from lensd import teach_cli
+
+    return teach_cli
 
 def _register_install(sub) -> None:
     """``lensd install`` / ``lensd uninstall`` (lensd/install.py)."""

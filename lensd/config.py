@@ -291,6 +291,10 @@ class MapConfig:
     poll_s: float = field(default=1.0, metadata=_c(_positive))
     allow_remote_load: bool = field(default=False, metadata=_c())
     max_bytes: int = field(default=64 * 1024 * 1024, metadata=_c(_int_range(1)))
+    # teach and repeat (map/teach): off by default, like map/load
+    allow_teach: bool = field(default=False, metadata=_c())
+    teach_dir: str = field(default="/var/lib/lensd/teach", metadata=_c())
+    teach_max_s: float = field(default=3600.0, metadata=_c(_positive))
 
 
 @dataclass(frozen=True)
@@ -305,10 +309,15 @@ class MatcherConfig:
 
 @dataclass(frozen=True)
 class TrackConfig:
+    """The pose track (lensd.track); see config/lensd.toml for what each key means."""
+
     enabled: bool = field(default=False, metadata=_c())
     process_noise: float = field(default=0.5, metadata=_c(_positive))
-    measurement_noise: float = field(default=2.0, metadata=_c(_positive))
+    measurement_noise: float = field(default=0.0, metadata=_c(_non_negative))
     lost_after_s: float = field(default=5.0, metadata=_c(_positive))
+    gate_sigma: float = field(default=3.0, metadata=_c(_positive))
+    init_bins: int = field(default=3, metadata=_c(_int_range(1, 100)))
+    max_speed: float = field(default=4.0, metadata=_c(_positive))
 
 
 def _path(v: str) -> str | None:

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from lensd import mapfile, pipeline, synth
+from lensd import mapfile, models, pipeline, synth
 from lensd.events import EventError, FrontEnd, open_events, write_events_npy
 from lensd.mapfile import Place, Preprocessing
 from lensd.network import TrainConfig
@@ -43,8 +43,12 @@ def route_config(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED) -> synth.
 
 
 def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: int = DEMO_SEQUENCE_LENGTH,
-                    progress: Progress | None = None) -> mapfile.PlaceMap:
+                    model: str = models.DEFAULT_KIND, progress: Progress | None = None) -> mapfile.PlaceMap:
     """A map of the route's reference traverse, with place positions.
+
+    ``model``: the map kind (:data:`lensd.models.DEFAULT_KIND`, or ``stdp``). ``seed`` is the
+    STDP training seed; a template map has no random start, so there it is only recorded
+    (two seeds still give two distinct maps, which the swap tests rely on).
     ``progress(done, total, what)`` follows the training epochs."""
     pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
     front = FrontEnd.from_preprocessing(pre)
@@ -55,9 +59,11 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
     from lensd.chip import max_features
 
     cfg = TrainConfig(seed=seed, features=max_features(counts.shape[1], len(counts), pre))
-    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=places,
+    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=places, model=model,
                           sequence_length=sequence_length, source=f"demo route seed {pair.config.seed}",
                           progress=progress)
+    if model != "stdp":
+        m.training["seed"] = int(seed)
     t, idx = front(pair.reference.events)  # the daemon sees events: calibrate on them
     t0 = (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000 if len(t) else 0
     pipeline.calibrate_events(m, t - t0, idx, len(counts))
@@ -70,10 +76,11 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
     (``progress(done, total, what)`` follows the route's rendering and the training).
 
     The query events are cached as a plain ``query_events.npy``, which the software Speck
-    streams with no decompression; a cache written by an earlier version (a compressed
-    ``query_events.npz``) is converted once, chunk by chunk, and then removed.
+    streams with no decompression. The directory's name changes with what the map is built
+    from (v2: features as many as fit; v3: the map kind in the name), so a cache of another
+    kind is rebuilt, never reused.
     """
-    d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"  # v2: features as many as fit
+    d = asset_dir(seconds, seed, directory)
     mp, qp, old = d / "demo.lensmap", d / "query_events.npy", d / "query_events.npz"
     if mp.is_file() and (qp.is_file() or old.is_file()):
         try:
@@ -93,7 +100,13 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
     return mp, qp
 
 
+def asset_dir(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> Path:
+    """The directory :func:`demo_assets` caches this route's assets in."""
+    return (directory or cache_dir()) / f"demo-v3-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
+
+
 def is_cached(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> bool:
-    """Whether :func:`demo_assets` would return at once (nothing to build)."""
-    d = (directory or cache_dir()) / f"demo-v2-{seed}-{int(seconds)}s"
-    return (d / "demo.lensmap").is_file() and (d / "query_events.npz").is_file()
+    """Whether :func:`demo_assets` would return at once (nothing to build; an earlier
+    version's .npz events are only converted)."""
+    d = asset_dir(seconds, seed, directory)
+    return (d / "demo.lensmap").is_file() and any((d / f"query_events.{x}").is_file() for x in ("npy", "npz"))

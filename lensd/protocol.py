@@ -34,6 +34,7 @@ SCHEMA_STATUS = "lensd.status/1"
 SCHEMA_MAP = "lensd.map/1"
 SCHEMA_MAPINFO = "lensd.mapinfo/1"
 SCHEMA_ERROR = "lensd.error/1"
+SCHEMA_TEACH = "lensd.teach/1"
 
 MSGPACK = "application/msgpack"
 OCTET_STREAM = "application/octet-stream"
@@ -46,6 +47,7 @@ KEY_STATUS = "status"
 KEY_MAP = "map"
 KEY_MAP_EVENT = "map/event"
 KEY_MAP_LOAD = "map/load"
+KEY_MAP_TEACH = "map/teach"
 KEY_ALIVE = "alive"
 
 MAX_MESSAGE_BYTES = 64 * 1024
@@ -56,8 +58,12 @@ messages and are not subject to it."""
 
 PLACE_STATUS = ("ok", "no_estimate", "warming_up")
 POSE_STATUS = ("tracking", "lost", "initialising")
+POSE_UNITS = ("m", "places")
+#: what became of the bin's place estimate in the pose track (``measurement.reason``)
+POSE_REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised")
 DAEMON_STATE = ("starting", "running", "reloading", "stopping")
-MAP_EVENT = ("loaded", "rejected")
+MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed")
+TEACH_STATE = ("idle", "recording", "building", "done", "failed")
 SPECK_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
 
 
@@ -250,6 +256,23 @@ MAP_SUMMARY: Fields = {
     "sequence_length": (_uint, O),
 }
 
+# What a teach reports: its state, and whatever is known so far.
+TEACH_FIELDS: Fields = {
+    "state": (_one_of(TEACH_STATE), R),
+    "extend": (_bool, R),
+    "seconds": (_float, R),  # device seconds recorded
+    "events": (_uint, R),  # sensor events recorded
+    "places": (_opt(_uint), O),
+    "stage": (_opt(_str), O),  # building: "features", "places", "calibration", ...
+    "done": (_opt(_uint), O),  # building: progress within the stage
+    "total": (_opt(_uint), O),
+    "map_id": (_opt(_str), O),
+    "file": (_opt(_str), O),
+    "loaded": (_opt(_bool), O),
+    "reason": (_opt(_str), O),
+    "build_s": (_opt(_float), O),
+}
+
 BODIES: dict[str, Fields] = {
     SCHEMA_PLACE: {
         "bin": (_uint, R),
@@ -275,9 +298,22 @@ BODIES: dict[str, Fields] = {
         "position": (_opt(_xy), R),
         "velocity": (_opt(_xy), R),
         "covariance": (_opt(_list_of(_float, (4, 16))), R),
+        "heading": (_opt(_float), O),
         "place": (_opt(_float), R),
+        "units": (_one_of(POSE_UNITS), O),
+        "along": (_opt(_float), O),
+        "along_velocity": (_opt(_float), O),
+        "along_covariance": (_opt(_list_of(_float, (4,))), O),
+        "measurement": (_opt(_map({
+            "place": (_opt(_uint), R),
+            "reason": (_one_of(POSE_REASONS), R),
+            "mahalanobis": (_opt(_float), R),
+            "sigma": (_opt(_float), R),
+            "inlier_probability": (_opt(_float), O),
+        })), O),
         "map_id": (_opt(_str), R),
         "since_fix_s": (_opt(_float), O),
+        "bin": (_uint, O),
     },
     SCHEMA_POWER: {
         "tracks": (_dict_of(_float), R),
@@ -309,6 +345,7 @@ BODIES: dict[str, Fields] = {
         "uptime_s": (_float, R),
         "version": (_str, R),
         "bus": (_dict_of(_uint), O),
+        "track": (_map({"enabled": (_bool, R), "status": (_opt(_str), R), "reason": (_opt(_str), R)}), O),
     },
     SCHEMA_MAP: {
         "event": (_one_of(MAP_EVENT), R),
@@ -317,7 +354,9 @@ BODIES: dict[str, Fields] = {
         "reason": (_opt(_str), R),
         "swap_ms": (_opt(_float), R),
         "map": (_opt(_map(MAP_SUMMARY)), O),
+        "teach": (_map(TEACH_FIELDS), O),
     },
+    SCHEMA_TEACH: dict(TEACH_FIELDS),
     SCHEMA_MAPINFO: dict(MAP_SUMMARY),
     SCHEMA_ERROR: {
         "error": (_str, R),
@@ -484,19 +523,38 @@ def pose_body(
     covariance: Sequence[float] | None = None,
     place: float | None = None,
     map_id: str | None = None,
+    heading: float | None = None,
+    units: str = "places",
+    along: float | None = None,
+    along_velocity: float | None = None,
+    along_covariance: Sequence[float] | None = None,
+    measurement: Mapping[str, Any] | None = None,
+    since_fix_s: float | None = None,
     **extra: Any,
 ) -> dict[str, Any]:
     """A ``lensd.pose/1`` body; ``covariance`` row-major, 2x2 (position) or 4x4
-    (position and velocity: x, y, vx, vy)."""
+    (position and velocity: x, y, vx, vy); ``along_covariance`` the 2x2 of (along,
+    along_velocity). ``measurement``: the bin's place estimate and what the track did with
+    it (``{"place", "reason", "mahalanobis", "sigma"}``)."""
     body = {
         "status": status,
         "position": None if position is None else [float(v) for v in position],
         "velocity": None if velocity is None else [float(v) for v in velocity],
         "covariance": None if covariance is None else [float(v) for v in _flatten(covariance)],
         "place": None if place is None else float(place),
+        "units": units,
+        "measurement": dict(measurement) if measurement is not None else
+        {"place": None, "reason": "no_estimate", "mahalanobis": None, "sigma": None},
         "map_id": map_id,
-        **extra,
+        "since_fix_s": None if since_fix_s is None else float(since_fix_s),
     }
+    # the track's along-route state and heading: sent when there is one (optional fields)
+    for name, v in (("heading", heading), ("along", along), ("along_velocity", along_velocity)):
+        if v is not None:
+            body[name] = float(v)
+    if along_covariance is not None:
+        body["along_covariance"] = [float(v) for v in _flatten(along_covariance)]
+    body.update(extra)
     _check_body(SCHEMA_POSE, body)
     return body
 
@@ -555,6 +613,15 @@ def map_event_body(
     """A ``lensd.map/1`` body: a map was loaded (and swapped in) or rejected."""
     body = {"event": event, "map_id": map_id, "origin": origin, "reason": reason, "swap_ms": None if swap_ms is None else float(swap_ms), **extra}
     _check_body(SCHEMA_MAP, body)
+    return body
+
+
+def teach_body(*, state: str, extend: bool, seconds: float, events: int, **extra: Any) -> dict[str, Any]:
+    """A ``lensd.teach/1`` body: the reply of ``map/teach`` (and the ``teach`` field of its
+    ``lensd.map/1`` events)."""
+    body = {"state": state, "extend": bool(extend), "seconds": float(seconds), "events": int(events),
+            **{k: v for k, v in extra.items() if v is not None}}
+    _check_body(SCHEMA_TEACH, body)
     return body
 
 

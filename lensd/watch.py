@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, TextIO
 
 from lensd import protocol
-from lensd.config import DEFAULT_LISTEN, ConfigError, ZenohConfig, endpoint_problem
 from lensd.text import printable
 
 # --- bookkeeping -------------------------------------------------------------------
@@ -185,12 +184,27 @@ def margin_text(place: Mapping[str, Any] | None) -> str:
 
 
 def pose_text(pose: Mapping[str, Any] | None) -> str:
+    """The pose and its state: ``12.4,-3.1 ±0.5`` (metres) or ``p42.3 ±1.2`` (places) while
+    tracking, ``init`` while initialising, ``lost 12s`` (since the last fix) when lost."""
     if not pose:
         return "-"
     status = str(pose.get("status", "?"))
-    pos = pose.get("position")
-    if status == "tracking" and isinstance(pos, (list, tuple)) and len(pos) == 2:
-        return f"({_num(pos[0], '.1f')}, {_num(pos[1], '.1f')})"
+    if status == "tracking":
+        pos, place = pose.get("position"), pose.get("place")
+        cov = pose.get("along_covariance")
+        sd = ""
+        if isinstance(cov, (list, tuple)) and cov and protocol.is_finite_number(cov[0]) and cov[0] >= 0:
+            sd = f" ±{math.sqrt(cov[0]):.1f}"
+        if isinstance(pos, (list, tuple)) and len(pos) == 2:
+            return f"{_num(pos[0], '.1f')},{_num(pos[1], '.1f')}{sd}"
+        if protocol.is_finite_number(place):
+            return f"p{place:.1f}{sd}"
+        return "tracking"
+    if status == "initialising":
+        return "init"
+    since = pose.get("since_fix_s")
+    if status == "lost" and protocol.is_finite_number(since):
+        return f"lost {since:.0f}s"
     return status
 
 
@@ -329,6 +343,9 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     )
     c = msg.get("counters") or {}
     lines.append("counters   " + ", ".join(f"{k} {v}" for k, v in c.items()))
+    trk = msg.get("track")
+    if isinstance(trk, Mapping):  # only with track.enabled
+        lines.append(f"pose track {trk.get('reason') or trk.get('status') or 'no bins yet'}")
     lines.append(f"last error {msg.get('last_error') or '-'}")
     if isinstance(msg.get("ros"), Mapping):  # the ROS 2 output (lensd.ros)
         from lensd.ros import status_text
@@ -338,20 +355,6 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
 
 
 # --- the client's plumbing (driven by lensd.cli) ------------------------------------------
-
-
-def client_config(connect: Iterable[str] | None, scout: bool, prefix: str) -> ZenohConfig:
-    """Client mode to the given endpoints (default: the local daemon), or a
-    non-listening peer with multicast scouting for ``scout``."""
-    eps = tuple(connect or ())
-    for ep in eps:
-        problem = endpoint_problem(ep)
-        if problem:
-            raise ConfigError(f"--connect {ep!r} {problem}", key="--connect", value=ep)
-    if scout:
-        return ZenohConfig(mode="peer", listen=(), connect=eps, scouting=True, key_prefix=prefix)
-    return ZenohConfig(mode="client", listen=(), connect=eps or (DEFAULT_LISTEN,), scouting=False, gossip=False,
-                       key_prefix=prefix)
 
 
 class Screen:

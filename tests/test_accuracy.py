@@ -51,7 +51,7 @@ def test_flexible_follows_speed_changes_and_stops_where_the_diagonal_fails(profi
     elif profile == "double":
         pos = np.arange(0, 118, 2.0)
     else:  # stops: drive at map pace, stand still 6 bins three times
-        pos, t = [], 0
+        pos = []
         for k in range(115):
             pos.append(k)
             if k in (20, 45, 70, 95):
@@ -105,6 +105,64 @@ def test_activity_gate_from_the_map_traverse():
     first = mt.push(np.eye(7)[4] * 3, activity=40.0)
     held = mt.push(np.eye(7)[0] * 3, activity=1.0)  # standing still: the answer stands
     assert held.place == first.place == 4 and mt.held == 1 and mt.bins_seen == 1
+
+
+def test_speed_prior_learns_the_querys_pace_from_its_steps():
+    sp = matching.SpeedPrior(4)
+    start = sp.costs()
+    np.testing.assert_allclose(start, matching.STEP_COST * np.abs(np.arange(5) - 1.0), atol=1e-9)
+    for _ in range(40):
+        sp.observe(2, 2.0)  # a query at twice the map's pace, match scores ~2
+    c = sp.costs()
+    assert int(np.argmin(c)) == 2 and c[2] == 0.0 and c[1] > 0
+    assert sp.mu == pytest.approx(2.0)
+    steady = matching.SpeedPrior(4)
+    for _ in range(40):
+        steady.observe(1, 1.75)
+    c = steady.costs()
+    assert int(np.argmin(c)) == 1 and np.all(np.delete(c, 1) > np.delete(start, 1))  # towards the diagonal
+    steady.observe(None, 1.75)  # no previous confident answer: mu sample only, no step
+    np.testing.assert_allclose(steady.costs(), c)
+
+
+def _drive(ref, pos, rng, noise=0.8):
+    q = _query(ref, pos, rng, noise=noise)
+    return _scores(q, ref), _truth(pos, len(ref))
+
+
+def test_the_flexible_matcher_adapts_its_step_costs_to_the_query():
+    rng = np.random.default_rng(7)
+    ref = rng.normal(size=(200, 40))  # distinct places: confident answers (a smooth route gives
+    # few, and then the prior just keeps its starting belief)
+    single, truth = _drive(ref, np.arange(0, 190, 2.0), rng)
+    mt = matching.FlexibleMatcher(len(ref), 10)
+    seq = mt.score_matrix(single)
+    assert int(np.argmin(mt.costs())) == 2  # it learnt the double pace
+    fixed = matching.FlexibleMatcher(len(ref), 10, step_cost=1.0)
+    assert _recall(seq, truth, 10) >= _recall(fixed.score_matrix(single), truth, 10)
+    np.testing.assert_allclose(fixed.costs(), np.abs(np.arange(5) - 1.0))
+    single, truth = _drive(ref, np.arange(0, 190, 1.0), rng, noise=1.5)
+    seq = mt.score_matrix(single)  # score_matrix resets: a new query, a new prior
+    c = mt.costs()
+    assert int(np.argmin(c)) == 1 and c[0] > matching.STEP_COST and c[2] > matching.STEP_COST
+    diag = matching.OnlineMatcher(len(ref), 10).score_matrix(single)
+    assert _recall(seq, truth, 10) >= _recall(diag, truth, 10) - 1e-9
+
+
+def test_held_bins_teach_the_speed_prior_nothing():
+    rng = np.random.default_rng(9)
+    ref = rng.normal(size=(100, 40))
+    single, _ = _drive(ref, np.arange(0, 95, 1.0), rng)
+    mt = matching.FlexibleMatcher(len(ref), 5, gate=1.0)
+    for row in single[:40]:
+        mt.push(row, activity=5.0)
+    before = (mt.speed.counts.copy(), len(mt.speed._mus))
+    assert before[0].sum() > 0  # it was learning
+    for row in single[40:60]:
+        mt.push(row, activity=0.5)  # standing still: held
+    assert mt.held == 20
+    np.testing.assert_array_equal(mt.speed.counts, before[0])
+    assert len(mt.speed._mus) == before[1]
 
 
 def _template_map(n=40, inputs=49, seed=0, peaky=True):
@@ -207,3 +265,63 @@ def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
     m.matching["kind"] = "zigzag"
     with pytest.raises(DataError, match="matcher"):
         localiser.new_matcher(m, MatcherConfig())
+
+
+# ----- the default map kind end to end: software Speck events through the in-process daemon -----
+
+
+@pytest.fixture(scope="module")
+def template_route(tmp_path_factory):
+    from lensd import synth
+    from lensd.demo import train_route_map
+    from lensd.events import write_events_npz
+
+    d = tmp_path_factory.mktemp("troute")
+    pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=40.0))
+    m = train_route_map(pair, sequence_length=4)  # the default kind
+    mapfile.save(m, d / "a.lensmap")
+    write_events_npz(d / "query.npz", pair.query.events)
+    return d, m, pair
+
+
+def test_the_daemon_localises_with_a_template_map_on_the_software_speck(template_route, tmp_path):
+    from lensd.devices.sim import SimDevice, source_from_events
+    from lensd.events import read_events
+    from test_daemon import places
+    from test_daemon_hardening import live
+
+    d, m, pair = template_route
+    assert m.kind == models.DEFAULT_KIND == "template" and m.matching["kind"] == "flexible"
+    n_q, n_r = pair.ground_truth.shape
+    ev = read_events(d / "query.npz")
+    factory = lambda cfg: SimDevice(source_from_events(ev, loop=False, description="template"), speed=20.0)  # noqa: E731
+    with live((d, m), tmp_path, robot="t1", factory=factory) as (dmn, bus, c, maps):
+        assert c.wait(lambda g: len(places(g)) >= n_q - 2, timeout=60)
+        assert isinstance(dmn.localiser.loaded.matcher, matching.FlexibleMatcher)
+    got = [p for p in places(c.got) if p["bin"] < n_q]
+    assert {p["map_id"] for p in got} == {m.map_id}
+    truth = metrics.tolerance_truth(pair.ground_truth, 2)
+    ok = [p for p in got if p["status"] == "ok" and not p["warmup"]]
+    assert len(ok) >= n_q // 2
+    recall = float(np.mean([truth[p["bin"], p["place"]] > 0 for p in ok]))
+    print(f"daemon, template map, software Speck: Recall@1 {recall:.3f} over {len(ok)} bins (chance {5 / n_r:.3f})")
+    assert recall > max(0.5, 3 * 5 / n_r), recall
+
+
+def test_a_template_map_extends_through_the_map_kind_extenders():
+    counts, m = _template_map(n=40)
+    old, new = counts[:30], counts[30:]
+    m30 = pipeline.make_map(old, model="template")
+    seen = []
+    ext = pipeline.extend_map(m30, new, progress=lambda d, t, w="": seen.append((d, t, w)))
+    assert ext.kind == "template" and ext.shape[2] == 40 and seen
+    np.testing.assert_array_equal(ext.chip.layers[-1].w[:30], m30.chip.layers[-1].w)
+    for a, b in zip(ext.chip.layers[:-1], m30.chip.layers[:-1]):
+        np.testing.assert_array_equal(a.w, b.w)
+    act = ext.calibration["place_activity"]
+    assert act.shape == (40,) and np.all(act > 0)
+    # the new places are found: their own frames pick them
+    resp = pipeline.responses(ext, new, "chip")
+    assert np.mean(pipeline.scores(ext, resp, "chip").argmax(axis=1) == np.arange(30, 40)) >= 0.9
+    back = mapfile.loads(mapfile.dumps(ext))
+    assert back.map_id == ext.map_id and len(back.training["extended"]) == 1

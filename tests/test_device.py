@@ -222,10 +222,11 @@ def test_the_demo_cache_streams_and_an_old_npz_cache_is_converted(tmp_path):
 
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing)
-    d = tmp_path / "demo-v2-0-90s"
+    d = demo.asset_dir(directory=tmp_path)
     d.mkdir()
     mapfile.save(m, d / "demo.lensmap")
     write_events_npz(d / "query_events.npz", ev)  # what an earlier version cached
+    assert demo.is_cached(directory=tmp_path)
     mp, qp = demo.demo_assets(directory=tmp_path)
     assert qp.suffix == ".npy" and not (d / "query_events.npz").exists()
     assert np.array_equal(read_events(qp), ev)

@@ -11,7 +11,7 @@ import numpy as np
 
 from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_chip_fit
 from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
-from lensd.events import EventError, FrontEnd, HotPixelTracker
+from lensd.events import EVENT_DTYPE, EventError, FrontEnd, HotPixelTracker
 
 if TYPE_CHECKING:
     from lensd.config import Config
@@ -25,8 +25,6 @@ if TYPE_CHECKING:
 # the daemon's memory does not grow with the recording's length (a replayed hour costs what
 # a replayed minute does). Only sources built from arrays a caller already holds keep them.
 
-DAEMON_MAX_READ_US = 2_000_000
-"""Device time one ``read`` of the daemon's sim device processes at most."""
 IN_MEMORY_MAX_EVENTS = 1 << 22
 """An event file out of time order by more than a few chunks cannot be streamed; up to this
 many events (~55 MB) it is sorted in memory instead, beyond it refused with the reason."""
@@ -52,13 +50,28 @@ class EventSource:
         """(width, height) the sensor events need at least; None for input-index sources."""
         return self.extent if self.kind == "sensor" else None
 
-    def _segment(self, off0: int, off1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Events with offsets in [off0, off1) of one pass, times as offsets."""
+    def _segment(self, off0: int, off1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Events with offsets in [off0, off1) of one pass, times as offsets: (t, x or
+        input index, y or None, polarity or None)."""
         raise NotImplementedError
 
     def window(self, t0: int, t1: int):
         """Events in [t0, t1) of the (looped) stream, with times in stream time."""
-        out_t, out_a, out_b = [], [], []
+        t, a, b, _ = self._window(t0, t1, with_p=False)
+        return t, a, b
+
+    def window_events(self, t0: int, t1: int) -> np.ndarray:
+        """The sensor events in [t0, t1) of the (looped) stream as ``EVENT_DTYPE``, with their
+        polarity (0 where the source has none): what a recording of the sensor holds."""
+        if self.kind != "sensor":
+            raise DeviceError("a frame source has no sensor events")
+        t, x, y, p = self._window(t0, t1, with_p=True)
+        ev = np.empty(len(t), dtype=EVENT_DTYPE)
+        ev["t"], ev["x"], ev["y"], ev["p"] = t, x, y, p
+        return ev
+
+    def _window(self, t0: int, t1: int, *, with_p: bool):
+        out_t, out_a, out_b, out_p = [], [], [], []
         d = max(self.duration_us, 1)
         start = t0
         while start < t1:
@@ -66,16 +79,19 @@ class EventSource:
             if lap > 0 and not self.loop:
                 break
             off1 = min(d, off0 + (t1 - start))
-            t, a, b = self._segment(off0, off1)
+            t, a, b, p = self._segment(off0, off1)
             out_t.append(t + lap * d)
             out_a.append(a)
             out_b.append(b)
+            if with_p:
+                out_p.append(p if p is not None else np.zeros(len(t), np.uint8))
             start += off1 - off0
         t = np.concatenate(out_t) if out_t else np.zeros(0, np.int64)
         if self.kind == "input":
-            return t, (np.concatenate(out_a) if out_a else np.zeros(0, np.int64)), None
+            return t, (np.concatenate(out_a) if out_a else np.zeros(0, np.int64)), None, None
+        pol = (np.concatenate(out_p) if out_p else np.zeros(0, np.uint8)) if with_p else None
         return (t, np.concatenate(out_a) if out_a else np.zeros(0, np.uint16),
-                np.concatenate(out_b) if out_b else np.zeros(0, np.uint16))
+                np.concatenate(out_b) if out_b else np.zeros(0, np.uint16), pol)
 
 
 def _whole_seconds(last_offset_us: int) -> int:
@@ -87,9 +103,9 @@ class ArraySource(EventSource):
 
     def __init__(self, t: np.ndarray, x: np.ndarray | None = None, y: np.ndarray | None = None,
                  idx: np.ndarray | None = None, duration_us: int = 0, loop: bool = True,
-                 description: str = "", n_inputs: int | None = None) -> None:
+                 description: str = "", n_inputs: int | None = None, p: np.ndarray | None = None) -> None:
         self.t = np.asarray(t, np.int64)
-        self.x, self.y, self.idx = x, y, idx
+        self.x, self.y, self.idx, self.p = x, y, idx, p
         self.kind = "input" if idx is not None else "sensor"
         self.duration_us, self.loop, self.description, self.n_inputs = int(duration_us), loop, description, n_inputs
         if self.kind == "sensor":
@@ -98,8 +114,8 @@ class ArraySource(EventSource):
     def _segment(self, off0, off1):
         a, b = np.searchsorted(self.t, [off0, off1])
         if self.idx is not None:
-            return self.t[a:b], self.idx[a:b], None
-        return self.t[a:b], self.x[a:b], self.y[a:b]
+            return self.t[a:b], self.idx[a:b], None, None
+        return self.t[a:b], self.x[a:b], self.y[a:b], (self.p[a:b] if self.p is not None else None)
 
 
 def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "") -> ArraySource:
@@ -108,7 +124,7 @@ def source_from_events(ev: np.ndarray, loop: bool = True, description: str = "")
     t0 = (int(ev["t"][0]) // 1_000_000) * 1_000_000 if len(ev) else 0
     t = ev["t"].astype(np.int64) - t0
     dur = _whole_seconds(t[-1]) if len(t) else 1_000_000
-    return ArraySource(t=t, x=ev["x"], y=ev["y"], duration_us=dur, loop=loop, description=description)
+    return ArraySource(t=t, x=ev["x"], y=ev["y"], p=ev["p"], duration_us=dur, loop=loop, description=description)
 
 
 class StreamSource(EventSource):
@@ -130,13 +146,14 @@ class StreamSource(EventSource):
         self._chunks = self.file.chunks()
         self._bt = np.zeros(0, np.int64)
         self._bx = self._by = np.zeros(0, np.uint16)
+        self._bp = np.zeros(0, np.uint8)
         self._pos = 0  # every event before this offset has been handed out
         self._done = False
 
     def _segment(self, off0, off1):
         if off0 < self._pos:
             self._rewind()
-        ts, xs, ys = [], [], []
+        ts, xs, ys, ps = [], [], [], []
         while True:
             if not len(self._bt):
                 if self._done:
@@ -145,22 +162,23 @@ class StreamSource(EventSource):
                 if c is None:
                     self._done = True
                     break
-                self._bt, self._bx, self._by = c["t"] - self.t0, c["x"], c["y"]
+                self._bt, self._bx, self._by, self._bp = c["t"] - self.t0, c["x"], c["y"], c["p"]
             a, b = np.searchsorted(self._bt, [off0, off1])
             if b > a:
                 ts.append(self._bt[a:b])
                 xs.append(self._bx[a:b])
                 ys.append(self._by[a:b])
+                ps.append(self._bp[a:b])
             if b < len(self._bt):
-                self._bt, self._bx, self._by = self._bt[b:], self._bx[b:], self._by[b:]
+                self._bt, self._bx, self._by, self._bp = self._bt[b:], self._bx[b:], self._by[b:], self._bp[b:]
                 break
             self._bt = self._bt[:0]
         self._pos = off1
         if not ts:
-            return np.zeros(0, np.int64), np.zeros(0, np.uint16), np.zeros(0, np.uint16)
+            return np.zeros(0, np.int64), np.zeros(0, np.uint16), np.zeros(0, np.uint16), np.zeros(0, np.uint8)
         if len(ts) == 1:
-            return ts[0], xs[0], ys[0]
-        return np.concatenate(ts), np.concatenate(xs), np.concatenate(ys)
+            return ts[0], xs[0], ys[0], ps[0]
+        return np.concatenate(ts), np.concatenate(xs), np.concatenate(ys), np.concatenate(ps)
 
 
 def source_from_file(path: str | Path, *, loop: bool = True, description: str = "",
@@ -238,8 +256,8 @@ class FrameSource(EventSource):
             ts.append(t[lo:hi])
             ps.append(p[lo:hi])
         if not ts:
-            return np.zeros(0, np.int64), np.zeros(0, np.intp), None
-        return np.concatenate(ts), np.concatenate(ps), None
+            return np.zeros(0, np.int64), np.zeros(0, np.intp), None, None
+        return np.concatenate(ts), np.concatenate(ps), None, None
 
 
 # --- power -------------------------------------------------------------------------------
@@ -296,7 +314,7 @@ class SimDevice(Device):
 
     def __init__(self, source: EventSource, *, speed: float = 1.0, chunk_us: int = 100_000,
                  power_trace: str | Path | None = None, clock: Callable[[], float] = time.monotonic,
-                 max_read_us: int | None = None):
+                 max_read_us: int = 2_000_000):
         if speed <= 0:
             raise DeviceError(f"speed must be > 0, got {speed}")
         self.source = source
@@ -306,8 +324,7 @@ class SimDevice(Device):
         self.chunk_us = int(chunk_us)
         if self.chunk_us % 20_000:
             raise DeviceError(f"chunk_us must be a multiple of the 20 ms chip step, got {chunk_us}")
-        # None: everything due in one read (tools that replay a recording in one call)
-        self.max_read_us = None if max_read_us is None else max(self.chunk_us, int(max_read_us))
+        self.max_read_us = max(self.chunk_us, int(max_read_us))
         self._clock = clock
         self._t_wall0 = clock()
         self._t_dev = 0  # processed up to here
@@ -320,6 +337,7 @@ class SimDevice(Device):
         self._inputs = 0  # device-lifetime counters: they survive map swaps (chip resets)
         self._outputs = 0
         self._closed = False
+        self._tap: Callable[[np.ndarray], None] | None = None
 
     @classmethod
     def open(cls, cfg: "Config") -> "SimDevice":
@@ -340,7 +358,7 @@ class SimDevice(Device):
             src = FrameSource(flat, seed=sim.seed, loop=sim.loop, description=f"frames {Path(sim.path).name}")
         else:  # config validation already refuses this
             raise DeviceError(f"unknown sim source {sim.source!r}")
-        return cls(src, speed=sim.speed, power_trace=sim.power_trace or None, max_read_us=DAEMON_MAX_READ_US)
+        return cls(src, speed=sim.speed, power_trace=sim.power_trace or None)
 
     def load_map(self, m: "PlaceMap") -> None:
         inputs = m.shape[0]
@@ -372,7 +390,7 @@ class SimDevice(Device):
     def read(self, timeout_s: float) -> tuple[np.ndarray, int]:
         if self._closed:
             raise DeviceLostError("device closed")
-        if self._chip is None:
+        if self._chip is None and self._tap is None:
             raise DeviceError("no map loaded")
         target = self.now_us()
         if target < self._t_dev + self.chunk_us:
@@ -383,21 +401,28 @@ class SimDevice(Device):
             target = self.now_us()
         if not self.source.loop and self._t_dev >= self.source.duration_us:
             target = self._t_dev  # a finished recording: time stops
-        # at most ``max_read_us`` of device time per call (the daemon's device, see open()):
-        # a device that fell behind (a busy host, a high speed) catches up over several
-        # reads instead of gathering the whole backlog in one, so memory stays bounded and
-        # the loop keeps control (a stop is seen, bins close as they come)
-        if self.max_read_us is not None:
-            target = min(target, self._t_dev + self.max_read_us)
+        # at most ``max_read_us`` of device time per call: a device that fell behind (a busy
+        # host, a high speed) catches up over several reads instead of gathering the whole
+        # backlog in one, so memory stays bounded and the caller keeps control
+        target = min(target, self._t_dev + self.max_read_us)
         parts = []
         while self._t_dev < target:
             t1 = min(target, self._t_dev + self.chunk_us)
             try:
-                t, a, b = self.source.window(self._t_dev, t1)
+                if self._tap is not None:
+                    ev = self.source.window_events(self._t_dev, t1)
+                    t, a, b = ev["t"], ev["x"], ev["y"]
+                else:
+                    t, a, b = self.source.window(self._t_dev, t1)
             except EventError as e:  # the recording changed or broke under a streamed source
                 raise DeviceLostError(f"event source failed: {e}") from None
+            if self._tap is not None:
+                self._tap(ev)  # the sensor's events, before the front end (recording); its errors are its own
+            if self._chip is None:
+                self._t_dev = t1
+                continue  # recording only: no network to run
             if self._front is not None and len(t):
-                ev = np.empty(len(t), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+                ev = np.empty(len(t), dtype=EVENT_DTYPE)
                 ev["t"], ev["x"], ev["y"], ev["p"] = t, a, b, 0
                 mask = self._hot.update(ev, t_end=t1) if self._hot is not None else None
                 t, idx = self._front(ev, hot_mask=mask) if mask is not None else self._front(ev, duration_us=t1 - self._t_dev)
@@ -412,6 +437,13 @@ class SimDevice(Device):
         self._synops += int(len(spikes))
         self._outputs += int(len(spikes))
         return spikes, self._t_dev
+
+    def set_event_tap(self, tap: Callable[[np.ndarray], None] | None) -> None:
+        """Hand each read chunk's sensor events (device time, before the front end) to
+        ``tap``; works with or without a map loaded (recording only)."""
+        if tap is not None and self.source.kind != "sensor":
+            raise DeviceError("the frame source has no sensor events to record (use an event source)")
+        self._tap = tap
 
     @property
     def finished(self) -> bool:
