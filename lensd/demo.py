@@ -97,7 +97,25 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
     pair = synth.generate_route(route_config(seconds, seed), progress=progress)
     write_events_npy(qp, pair.query.events)
     mapfile.save(train_route_map(pair, progress=progress), mp)
+    del pair
+    _give_memory_back()
     return mp, qp
+
+
+def _give_memory_back() -> None:
+    """Building the route peaks at ~650 MB; glibc keeps what was freed (a daemon that built
+    its demo on first start would hold 220 MB instead of 65). Hand it back where we can."""
+    import ctypes
+    import ctypes.util
+    import gc
+
+    gc.collect()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        return
+    trim(0)
 
 
 def asset_dir(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> Path:
