@@ -334,7 +334,7 @@ def soak(a) -> dict:
     out = {
         "minutes": round(elapsed / 60, 2),
         "speed": a.speed,
-        "driving_hours": round(elapsed * a.speed / 3600, 1),
+        "driving_hours": round(direct.n / 3600, 1),  # 1 s bins the daemon actually closed
         "bins_direct": bins,
         "bins_due": int(elapsed * a.speed),  # 1 s bins of device time the wall clock asked for
         "last_bin": direct.last_bin,
@@ -386,8 +386,9 @@ def readme_line(r: dict, minutes_arg: float) -> str:
     pushed_ok = r["pushes"].get("ok", 0)
     ev = r["map_events"]
     return (
-        f"Soak — `python tools/soak.py --minutes {minutes_arg:g}` ({r['speed']:g}x for {r['minutes']:g} min = "
-        f"{r['driving_hours']:g} h of driving, {r['bins_direct']} bins): {r['bins_skipped_by_daemon']} bins skipped by "
+        f"Soak — `python tools/soak.py --minutes {minutes_arg:g}` ({r['speed']:g}x asked for {r['minutes']:g} min; "
+        f"{r['bins_direct']} bins = {r['driving_hours']:g} h of driving, "
+        f"{100 * r['bins_direct'] / max(r['bins_due'], 1):.0f} % of the pace asked for): {r['bins_skipped_by_daemon']} bins skipped by "
         f"the daemon, {r['dropped_in_transport']} place messages dropped in transport (seq gaps at a direct "
         f"subscriber); {r['renames']} map swaps by rename + {pushed} by push ({pushed_ok} acknowledged; map events "
         f"{ev.get('loaded', 0)} loaded, {ev.get('rejected', 0)} rejected), {r['hups']} SIGHUPs, "
