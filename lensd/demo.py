@@ -80,8 +80,8 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
     from (v2: features as many as fit; v3: the map kind in the name), so a cache of another
     kind is rebuilt, never reused.
     """
-    mp, qp = _cache_paths(seconds, seed, directory)
-    d = mp.parent
+    d = asset_dir(seconds, seed, directory)
+    mp, qp = d / "demo.lensmap", d / "query_events.npy"
     if mp.is_file() and qp.is_file():
         try:
             mapfile.load(mp)
@@ -93,14 +93,33 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
     pair = synth.generate_route(route_config(seconds, seed), progress=progress)
     write_events_npy(qp, pair.query.events)
     mapfile.save(train_route_map(pair, progress=progress), mp)
+    del pair
+    _give_memory_back()
     return mp, qp
+
+
+def _give_memory_back() -> None:
+    """Building the route peaks at ~650 MB; glibc keeps what was freed (a daemon that built
+    its demo on first start would hold 220 MB instead of 65). Hand it back where we can."""
+    import ctypes
+    import ctypes.util
+    import gc
+
+    gc.collect()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        return
+    trim(0)
+
+
+def asset_dir(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> Path:
+    """The directory :func:`demo_assets` caches this route's assets in."""
+    return (directory or cache_dir()) / f"demo-v3-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
 
 
 def is_cached(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> bool:
     """Whether :func:`demo_assets` would return at once (nothing to build)."""
-    return all(p.is_file() for p in _cache_paths(seconds, seed, directory))
-
-
-def _cache_paths(seconds: float, seed: int, directory: Path | None) -> tuple[Path, Path]:
-    d = (directory or cache_dir()) / f"demo-v3-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
-    return d / "demo.lensmap", d / "query_events.npy"
+    d = asset_dir(seconds, seed, directory)
+    return (d / "demo.lensmap").is_file() and (d / "query_events.npy").is_file()

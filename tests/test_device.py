@@ -222,10 +222,12 @@ def test_the_demo_cache_is_a_streamable_npy_named_by_map_kind(tmp_path):
 
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing)
-    d = tmp_path / f"demo-v3-{models.DEFAULT_KIND}-0-90s"  # a cache of another kind has another name
+    d = demo.asset_dir(directory=tmp_path)
+    assert d.name == f"demo-v3-{models.DEFAULT_KIND}-0-90s"  # a cache of another kind has another name
     d.mkdir()
     mapfile.save(m, d / "demo.lensmap")
     write_events_npy(d / "query_events.npy", ev)
+    assert demo.is_cached(directory=tmp_path)
     mp, qp = demo.demo_assets(directory=tmp_path)
     assert (mp, qp) == (d / "demo.lensmap", d / "query_events.npy")  # used as is, not rebuilt
     assert np.array_equal(read_events(qp), ev)
@@ -253,6 +255,7 @@ def test_the_configured_event_file_is_streamed_by_the_opened_device(tmp_path):
     cfg = load_config(None, {"device.sim.source": "events", "device.sim.path": str(tmp_path / "rec.npz")})
     dev = SimDevice.open(cfg)
     assert isinstance(dev.source, StreamSource) and dev.source.n_events == len(ev)
+    assert dev.max_read_us is not None  # the daemon's device catches up in bounded reads
     dev.load_map(m)
     dev.close()
 
