@@ -456,12 +456,7 @@ def chain_layer_specs(chip: ChipNetwork, preprocessing=None) -> list[LayerSpec]:
     :class:`ChipLayer` (same names), after the optional selection convolution: the first
     layer's kernel covers the input grid, every later one is a 1x1 convolution over the
     previous layer's channels."""
-    shape = sel = None
-    if preprocessing is not None:
-        shape = preprocessing.input_shape
-        if preprocessing.stride > 1:
-            rw, rh = preprocessing.roi_size
-            sel = (rw, rh, preprocessing.stride)
+    shape, sel = _grid_and_selection(preprocessing)
     inputs = chip.shape[0]
     if shape is None:
         side = int(round(np.sqrt(inputs)))
@@ -485,13 +480,19 @@ def check_chip_fit(chip: ChipNetwork, preprocessing=None) -> FitReport:
 
 def check_network_fit(inputs: int, features: int, places: int, preprocessing=None) -> FitReport:
     """Fits-on-chip check for a LENS network with the map's preprocessing."""
-    shape = sel = None
-    if preprocessing is not None:
-        shape = preprocessing.input_shape
-        if preprocessing.stride > 1:
-            rw, rh = preprocessing.roi_size
-            sel = (rw, rh, preprocessing.stride)
-    return check_fit(lens_layers(inputs, features, places, shape, sel))
+    return check_fit(lens_layers(inputs, features, places, *_grid_and_selection(preprocessing)))
+
+
+def _grid_and_selection(preprocessing) -> tuple[tuple[int, int] | None, tuple[int, int, int] | None]:
+    """The network input grid (w, h) and the on-chip selection convolution (roi w, roi h,
+    stride) a map's preprocessing implies; (None, None) without preprocessing."""
+    if preprocessing is None:
+        return None, None
+    sel = None
+    if preprocessing.stride > 1:
+        rw, rh = preprocessing.roi_size
+        sel = (rw, rh, preprocessing.stride)
+    return preprocessing.input_shape, sel
 
 
 def run_events(chip: ChipNetwork, t: np.ndarray, idx: np.ndarray, n_bins: int, bin_us: int = 1_000_000,

@@ -526,52 +526,12 @@ def _section(header: dict[str, Any], key: str, allowed: Iterable[str]) -> dict[s
 def _read_arrays(
     header: dict[str, Any], payload: memoryview, dims: tuple[int, int, int], calibration: list[str]
 ) -> dict[str, np.ndarray]:
-    table = _get(header, "arrays", "dict", "")
     expected: dict[str, tuple[str, tuple[int, ...]]] = {
         name: (dtype, shape_of(*dims)) for name, (dtype, shape_of) in _FIXED_ARRAYS.items()
     }
     for cname in calibration:
         expected[_CALIBRATION_PREFIX + cname] = (_F4, (dims[2],))
-    for name in table:
-        if name not in expected:
-            raise MapError(f"header: unknown array '{name:.80}' (not in the architecture or calibration list)")
-    spans: list[tuple[int, int, str]] = []
-    out: dict[str, np.ndarray] = {}
-    for name, (dtype, shape) in expected.items():
-        if name not in table:
-            raise MapError(f"header: missing array '{name}'")
-        entry = table[name]
-        where = f"arrays.{name}"
-        if not isinstance(entry, dict):
-            raise MapError(f"header: key '{where}' must be of type dict, got {type(entry).__name__}")
-        _only(entry, ("dtype", "shape", "offset", "nbytes"), where)
-        got_dtype = _get(entry, "dtype", "str", where)
-        if got_dtype != dtype:
-            raise MapError(f"array '{name}': expected dtype {dtype}, got {got_dtype!r:.40}")
-        got_shape = _get(entry, "shape", "list", where)
-        if got_shape != list(shape) or any(isinstance(s, bool) or not isinstance(s, int) for s in got_shape):
-            raise MapError(
-                f"inconsistent architecture: array '{name}' has shape {got_shape!r:.80} but "
-                f"(inputs, features, places) = {dims} needs {list(shape)}"
-            )
-        offset = _get(entry, "offset", "int", where)
-        nbytes = _get(entry, "nbytes", "int", where)
-        want = math.prod(shape) * np.dtype(dtype).itemsize
-        if nbytes != want:
-            raise MapError(f"array '{name}': nbytes {nbytes} does not match its dtype and shape ({want})")
-        if offset < 0 or offset % _ALIGN:
-            raise MapError(f"array '{name}': offset {offset} is not a non-negative multiple of {_ALIGN}")
-        if offset + nbytes > len(payload):
-            raise MapError(
-                f"array '{name}': bytes {offset}..{offset + nbytes} lie outside the {len(payload)}-byte payload"
-            )
-        spans.append((offset, offset + nbytes, name))
-        out[name] = np.frombuffer(payload, dtype=dtype, count=math.prod(shape), offset=offset).reshape(shape).copy()
-    spans.sort()
-    for (_, end, a), (start, _, b) in zip(spans, spans[1:]):
-        if start < end:
-            raise MapError(f"arrays '{a}' and '{b}' overlap in the payload")
-    return out
+    return _read_table(header, payload, expected, needs=f" but (inputs, features, places) = {dims} needs")
 
 
 def _from_header(header: Any, payload: memoryview) -> PlaceMap:
@@ -964,8 +924,11 @@ def _places_from_header(header: dict[str, Any]) -> list[Place]:
     return places
 
 
-def _read_table(header: dict[str, Any], payload: memoryview, expected: dict[str, tuple[str, tuple[int, ...]]]):
-    """The arrays the header's table lists, each checked against ``expected`` (name -> dtype, shape)."""
+def _read_table(header: dict[str, Any], payload: memoryview, expected: dict[str, tuple[str, tuple[int, ...]]],
+                *, needs: str = ", the chain needs"):
+    """The arrays the header's table lists, each checked against ``expected`` (name -> dtype,
+    shape; ``needs`` says in a shape error what the shape follows from), every byte range
+    inside the payload and no two overlapping. Shared by both format versions."""
     table = _get(header, "arrays", "dict", "")
     for name in table:
         if name not in expected:
@@ -983,8 +946,8 @@ def _read_table(header: dict[str, Any], payload: memoryview, expected: dict[str,
         if _get(entry, "dtype", "str", where) != dtype:
             raise MapError(f"array '{name}': expected dtype {dtype}, got {entry['dtype']!r:.40}")
         got_shape = _get(entry, "shape", "list", where)
-        if got_shape != list(shape):
-            raise MapError(f"inconsistent architecture: array '{name}' has shape {got_shape!r:.80}, the chain needs {list(shape)}")
+        if got_shape != list(shape) or any(isinstance(d, bool) or not isinstance(d, int) for d in got_shape):
+            raise MapError(f"inconsistent architecture: array '{name}' has shape {got_shape!r:.80}{needs} {list(shape)}")
         offset = _get(entry, "offset", "int", where)
         nbytes = _get(entry, "nbytes", "int", where)
         want = math.prod(shape) * np.dtype(dtype).itemsize
