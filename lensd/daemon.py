@@ -284,6 +284,21 @@ class MapLoader:
 
 # --- the daemon ---------------------------------------------------------------------------------
 
+#: settings read once at start: the session, the device, logging, and what the daemon
+#: declares on the bus or builds as an output (a SIGHUP that changes them says so)
+RESTART_SETTINGS = ("zenoh", "device", "log", "ros", "track.enabled", "map.allow_remote_load", "map.allow_teach")
+
+
+def needs_restart(old: Config, new: Config) -> list[str]:
+    """The settings that differ between ``old`` and ``new`` and take effect only on a restart."""
+    def get(cfg: Config, dotted: str) -> Any:
+        v: Any = cfg
+        for part in dotted.split("."):
+            v = getattr(v, part, None)
+        return v
+
+    return [k for k in RESTART_SETTINGS if get(old, k) != get(new, k)]
+
 class Daemon:
     def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None,
                  device_factory: Callable[[Config], Device] = open_device,
@@ -600,7 +615,7 @@ class Daemon:
         self._set_state("reloading")
         try:
             cfg = load_config(self.config_path, self.overrides)
-            restart = [s for s in ("zenoh", "device", "log") if getattr(cfg, s) != getattr(self.cfg, s)]
+            restart = needs_restart(self.cfg, cfg)
             self.cfg = cfg  # matcher, map, power settings now; bus, device, log on restart
             self.localiser.cfg = cfg.matcher
             if self.loaded is not None:  # the matcher settings may have changed

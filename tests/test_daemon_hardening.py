@@ -183,3 +183,12 @@ def test_a_remote_map_with_a_bad_sequence_length_is_rejected_with_a_reply(route,
         assert c.wait(lambda g: len(places(g)) >= n + 2)
     msg = r[0].decode(protocol.SCHEMA_MAP)
     assert msg["event"] == "rejected" and "sequence_length" in msg["reason"]
+
+
+def test_a_reload_names_the_settings_that_need_a_restart():
+    from lensd.daemon import needs_restart
+
+    old = load_config(None, {})
+    new = load_config(None, {"track.enabled": True, "map.allow_remote_load": True, "matcher.top_k": 3})
+    assert needs_restart(old, new) == ["track.enabled", "map.allow_remote_load"]  # top_k applies at once
+    assert needs_restart(old, old) == []
