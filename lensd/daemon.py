@@ -429,7 +429,7 @@ class Daemon:
         self._t_status = time.monotonic()
         self._each_output("on_status", body)
 
-    def _set_state(self, state: str, note: str | None = None) -> None:
+    def _set_state(self, state: str) -> None:
         self.state = state
         self._status_dirty = True
         if self.bus is not None:
