@@ -299,6 +299,7 @@ BODIES: dict[str, Fields] = {
         "velocity": (_opt(_xy), R),
         "covariance": (_opt(_list_of(_float, (4, 16))), R),
         "heading": (_opt(_float), O),
+        "heading_var": (_opt(_float), O),
         "place": (_opt(_float), R),
         "units": (_one_of(POSE_UNITS), O),
         "along": (_opt(_float), O),
@@ -524,6 +525,7 @@ def pose_body(
     place: float | None = None,
     map_id: str | None = None,
     heading: float | None = None,
+    heading_var: float | None = None,
     units: str = "places",
     along: float | None = None,
     along_velocity: float | None = None,
@@ -549,7 +551,8 @@ def pose_body(
         "since_fix_s": None if since_fix_s is None else float(since_fix_s),
     }
     # the track's along-route state and heading: sent when there is one (optional fields)
-    for name, v in (("heading", heading), ("along", along), ("along_velocity", along_velocity)):
+    for name, v in (("heading", heading), ("heading_var", heading_var), ("along", along),
+                    ("along_velocity", along_velocity)):
         if v is not None:
             body[name] = float(v)
     if along_covariance is not None:

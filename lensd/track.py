@@ -213,6 +213,25 @@ class Route:
             return float((lo + hi - 1) / 2)
         return float(np.interp(s, self.s, np.arange(n)))
 
+    def heading_variance(self, s: float, var_s: float) -> float:
+        """How uncertain the route's direction at ``s`` is (rad²): its circular spread over
+        where the robot may be — Gaussian weights at ``s`` ± 0, 1, 2 σ, with σ² the
+        along-route variance plus one place spacing² (the polyline's own direction is only
+        known to within a segment). Small on a straight, large near a corner."""
+        sigma = math.sqrt(max(var_s, 0.0) + self.spacing ** 2)
+        at0 = self.pose_at(s)
+        if at0 is None:
+            return float("nan")
+        th0 = at0[2]
+        num = den = 0.0
+        for k in (-2, -1, 0, 1, 2):
+            at = self.pose_at(s + k * sigma)
+            w = math.exp(-0.5 * k * k)
+            d = math.atan2(math.sin(at[2] - th0), math.cos(at[2] - th0))
+            num += w * d * d
+            den += w
+        return num / den
+
     def pose_at(self, s: float) -> tuple[float, float, float] | None:
         """(x, y, heading of the route's direction) at coordinate ``s``, None without positions."""
         if self.xy is None:
@@ -265,6 +284,7 @@ class Pose:
     place: float | None = None
     xy: tuple[float, float] | None = None
     heading: float | None = None
+    heading_var: float | None = None  # rad²
     velocity_xy: tuple[float, float] | None = None
     cov_xy: tuple[float, float, float, float] | None = None
     since_fix_s: float | None = None
@@ -291,7 +311,8 @@ class Pose:
                 "inlier_probability": self.inlier_probability,
             },
         )
-        for name, v in (("heading", self.heading), ("along", self.s), ("along_velocity", self.v),
+        for name, v in (("heading", self.heading), ("heading_var", self.heading_var), ("along", self.s),
+                        ("along_velocity", self.v),
                         ("along_covariance", self.cov_sv)):
             if v is not None:
                 out[name] = v
@@ -521,7 +542,8 @@ class Tracker:
         rot = np.array([[c, -sn], [sn, c]])
         cxy = rot @ np.diag([P[0, 0], var_cross]) @ rot.T
         heading = th if v >= 0 else math.atan2(-sn, -c)
-        return replace(pose, xy=(x, y), heading=heading, velocity_xy=(v * c, v * sn),
+        return replace(pose, xy=(x, y), heading=heading, heading_var=self.route.heading_variance(s, float(P[0, 0])),
+                       velocity_xy=(v * c, v * sn),
                        cov_xy=(float(cxy[0, 0]), float(cxy[0, 1]), float(cxy[1, 0]), float(cxy[1, 1])))
 
 

@@ -173,6 +173,19 @@ def test_positions_give_xy_heading_and_a_2x2_covariance():
     assert c[1, 1] == pytest.approx(p.var_s)  # now along y
 
 
+def test_heading_variance_is_small_on_a_straight_and_large_at_a_corner():
+    pos = [(2.0 * i, 0.0) for i in range(10)] + [(18.0, 2.0 * j) for j in range(1, 11)]
+    tr = tracker(positions=pos)
+    p = feed(tr, list(range(0, 5)))[-1]  # on the eastward straight, far from the corner
+    assert p.status == "tracking" and p.heading_var is not None
+    assert p.heading_var < 1e-6
+    assert p.body()["heading_var"] == p.heading_var
+    route = tr.route
+    at_corner = route.heading_variance(18.0, 1.0)
+    assert at_corner > 0.1  # a quarter turn within reach: (pi/2)^2 ~ 2.5 at most
+    assert route.heading_variance(18.0, 25.0) > route.heading_variance(4.0, 25.0)
+
+
 def test_a_loop_route_is_tracked_across_its_end():
     n = 60
     ang = 2 * math.pi * np.arange(n) / n
