@@ -572,23 +572,7 @@ def _from_header(header: Any, payload: memoryview) -> PlaceMap:
         bin_us=_get(pre_h, "bin_us", "int", "preprocessing"),
         hot_pixel_hz=_get(pre_h, "hot_pixel_hz", "number", "preprocessing", optional=True),
     )
-    places = []
-    for i, entry in enumerate(_get(header, "places", "list", "")):
-        where = f"places[{i}]"
-        if not isinstance(entry, dict):
-            raise MapError(f"header: {where} must be of type dict, got {type(entry).__name__}")
-        _only(entry, ("index", "name", "position"), where)
-        pos = _get(entry, "position", "list", where, optional=True)
-        numbers = pos is not None and all(_is_number(v) for v in pos)
-        if pos is not None and (len(pos) != 2 or not numbers):
-            raise MapError(f"header: {where}.position must be a pair of numbers, got {pos!r:.80}")
-        places.append(
-            Place(
-                _get(entry, "index", "int", where),
-                _get(entry, "name", "str", where, optional=True),
-                None if pos is None else (float(pos[0]), float(pos[1])),
-            )
-        )
+    places = _places_from_header(header)
     m = PlaceMap(
         network=LensNetwork(
             arrays["network/w_feat"], arrays["network/w_out"], arrays["network/thr_feat"], arrays["network/thr_out"],

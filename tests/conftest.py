@@ -1,6 +1,8 @@
 """Shared fixtures. Keep this small: each fixture here is reused across test modules."""
 from __future__ import annotations
 
+import random
+import socket
 from collections.abc import Callable
 
 import numpy as np
@@ -99,3 +101,17 @@ def toy_map(toy_places) -> PlaceMap:
 def pytest_configure(config: pytest.Config) -> None:
     # Registered here (appended, nothing above changed) so `-m "not slow"` works without a warning.
     config.addinivalue_line("markers", "slow: a test that runs for many seconds on the real shared data")
+
+
+def free_port() -> int:
+    """A loopback TCP port that was free a moment ago (a random one: tests running side by
+    side rarely pick the same)."""
+    for _ in range(100):
+        port = random.randint(20000, 60999)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port")

@@ -12,8 +12,6 @@ import argparse
 import io
 import json
 import math
-import random
-import socket
 import time
 from typing import Any, Iterator
 
@@ -27,6 +25,7 @@ from lensd import ros
 from lensd.bus import Bus, BusError
 from lensd.config import ConfigError, RosConfig, ZenohConfig, load_config
 from lensd.errors import missing_package
+from conftest import free_port as _free_port
 
 JAZZY_POSE_HASH = "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e"  # the reference's
 POSE_DDS = "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"
@@ -285,18 +284,6 @@ def test_without_rosbags_the_output_is_off_and_says_why():
 
 
 # --- live, on loopback zenoh ---------------------------------------------------------------------------------
-
-
-def _free_port() -> int:
-    for _ in range(100):
-        port = random.randint(20000, 60999)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
 
 
 @pytest.fixture

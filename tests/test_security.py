@@ -13,8 +13,6 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import json
-import random
-import socket
 import time
 from contextlib import ExitStack
 from pathlib import Path
@@ -30,20 +28,9 @@ x509 = pytest.importorskip("cryptography.x509", reason="the TLS tests need the '
 from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
 from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
 from cryptography.x509.oid import NameOID  # noqa: E402
+from conftest import free_port as _free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    for _ in range(100):
-        port = random.randint(20000, 60999)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
 
 
 # --- a certificate authority for the test -------------------------------------------------

@@ -19,10 +19,8 @@ import io
 import json
 import os
 import platform
-import random
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +30,7 @@ from pathlib import Path
 import pytest
 
 from lensd import install as I
+from conftest import free_port as _free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ANALYZE = shutil.which("systemd-analyze")
@@ -44,18 +43,6 @@ def _pid1() -> str:
         return Path("/proc/1/comm").read_text().strip()
     except OSError:
         return "unknown"
-
-
-def _free_port() -> int:
-    for _ in range(100):
-        port = random.randint(20000, 60999)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
 
 
 @pytest.fixture(scope="module")
