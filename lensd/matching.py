@@ -171,9 +171,14 @@ class OnlineMatcher:
 
 
 #: A query bin is held as standing still when its place-layer spike total is at most this
-#: times the quietest bin of the map traverse (the map's own noise floor: a stop, or its
-#: dullest second); map bins at or below that level make no state of the flexible matcher.
-GATE_MARGIN = 1.1
+#: quantile of the map traverse's bins: quieter than 99 % of the drive the map was made from,
+#: which the robot never is while it drives the route. Map bins at or below that level (the
+#: map traverse's own stops or dullest seconds) make no state of the flexible matcher.
+#: A quantile rather than the single quietest bin (round 1: 1.1 x the minimum): one outlier
+#: second set the gate there, far below the stops of a query (Brisbane: the quietest map bin
+#: is at 0.06 x the median, the 1 % quantile at 0.13 x; a query stop at 0.002-0.1 x).
+#: Chosen on tools/bench_accuracy.py over every route (0.5-3 % measured, README).
+GATE_QUANTILE = 0.01
 #: Largest place step per bin the flexible matcher allows (the query up to 4x map speed).
 MAX_STEP = 4
 #: The speed prior's starting belief, as a cost per place of departing from one place per
@@ -266,7 +271,7 @@ def activity_gate(place_activity: np.ndarray | None) -> tuple[float, np.ndarray 
     if place_activity is None or len(place_activity) == 0:
         return 0.0, None
     a = np.asarray(place_activity, dtype=np.float64)
-    gate = GATE_MARGIN * float(a.min())
+    gate = float(np.quantile(a, GATE_QUANTILE))
     usable = a > gate
     if usable.sum() < max(2, len(a) // 2):  # a degenerate traverse: gate nothing
         return 0.0, None

@@ -98,7 +98,8 @@ def test_flexible_equals_diagonal_at_length_one_and_skips_unusable_map_bins():
 def test_activity_gate_from_the_map_traverse():
     act = np.array([50.0, 48, 3, 2.5, 52, 47, 60])
     gate, usable = matching.activity_gate(act)
-    assert gate == pytest.approx(matching.GATE_MARGIN * 2.5)
+    assert gate == pytest.approx(np.quantile(act, matching.GATE_QUANTILE))
+    assert 2.5 < gate < 3  # the quiet tail of the traverse, not its one quietest bin
     np.testing.assert_array_equal(usable, act > gate)
     assert matching.activity_gate(None) == (0.0, None)
     mt = matching.FlexibleMatcher(7, 3, gate=gate, usable=usable)
