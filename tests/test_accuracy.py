@@ -108,6 +108,22 @@ def test_activity_gate_from_the_map_traverse():
     assert held.place == first.place == 4 and mt.held == 1 and mt.bins_seen == 1
 
 
+def test_one_dull_second_in_the_map_does_not_set_the_gate():
+    """Round 1 gated at 1.1 x the map traverse's quietest bin: one outlier second (here at
+    1, the rest near 50) put the gate far below a query's stop (at 4), which then was
+    matched as driving. The gate is the traverse's low tail, so the stop is held."""
+    rng = np.random.default_rng(0)
+    act = np.clip(rng.normal(50.0, 8.0, 300), 20, None)
+    act[[40, 41, 42]] = (1.0, 6.0, 7.0)
+    gate, usable = matching.activity_gate(act)
+    assert 1.1 * act.min() < 4.0 < gate < np.quantile(act, 0.05)
+    assert usable.sum() >= 290 and not usable[40]
+    mt = matching.FlexibleMatcher(len(act), 4, gate=gate, usable=usable)
+    moving = mt.push(np.eye(len(act))[100] * 3, activity=45.0)
+    stop = [mt.push(np.eye(len(act))[200] * 3, activity=4.0) for _ in range(5)]
+    assert mt.held == 5 and all(s.place == moving.place == 100 for s in stop)
+
+
 def test_speed_prior_learns_the_querys_pace_from_its_steps():
     sp = matching.SpeedPrior(4)
     start = sp.costs()
