@@ -149,9 +149,65 @@ def templates(g: np.ndarray) -> np.ndarray:
     return _zrows(np.asarray(g, dtype=np.float64))
 
 
-def train_template(counts: np.ndarray, strength: float | None = None) -> ChainNetwork:
+def level_share(g: np.ndarray) -> float:
+    """The share of the map traverse's between-place feature variance that lies in the
+    frames' mean level (N x the variance of the row means over the summed per-feature
+    variances; 0..1): how much telling places apart by their level can add to telling them
+    apart by their shape."""
+    g = np.asarray(g, dtype=np.float64)
+    tot = float(g.var(axis=0).sum())
+    return float(np.clip(g.shape[1] * g.mean(axis=1).var() / tot, 0.0, 1.0)) if tot > 1e-12 else 0.0
+
+
+def level_weight(strength: float, g: np.ndarray) -> float:
+    """How much of the absolute level the place scores keep, relative to the z-scored
+    correlation: ``(1 - s) * level_share(g)`` for compression strength ``s`` and the map's
+    features ``g``. Why ``1 - s``: frames no peakier than an exponential distribution
+    (s = 0: dense and flat, each pixel a count of its own) carry information in absolute
+    counts, which the z-scored templates remove; peaky frames (s = 1) carry it in where the
+    bright pixels are, and there the level is what changes between traverses (light,
+    exposure), so it is left out. Why the level share: it is what the level adds."""
+    return float(np.clip(1.0 - float(strength), 0.0, 1.0)) * level_share(g)
+
+
+def place_rows(g: np.ndarray, level_scale: float) -> np.ndarray:
+    """Place-layer weights for feature rows ``g``: the z-scored template plus
+    ``2 * level_scale * g``, the linear part of ``-level_scale * ||q - g||^2`` (its
+    ``||g||^2`` part is a host-side per-place offset, :func:`place_offsets`)."""
+    g = np.asarray(g, dtype=np.float64)
+    return templates(g) + 2.0 * float(level_scale) * g
+
+
+def _level_scale(g: np.ndarray, beta: float) -> float:
+    """The factor that gives the Euclidean part ``beta`` times the z-scored part's spread
+    across places, measured on the map traverse's own features (the traverse as its own
+    query): a map-derived unit, not a constant."""
+    if beta <= 0:
+        return 0.0
+    a = np.maximum(g @ templates(g).T, 0.0)
+    b = 2.0 * g @ g.T - (g * g).sum(axis=1)[None, :]
+    sa, sb = float(np.median(a.std(axis=1))), float(np.median(b.std(axis=1)))
+    return float(beta * sa / sb) if sb > 1e-12 else 0.0
+
+
+def place_offsets(net: ChainNetwork, counts: np.ndarray) -> np.ndarray | None:
+    """Per-place score offsets (host side, subtracted from the place-layer counts before
+    the row z-scoring) for places made from ``counts``: ``level_scale * ||g||^2`` in the
+    place layer's count units (the float thresholds of every layer, which
+    :func:`quantize_chain` sets to the chip's). None for maps without a level part."""
+    lam = float(net.params.get("level_scale", 0.0))
+    if lam <= 0:
+        return None
+    g = features(net, counts)
+    units = float(np.prod([float(l.thr[0]) for l in net.layers]))
+    return (lam * (g * g).sum(axis=1) / units).astype(np.float64)
+
+
+def train_template(counts: np.ndarray, strength: float | None = None, level: float | None = None) -> ChainNetwork:
     """The float template chain for a map traverse's counts (N places, I inputs).
 
+    ``level`` (default :func:`level_weight` of the strength): the weight of a
+    level-keeping Euclidean score beside the z-scored correlation, relative to its spread.
     Thresholds are 1 here (rates in drive units); :func:`quantize_chain` replaces them by
     the chip's, in float units.
     """
@@ -161,11 +217,17 @@ def train_template(counts: np.ndarray, strength: float | None = None) -> ChainNe
     s = compression_strength(c) if strength is None else float(strength)
     n = c.shape[1]
     w1, w2 = knee_weights(n), compress_weights(n, s)
-    w3 = templates(features(s, c))
+    g = features(s, c)
+    beta = level_weight(s, g) if level is None else float(level)
+    lam = _level_scale(g, beta)
+    w3 = place_rows(g, lam)
     layers = [FloatLayer("knee", w1.astype(np.float32), np.ones(len(w1), np.float32)),
               FloatLayer("compress", w2.astype(np.float32), np.ones(len(w2), np.float32)),
               FloatLayer("place", w3.astype(np.float32), np.ones(len(w3), np.float32))]
-    return ChainNetwork("template", layers, 1.0, {"strength": round(s, 6), "peakiness": round(frame_peakiness(c), 6)})
+    params = {"strength": round(s, 6), "peakiness": round(frame_peakiness(c), 6)}
+    if lam > 0:  # maps without it (and older maps) score exactly as before
+        params.update({"level": round(beta, 6), "level_scale": float(lam)})
+    return ChainNetwork("template", layers, 1.0, params)
 
 
 def quantize_chain(net: ChainNetwork, reference_counts: np.ndarray, target_spikes: float = 200.0,
@@ -210,7 +272,7 @@ def extend_places(net: ChainNetwork, chip: chipmod.ChipNetwork, new_counts: np.n
     c = np.asarray(new_counts, dtype=np.float64)
     if c.ndim != 2 or c.shape[1] != net.shape[0]:
         raise ValueError(f"expected new counts (n, {net.shape[0]}), got shape {c.shape}")
-    w_new = templates(features(net, c)).astype(np.float32)
+    w_new = place_rows(features(net, c), float(net.params.get("level_scale", 0.0))).astype(np.float32)
     last_f, last_c = net.layers[-1], chip.layers[-1]
     q_new = np.clip(np.rint(w_new / last_c.scale), -128, 127).astype(np.int8)
     f_layer = FloatLayer(last_f.name, np.concatenate([last_f.w, w_new]),

@@ -74,6 +74,9 @@ def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, b
 def scores(m: PlaceMap, resp: np.ndarray, numerics: str = "chip") -> np.ndarray:
     """Single-bin match scores from responses, with the map's calibration if present."""
     prefix = "" if numerics == "chip" else "float_"
+    off = m.calibration.get("place_offset")  # template maps with a level part: one offset per place
+    if off is not None:
+        resp = np.asarray(resp, dtype=np.float64) - np.asarray(off, dtype=np.float64)
     return matching.place_scores(resp, m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std"))
 
 
@@ -88,6 +91,7 @@ def make_map(
     source: str = "lensd train",
     progress=None,
     model: str = "stdp",
+    level: float | None = None,
 ) -> PlaceMap:
     """Train, quantise and calibrate a map from one count vector per place.
 
@@ -101,9 +105,11 @@ def make_map(
     if model not in models.KINDS:
         raise ValueError(f"model must be one of {models.KINDS}, got {model!r}")
     t0 = time.perf_counter()
+    offsets = None
     if model == "template":
-        net = models.train_template(c)
+        net = models.train_template(c, level=level)
         chip = models.quantize_chain(net, c)
+        offsets = models.place_offsets(net, c)
         t_train = time.perf_counter() - t0
         if progress:  # one shot: the templates are made all at once
             progress(1, 1, "templates")
@@ -128,6 +134,8 @@ def make_map(
         source=source,
     )
     calibrate(m, c)
+    if model == "template" and offsets is not None:
+        m.calibration["place_offset"] = offsets.astype(np.float32)
     return m
 
 
@@ -494,6 +502,11 @@ def _extend_template(m: PlaceMap, new_counts: np.ndarray, places: list[Place], c
             grow = float(r.sum() / max(r[:, :n_old].sum(), 1e-9))
             act_old = np.asarray(act0, dtype=np.float64) * grow
         out.calibration[prefix + "place_activity"] = np.concatenate([act_old, r.sum(axis=1)]).astype(np.float32)
+    off0 = m.calibration.get("place_offset")
+    if off0 is not None and len(off0) == n_old:  # the level part's host-side offsets: the new places' own
+        new_off = models.place_offsets(net, c)
+        if new_off is not None:
+            out.calibration["place_offset"] = np.concatenate([np.asarray(off0, np.float64), new_off]).astype(np.float32)
     out.training["calibration_bins"] = n_cal + n_new
     out.training["extended"][-1]["old_activity"] = "measured" if exact else "estimated"
     return out

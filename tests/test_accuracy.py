@@ -325,3 +325,57 @@ def test_a_template_map_extends_through_the_map_kind_extenders():
     assert np.mean(pipeline.scores(ext, resp, "chip").argmax(axis=1) == np.arange(30, 40)) >= 0.9
     back = mapfile.loads(mapfile.dumps(ext))
     assert back.map_id == ext.map_id and len(back.training["extended"]) == 1
+
+
+def _level_route(n=40, inputs=49, seed=0):
+    """Dense, flat frames (a Poisson count per pixel) whose places share a few shapes and
+    differ in their level: what the z-scored templates alone cannot tell apart."""
+    rng = np.random.default_rng(seed)
+    shapes = rng.gamma(8.0, 1.0, size=(4, inputs))
+    shapes /= shapes.mean(axis=1, keepdims=True)
+    level = rng.permutation(np.geomspace(4.0, 80.0, n))
+    rate = shapes[np.arange(n) % 4] * level[:, None]
+    return rate, rng.poisson(rate).astype(float)
+
+
+def test_flat_frames_keep_their_level_and_peaky_frames_score_as_before():
+    rate, ref = _level_route()
+    m = pipeline.make_map(ref, model="template")
+    assert models.compression_strength(ref) == 0.0
+    assert m.network.params["level"] > 0 and m.calibration["place_offset"].shape == (len(ref),)
+    flat_only = pipeline.make_map(ref, model="template", level=0.0)
+    assert "level" not in flat_only.network.params and "place_offset" not in flat_only.calibration
+    q = np.random.default_rng(1).poisson(rate).astype(float)  # a second traverse at the same pace
+    def recall(mm):
+        return float(np.mean(pipeline.scores(mm, pipeline.responses(mm, q, "chip")).argmax(axis=1) == np.arange(len(q))))
+    assert recall(m) >= recall(flat_only) + 0.2, (recall(m), recall(flat_only))
+    # peaky frames: no level part, the map is the one the level-free model makes
+    rng = np.random.default_rng(0)
+    counts = np.rint(np.clip(rng.gamma(0.25, 20.0, size=(40, 49)), 0, 255))  # as peaky as Brisbane's
+    assert models.compression_strength(counts) == 1.0
+    peaky = pipeline.make_map(counts, model="template")
+    assert "level" not in peaky.network.params and "place_offset" not in peaky.calibration
+    same = pipeline.make_map(counts, model="template", level=0.0)
+    for a, b in zip(peaky.chip.layers, same.chip.layers):
+        np.testing.assert_array_equal(a.w, b.w)
+
+
+def test_a_level_keeping_map_round_trips_and_extends_with_its_offsets():
+    rate, ref = _level_route(n=40)
+    m30 = pipeline.make_map(ref[:30], model="template")
+    back = mapfile.loads(mapfile.dumps(m30))
+    np.testing.assert_array_equal(back.calibration["place_offset"], m30.calibration["place_offset"])
+    assert back.network.params["level_scale"] == m30.network.params["level_scale"]
+    np.testing.assert_allclose(pipeline.scores(back, pipeline.responses(back, ref[:30])),
+                               pipeline.scores(m30, pipeline.responses(m30, ref[:30])))
+    ext = pipeline.extend_map(m30, ref[30:])
+    off = ext.calibration["place_offset"]
+    assert off.shape == (40,)
+    np.testing.assert_array_equal(off[:30], m30.calibration["place_offset"])
+    full = pipeline.make_map(ref, model="template")  # the new offsets are those the new places get at training
+    ratio = off[30:] / full.calibration["place_offset"][30:]
+    assert np.all(ratio > 0) and np.ptp(np.log(ratio)) < 0.05
+    q = np.random.default_rng(1).poisson(rate).astype(float)
+    def recall(mm):
+        return float(np.mean(pipeline.scores(mm, pipeline.responses(mm, q)).argmax(axis=1) == np.arange(len(q))))
+    assert recall(ext) >= recall(full) - 0.05 and recall(ext) > recall(pipeline.make_map(ref, model="template", level=0.0)) + 0.2
