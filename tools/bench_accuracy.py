@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Accuracy across routes: every map kind x matcher, and SAD with each matcher.
 
-    nice -n 10 python tools/bench_accuracy.py [--quick] [--json] [--seeds N] [--data DIR]
+    nice -n 10 python tools/bench_accuracy.py [--quick] [--json] [--seeds N] [--data DIR] [--routes a,b]
 
 Routes: Brisbane Event VPR forward (sunset2 map -> sunset1 queries) and reverse (sunset1
 map -> sunset2 queries, ground truth transposed), tolerance +/-3 places, strict; the
@@ -172,19 +172,26 @@ def verdict(table: dict[str, dict]) -> list[str]:
     return short
 
 
-def run(data_dir: Path, quick: bool, seeds: int, out=print) -> dict:
+ROUTES = ("brisbane-forward", "brisbane-reverse") + tuple(f"synth-{p}" for p in PROFILES)
+
+
+def run(data_dir: Path, quick: bool, seeds: int, out=print, routes=None) -> dict:
+    """``routes``: names from :data:`ROUTES` to measure (None: all)."""
     t0 = time.perf_counter()
+    want = (lambda name: True) if not routes else (lambda name: name in routes)
     table: dict[str, dict] = {}
     notes = []
     if (data_dir / "brisbane-event-vpr").is_dir():
         for name, rev in (("brisbane-forward", False), ("brisbane-reverse", True)):
-            if quick and rev:
+            if (quick and rev) or not want(name):
                 continue
             table[name] = evaluate_route(brisbane(data_dir, rev), 3, LENGTHS, True)
             out(f"{name}: done ({time.perf_counter() - t0:.0f} s)")
     else:
         notes.append(f"Brisbane skipped: {data_dir / 'brisbane-event-vpr'} absent")
     for profile in PROFILES:
+        if not want(f"synth-{profile}"):
+            continue
         per_seed = []
         for seed in range(1 if quick else seeds):
             route = synthetic_route(seed, profile)
@@ -217,11 +224,17 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one synthetic seed, forward Brisbane only")
     ap.add_argument("--seeds", type=int, default=3, help="synthetic route seeds per profile (default 3)")
     ap.add_argument("--json", action="store_true", help="print all figures as one JSON object on the last line")
+    ap.add_argument("--routes", default="", help="comma-separated routes to measure (default all): " + ", ".join(ROUTES))
     a = ap.parse_args(argv)
+    routes = [r.strip() for r in a.routes.split(",") if r.strip()]
+    bad = [r for r in routes if r not in ROUTES]
+    if bad:
+        print(f"bench_accuracy: unknown route(s) {', '.join(bad)}; known: {', '.join(ROUTES)}", file=sys.stderr)
+        return 2
     if a.seeds < 1:
         print("bench_accuracy: --seeds must be >= 1", file=sys.stderr)
         return 2
-    result = run(a.data, a.quick, a.seeds)
+    result = run(a.data, a.quick, a.seeds, routes=routes or None)
     if a.json:
         print(json.dumps(result))
     return 0
