@@ -15,7 +15,12 @@ neurons and no bias:
 3. ``place`` (one neuron per place): the place's z-scored compressed frame as its weights,
    learnt in one shot (the fixed point of Oja's rule for one sample). Its drive is the
    Pearson correlation of the place's frame with the current one, times a per-bin factor
-   common to all places, which the row z-scoring of the matcher removes.
+   common to all places, which the row z-scoring of the matcher removes. Where the map's
+   frames are flat (compression strength below 1), each place's weights also carry
+   ``2 * level_scale * r`` (r: its compressed features) and the host subtracts
+   ``level_scale * ||r||^2`` per place (calibration ``place_offset``): a level-keeping
+   Euclidean part beside the correlation, weighted from the map traverse
+   (:func:`level_weight`), because there the absolute counts carry information.
 
 Why: on Brisbane the STDP features are the ceiling (no STDP variant passed 0.44 at L = 4),
 and delta-rule place neurons carry each their own gain and noise; templates on features
