@@ -39,6 +39,19 @@ def _track(path, origin=None):
     return None if not path else read_positions(path, origin=origin)
 
 
+def _positions_beside(a) -> None:
+    """No --positions: use FILE.positions.csv beside the --events recording when there is one
+    (``lensd record --positions-topic`` writes it, on the device clock), and say so."""
+    from lensd.rospositions import beside_path
+
+    if getattr(a, "positions", None) or not getattr(a, "events", None) or getattr(a, "ground_truth", None):
+        return
+    p = beside_path(a.events)
+    if p.is_file():
+        a.positions = str(p)
+        print(f"positions: {p} (beside the recording)", file=sys.stderr)
+
+
 def _spacing(a) -> dict:
     if a.place_every is not None and a.place_every_m is not None:
         raise UsageError("give --place-every SECONDS or --place-every-m METRES, not both")
@@ -62,8 +75,9 @@ def _hot(v: str):
 @_errors
 def cmd_record(a) -> int:
     """Stream the device's sensor events to an appendable .npy until --seconds of device
-    time have passed, the source ends, or Ctrl-C."""
-    from lensd import mapfile
+    time have passed, the source ends, or Ctrl-C; with --positions-topic, the robot's ROS 2
+    positions beside it on the device clock (lensd/rospositions.py)."""
+    from lensd import mapfile, rospositions
     from lensd.config import load_config
     from lensd.devices import open_device
     from lensd.recording import EventRecorder
@@ -71,14 +85,25 @@ def cmd_record(a) -> int:
     overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
                                    ("device.sim.path", a.source_path), ("device.sim.speed", a.speed)) if v is not None}
     cfg = load_config(a.config, overrides)
+    beside = rospositions.beside_path(a.out)
+    if not a.append and beside.exists():
+        beside.unlink()  # a new recording: positions of an earlier one must not be picked up with it
+        print(f"removed {beside} (an earlier recording's positions)", file=sys.stderr)
     dev = open_device(cfg)
     n0 = 0
+    pos = None
+    bus = None
+    summary = None
     try:
+        clock = rospositions.ClockAnchor(dev.clock_rate)
+        rospositions.observe_device(clock, dev)
+        if getattr(a, "positions_topic", None):
+            bus, pos = _positions_recorder(a, cfg, clock, beside)
         if a.map:
             dev.load_map(mapfile.load(a.map))
         rec = EventRecorder(a.out, append=a.append)
         n0 = rec.count
-        anchor = {"wall_time_s": time.time(), "device": dev.info()}
+        info = dev.info()
         try:
             dev.set_event_tap(rec)
             start = None
@@ -88,9 +113,9 @@ def cmd_record(a) -> int:
                     _, mark = dev.read(0.2)
                 except KeyboardInterrupt:
                     break
+                rospositions.observe_device(clock, dev, mark=mark)
                 if start is None:
                     start = mark
-                    anchor["device_t_us_at_wall_time"] = int(mark)
                     end = None if a.seconds is None else start + int(a.seconds * 1e6)
                 if (end is not None and mark >= end) or dev.finished:
                     break
@@ -98,19 +123,59 @@ def cmd_record(a) -> int:
             dev.set_event_tap(None)
             rec.close()
     finally:
-        dev.close()
+        try:
+            if pos is not None:
+                summary = pos.close()
+        finally:
+            if bus is not None:
+                bus.close()
+            dev.close()
+    # the recording's anchor: one (wall, device) pair read back to back (the first), and the rate
+    w0, d0 = clock.first or (time.time_ns(), 0)
+    anchor = {"wall_time_s": w0 / 1e9, "device_t_us_at_wall_time": d0, "clock_rate": clock.rate, "device": info}
+    if summary is not None:
+        anchor["positions"] = summary
     Path(str(a.out) + ".json").write_text(json.dumps({"format": "lensd appendable .npy events (t µs device time, x, y, p)",
                                                       "events": rec.count, **anchor}, indent=2) + "\n")
     span = (rec.t_last or 0) / 1e6
     print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
           f"(appendable .npy; numpy.load and lensd read it)")
+    if summary is not None:
+        print(rospositions.summary_text(summary))
+        if not summary["rows"]:
+            print(f"lensd: no positions received on {summary['topic']} ({summary['key']}): check the topic, "
+                  "[ros] flavour/distro/domain and --connect (lensd ros-echo uses the same settings)", file=sys.stderr)
     return 0
+
+
+def _positions_recorder(a, cfg, clock, path):
+    """The bus and the positions recorder of ``record --positions-topic``."""
+    from lensd import ros, rospositions
+    from lensd.bus import Bus
+    from lensd.config import client_zenoh_from_file
+
+    kind = None if a.positions_type == "auto" else a.positions_type
+    try:
+        codec = ros.Codec(ros.load_typestore(cfg.ros.distro), cfg.ros.distro)
+        rospositions.subscription(cfg.ros, a.positions_topic, kind)  # a bad topic or domain: before connecting
+    except ros.RosError as e:
+        raise UsageError(f"--positions-topic: {e}") from None
+    bus = Bus.open(client_zenoh_from_file(a.config, tuple(a.connect or ())))
+    try:
+        pos = rospositions.PositionsRecorder(bus, cfg.ros, a.positions_topic, path, clock, kind=kind,
+                                             stamp=a.positions_stamp, append=a.append, codec=codec)
+    except BaseException:
+        bus.close()
+        raise
+    print(f"positions: {pos.topic} on {pos.key} -> {path}", file=sys.stderr)
+    return bus, pos
 
 
 # --- train --events -----------------------------------------------------------------------------
 
 @_errors
 def cmd_train_events(a) -> int:
+    _positions_beside(a)
     from lensd import mapfile, teach
     from lensd.chip import check_network_fit
     from lensd.network import TrainConfig
@@ -140,6 +205,7 @@ def cmd_train_events(a) -> int:
 
 @_errors
 def cmd_eval_events(a) -> int:
+    _positions_beside(a)
     from lensd import dataset, mapfile, pipeline, teach
     from lensd.cli import evaluate_all
 
@@ -190,6 +256,7 @@ def _print_evaluation(a, head, res, extra) -> None:
 
 @_errors
 def cmd_map_extend(a) -> int:
+    _positions_beside(a)
     from lensd import mapfile, teach
 
     m = mapfile.load(a.map)
@@ -292,7 +359,11 @@ def add_arguments(sub, map_sub) -> None:
     r = command(sub, "record", "record the device's DVS events to an appendable .npy",
                 "Stream the device's sensor events (on a Speck the raw sensor monitor; in sim the source) to an "
                 "appendable .npy that numpy.load and lensd read, in bounded memory, until --seconds of device time, "
-                "the end of the source, or Ctrl-C. FILE.json beside it anchors device time to wall time.")
+                "the end of the source, or Ctrl-C. FILE.npy.json beside it anchors device time to wall time. "
+                "With --positions-topic, the robot's odometry, pose or GPS (a ROS 2 topic, over zenoh, with the "
+                "config's [ros] flavour, distro, domain and namespace) is written beside it as FILE.npy.positions.csv: "
+                "t,x,y (or t,lat,lon) with t on the device clock, which train, eval and map extend --events FILE "
+                "then use when --positions is not given.")
     r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
     r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
@@ -302,6 +373,17 @@ def add_arguments(sub, map_sub) -> None:
     r.add_argument("--source-path", help="sim: the event file (device.sim.path)")
     r.add_argument("--speed", type=float, help="sim: times real time (device.sim.speed)")
     r.add_argument("--map", help="a map to run meanwhile (for devices that need one to stream)")
+    r.add_argument("--positions-topic", metavar="TOPIC",
+                   help="record this ROS 2 topic's positions beside the events (e.g. /odom, /gps/fix)")
+    r.add_argument("--positions-type", default="auto", choices=("auto", "odometry", "pose", "pose_cov", "navsatfix"),
+                   help="nav_msgs/Odometry, geometry_msgs/PoseStamped, PoseWithCovarianceStamped or sensor_msgs/NavSatFix "
+                        "(auto: from the rmw_zenoh key; the bridge flavour needs it given)")
+    r.add_argument("--positions-stamp", default="header", choices=("header", "arrival"),
+                   help="time of a position: its header.stamp (default; the robot's clock must agree with this host's) "
+                        "or its arrival here")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="with --positions-topic: the zenoh router or peer to reach the ROS graph through, repeatable "
+                        "(default: the config's zenoh.connect, else tcp/127.0.0.1:7447)")
     r.set_defaults(func=cmd_record)
 
     x = command(map_sub, "extend", "add the places of a new drive to a map (old places kept bit-identical)",

@@ -75,6 +75,12 @@ class Device(abc.ABC):
         to that device time has been delivered. Waits at most ``timeout_s``."""
 
     @property
+    def clock_rate(self) -> float:
+        """Device µs per wall-clock µs: 1 for a chip (its clock is real time); the software
+        Speck's runs at its ``speed``. Used to put wall-clock stamps on the device clock."""
+        return 1.0
+
+    @property
     def finished(self) -> bool:
         """A recording that has played to its end (never true for a live chip)."""
         return False

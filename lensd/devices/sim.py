@@ -387,6 +387,10 @@ class SimDevice(Device):
     def now_us(self) -> int:
         return int((self._clock() - self._t_wall0) * self.speed * 1e6)
 
+    @property
+    def clock_rate(self) -> float:
+        return self.speed
+
     def read(self, timeout_s: float) -> tuple[np.ndarray, int]:
         if self._closed:
             raise DeviceLostError("device closed")
