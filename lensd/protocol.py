@@ -271,6 +271,7 @@ TEACH_FIELDS: Fields = {
     "loaded": (_opt(_bool), O),
     "reason": (_opt(_str), O),
     "build_s": (_opt(_float), O),
+    "positions": (_opt(_uint), O),  # rows recorded from the ROS 2 positions topic (start positions_topic=)
 }
 
 BODIES: dict[str, Fields] = {

@@ -297,6 +297,9 @@ def cmd_teach(a) -> int:
             params["load"] = "0"
         if a.name:
             params["name"] = a.name
+        if a.positions_topic:
+            params.update(positions_topic=a.positions_topic, positions_type=a.positions_type,
+                          positions_stamp=a.positions_stamp)
     payload = None
     if a.action == "stop" and a.positions:
         payload = Path(a.positions).read_bytes()
@@ -320,7 +323,7 @@ def cmd_teach(a) -> int:
         print(json.dumps(msg))
     else:
         print(f"{a.robot_id}: teach {msg.get('state')}" + "".join(
-            f", {k} {msg[k]}" for k in ("seconds", "events", "places", "stage", "map_id", "file", "reason")
+            f", {k} {msg[k]}" for k in ("seconds", "events", "positions", "places", "stage", "map_id", "file", "reason")
             if msg.get(k) not in (None, "")))
     return EX_FAILURE if msg.get("state") == "failed" else 0
 
@@ -413,6 +416,13 @@ def add_arguments(sub, map_sub) -> None:
     c.add_argument("--place-every", type=float, metavar="SECONDS", help="start: time places (default 1 s)")
     c.add_argument("--place-every-m", type=float, metavar="METRES", help="start: distance places (needs positions)")
     c.add_argument("--positions", metavar="CSV", help="stop: the drive's positions, sent with the request")
+    c.add_argument("--positions-topic", metavar="TOPIC",
+                   help="start: the daemon records this ROS 2 topic's positions (its [ros] settings) beside the "
+                        "events and builds with them unless stop sends --positions")
+    c.add_argument("--positions-type", default="auto", choices=("auto", "odometry", "pose", "pose_cov", "navsatfix"),
+                   help="start: the positions topic's message type (auto: from the rmw_zenoh key)")
+    c.add_argument("--positions-stamp", default="header", choices=("header", "arrival"),
+                   help="start: a position's time: its header.stamp or its arrival at the daemon")
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
     c.add_argument("--name", help="start: file name of the new map in the map directory")
     c.add_argument("--connect", action="append", metavar="ENDPOINT",

@@ -12,7 +12,9 @@ device) plus one queryable:
 - ``stop``: the tap is removed at the next bin, and a background thread (lowered priority)
   builds the map (or the extension), validates it for use, fit-checks it, writes it into
   ``map.dir`` and has the map loader load it (``load=0``: written, not loaded). The loop
-  keeps closing every bin meanwhile. An optional positions CSV travels as the payload.
+  keeps closing every bin meanwhile. An optional positions CSV travels as the payload;
+  without one, the positions recorded from ROS 2 (``start positions_topic=/odom``, with
+  the daemon's ``[ros]`` settings, :mod:`lensd.rospositions`) beside the recording are used.
 - ``status``: where the teach is. ``cancel``: drop the recording, build nothing.
 
 Progress and the outcome are ``lensd.map/1`` events on ``map/event`` (``teach_started``,
@@ -95,6 +97,9 @@ class Teacher:
         self._tap_error: str | None = None
         self._builder: threading.Thread | None = None
         self._t_progress = 0.0
+        self._positions = None  # a rospositions.PositionsRecorder while recording with positions_topic
+        self._pos_anchor = None
+        self._pos_summary: dict[str, Any] | None = None
 
     # -- what it says ------------------------------------------------------------------
 
@@ -150,6 +155,11 @@ class Teacher:
             if self._t_start_us is None:
                 self._t_start_us = est.bin_start_us
             self.seconds = max(0.0, (est.bin_end_us - self._t_start_us) / 1e6)
+            if self._positions is not None:
+                from lensd.rospositions import observe_device
+
+                observe_device(self._pos_anchor, self.d.device)
+                self._set(positions=self._positions.counters["written"])
             if self._tap_error is not None:
                 self._abort(f"recording failed: {self._tap_error}")
             elif self.d.device is not self._device:
@@ -211,13 +221,44 @@ class Teacher:
             rec.close()
             os.unlink(rec.path)
             raise ValueError(f"cannot record from this device: {describe(e, 200)}") from None
+        try:
+            self._positions, self._pos_anchor = self._open_positions(params, rec.path)
+        except (ValueError, LensdError) as e:
+            self.d.device.set_event_tap(None)
+            rec.close()
+            os.unlink(rec.path)
+            raise ValueError(f"positions_topic: {describe(e, 300)}") from None
+        self._pos_summary = None
         self._recorder, self._device = rec, self.d.device
         self._params, self._tap_error, self._t_start_us = params, None, None
         self.state, self.extend, self.events, self.seconds = "recording", extend, 0, 0.0
         self.detail = {"file": str(rec.path)}
+        if self._positions is not None:
+            self.detail["positions"] = 0
         log.info("teach started", extend=extend, recording=str(rec.path))
         self._event("teach_started")
         return self.body()
+
+    def _open_positions(self, params: dict[str, str], path: Path):
+        """(recorder, clock anchor) for ``positions_topic`` (and ``positions_type``,
+        ``positions_stamp``) on the daemon's bus with its ``[ros]`` settings, or (None, None)."""
+        topic = params.get("positions_topic")
+        if not topic:
+            return None, None
+        from lensd import ros, rospositions
+
+        kind = params.get("positions_type", "auto")
+        if kind != "auto" and kind not in rospositions.KINDS:
+            raise ValueError(f"positions_type must be auto or one of {', '.join(rospositions.KINDS)}, got {kind!r}")
+        rcfg = self.d.cfg.ros
+        anchor = rospositions.ClockAnchor(self.d.device.clock_rate)
+        rospositions.observe_device(anchor, self.d.device)
+        codec = ros.Codec(ros.load_typestore(rcfg.distro), rcfg.distro)
+        pos = rospositions.PositionsRecorder(self.d.bus, rcfg, topic, rospositions.beside_path(path), anchor,
+                                             kind=None if kind == "auto" else kind,
+                                             stamp=params.get("positions_stamp", "header"), codec=codec)
+        log.info("teach records positions", topic=pos.topic, key=pos.key, file=str(pos.csv.path))
+        return pos, anchor
 
     def _untap(self) -> None:
         try:
@@ -227,6 +268,13 @@ class Teacher:
             pass
         if self._recorder is not None:
             self._recorder.close()
+        if self._positions is not None:
+            pos, self._positions = self._positions, None
+            try:
+                self._pos_summary = pos.close()
+                self._set(positions=self._pos_summary["rows"])
+            except Exception as e:  # noqa: BLE001 - the events are what matters; say why
+                log.warning("teach positions did not close cleanly", error=describe(e, 200))
 
     def _abort(self, reason: str) -> None:
         self._untap()
@@ -239,10 +287,13 @@ class Teacher:
         if self.state != "recording":
             raise ValueError(f"no teach is recording (state {self.state})")
         self._untap()
-        try:
-            os.unlink(self._recorder.path)
-        except OSError:
-            pass
+        from lensd.rospositions import beside_path
+
+        for f in (self._recorder.path, beside_path(self._recorder.path)):
+            try:
+                os.unlink(f)
+            except OSError:
+                pass
         self.state = "idle"
         self.detail = {"reason": "cancelled"}
         self._event("teach_failed", "cancelled")
@@ -264,14 +315,33 @@ class Teacher:
             except UnicodeDecodeError:
                 raise ValueError("the positions payload must be UTF-8 CSV text") from None
         self._untap()
+        if track is None and self._pos_summary is not None:
+            track = self._recorded_track()
         self.state = "building"
-        self.detail = {"file": str(self._recorder.path), "stage": "recorded"}
+        self.detail = {"file": str(self._recorder.path), "stage": "recorded",
+                       "positions": None if self._pos_summary is None else self._pos_summary["rows"]}
         serving = self.d.loaded
         args = (self._recorder.path, track, dict(self._params, **params), serving, self.d.cfg)
         self._builder = threading.Thread(target=self._build, args=args, name="lensd-teach-build", daemon=True)
         self._builder.start()
         log.info("teach stopped; building", seconds=self.seconds, events=self.events, extend=self.extend)
         return self.body()
+
+    def _recorded_track(self):
+        """The positions recorded from ROS 2 beside the recording, as a track; None (and a
+        log line) when there are too few or they do not make one (the map is then built
+        without positions, or refused if distance places were asked for)."""
+        from lensd import route, teach
+        from lensd.rospositions import beside_path
+
+        path = beside_path(self._recorder.path)
+        origin = teach.map_origin(self.d.loaded.map) if (self.extend and self.d.loaded) else None
+        try:
+            return route.parse_positions(path.read_text(encoding="utf-8"), origin=origin, where=str(path))
+        except (OSError, LensdError) as e:
+            log.warning("teach positions not used", file=str(path), reason=describe(e, 200),
+                        topic=self._pos_summary.get("topic") if self._pos_summary else None)
+            return None
 
     # -- builder thread --------------------------------------------------------------------
 

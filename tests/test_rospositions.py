@@ -343,3 +343,59 @@ def test_train_and_eval_events_pick_up_the_positions_beside_the_recording(tmp_pa
     rospositions.beside_path(paths["query"]).unlink()
     assert cli.main(["eval", "--map", str(out), "--events", str(paths["query"])]) == 2
     assert "--positions" in capsys.readouterr().err
+
+
+# --- the daemon's teach records positions too -------------------------------------------------
+
+
+def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path):
+    from tests.test_daemon import Collector, connect_when_up, start_daemon, stop
+    from tests.test_teach_daemon import map_events, teach
+
+    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
+    from lensd.demo import train_route_map
+
+    mapfile.save(train_route_map(pair, sequence_length=3), tmp_path / "a.lensmap")
+    write_events_npz(tmp_path / "query.npz", pair.query.events)
+    cfg = tmp_path / "teach.toml"
+    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n[ros]\ndomain_id = 5\n')
+    p, port, maps = start_daemon(tmp_path, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
+    stop_pub = threading.Event()
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: any(k.endswith("/place") for k, _ in g))
+            assert "positions_type" in teach(bus, "start", positions_topic="/odom", positions_type="gps")
+            pub = bus.session.declare_publisher(f"5/odom/{ODOM_DDS}/{codec.type_hash('nav_msgs/msg/Odometry')}")
+
+            def publish() -> None:  # 1 m/s of wall time, 20 Hz
+                t0 = time.time_ns()
+                while not stop_pub.is_set():
+                    now = time.time_ns()
+                    pub.put(odometry_cdr(codec, now, (now - t0) / 1e9, 0.0))
+                    stop_pub.wait(0.02)
+
+            th = threading.Thread(target=publish, daemon=True)
+            th.start()
+            started = teach(bus, "start", positions_topic="/odom", name="with-pos")
+            assert started["state"] == "recording" and started["positions"] == 0
+            assert c.wait(lambda g: teach(bus, "status")["seconds"] >= 12.0, timeout=30)
+            stopped = teach(bus, "stop")
+            assert stopped["state"] == "building" and stopped["positions"] >= 10
+            assert c.wait(lambda g: any(m["event"] in ("teach_built", "teach_failed") for m in map_events(g)), timeout=60)
+            done = [m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed")][0]
+            assert done["event"] == "teach_built", done
+            stop_pub.set()
+            th.join()
+            pub.undeclare()
+    finally:
+        stop_pub.set()
+        rc, _, out = stop(p)
+    assert rc == 0, out
+    m = mapfile.load(maps / "with-pos.lensmap")
+    assert all(pl.position is not None for pl in m.places)  # built with the recorded positions
+    (csv,) = (tmp_path / "teach").glob("*.npy.positions.csv")
+    track = route.parse_positions(csv.read_text())
+    # on the device clock (the sim runs at 10x): x grows by ~1 m per 10 device seconds
+    slope = np.polyfit(track.t / 1e6, track.xy[:, 0], 1)[0]
+    assert abs(slope - 0.1) < 0.01
