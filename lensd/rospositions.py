@@ -98,10 +98,14 @@ def observe_device(anchor: ClockAnchor, dev: Any, wall_ns: Callable[[], int] = t
     watermark, a little behind) against the wall clock now."""
     now = getattr(dev, "now_us", None)
     if callable(now):
-        w1 = wall_ns()
-        d = int(now())
-        w2 = wall_ns()
-        anchor.observe((w1 + w2) // 2, d)
+        best = None
+        for _ in range(3):  # the tightest of three brackets: a preemption inside one is not taken
+            w1 = wall_ns()
+            d = int(now())
+            w2 = wall_ns()
+            if best is None or w2 - w1 < best[0]:
+                best = (w2 - w1, (w1 + w2) // 2, d)
+        anchor.observe(best[1], best[2])
     elif mark is not None:
         anchor.observe(wall_ns(), int(mark))
 

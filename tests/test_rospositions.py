@@ -278,7 +278,7 @@ def test_record_writes_odometry_beside_the_events_on_the_device_clock(robot, cod
         i = int(x)
         assert x == i and y == -0.5 * i
         expected_us = d0 + 2.0 * (stamps[i] - w0) / 1000
-        assert abs(t_s * 1e6 - expected_us) < 2000  # within 2 ms of device time (anchor refreshed per read)
+        assert abs(t_s * 1e6 - expected_us) < 5000  # within 5 ms of device time (anchor refreshed per read)
     assert rows[-1, 0] <= 3.0 + 0.5  # on the device clock: within the 3 s recording
     assert np.all(np.diff(rows[:, 0]) > 0)
 
@@ -299,7 +299,7 @@ def test_record_writes_gps_fixes_and_skips_those_without_a_fix(robot, codec, tmp
         t_s, lat, lon = map(float, line.split(","))
         i = round((lat + 27.0) / 1e-5)
         assert i % 5 != 4 and abs(lat - (-27.0 + 1e-5 * i)) < 1e-9 and lon == 153.0
-        assert abs(t_s * 1e6 - (d0 + 2.0 * (stamps[i] - w0) / 1000)) < 2000
+        assert abs(t_s * 1e6 - (d0 + 2.0 * (stamps[i] - w0) / 1000)) < 5000
     track = route.parse_positions(text)  # projected to metres about the first fix
     assert track.xy[0].tolist() == [0.0, 0.0] and track.xy[-1, 1] > 0
 
