@@ -13,10 +13,19 @@ so that its ``shape`` can be rewritten in place after every appended chunk. So:
 
 Readers that must not hold a whole recording (training an hour-long route) use
 :func:`iter_event_chunks`, which memory-maps ``.npy`` files and yields bounded slices.
+
+Beside a recording ``FILE.npy``, its sidecar ``FILE.npy.json`` (:func:`write_sidecar`) says
+what it is and anchors the device clock to the wall clock: ``wall_time_s`` (unix seconds) is
+device time ``device_t_us_at_wall_time``, and ``device_rate`` device seconds pass per wall
+second (1 on a Speck; the sim's ``speed``). :func:`read_anchor` turns it into a
+:class:`lensd.route.ClockAnchor`, which puts positions logged on the wall clock onto the
+events' clock.
 """
 from __future__ import annotations
 
 import ast
+import json
+import math
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -76,6 +85,7 @@ class EventRecorder:
             raise EventError(f"{self.path}: a recording is an .npy file (appendable layout)")
         self.sensor_size = None if sensor_size is None else tuple(sensor_size)
         self.count = 0
+        self.t_first: int | None = None
         self.t_last: int | None = None
         if append and self.path.exists():
             self._f = open(self.path, "r+b")
@@ -87,6 +97,8 @@ class EventRecorder:
                     self._f.close()
                     raise EventError(f"{self.path}: truncated (header counts {self.count} events)")
                 self.t_last = int(last["t"][0])
+                self._f.seek(HEADER_BYTES)
+                self.t_first = int(np.frombuffer(self._f.read(_ITEM), dtype=EVENT_DTYPE)["t"][0])
             self._f.truncate(HEADER_BYTES + self.count * _ITEM)  # drop records past the count
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -115,6 +127,8 @@ class EventRecorder:
                 raise EventError(f"{self.path}: events beyond sensor size {self.sensor_size}")
         self._f.write(np.ascontiguousarray(ev).tobytes())
         self.count += len(ev)
+        if self.t_first is None:
+            self.t_first = int(t[0])
         self.t_last = int(t[-1])
         end = self._f.tell()
         self._f.seek(0)
@@ -172,3 +186,56 @@ def iter_event_chunks(path: str | os.PathLike[str], chunk_events: int = 1 << 20)
             raise EventError(f"{path}: negative time")
         last = int(t[-1])
         yield c
+
+
+# --- the sidecar --------------------------------------------------------------------------------
+
+SIDECAR_FORMAT = "lensd appendable .npy events (t µs device time, x, y, p)"
+_ANCHOR_FIELDS = ("wall_time_s", "device_t_us_at_wall_time")
+
+
+def sidecar_path(path: str | os.PathLike[str]) -> Path:
+    """``FILE.npy`` -> ``FILE.npy.json``."""
+    return Path(str(path) + ".json")
+
+
+def write_sidecar(path: str | os.PathLike[str], *, events: int, wall_time_s: float | None,
+                  device_t_us: int | None, rate: float = 1.0, **extra) -> Path:
+    """Write ``FILE.npy.json``: the format, the event count and the clock anchor (left out
+    when no bin was seen: then there is no instant known on both clocks)."""
+    meta: dict = {"format": SIDECAR_FORMAT, "events": int(events)}
+    if wall_time_s is not None and device_t_us is not None:
+        meta.update({"wall_time_s": float(wall_time_s), "device_t_us_at_wall_time": int(device_t_us),
+                     "device_rate": float(rate)})
+    meta.update(extra)
+    p = sidecar_path(path)
+    p.write_text(json.dumps(meta, indent=2) + "\n")
+    return p
+
+
+def read_anchor(path: str | os.PathLike[str]):
+    """The recording's :class:`lensd.route.ClockAnchor` from its sidecar; a PositionsError
+    naming the file and what is missing when there is none."""
+    from lensd.route import ClockAnchor, PositionsError
+
+    p = sidecar_path(path)
+    why = "wall-clock positions need the recording's clock anchor"
+    try:
+        meta = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PositionsError(f"{p}: no such file: {why} (the sidecar `lensd record` and teach write beside "
+                             f"{Path(path).name}); give positions on the device clock (--positions-clock device)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise PositionsError(f"{p}: unreadable sidecar ({e}): {why}") from None
+    if not isinstance(meta, dict):
+        raise PositionsError(f"{p}: the sidecar is not a JSON object: {why}")
+    missing = [k for k in _ANCHOR_FIELDS if k not in meta]
+    if missing:
+        raise PositionsError(f"{p}: the sidecar has no {' and no '.join(missing)}: {why} (the recording saw no bin?)")
+    try:
+        wall, dev, rate = float(meta["wall_time_s"]), int(meta["device_t_us_at_wall_time"]), float(meta.get("device_rate", 1.0))
+    except (TypeError, ValueError) as e:
+        raise PositionsError(f"{p}: bad clock anchor ({e}): {why}") from None
+    if not (math.isfinite(wall) and wall > 0):
+        raise PositionsError(f"{p}: wall_time_s {meta['wall_time_s']!r} is not a unix time: {why}")
+    return ClockAnchor(wall, dev, rate)

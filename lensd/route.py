@@ -13,7 +13,11 @@ Pure functions on arrays (the CSV parser takes text), used by ``lensd train --ev
   as events per ``bin_us`` (a place that took 2.5 s to drive through counts its events /
   2.5), which is what the device sees in one bin when it drives by;
 * :func:`position_truth` is the ground truth of a query drive against a map's place
-  positions, within a tolerance in metres.
+  positions, within a tolerance in metres;
+* :class:`ClockAnchor` and :func:`to_device_clock` move a track logged on the wall clock
+  (unix seconds: odometry, GPS, a ROS 2 bag exported to CSV) onto the events' device clock,
+  with the anchor a recording's sidecar keeps (:mod:`lensd.recording`), and
+  :func:`check_overlap` says when a track and a recording do not share any time.
 """
 from __future__ import annotations
 
@@ -158,6 +162,79 @@ def _is_number(s: str) -> bool:
         return True
     except ValueError:
         return False
+
+
+# --- clocks ----------------------------------------------------------------------------------
+
+#: positions whose first time is past this (2001-09-09 in unix seconds, 31 years of device
+#: time) are on the wall clock: a device clock counts from when the device started
+WALL_CLOCK_MIN_S = 1e9
+CLOCKS = ("auto", "device", "wall")
+
+
+@dataclass(frozen=True)
+class ClockAnchor:
+    """One instant on both clocks: wall ``wall_s`` (unix seconds) is device ``device_us``;
+    the device clock runs ``rate`` device seconds per wall second (1 on a real device; a
+    simulated device replayed at ``speed`` runs at that speed)."""
+
+    wall_s: float
+    device_us: int
+    rate: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.wall_s) and self.wall_s > 0):
+            raise PositionsError(f"clock anchor: wall time must be a positive unix time, got {self.wall_s!r}")
+        if not (math.isfinite(self.rate) and self.rate > 0):
+            raise PositionsError(f"clock anchor: clock rate must be > 0, got {self.rate!r}")
+
+    def device_us_at(self, wall_us) -> np.ndarray:
+        """Device µs at wall times ``wall_us`` (µs since the unix epoch), rounded."""
+        dt = np.asarray(wall_us, dtype=np.int64) - int(round(self.wall_s * 1e6))  # exact in int64
+        return int(self.device_us) + np.rint(dt * self.rate).astype(np.int64)
+
+
+def track_clock(track: Track, clock: str = "auto") -> str:
+    """``"device"`` or ``"wall"``: ``clock`` itself, or for ``"auto"`` wall when the track's
+    first time looks like unix epoch seconds (past :data:`WALL_CLOCK_MIN_S`)."""
+    if clock not in CLOCKS:
+        raise ValueError(f"positions clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
+    if clock != "auto":
+        return clock
+    return "wall" if track.t[0] / 1e6 > WALL_CLOCK_MIN_S else "device"
+
+
+def to_device_clock(track: Track, anchor: ClockAnchor) -> Track:
+    """A wall-clock track (t in µs since the unix epoch) on the device clock of ``anchor``.
+    Positions and origin are unchanged; times keep their order (``rate`` > 0)."""
+    t = anchor.device_us_at(track.t)
+    if np.any(np.diff(t) <= 0):  # two fixes closer than the rounding at a slow rate
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        return Track(t[keep], track.xy[keep], track.origin)
+    return Track(t, track.xy, track.origin)
+
+
+def _span(lo_us: int, hi_us: int) -> str:
+    return f"{lo_us / 1e6:.3f}..{hi_us / 1e6:.3f} s"
+
+
+def check_overlap(track: Track, t_first: int, t_last: int, *, where: str = "positions",
+                  clock: str = "device", anchor: ClockAnchor | None = None) -> None:
+    """PositionsError, saying both spans, unless ``track`` shares time with the events
+    ``[t_first, t_last]`` (device µs). ``clock``/``anchor`` only word the message: a track
+    converted from the wall clock says its wall span too."""
+    if int(track.t[-1]) >= int(t_first) and int(track.t[0]) <= int(t_last):
+        return
+    how = "on the device clock"
+    if clock == "wall" and anchor is not None:
+        w0 = anchor.wall_s + (int(track.t[0]) - anchor.device_us) / 1e6 / anchor.rate
+        w1 = anchor.wall_s + (int(track.t[-1]) - anchor.device_us) / 1e6 / anchor.rate
+        how = f"converted from wall time {w0:.3f}..{w1:.3f} (unix s) with the recording's anchor"
+    raise PositionsError(
+        f"{where}: the positions ({_span(int(track.t[0]), int(track.t[-1]))} {how}) do not overlap the "
+        f"recording ({_span(int(t_first), int(t_last))} device time)"
+        + (": are they on the device clock? (--positions-clock wall for unix times)" if clock == "device" else
+           ": were they logged during this recording?"))
 
 
 # --- places ---------------------------------------------------------------------------------

@@ -271,11 +271,52 @@ def truth_from_positions(m: PlaceMap, query_xy: np.ndarray, tolerance_m: float |
     return route.position_truth(query_xy, pxy, tol), tol
 
 
-def read_positions(path, *, origin: tuple[float, float] | None = None) -> route.Track:
-    """A positions CSV file (see :func:`lensd.route.parse_positions`)."""
+def read_positions(path, *, origin: tuple[float, float] | None = None, recording=None, clock: str = "device",
+                   anchor: route.ClockAnchor | None = None) -> route.Track:
+    """A positions CSV file (see :func:`lensd.route.parse_positions`), on the device clock
+    of ``recording`` when one is given (see :func:`device_track`)."""
     try:
         with open(path, encoding="utf-8") as f:
             text = f.read()
     except (OSError, UnicodeDecodeError) as e:
         raise route.PositionsError(f"{path}: cannot read ({e})") from None
-    return route.parse_positions(text, origin=origin, where=str(path))
+    track = route.parse_positions(text, origin=origin, where=str(path))
+    if recording is None:
+        return track
+    return device_track(track, recording, clock, anchor=anchor, where=str(path))
+
+
+def recording_span(source) -> tuple[int, int]:
+    """First and last event time (device µs) of an event array or file, without reading
+    a ``.npy`` recording whole (it is memory-mapped)."""
+    from lensd.recording import open_events
+
+    a = source if isinstance(source, np.ndarray) else open_events(source)
+    if not len(a):
+        raise TeachError(f"{'the events' if isinstance(source, np.ndarray) else source}: the recording holds no events")
+    return int(a["t"][0]), int(a["t"][-1])
+
+
+def device_track(track: route.Track, recording, clock: str = "auto", *, anchor: route.ClockAnchor | None = None,
+                 where: str = "positions", span: tuple[int, int] | None = None) -> route.Track:
+    """``track`` on the device clock of ``recording`` (an event file or array).
+
+    ``clock``: ``"device"`` (the times are already device seconds), ``"wall"`` (unix
+    seconds: converted with ``anchor``, default the recording's sidecar, see
+    :func:`lensd.recording.read_anchor`) or ``"auto"`` (wall when the times look like unix
+    epoch seconds, see :func:`lensd.route.track_clock`). PositionsError when a wall track
+    has no anchor, or when the track (after conversion) shares no time with the recording,
+    saying both spans. ``span`` (first, last event µs) spares reading it from ``recording``
+    (a recording still being written)."""
+    which = route.track_clock(track, clock)
+    if which == "wall":
+        if anchor is None:
+            if isinstance(recording, np.ndarray):
+                raise route.PositionsError(f"{where}: wall-clock positions need a clock anchor, and an event array has no sidecar")
+            from lensd.recording import read_anchor
+
+            anchor = read_anchor(recording)
+        track = route.to_device_clock(track, anchor)
+    lo, hi = recording_span(recording) if span is None else span
+    route.check_overlap(track, lo, hi, where=where, clock=which, anchor=anchor)
+    return track

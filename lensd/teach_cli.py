@@ -33,10 +33,13 @@ def _progress(a):
     return Progress(None if not getattr(a, "quiet", False) else False)
 
 
-def _track(path, origin=None):
+def _track(a, events, origin=None):
+    """``--positions`` on the device clock of the recording ``events`` (``--positions-clock``)."""
     from lensd.teach import read_positions
 
-    return None if not path else read_positions(path, origin=origin)
+    if not a.positions:
+        return None
+    return read_positions(a.positions, origin=origin, recording=events, clock=a.positions_clock)
 
 
 def _spacing(a) -> dict:
@@ -66,7 +69,7 @@ def cmd_record(a) -> int:
     from lensd import mapfile
     from lensd.config import load_config
     from lensd.devices import open_device
-    from lensd.recording import EventRecorder
+    from lensd.recording import EventRecorder, write_sidecar
 
     overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
                                    ("device.sim.path", a.source_path), ("device.sim.speed", a.speed)) if v is not None}
@@ -78,20 +81,19 @@ def cmd_record(a) -> int:
             dev.load_map(mapfile.load(a.map))
         rec = EventRecorder(a.out, append=a.append)
         n0 = rec.count
-        anchor = {"wall_time_s": time.time(), "device": dev.info()}
+        info = dev.info()
+        wall = mark0 = None
         try:
             dev.set_event_tap(rec)
-            start = None
             end = None
             while True:
                 try:
                     _, mark = dev.read(0.2)
                 except KeyboardInterrupt:
                     break
-                if start is None:
-                    start = mark
-                    anchor["device_t_us_at_wall_time"] = int(mark)
-                    end = None if a.seconds is None else start + int(a.seconds * 1e6)
+                if mark0 is None:  # the anchor: this device time is now on the wall clock
+                    wall, mark0 = time.time(), int(mark)
+                    end = None if a.seconds is None else mark0 + int(a.seconds * 1e6)
                 if (end is not None and mark >= end) or dev.finished:
                     break
         finally:
@@ -99,8 +101,8 @@ def cmd_record(a) -> int:
             rec.close()
     finally:
         dev.close()
-    Path(str(a.out) + ".json").write_text(json.dumps({"format": "lensd appendable .npy events (t µs device time, x, y, p)",
-                                                      "events": rec.count, **anchor}, indent=2) + "\n")
+    write_sidecar(a.out, events=rec.count, wall_time_s=wall, device_t_us=mark0,
+                  rate=float(getattr(dev, "speed", 1.0)), device=info)
     span = (rec.t_last or 0) / 1e6
     print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
           f"(appendable .npy; numpy.load and lensd read it)")
@@ -121,7 +123,7 @@ def cmd_train_events(a) -> int:
                 raise ValueError
         except ValueError:
             raise UsageError(f"--features must be 'auto' or an integer >= 1, got {a.features!r}") from None
-    track = _track(a.positions)
+    track = _track(a, a.events)
     cfg = TrainConfig(seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
     m, rep = teach.build_map(
         a.events, track=track, hot_pixel_hz=_hot(a.hot_pixel_hz), features=a.features, cfg=cfg,
@@ -144,7 +146,7 @@ def cmd_eval_events(a) -> int:
     from lensd.cli import evaluate_all
 
     m = mapfile.load(a.map)
-    track = _track(a.positions, origin=teach.map_origin(m))
+    track = _track(a, a.events, origin=teach.map_origin(m))
     drive, q, qpos = teach.query_bins(m, a.events, track)
     if a.ground_truth:
         gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
@@ -193,7 +195,7 @@ def cmd_map_extend(a) -> int:
     from lensd import mapfile, teach
 
     m = mapfile.load(a.map)
-    track = _track(a.positions, origin=teach.map_origin(m))
+    track = _track(a, a.events, origin=teach.map_origin(m))
     t0 = time.perf_counter()
     earlier = a.earlier_events or ("auto" if not a.no_earlier else None)
     out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a), **_spacing(a))
@@ -232,7 +234,11 @@ def cmd_teach(a) -> int:
             params["name"] = a.name
     payload = None
     if a.action == "stop" and a.positions:
-        payload = Path(a.positions).read_bytes()
+        try:
+            payload = Path(a.positions).read_bytes()
+        except OSError as e:
+            raise UsageError(f"--positions {a.positions}: cannot read ({e})") from None
+        params["positions_clock"] = a.positions_clock
     # the daemon's default endpoint, no scouting; TLS and user/password from --config
     zc = client_zenoh_from_file(getattr(a, "config", None), tuple(a.connect or ()))
     key = protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_TEACH)
@@ -269,10 +275,20 @@ def _teach_reply(a, r):
 
 # --- parsers ----------------------------------------------------------------------------------
 
+_CLOCK_HELP = ("the clock of the positions' t column: device (seconds of the recording's device time), wall "
+               "(unix seconds, as odometry, GPS and a ROS 2 bag exported to CSV log them; converted with the anchor "
+               "in the recording's FILE.npy.json) or auto (wall when t is past 1e9 s, else device; the default)")
+
+
+def _add_clock(p) -> None:
+    p.add_argument("--positions-clock", choices=("auto", "device", "wall"), default="auto", help=_CLOCK_HELP)
+
+
 def add_train_arguments(t) -> None:
     """``train --events`` options (the train parser is lensd.cli's)."""
     t.add_argument("--events", metavar="FILE", help="train from an event recording instead of frames")
     t.add_argument("--positions", metavar="CSV", help="t,x,y (or t,lat,lon) of the recording; places carry positions")
+    _add_clock(t)
     t.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default 1 s)")
     t.add_argument("--place-every-m", type=float, metavar="METRES", help="one place every METRES of travel (needs --positions)")
     t.add_argument("--hot-pixel-hz", default="auto", metavar="HZ|auto|off",
@@ -282,6 +298,7 @@ def add_train_arguments(t) -> None:
 def add_eval_arguments(e) -> None:
     e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
     e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
+    _add_clock(e)
     e.add_argument("--tolerance-m", type=float, metavar="METRES",
                    help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
 
@@ -311,6 +328,7 @@ def add_arguments(sub, map_sub) -> None:
     x.add_argument("map", help="the map to extend")
     x.add_argument("--events", required=True, metavar="NEW", help="the new drive's event recording")
     x.add_argument("--positions", metavar="CSV", help="the new drive's positions (t,x,y or t,lat,lon)")
+    _add_clock(x)
     x.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default: the map's spacing)")
     x.add_argument("--place-every-m", type=float, metavar="METRES", help="distance places (needs --positions)")
     x.add_argument("--out", required=True, metavar="MAP2", help="the extended map to write")
@@ -331,6 +349,7 @@ def add_arguments(sub, map_sub) -> None:
     c.add_argument("--place-every", type=float, metavar="SECONDS", help="start: time places (default 1 s)")
     c.add_argument("--place-every-m", type=float, metavar="METRES", help="start: distance places (needs positions)")
     c.add_argument("--positions", metavar="CSV", help="stop: the drive's positions, sent with the request")
+    _add_clock(c)
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
     c.add_argument("--name", help="start: file name of the new map in the map directory")
     c.add_argument("--connect", action="append", metavar="ENDPOINT",

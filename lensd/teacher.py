@@ -12,7 +12,10 @@ device) plus one queryable:
 - ``stop``: the tap is removed at the next bin, and a background thread (lowered priority)
   builds the map (or the extension), validates it for use, fit-checks it, writes it into
   ``map.dir`` and has the map loader load it (``load=0``: written, not loaded). The loop
-  keeps closing every bin meanwhile. An optional positions CSV travels as the payload.
+  keeps closing every bin meanwhile. An optional positions CSV travels as the payload, its
+  times on the device clock or the wall clock (``positions_clock`` device|wall|auto): the
+  recording's first bin anchors one to the other, and is kept in its sidecar
+  ``FILE.npy.json`` as ``lensd record`` does (:mod:`lensd.recording`).
 - ``status``: where the teach is. ``cancel``: drop the recording, build nothing.
 
 Progress and the outcome are ``lensd.map/1`` events on ``map/event`` (``teach_started``,
@@ -91,6 +94,7 @@ class Teacher:
         self._recorder = None
         self._device = None
         self._t_start_us: int | None = None
+        self._anchor = None  # lensd.route.ClockAnchor of the recording, from its first bin
         self._params: dict[str, str] = {}
         self._tap_error: str | None = None
         self._builder: threading.Thread | None = None
@@ -149,6 +153,7 @@ class Teacher:
         if self.state == "recording":
             if self._t_start_us is None:
                 self._t_start_us = est.bin_start_us
+                self._anchor_at(est.bin_end_us)
             self.seconds = max(0.0, (est.bin_end_us - self._t_start_us) / 1e6)
             if self._tap_error is not None:
                 self._abort(f"recording failed: {self._tap_error}")
@@ -173,6 +178,26 @@ class Teacher:
                 reply.put_nowait(res)
             except queue.Full:
                 pass
+
+    def _anchor_at(self, device_us: int) -> None:
+        """The bin that closed at ``device_us`` closed now: the recording's clock anchor,
+        written to its sidecar at once (a recording a crash leaves is anchored too)."""
+        from lensd.route import ClockAnchor
+
+        rate = float(getattr(self._device, "speed", 1.0))
+        self._anchor = ClockAnchor(time.time(), int(device_us), rate)
+        self._write_sidecar()
+
+    def _write_sidecar(self) -> None:
+        from lensd.recording import write_sidecar
+
+        a = self._anchor
+        try:
+            write_sidecar(self._recorder.path, events=self._recorder.count, wall_time_s=None if a is None else a.wall_s,
+                          device_t_us=None if a is None else a.device_us, rate=1.0 if a is None else a.rate,
+                          device=self._device.info())
+        except OSError as e:
+            log.warning("cannot write the recording's sidecar", file=str(self._recorder.path), error=describe(e, 200))
 
     def _tap(self, ev: np.ndarray) -> None:
         """The device's event tap (loop thread): append, never raise into the device."""
@@ -212,7 +237,7 @@ class Teacher:
             os.unlink(rec.path)
             raise ValueError(f"cannot record from this device: {describe(e, 200)}") from None
         self._recorder, self._device = rec, self.d.device
-        self._params, self._tap_error, self._t_start_us = params, None, None
+        self._params, self._tap_error, self._t_start_us, self._anchor = params, None, None, None
         self.state, self.extend, self.events, self.seconds = "recording", extend, 0, 0.0
         self.detail = {"file": str(rec.path)}
         log.info("teach started", extend=extend, recording=str(rec.path))
@@ -225,8 +250,9 @@ class Teacher:
                 self._device.set_event_tap(None)
         except LensdError:
             pass
-        if self._recorder is not None:
+        if self._recorder is not None and not self._recorder.closed:
             self._recorder.close()
+            self._write_sidecar()
 
     def _abort(self, reason: str) -> None:
         self._untap()
@@ -239,10 +265,13 @@ class Teacher:
         if self.state != "recording":
             raise ValueError(f"no teach is recording (state {self.state})")
         self._untap()
-        try:
-            os.unlink(self._recorder.path)
-        except OSError:
-            pass
+        from lensd.recording import sidecar_path
+
+        for p in (self._recorder.path, sidecar_path(self._recorder.path)):
+            try:
+                os.unlink(p)
+            except OSError:
+                pass
         self.state = "idle"
         self.detail = {"reason": "cancelled"}
         self._event("teach_failed", "cancelled")
@@ -255,14 +284,24 @@ class Teacher:
 
     def _stop_and_build(self, params, payload) -> dict:
         track = None
-        if payload:
+        if payload:  # checked before the recording stops: a bad payload can be sent again
             from lensd import route, teach
 
             origin = teach.map_origin(self.d.loaded.map) if (self.extend and self.d.loaded) else None
+            clock = params.get("positions_clock", "auto")
+            if clock not in route.CLOCKS:
+                raise ValueError(f"positions_clock must be one of {', '.join(route.CLOCKS)}, got {clock!r}")
             try:
                 track = route.parse_positions(payload.decode("utf-8"), origin=origin, where="positions payload")
             except UnicodeDecodeError:
                 raise ValueError("the positions payload must be UTF-8 CSV text") from None
+            rec = self._recorder
+            if route.track_clock(track, clock) == "wall" and self._anchor is None:
+                raise ValueError("wall-clock positions need the recording's clock anchor, and no bin has closed "
+                                 "since the teach started; stop again after a bin")
+            if rec.count:
+                track = teach.device_track(track, rec.path, clock, anchor=self._anchor, where="positions payload",
+                                           span=(rec.t_first, rec.t_last))
         self._untap()
         self.state = "building"
         self.detail = {"file": str(self._recorder.path), "stage": "recorded"}

@@ -147,6 +147,44 @@ def test_positions_csv_local_and_geographic():
         route.parse_positions("t,east,north\n0,0,0\n1,1,1\n")
 
 
+def test_wall_clock_positions_move_onto_the_device_clock():
+    wall0 = 1_700_000_000.0  # unix seconds
+    t_wall = np.array([wall0 + 0.25, wall0 + 1.25, wall0 + 3.5])
+    tr = route.Track(np.rint(t_wall * 1e6).astype(np.int64), np.array([[0.0, 0], [1, 0], [2, 0]]))
+    assert route.track_clock(tr) == "wall" and route.track_clock(tr, "device") == "device"
+    assert route.track_clock(route.Track(np.array([0, 5_000_000]), np.zeros((2, 2)))) == "device"
+    a = route.ClockAnchor(wall0, 40_000_000)  # device 40 s was wall0
+    dev = route.to_device_clock(tr, a)
+    assert dev.t.tolist() == [40_250_000, 41_250_000, 43_500_000] and np.array_equal(dev.xy, tr.xy)
+    fast = route.to_device_clock(tr, route.ClockAnchor(wall0, 0, rate=10.0))  # a sim at 10x
+    assert fast.t.tolist() == [2_500_000, 12_500_000, 35_000_000]
+    route.check_overlap(dev, 43_000_000, 60_000_000)  # shares 43..43.5 s: fine
+    with pytest.raises(route.PositionsError, match=r"40\.250\.\.43\.500 s .*wall time 1700000000\.250\.\.1700000003\.500"
+                       r".*recording \(50\.000\.\.60\.000 s"):
+        route.check_overlap(dev, 50_000_000, 60_000_000, clock="wall", anchor=a)
+    with pytest.raises(route.PositionsError, match="--positions-clock wall"):
+        route.check_overlap(tr, 0, 60_000_000)  # unix times taken for device time
+    with pytest.raises(ValueError, match="auto, device, wall"):
+        route.track_clock(tr, "gps")
+    with pytest.raises(route.PositionsError, match="rate"):
+        route.ClockAnchor(wall0, 0, rate=0.0)
+
+
+def test_a_recordings_sidecar_anchors_its_clock(tmp_path):
+    from lensd.recording import read_anchor, sidecar_path, write_sidecar
+
+    rec = tmp_path / "r.npy"
+    with pytest.raises(route.PositionsError, match=r"r\.npy\.json: no such file: wall-clock positions need"):
+        read_anchor(rec)
+    write_sidecar(rec, events=3, wall_time_s=None, device_t_us=None)  # no bin seen: no anchor
+    with pytest.raises(route.PositionsError, match="no wall_time_s and no device_t_us_at_wall_time"):
+        read_anchor(rec)
+    write_sidecar(rec, events=3, wall_time_s=1.7e9, device_t_us=12, rate=2.0, device={"backend": "sim"})
+    assert read_anchor(rec) == route.ClockAnchor(1.7e9, 12, 2.0)
+    meta = json.loads(sidecar_path(rec).read_text())
+    assert meta["events"] == 3 and meta["device"] == {"backend": "sim"}
+
+
 def test_distance_places_make_no_places_while_stopped():
     # 10 m at 1 m/s, a 20 s stop, 10 m more
     t = np.arange(41) * 1_000_000
@@ -230,6 +268,60 @@ def test_train_and_eval_from_events(drive, tmp_path, capsys):
     # no positions, no truth: says why
     assert cli.main(["eval", "--map", str(out_t), "--events", str(q)]) == 2
     assert "--positions" in capsys.readouterr().err
+
+
+def test_positions_on_the_wall_clock_train_eval_and_extend(drive, tmp_path, capsys):
+    from lensd.recording import write_sidecar
+
+    d, pair = drive
+    ref, q = tmp_path / "reference.npy", tmp_path / "query.npy"
+    ref.symlink_to(d / "reference.npy")
+    q.symlink_to(d / "query.npy")
+    wall0 = 1_700_000_123.25  # device time 0 of both recordings (their sidecars say so)
+
+    def wall_csv(name):
+        tr = teach.read_positions(d / f"{name}_positions.csv")
+        out = tmp_path / f"{name}_wall.csv"
+        out.write_text(route.Track(tr.t + int(wall0 * 1e6), tr.xy).to_csv())
+        return out
+
+    rp, qp = wall_csv("reference"), wall_csv("query")
+    args = ["train", "--events", str(ref), "--sequence-length", "3", "--quiet"]
+    # unix times without the recording's anchor: says which file is missing
+    assert cli.main(args + ["--positions", str(rp), "--out", str(tmp_path / "x.lensmap")]) == 65
+    assert "reference.npy.json: no such file" in capsys.readouterr().err
+    # taken for device time: the spans do not overlap, and the message says both
+    assert cli.main(args + ["--positions", str(rp), "--positions-clock", "device", "--out", str(tmp_path / "x.lensmap")]) == 65
+    err = capsys.readouterr().err
+    assert "do not overlap the recording" in err and "1700000123.250" in err and "--positions-clock wall" in err
+    for rec in (ref, q):
+        write_sidecar(rec, events=len(open_events(rec)), wall_time_s=wall0, device_t_us=0)
+    # an anchor an hour off: converted, still no overlap, said with the wall span
+    write_sidecar(tmp_path / "late.npy", events=0, wall_time_s=wall0 + 3600, device_t_us=0)
+    (tmp_path / "late.npy").symlink_to(d / "reference.npy")
+    assert cli.main(["train", "--events", str(tmp_path / "late.npy"), "--positions", str(rp), "--quiet",
+                     "--out", str(tmp_path / "x.lensmap")]) == 65
+    assert "converted from wall time" in capsys.readouterr().err
+    # auto and wall both read the unix times; the map is the one device-clock positions make
+    wall_map, dev_map = tmp_path / "wall.lensmap", tmp_path / "dev.lensmap"
+    assert cli.main(args + ["--positions", str(rp), "--out", str(wall_map)]) == 0
+    assert cli.main(args + ["--positions", str(d / "reference_positions.csv"), "--positions-clock", "device",
+                            "--out", str(dev_map)]) == 0
+    mw, md = mapfile.load(wall_map), mapfile.load(dev_map)
+    assert [p.position for p in mw.places] == [p.position for p in md.places]
+    assert np.array_equal(mw.chip.w_out, md.chip.w_out)
+    capsys.readouterr()
+    res = {}
+    for name, pos, clock in (("wall", qp, "wall"), ("device", d / "query_positions.csv", "auto")):
+        assert cli.main(["eval", "--map", str(wall_map), "--events", str(q), "--positions", str(pos),
+                         "--positions-clock", clock, "--tolerance-m", "8", "--json"]) == 0
+        res[name] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["wall"]["lens"] == res["device"]["lens"] and res["wall"]["queries"] == pair.query.n_places
+    # map extend reads the new drive's unix-time positions through its own sidecar
+    assert cli.main(["map", "extend", str(wall_map), "--events", str(q), "--positions", str(qp), "--place-every-m", "4",
+                     "--out", str(tmp_path / "ext.lensmap"), "--quiet"]) == 0
+    ext = mapfile.load(tmp_path / "ext.lensmap")
+    assert all(p.position is not None for p in ext.places) and ext.shape[2] > mw.shape[2]
 
 
 def test_train_from_events_refuses_a_drive_that_is_too_short(tmp_path, capsys):

@@ -1,10 +1,14 @@
 """Teach on a live daemon: map/teach start/stop builds and loads a map, no bin is lost."""
 from __future__ import annotations
 
+import json
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from lensd import mapfile, protocol, synth
+from lensd import cli, mapfile, protocol, synth
 from lensd.demo import train_route_map
 from lensd.events import write_events_npz
 from tests.test_daemon import Collector, connect_when_up, places, start_daemon, stop
@@ -28,6 +32,13 @@ def teach(bus, action, payload=None, **params):
     assert replies, f"no reply to teach {action}"
     r = replies[0]
     return r.decode(protocol.SCHEMA_TEACH) if r.ok else r.error_reason()
+
+
+def wall_positions(now: float) -> str:
+    """Unix-time positions from a minute before ``now`` to a minute after, 10 m per wall
+    second: at the daemon's 10x sim speed, 1 m per device second."""
+    t = now + np.arange(-60.0, 60.0, 0.5)
+    return "t,x,y\n" + "".join(f"{ti:.6f},{10 * (ti - now):.3f},0\n" for ti in t)
 
 
 def map_events(got):
@@ -58,8 +69,18 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
             assert started["state"] == "recording" and started["extend"] is False
             n0 = len(places(c.got))
             assert c.wait(lambda g: len(places(g)) >= n0 + 12)
-            stopped = teach(bus, "stop")
-            assert stopped["state"] == "building" and stopped["events"] > 0
+            # positions on the wall clock (unix s): converted with the recording's anchor; ones
+            # logged an hour before are refused saying the spans, and the recording goes on
+            old = wall_positions(time.time() - 3600)
+            said = teach(bus, "stop", payload=old.encode(), positions_clock="wall")
+            assert isinstance(said, str) and "do not overlap the recording" in said and "converted from wall time" in said
+            assert teach(bus, "status")["state"] == "recording"
+            csv = tmp_path / "wall.csv"
+            csv.write_text(wall_positions(time.time()))
+            assert cli.main(["teach", "stop", "r1", "--connect", f"tcp/127.0.0.1:{port}", "--positions", str(csv),
+                             "--json"]) == 0  # --positions-clock auto: unix times are wall
+            stopped = teach(bus, "status")
+            assert stopped["state"] in ("building", "done") and stopped["events"] > 0
             assert c.wait(lambda g: any(m["event"] == "teach_built" for m in map_events(g)), timeout=60)
             built = [m for m in map_events(c.got) if m["event"] == "teach_built"][0]
             new_id = built["map_id"]
@@ -88,6 +109,10 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
     assert np.all(np.diff([m["bin"] for m in pl]) == 1), "a bin was lost while teaching"
     m = mapfile.load(maps / "route-b.lensmap")
     assert m.map_id == new_id and m.shape[2] >= 11
+    x = np.array([p.position[0] for p in m.places])  # places every device second: 1 m apart
+    assert np.median(np.diff(x)) == pytest.approx(1.0, abs=0.05)
+    rec = Path(m.training["recordings"][0])
+    assert json.loads(Path(str(rec) + ".json").read_text())["device_rate"] == 10.0  # the anchor is kept beside
     e = mapfile.load(maps / "route-b2.lensmap")
     n = m.shape[2]
     assert e.map_id == ext_id and e.shape[2] >= n + 5
