@@ -1038,7 +1038,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = command(sub, "eval", "evaluate a map on a query traverse (LENS and SAD)",
                 "Localise every frame of a query traverse with a map (chip numerics by default) and report "
                 "Recall@N, PR-AUC and recall at 100 % precision against a ground truth; with --reference also "
-                "the SAD baseline on the same frames. --json puts the figures alone on stdout (the table "
+                "the SAD baseline on the same frames (with --events: --reference-events, the map's own drive). --json puts the figures alone on stdout (the table "
                 "goes to stderr).")
     e.add_argument("--map", required=True, metavar="MAP", help="the .lensmap to evaluate")
     e.add_argument("--query", metavar="DIR", help="directory of the query traverse's frames (or --events FILE)")

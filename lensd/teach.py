@@ -252,6 +252,33 @@ def query_bins(m: PlaceMap, source, track: route.Track | None = None) -> tuple[D
     return drive, counts, pos
 
 
+def reference_frames(m: PlaceMap, sources: list, tracks: list[route.Track | None] | None = None) -> np.ndarray:
+    """(places, inputs) the frames ``m``'s places were trained on, rebuilt from the drives it
+    was made from (``sources``, in the map's order; ``tracks`` their positions, needed for
+    distance places): each drive through the map's front end, cut into places with the
+    map's own spacing (``places_from``), as :func:`build_map` and :func:`extend` did. A map
+    keeps no frames of its own, so this is what a SAD baseline compares queries with.
+    TeachError when the drives do not make the map's places (a count that differs)."""
+    how = m.training.get("places_from") or {"kind": "time", "spacing": 1.0}
+    tracks = list(tracks or []) + [None] * (len(sources) - len(tracks or []))
+    parts = []
+    for src, tr in zip(sources, tracks):
+        drive = read_drive(src, m.preprocessing)
+        if how.get("kind") == "distance":
+            if tr is None:
+                raise TeachError(f"the map's places are every {how['spacing']:g} m of travel: its reference drive "
+                                 f"{src} needs its positions (--reference-positions CSV)")
+            bins = drive_places(drive, tr, every_m=float(how["spacing"]))
+        else:
+            bins = drive_places(drive, tr, every_s=float(how.get("spacing", 1.0)))
+        parts.append(route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us))
+    frames = np.vstack(parts) if parts else np.zeros((0, m.shape[0]))
+    if len(frames) != m.shape[2]:
+        raise TeachError(f"the reference drive(s) make {len(frames)} places, the map has {m.shape[2]}: give the drive(s) "
+                         "the map was made from, in order (and their positions if it was trained with them)")
+    return frames
+
+
 def place_positions(m: PlaceMap) -> np.ndarray:
     """(places, 2) positions of the map's places; TeachError if any has none."""
     missing = sum(p.position is None for p in m.places)

@@ -145,6 +145,8 @@ def cmd_eval_events(a) -> int:
     from lensd import dataset, mapfile, pipeline, teach
     from lensd.cli import evaluate_all
 
+    if getattr(a, "reference", None):
+        raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
     m = mapfile.load(a.map)
     track = _track(a, a.events, origin=teach.map_origin(m))
     drive, q, qpos = teach.query_bins(m, a.events, track)
@@ -156,9 +158,18 @@ def cmd_eval_events(a) -> int:
         tol, tol_note = 0, {"tolerance_m": round(tol_m, 3), "ground_truth": "positions"}
     else:
         raise UsageError("eval --events needs --positions CSV (ground truth from positions) or --ground-truth GT.npy")
+    refs = None
+    if a.reference_events:
+        from lensd.teach import read_positions
+
+        rtracks = [read_positions(p, origin=teach.map_origin(m), recording=r, clock=a.positions_clock)
+                   for r, p in zip(a.reference_events, a.reference_positions or [])]
+        refs = teach.reference_frames(m, a.reference_events, rtracks)
+    elif a.reference_positions:
+        raise UsageError("--reference-positions goes with --reference-events")
     resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
     L = a.sequence_length or int(m.matching.get("sequence_length", 10))
-    res = evaluate_all(m, q, gt, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
+    res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
                        tolerance_mode=a.tolerance_mode, responses=resp)
     head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "
             + (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note else
@@ -166,12 +177,17 @@ def cmd_eval_events(a) -> int:
             + (" (software Speck on the events)" if a.numerics == "chip" else ""))
     extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
              "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
+    if refs is None:
+        known = teach.earlier_recordings(m)
+        extra["sad_absent"] = ("a map keeps no reference frames: SAD needs the drive(s) the map was made from, "
+                               "--reference-events FILE" + (f" (this map names {', '.join(known)})" if known else ""))
     _print_evaluation(a, head, res, extra)
     return 0
 
 
 def _print_evaluation(a, head, res, extra) -> None:
-    """The eval table (on stderr with --json, so stdout is the JSON alone) and --json."""
+    """The eval table (on stderr with --json, so stdout is the JSON alone) and --json;
+    ``extra["sad_absent"]`` says why there is no SAD row."""
     ns = (1, 5, 10, 15, 20, 25)
     table = sys.stderr if a.json else sys.stdout
     print(head, file=table)
@@ -179,6 +195,8 @@ def _print_evaluation(a, head, res, extra) -> None:
     for name, (ev, _, _) in res.items():
         print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}",
               file=table)
+    if "sad_absent" in extra:
+        print(f"(no SAD row: {extra['sad_absent']})", file=table)
     if a.save_similarity:
         for name, (_, seq, _) in res.items():
             np.save(f"{a.save_similarity}.{name}.npy", seq)
@@ -299,6 +317,11 @@ def add_eval_arguments(e) -> None:
     e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
     e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
     _add_clock(e)
+    e.add_argument("--reference-events", action="append", metavar="FILE",
+                   help="the drive(s) the map was made from, in order: their places' frames (the map's front end and "
+                        "spacing) are the SAD baseline's references (a map keeps no frames of its own)")
+    e.add_argument("--reference-positions", action="append", metavar="CSV",
+                   help="positions of each --reference-events drive (needed for a map of distance places)")
     e.add_argument("--tolerance-m", type=float, metavar="METRES",
                    help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
 

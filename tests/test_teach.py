@@ -265,6 +265,25 @@ def test_train_and_eval_from_events(drive, tmp_path, capsys):
         assert res["tolerance_m"] == 8.0 and res["ground_truth"] == "positions"
         assert res["queries"] == pair.query.n_places
         assert res["lens"]["recall"]["1"] > 0.3  # chance is ~0.1 at +-8 m on a ~150 m route
+        assert "sad" not in res and "--reference-events" in res["sad_absent"] and str(ref) in res["sad_absent"]
+    # SAD beside LENS: the map's places rebuilt from its own drive, through its front end
+    for m_path, more in ((out_t, []), (out_d, ["--reference-positions", str(rp)])):
+        assert cli.main(["eval", "--map", str(m_path), "--events", str(q), "--positions", str(qp), "--tolerance-m", "8",
+                         "--reference-events", str(ref), *more, "--json"]) == 0
+        got = capsys.readouterr()
+        res = json.loads(got.out.strip().splitlines()[-1])
+        assert "SAD " in got.err and "sad_absent" not in res
+        assert set(res["sad"]) == set(res["lens"]) and res["sad"]["recall"]["1"] > 0.2
+    frames = teach.reference_frames(mt, [ref])
+    assert frames.shape == (mt.shape[2], mt.shape[0])
+    assert np.allclose(frames.sum(axis=1) > 0, True)
+    # the wrong drive, or distance places without positions: says why
+    assert cli.main(["eval", "--map", str(out_t), "--events", str(q), "--positions", str(qp),
+                     "--reference-events", str(q)]) == 65
+    assert f"make {pair.query.n_places} places, the map has {mt.shape[2]}" in capsys.readouterr().err
+    assert cli.main(["eval", "--map", str(out_d), "--events", str(q), "--positions", str(qp),
+                     "--reference-events", str(ref)]) == 65
+    assert "--reference-positions" in capsys.readouterr().err
     # no positions, no truth: says why
     assert cli.main(["eval", "--map", str(out_t), "--events", str(q)]) == 2
     assert "--positions" in capsys.readouterr().err
