@@ -332,7 +332,8 @@ def add_arguments(sub, map_sub) -> None:
     r = command(sub, "record", "record the device's DVS events to an appendable .npy",
                 "Stream the device's sensor events (on a Speck the raw sensor monitor; in sim the source) to an "
                 "appendable .npy that numpy.load and lensd read, in bounded memory, until --seconds of device time, "
-                "the end of the source, or Ctrl-C. FILE.json beside it anchors device time to wall time.")
+                "the end of the source, or Ctrl-C. FILE.npy.json beside it anchors device time to wall time "
+                "(for --positions-clock wall).")
     r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
     r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
