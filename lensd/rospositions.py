@@ -8,7 +8,7 @@ odometry, pose or GPS topic (``--positions-topic``) and write ``FILE.positions.c
 ``eval`` and ``map extend --events FILE`` then find the CSV by its name.
 
 The clock: a message's ``header.stamp`` is ROS time (the robot's wall clock). The recorder
-keeps a :class:`ClockAnchor`, a (wall ns, device µs) pair read back to back and refreshed
+keeps a :class:`LiveClock`, a (wall ns, device µs) pair read back to back and refreshed
 after every device read, and maps a stamp ``w`` to ``d0 + rate * (w - w0)`` (``rate`` is
 device µs per wall µs: 1 on a chip, ``speed`` on the software Speck). Refreshing per read
 keeps the host's clock slews out of it; the same pair (the first one) is the recording's
@@ -63,9 +63,11 @@ def beside_path(events: str | os.PathLike[str]) -> Path:
 # --- the clock ---------------------------------------------------------------------------------
 
 
-class ClockAnchor:
-    """Wall-clock ns -> device µs through the latest (wall, device) pair. Thread-safe: the
-    recording loop observes, the subscriber's thread converts."""
+class LiveClock:
+    """Wall-clock ns -> device µs through the latest (wall, device) pair, while recording.
+    Thread-safe: the recording loop observes, the subscriber's thread converts. (The
+    recording's fixed anchor, as its sidecar keeps it, is :class:`lensd.route.ClockAnchor`;
+    this clock's ``first`` pair is what is written there.)"""
 
     def __init__(self, rate: float = 1.0) -> None:
         if not rate > 0:
@@ -91,7 +93,7 @@ class ClockAnchor:
         return d0 + int(round(self.rate * (int(wall_ns) - w0) / 1000.0))
 
 
-def observe_device(anchor: ClockAnchor, dev: Any, wall_ns: Callable[[], int] = time.time_ns,
+def observe_device(anchor: LiveClock, dev: Any, wall_ns: Callable[[], int] = time.time_ns,
                    mark: int | None = None) -> None:
     """Pair the device's clock with the wall clock: ``dev.now_us()`` between two wall
     readings (their middle), or, for a device without ``now_us``, ``mark`` (its last
@@ -241,7 +243,7 @@ class PositionsRecorder:
     summary written into the recording's sidecar.
     """
 
-    def __init__(self, bus: Any, cfg: Any, topic: str, path: str | os.PathLike[str], anchor: ClockAnchor, *,
+    def __init__(self, bus: Any, cfg: Any, topic: str, path: str | os.PathLike[str], anchor: LiveClock, *,
                  kind: str | None = None, stamp: str = "header", append: bool = False, codec: ros.Codec | None = None,
                  env: Mapping[str, str] | None = None, wall_ns: Callable[[], int] = time.time_ns,
                  log: Callable[..., None] | None = None, maxsize: int = 4096) -> None:

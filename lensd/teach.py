@@ -252,6 +252,33 @@ def query_bins(m: PlaceMap, source, track: route.Track | None = None) -> tuple[D
     return drive, counts, pos
 
 
+def reference_frames(m: PlaceMap, sources: list, tracks: list[route.Track | None] | None = None) -> np.ndarray:
+    """(places, inputs) the frames ``m``'s places were trained on, rebuilt from the drives it
+    was made from (``sources``, in the map's order; ``tracks`` their positions, needed for
+    distance places): each drive through the map's front end, cut into places with the
+    map's own spacing (``places_from``), as :func:`build_map` and :func:`extend` did. A map
+    keeps no frames of its own, so this is what a SAD baseline compares queries with.
+    TeachError when the drives do not make the map's places (a count that differs)."""
+    how = m.training.get("places_from") or {"kind": "time", "spacing": 1.0}
+    tracks = list(tracks or []) + [None] * (len(sources) - len(tracks or []))
+    parts = []
+    for src, tr in zip(sources, tracks):
+        drive = read_drive(src, m.preprocessing)
+        if how.get("kind") == "distance":
+            if tr is None:
+                raise TeachError(f"the map's places are every {how['spacing']:g} m of travel: its reference drive "
+                                 f"{src} needs its positions (--reference-positions CSV)")
+            bins = drive_places(drive, tr, every_m=float(how["spacing"]))
+        else:
+            bins = drive_places(drive, tr, every_s=float(how.get("spacing", 1.0)))
+        parts.append(route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us))
+    frames = np.vstack(parts) if parts else np.zeros((0, m.shape[0]))
+    if len(frames) != m.shape[2]:
+        raise TeachError(f"the reference drive(s) make {len(frames)} places, the map has {m.shape[2]}: give the drive(s) "
+                         "the map was made from, in order (and their positions if it was trained with them)")
+    return frames
+
+
 def place_positions(m: PlaceMap) -> np.ndarray:
     """(places, 2) positions of the map's places; TeachError if any has none."""
     missing = sum(p.position is None for p in m.places)
@@ -271,11 +298,52 @@ def truth_from_positions(m: PlaceMap, query_xy: np.ndarray, tolerance_m: float |
     return route.position_truth(query_xy, pxy, tol), tol
 
 
-def read_positions(path, *, origin: tuple[float, float] | None = None) -> route.Track:
-    """A positions CSV file (see :func:`lensd.route.parse_positions`)."""
+def read_positions(path, *, origin: tuple[float, float] | None = None, recording=None, clock: str = "device",
+                   anchor: route.ClockAnchor | None = None) -> route.Track:
+    """A positions CSV file (see :func:`lensd.route.parse_positions`), on the device clock
+    of ``recording`` when one is given (see :func:`device_track`)."""
     try:
         with open(path, encoding="utf-8") as f:
             text = f.read()
     except (OSError, UnicodeDecodeError) as e:
         raise route.PositionsError(f"{path}: cannot read ({e})") from None
-    return route.parse_positions(text, origin=origin, where=str(path))
+    track = route.parse_positions(text, origin=origin, where=str(path))
+    if recording is None:
+        return track
+    return device_track(track, recording, clock, anchor=anchor, where=str(path))
+
+
+def recording_span(source) -> tuple[int, int]:
+    """First and last event time (device µs) of an event array or file, without reading
+    a ``.npy`` recording whole (it is memory-mapped)."""
+    from lensd.recording import open_events
+
+    a = source if isinstance(source, np.ndarray) else open_events(source)
+    if not len(a):
+        raise TeachError(f"{'the events' if isinstance(source, np.ndarray) else source}: the recording holds no events")
+    return int(a["t"][0]), int(a["t"][-1])
+
+
+def device_track(track: route.Track, recording, clock: str = "auto", *, anchor: route.ClockAnchor | None = None,
+                 where: str = "positions", span: tuple[int, int] | None = None) -> route.Track:
+    """``track`` on the device clock of ``recording`` (an event file or array).
+
+    ``clock``: ``"device"`` (the times are already device seconds), ``"wall"`` (unix
+    seconds: converted with ``anchor``, default the recording's sidecar, see
+    :func:`lensd.recording.read_anchor`) or ``"auto"`` (wall when the times look like unix
+    epoch seconds, see :func:`lensd.route.track_clock`). PositionsError when a wall track
+    has no anchor, or when the track (after conversion) shares no time with the recording,
+    saying both spans. ``span`` (first, last event µs) spares reading it from ``recording``
+    (a recording still being written)."""
+    which = route.track_clock(track, clock)
+    if which == "wall":
+        if anchor is None:
+            if isinstance(recording, np.ndarray):
+                raise route.PositionsError(f"{where}: wall-clock positions need a clock anchor, and an event array has no sidecar")
+            from lensd.recording import read_anchor
+
+            anchor = read_anchor(recording)
+        track = route.to_device_clock(track, anchor)
+    lo, hi = recording_span(recording) if span is None else span
+    route.check_overlap(track, lo, hi, where=where, clock=which, anchor=anchor)
+    return track

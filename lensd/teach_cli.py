@@ -33,10 +33,13 @@ def _progress(a):
     return Progress(None if not getattr(a, "quiet", False) else False)
 
 
-def _track(path, origin=None):
+def _track(a, events, origin=None):
+    """``--positions`` on the device clock of the recording ``events`` (``--positions-clock``)."""
     from lensd.teach import read_positions
 
-    return None if not path else read_positions(path, origin=origin)
+    if not a.positions:
+        return None
+    return read_positions(a.positions, origin=origin, recording=events, clock=a.positions_clock)
 
 
 def _positions_beside(a) -> None:
@@ -80,7 +83,7 @@ def cmd_record(a) -> int:
     from lensd import mapfile, rospositions
     from lensd.config import load_config
     from lensd.devices import open_device
-    from lensd.recording import EventRecorder
+    from lensd.recording import EventRecorder, write_sidecar
 
     overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
                                    ("device.sim.path", a.source_path), ("device.sim.speed", a.speed)) if v is not None}
@@ -95,7 +98,7 @@ def cmd_record(a) -> int:
     bus = None
     summary = None
     try:
-        clock = rospositions.ClockAnchor(dev.clock_rate)
+        clock = rospositions.LiveClock(dev.clock_rate)
         rospositions.observe_device(clock, dev)
         if getattr(a, "positions_topic", None):
             bus, pos = _positions_recorder(a, cfg, clock, beside)
@@ -132,11 +135,8 @@ def cmd_record(a) -> int:
             dev.close()
     # the recording's anchor: one (wall, device) pair read back to back (the first), and the rate
     w0, d0 = clock.first or (time.time_ns(), 0)
-    anchor = {"wall_time_s": w0 / 1e9, "device_t_us_at_wall_time": d0, "clock_rate": clock.rate, "device": info}
-    if summary is not None:
-        anchor["positions"] = summary
-    Path(str(a.out) + ".json").write_text(json.dumps({"format": "lensd appendable .npy events (t µs device time, x, y, p)",
-                                                      "events": rec.count, **anchor}, indent=2) + "\n")
+    extra = {"device": info} if summary is None else {"device": info, "positions": summary}
+    write_sidecar(a.out, events=rec.count, wall_time_s=w0 / 1e9, device_t_us=d0, rate=clock.rate, **extra)
     span = (rec.t_last or 0) / 1e6
     print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
           f"(appendable .npy; numpy.load and lensd read it)")
@@ -186,7 +186,7 @@ def cmd_train_events(a) -> int:
                 raise ValueError
         except ValueError:
             raise UsageError(f"--features must be 'auto' or an integer >= 1, got {a.features!r}") from None
-    track = _track(a.positions)
+    track = _track(a, a.events)
     cfg = TrainConfig(seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
     m, rep = teach.build_map(
         a.events, track=track, hot_pixel_hz=_hot(a.hot_pixel_hz), features=a.features, cfg=cfg,
@@ -209,8 +209,10 @@ def cmd_eval_events(a) -> int:
     from lensd import dataset, mapfile, pipeline, teach
     from lensd.cli import evaluate_all
 
+    if getattr(a, "reference", None):
+        raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
     m = mapfile.load(a.map)
-    track = _track(a.positions, origin=teach.map_origin(m))
+    track = _track(a, a.events, origin=teach.map_origin(m))
     drive, q, qpos = teach.query_bins(m, a.events, track)
     if a.ground_truth:
         gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
@@ -220,9 +222,18 @@ def cmd_eval_events(a) -> int:
         tol, tol_note = 0, {"tolerance_m": round(tol_m, 3), "ground_truth": "positions"}
     else:
         raise UsageError("eval --events needs --positions CSV (ground truth from positions) or --ground-truth GT.npy")
+    refs = None
+    if a.reference_events:
+        from lensd.teach import read_positions
+
+        rtracks = [read_positions(p, origin=teach.map_origin(m), recording=r, clock=a.positions_clock)
+                   for r, p in zip(a.reference_events, a.reference_positions or [])]
+        refs = teach.reference_frames(m, a.reference_events, rtracks)
+    elif a.reference_positions:
+        raise UsageError("--reference-positions goes with --reference-events")
     resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
     L = a.sequence_length or int(m.matching.get("sequence_length", 10))
-    res = evaluate_all(m, q, gt, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
+    res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
                        tolerance_mode=a.tolerance_mode, responses=resp)
     head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "
             + (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note else
@@ -230,12 +241,17 @@ def cmd_eval_events(a) -> int:
             + (" (software Speck on the events)" if a.numerics == "chip" else ""))
     extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
              "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
+    if refs is None:
+        known = teach.earlier_recordings(m)
+        extra["sad_absent"] = ("a map keeps no reference frames: SAD needs the drive(s) the map was made from, "
+                               "--reference-events FILE" + (f" (this map names {', '.join(known)})" if known else ""))
     _print_evaluation(a, head, res, extra)
     return 0
 
 
 def _print_evaluation(a, head, res, extra) -> None:
-    """The eval table (on stderr with --json, so stdout is the JSON alone) and --json."""
+    """The eval table (on stderr with --json, so stdout is the JSON alone) and --json;
+    ``extra["sad_absent"]`` says why there is no SAD row."""
     ns = (1, 5, 10, 15, 20, 25)
     table = sys.stderr if a.json else sys.stdout
     print(head, file=table)
@@ -243,6 +259,8 @@ def _print_evaluation(a, head, res, extra) -> None:
     for name, (ev, _, _) in res.items():
         print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}",
               file=table)
+    if "sad_absent" in extra:
+        print(f"(no SAD row: {extra['sad_absent']})", file=table)
     if a.save_similarity:
         for name, (_, seq, _) in res.items():
             np.save(f"{a.save_similarity}.{name}.npy", seq)
@@ -260,7 +278,7 @@ def cmd_map_extend(a) -> int:
     from lensd import mapfile, teach
 
     m = mapfile.load(a.map)
-    track = _track(a.positions, origin=teach.map_origin(m))
+    track = _track(a, a.events, origin=teach.map_origin(m))
     t0 = time.perf_counter()
     earlier = a.earlier_events or ("auto" if not a.no_earlier else None)
     out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a), **_spacing(a))
@@ -302,7 +320,11 @@ def cmd_teach(a) -> int:
                           positions_stamp=a.positions_stamp)
     payload = None
     if a.action == "stop" and a.positions:
-        payload = Path(a.positions).read_bytes()
+        try:
+            payload = Path(a.positions).read_bytes()
+        except OSError as e:
+            raise UsageError(f"--positions {a.positions}: cannot read ({e})") from None
+        params["positions_clock"] = a.positions_clock
     # the daemon's default endpoint, no scouting; TLS and user/password from --config
     zc = client_zenoh_from_file(getattr(a, "config", None), tuple(a.connect or ()))
     key = protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_TEACH)
@@ -339,10 +361,20 @@ def _teach_reply(a, r):
 
 # --- parsers ----------------------------------------------------------------------------------
 
+_CLOCK_HELP = ("the clock of the positions' t column: device (seconds of the recording's device time), wall "
+               "(unix seconds, as odometry, GPS and a ROS 2 bag exported to CSV log them; converted with the anchor "
+               "in the recording's FILE.npy.json) or auto (wall when t is past 1e9 s, else device; the default)")
+
+
+def _add_clock(p) -> None:
+    p.add_argument("--positions-clock", choices=("auto", "device", "wall"), default="auto", help=_CLOCK_HELP)
+
+
 def add_train_arguments(t) -> None:
     """``train --events`` options (the train parser is lensd.cli's)."""
     t.add_argument("--events", metavar="FILE", help="train from an event recording instead of frames")
     t.add_argument("--positions", metavar="CSV", help="t,x,y (or t,lat,lon) of the recording; places carry positions")
+    _add_clock(t)
     t.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default 1 s)")
     t.add_argument("--place-every-m", type=float, metavar="METRES", help="one place every METRES of travel (needs --positions)")
     t.add_argument("--hot-pixel-hz", default="auto", metavar="HZ|auto|off",
@@ -352,6 +384,12 @@ def add_train_arguments(t) -> None:
 def add_eval_arguments(e) -> None:
     e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
     e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
+    _add_clock(e)
+    e.add_argument("--reference-events", action="append", metavar="FILE",
+                   help="the drive(s) the map was made from, in order: their places' frames (the map's front end and "
+                        "spacing) are the SAD baseline's references (a map keeps no frames of its own)")
+    e.add_argument("--reference-positions", action="append", metavar="CSV",
+                   help="positions of each --reference-events drive (needed for a map of distance places)")
     e.add_argument("--tolerance-m", type=float, metavar="METRES",
                    help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
 
@@ -362,7 +400,8 @@ def add_arguments(sub, map_sub) -> None:
     r = command(sub, "record", "record the device's DVS events to an appendable .npy",
                 "Stream the device's sensor events (on a Speck the raw sensor monitor; in sim the source) to an "
                 "appendable .npy that numpy.load and lensd read, in bounded memory, until --seconds of device time, "
-                "the end of the source, or Ctrl-C. FILE.npy.json beside it anchors device time to wall time. "
+                "the end of the source, or Ctrl-C. FILE.npy.json beside it anchors device time to wall time "
+                "(for --positions-clock wall). "
                 "With --positions-topic, the robot's odometry, pose or GPS (a ROS 2 topic, over zenoh, with the "
                 "config's [ros] flavour, distro, domain and namespace) is written beside it as FILE.npy.positions.csv: "
                 "t,x,y (or t,lat,lon) with t on the device clock, which train, eval and map extend --events FILE "
@@ -396,6 +435,7 @@ def add_arguments(sub, map_sub) -> None:
     x.add_argument("map", help="the map to extend")
     x.add_argument("--events", required=True, metavar="NEW", help="the new drive's event recording")
     x.add_argument("--positions", metavar="CSV", help="the new drive's positions (t,x,y or t,lat,lon)")
+    _add_clock(x)
     x.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default: the map's spacing)")
     x.add_argument("--place-every-m", type=float, metavar="METRES", help="distance places (needs --positions)")
     x.add_argument("--out", required=True, metavar="MAP2", help="the extended map to write")
@@ -423,6 +463,7 @@ def add_arguments(sub, map_sub) -> None:
                    help="start: the positions topic's message type (auto: from the rmw_zenoh key)")
     c.add_argument("--positions-stamp", default="header", choices=("header", "arrival"),
                    help="start: a position's time: its header.stamp or its arrival at the daemon")
+    _add_clock(c)
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
     c.add_argument("--name", help="start: file name of the new map in the map directory")
     c.add_argument("--connect", action="append", metavar="ENDPOINT",

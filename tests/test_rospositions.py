@@ -74,7 +74,7 @@ def navsatfix_cdr(codec, stamp_ns: int, lat: float, lon: float, status: int = 0)
 
 
 def test_clock_anchor_maps_wall_time_to_device_time_at_the_device_rate():
-    a = rospositions.ClockAnchor(rate=2.0)
+    a = rospositions.LiveClock(rate=2.0)
     assert a.device_us(5) is None  # nothing observed yet
     w0 = 1_700_000_000_000_000_000
     a.observe(w0, 500_000)
@@ -130,7 +130,7 @@ def test_recorder_writes_device_time_rows_and_counts_what_it_skips(codec, tmp_pa
     w0 = 1_700_000_000_000_000_000
     now = [w0]
     lines: list[tuple[str, dict]] = []
-    anchor = rospositions.ClockAnchor(rate=1.0)
+    anchor = rospositions.LiveClock(rate=1.0)
     anchor.observe(w0, 2_000_000)  # device time 2 s at wall w0
     bus = StandinBus()
     out = tmp_path / "rec.npy.positions.csv"
@@ -166,7 +166,7 @@ def test_recorder_writes_device_time_rows_and_counts_what_it_skips(codec, tmp_pa
 
 
 def test_recorder_appends_under_the_same_header_and_refuses_another(codec, tmp_path):
-    anchor = rospositions.ClockAnchor()
+    anchor = rospositions.LiveClock()
     w0 = 1_700_000_000_000_000_000
     anchor.observe(w0, 0)
     out = tmp_path / "p.csv"
@@ -253,7 +253,7 @@ def _record_while_publishing(bus: Bus, ep: str, tmp_path: Path, key: str, make, 
 def _check_anchor(meta: dict, t_start: int) -> tuple[int, int]:
     """The sidecar's anchor: rate 2, and the device's time 0 lies after the command started."""
     w0, d0 = int(round(meta["wall_time_s"] * 1e9)), meta["device_t_us_at_wall_time"]
-    assert meta["clock_rate"] == 2.0
+    assert meta["device_rate"] == 2.0
     zero_wall = w0 - d0 * 1000 / 2.0
     assert t_start <= zero_wall <= w0
     return w0, d0
