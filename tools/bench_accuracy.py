@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Accuracy across routes: every map kind x matcher, and SAD with each matcher.
 
-    nice -n 10 python tools/bench_accuracy.py [--quick] [--json] [--seeds N] [--data DIR] [--routes a,b]
+    nice -n 10 python tools/bench_accuracy.py [--quick] [--json] [--seeds N] [--first-seed S] [--data DIR] [--routes a,b]
 
 Routes: Brisbane Event VPR forward (sunset2 map -> sunset1 queries) and reverse (sunset1
 map -> sunset2 queries, ground truth transposed), tolerance +/-3 places, strict; the
@@ -175,7 +175,7 @@ def verdict(table: dict[str, dict]) -> list[str]:
 ROUTES = ("brisbane-forward", "brisbane-reverse") + tuple(f"synth-{p}" for p in PROFILES)
 
 
-def run(data_dir: Path, quick: bool, seeds: int, out=print, routes=None) -> dict:
+def run(data_dir: Path, quick: bool, seeds: int, out=print, routes=None, first_seed: int = 0) -> dict:
     """``routes``: names from :data:`ROUTES` to measure (None: all)."""
     t0 = time.perf_counter()
     want = (lambda name: True) if not routes else (lambda name: name in routes)
@@ -193,7 +193,7 @@ def run(data_dir: Path, quick: bool, seeds: int, out=print, routes=None) -> dict
         if not want(f"synth-{profile}"):
             continue
         per_seed = []
-        for seed in range(1 if quick else seeds):
+        for seed in range(first_seed, first_seed + (1 if quick else seeds)):
             route = synthetic_route(seed, profile)
             lengths = [L for L in LENGTHS if L <= len(route["query"]) // 2]
             per_seed.append(evaluate_route(route, 2, lengths, False, seed))
@@ -223,6 +223,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--quick", action="store_true", help="one synthetic seed, forward Brisbane only")
     ap.add_argument("--seeds", type=int, default=3, help="synthetic route seeds per profile (default 3)")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="the first synthetic route seed (default 0; designs were chosen on 0-2, so e.g. 3 gives "
+                         "routes they were not chosen on)")
     ap.add_argument("--json", action="store_true", help="print all figures as one JSON object on the last line")
     ap.add_argument("--routes", default="", help="comma-separated routes to measure (default all): " + ", ".join(ROUTES))
     a = ap.parse_args(argv)
@@ -234,7 +237,7 @@ def main(argv=None) -> int:
     if a.seeds < 1:
         print("bench_accuracy: --seeds must be >= 1", file=sys.stderr)
         return 2
-    result = run(a.data, a.quick, a.seeds, routes=routes or None)
+    result = run(a.data, a.quick, a.seeds, routes=routes or None, first_seed=a.first_seed)
     if a.json:
         print(json.dumps(result))
     return 0

@@ -106,7 +106,9 @@ def main(argv=None) -> int:
     else:
         print("(Brisbane skipped: no brisbane-event-vpr under ../shared/data; give --data)", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
-        out[f"synthetic seed {a.seed}, stdp map, diagonal matcher"] = figures(*synthetic(a.seconds, a.seed, Path(tmp)))
+        m, q, gt = synthetic(a.seconds, a.seed, Path(tmp))  # the demo map: the default kind, its own matcher
+        mt = m.matching.get("kind", "diagonal")
+        out[f"synthetic seed {a.seed} (the demo route), {m.kind} map, {mt} matcher"] = figures(m, q, gt)
     print("| route | L | Recall@1 raw → track | mean error, places | p95 error, places | p95 error, m | lost | "
           "while tracking: R@1 raw → track | p95 raw → track | within 2σ |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
