@@ -233,7 +233,20 @@ def _input_counts(m, directory, csv_path):
     from lensd import dataset
 
     frames = dataset.load_frames(directory, csv_path, preprocessing=m.preprocessing)
-    return frames.reshape(len(frames), -1)
+    counts = frames.reshape(len(frames), -1)
+    scale = frame_scale(m)
+    return counts if scale == 1.0 else counts / scale
+
+
+def frame_scale(m) -> float:
+    """How the map's PNG frames relate to its input units: ``lensd demo-data`` writes event
+    counts x 8 as 8-bit frames of a map made from the counts themselves (the map records
+    ``training.frame_scale``); maps trained from frames take them as they are (1)."""
+    try:
+        s = float(m.training.get("frame_scale", 1.0))
+    except (TypeError, ValueError):
+        return 1.0
+    return s if s > 0 and s == s and s != float("inf") else 1.0
 
 
 def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",

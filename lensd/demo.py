@@ -64,6 +64,10 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
                           progress=progress)
     if model != "stdp":
         m.training["seed"] = int(seed)
+    # the map's inputs are event counts; the PNG frames demo-data writes beside it are
+    # counts x FRAME_SCALE (8-bit): lensd eval brings them back (a map that keeps the level,
+    # as template maps of flat frames do, must see its own units)
+    m.training["frame_scale"] = float(synth.FRAME_SCALE)
     t, idx = front(pair.reference.events)  # the daemon sees events: calibrate on them
     t0 = (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000 if len(t) else 0
     pipeline.calibrate_events(m, t - t0, idx, len(counts))
@@ -77,8 +81,9 @@ def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory:
 
     The query events are cached as a plain ``query_events.npy``, which the software Speck
     streams with no decompression. The directory's name changes with what the map is built
-    from (v2: features as many as fit; v3: the map kind in the name), so a cache of another
-    kind is rebuilt, never reused.
+    from (v2: features as many as fit; v3: the map kind in the name; v4: template maps keep
+    the level of flat frames and record their frame scale), so a cache of another kind is
+    rebuilt, never reused.
     """
     d = asset_dir(seconds, seed, directory)
     mp, qp = d / "demo.lensmap", d / "query_events.npy"
@@ -116,7 +121,7 @@ def _give_memory_back() -> None:
 
 def asset_dir(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> Path:
     """The directory :func:`demo_assets` caches this route's assets in."""
-    return (directory or cache_dir()) / f"demo-v3-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
+    return (directory or cache_dir()) / f"demo-v4-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
 
 
 def is_cached(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> bool:

@@ -47,15 +47,19 @@ def brisbane(data: Path, model: str = "stdp"):
 
 
 def synthetic(seconds: float, seed: int, tmp: Path):
-    from lensd import dataset, demo, mapfile, synth
+    from lensd import demo, mapfile, synth
+
+    from lensd.events import FrontEnd
 
     pair = synth.generate_route(demo.route_config(seconds, seed))
     synth.write_route(pair, tmp)
     m = demo.train_route_map(pair)
     mapfile.save(m, tmp / "demo.lensmap")
     m = mapfile.load(tmp / "demo.lensmap")
-    q = dataset.load_frames(tmp / "query", tmp / "query.csv", preprocessing=m.preprocessing)
-    return m, q.reshape(len(q), -1), np.load(tmp / "ground_truth.npy")
+    # the query's event counts per input pixel and bin, on the scale the map was made from
+    # and the daemon feeds it (the PNG frames demo-data writes are counts x 8, saturated)
+    q = synth.input_frames(pair.query, pair.config, FrontEnd.from_preprocessing(m.preprocessing))
+    return m, q.reshape(len(q), -1).astype(np.float64), np.load(tmp / "ground_truth.npy")
 
 
 def figures(m, q_counts, gt) -> dict[int, dict]:
