@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import signal
@@ -246,7 +247,7 @@ def frame_scale(m) -> float:
         s = float(m.training.get("frame_scale", 1.0))
     except (TypeError, ValueError):
         return 1.0
-    return s if s > 0 and s == s and s != float("inf") else 1.0
+    return s if math.isfinite(s) and s > 0 else 1.0
 
 
 def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from lensd import ros
+from lensd.route import ClockAnchor
 
 KINDS: dict[str, str] = {
     "odometry": "nav_msgs/msg/Odometry",
@@ -83,14 +84,19 @@ class LiveClock:
             if self.first is None:
                 self.first = self._pair
 
+    def _anchor_of(self, pair: tuple[int, int] | None) -> ClockAnchor | None:
+        return None if pair is None else ClockAnchor(pair[0] / 1e9, pair[1], self.rate)
+
+    def anchor(self) -> ClockAnchor | None:
+        """The first pair as the recording's anchor (what its sidecar keeps), or None."""
+        with self._lock:
+            return self._anchor_of(self.first)
+
     def device_us(self, wall_ns: int) -> int | None:
         """The device time of a wall-clock instant, or None before any pair was observed."""
         with self._lock:
-            pair = self._pair
-        if pair is None:
-            return None
-        w0, d0 = pair
-        return d0 + int(round(self.rate * (int(wall_ns) - w0) / 1000.0))
+            anchor = self._anchor_of(self._pair)
+        return None if anchor is None else int(anchor.device_us_at(int(wall_ns) // 1000))
 
 
 def observe_device(anchor: LiveClock, dev: Any, wall_ns: Callable[[], int] = time.time_ns,

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lensd import rospositions, route
 from lensd.errors import EX_FAILURE, EX_USAGE, LensdError, UsageError, describe
 
 
@@ -80,7 +81,7 @@ def cmd_record(a) -> int:
     """Stream the device's sensor events to an appendable .npy until --seconds of device
     time have passed, the source ends, or Ctrl-C; with --positions-topic, the robot's ROS 2
     positions beside it on the device clock (lensd/rospositions.py)."""
-    from lensd import mapfile, rospositions
+    from lensd import mapfile
     from lensd.config import load_config
     from lensd.devices import open_device
     from lensd.recording import EventRecorder, write_sidecar
@@ -150,7 +151,7 @@ def cmd_record(a) -> int:
 
 def _positions_recorder(a, cfg, clock, path):
     """The bus and the positions recorder of ``record --positions-topic``."""
-    from lensd import ros, rospositions
+    from lensd import ros
     from lensd.bus import Bus
     from lensd.config import client_zenoh_from_file
 
@@ -366,8 +367,13 @@ _CLOCK_HELP = ("the clock of the positions' t column: device (seconds of the rec
                "in the recording's FILE.npy.json) or auto (wall when t is past 1e9 s, else device; the default)")
 
 
+#: the choices the parsers offer are the ones the code knows (lensd.route, lensd.rospositions)
+_POSITION_TYPES = ("auto", *rospositions.KINDS)
+_STAMPS = rospositions.STAMP_SOURCES
+
+
 def _add_clock(p) -> None:
-    p.add_argument("--positions-clock", choices=("auto", "device", "wall"), default="auto", help=_CLOCK_HELP)
+    p.add_argument("--positions-clock", choices=route.CLOCKS, default="auto", help=_CLOCK_HELP)
 
 
 def add_train_arguments(t) -> None:
@@ -417,10 +423,10 @@ def add_arguments(sub, map_sub) -> None:
     r.add_argument("--map", help="a map to run meanwhile (for devices that need one to stream)")
     r.add_argument("--positions-topic", metavar="TOPIC",
                    help="record this ROS 2 topic's positions beside the events (e.g. /odom, /gps/fix)")
-    r.add_argument("--positions-type", default="auto", choices=("auto", "odometry", "pose", "pose_cov", "navsatfix"),
+    r.add_argument("--positions-type", default="auto", choices=_POSITION_TYPES,
                    help="nav_msgs/Odometry, geometry_msgs/PoseStamped, PoseWithCovarianceStamped or sensor_msgs/NavSatFix "
                         "(auto: from the rmw_zenoh key; the bridge flavour needs it given)")
-    r.add_argument("--positions-stamp", default="header", choices=("header", "arrival"),
+    r.add_argument("--positions-stamp", default="header", choices=_STAMPS,
                    help="time of a position: its header.stamp (default; the robot's clock must agree with this host's) "
                         "or its arrival here")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
@@ -459,9 +465,9 @@ def add_arguments(sub, map_sub) -> None:
     c.add_argument("--positions-topic", metavar="TOPIC",
                    help="start: the daemon records this ROS 2 topic's positions (its [ros] settings) beside the "
                         "events and builds with them unless stop sends --positions")
-    c.add_argument("--positions-type", default="auto", choices=("auto", "odometry", "pose", "pose_cov", "navsatfix"),
+    c.add_argument("--positions-type", default="auto", choices=_POSITION_TYPES,
                    help="start: the positions topic's message type (auto: from the rmw_zenoh key)")
-    c.add_argument("--positions-stamp", default="header", choices=("header", "arrival"),
+    c.add_argument("--positions-stamp", default="header", choices=_STAMPS,
                    help="start: a position's time: its header.stamp or its arrival at the daemon")
     _add_clock(c)
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")

@@ -96,13 +96,12 @@ class Teacher:
         self._recorder = None
         self._device = None
         self._t_start_us: int | None = None
-        self._anchor = None  # lensd.route.ClockAnchor of the recording, from its first bin
+        self._clock = None  # rospositions.LiveClock of the recording: its first pair anchors the sidecar
         self._params: dict[str, str] = {}
         self._tap_error: str | None = None
         self._builder: threading.Thread | None = None
         self._t_progress = 0.0
         self._positions = None  # a rospositions.PositionsRecorder while recording with positions_topic
-        self._pos_anchor = None
         self._pos_summary: dict[str, Any] | None = None
 
     # -- what it says ------------------------------------------------------------------
@@ -156,14 +155,14 @@ class Teacher:
     def on_estimate(self, est, loaded) -> None:
         """Each closed bin: take pending requests, keep the recording's figures."""
         if self.state == "recording":
+            from lensd.rospositions import observe_device
+
+            observe_device(self._clock, self.d.device, mark=est.bin_end_us)  # the wall/device pair, every bin
             if self._t_start_us is None:
                 self._t_start_us = est.bin_start_us
-                self._anchor_at(est.bin_end_us)
+                self._write_sidecar()  # anchored at once: a recording a crash leaves is anchored too
             self.seconds = max(0.0, (est.bin_end_us - self._t_start_us) / 1e6)
             if self._positions is not None:
-                from lensd.rospositions import observe_device
-
-                observe_device(self._pos_anchor, self.d.device)
                 self._set(positions=self._positions.counters["written"])
             if self._tap_error is not None:
                 self._abort(f"recording failed: {self._tap_error}")
@@ -189,19 +188,10 @@ class Teacher:
             except queue.Full:
                 pass
 
-    def _anchor_at(self, device_us: int) -> None:
-        """The bin that closed at ``device_us`` closed now: the recording's clock anchor,
-        written to its sidecar at once (a recording a crash leaves is anchored too)."""
-        from lensd.route import ClockAnchor
-
-        rate = float(getattr(self._device, "speed", 1.0))
-        self._anchor = ClockAnchor(time.time(), int(device_us), rate)
-        self._write_sidecar()
-
     def _write_sidecar(self) -> None:
         from lensd.recording import write_sidecar
 
-        a = self._anchor
+        a = self._clock.anchor()
         try:
             write_sidecar(self._recorder.path, events=self._recorder.count, wall_time_s=None if a is None else a.wall_s,
                           device_t_us=None if a is None else a.device_us, rate=1.0 if a is None else a.rate,
@@ -246,8 +236,11 @@ class Teacher:
             rec.close()
             os.unlink(rec.path)
             raise ValueError(f"cannot record from this device: {describe(e, 200)}") from None
+        from lensd.rospositions import LiveClock
+
+        clock = LiveClock(self.d.device.clock_rate)
         try:
-            self._positions, self._pos_anchor = self._open_positions(params, rec.path)
+            self._positions = self._open_positions(params, rec.path, clock)
         except (ValueError, LensdError) as e:
             self.d.device.set_event_tap(None)
             rec.close()
@@ -255,7 +248,7 @@ class Teacher:
             raise ValueError(f"positions_topic: {describe(e, 300)}") from None
         self._pos_summary = None
         self._recorder, self._device = rec, self.d.device
-        self._params, self._tap_error, self._t_start_us, self._anchor = params, None, None, None
+        self._params, self._tap_error, self._t_start_us, self._clock = params, None, None, clock
         self.state, self.extend, self.events, self.seconds = "recording", extend, 0, 0.0
         self.detail = {"file": str(rec.path)}
         if self._positions is not None:
@@ -264,26 +257,26 @@ class Teacher:
         self._event("teach_started")
         return self.body()
 
-    def _open_positions(self, params: dict[str, str], path: Path):
-        """(recorder, clock anchor) for ``positions_topic`` (and ``positions_type``,
-        ``positions_stamp``) on the daemon's bus with its ``[ros]`` settings, or (None, None)."""
+    def _open_positions(self, params: dict[str, str], path: Path, clock):
+        """The recorder for ``positions_topic`` (and ``positions_type``, ``positions_stamp``)
+        on the daemon's bus with its ``[ros]`` settings, its stamps put on the device clock
+        by ``clock`` (observed now); None without a topic."""
         topic = params.get("positions_topic")
         if not topic:
-            return None, None
+            return None
         from lensd import ros, rospositions
 
         kind = params.get("positions_type", "auto")
         if kind != "auto" and kind not in rospositions.KINDS:
             raise ValueError(f"positions_type must be auto or one of {', '.join(rospositions.KINDS)}, got {kind!r}")
         rcfg = self.d.cfg.ros
-        anchor = rospositions.LiveClock(self.d.device.clock_rate)
-        rospositions.observe_device(anchor, self.d.device)
+        rospositions.observe_device(clock, self.d.device)
         codec = ros.Codec(ros.load_typestore(rcfg.distro), rcfg.distro)
-        pos = rospositions.PositionsRecorder(self.d.bus, rcfg, topic, rospositions.beside_path(path), anchor,
+        pos = rospositions.PositionsRecorder(self.d.bus, rcfg, topic, rospositions.beside_path(path), clock,
                                              kind=None if kind == "auto" else kind,
                                              stamp=params.get("positions_stamp", "header"), codec=codec)
         log.info("teach records positions", topic=pos.topic, key=pos.key, file=str(pos.csv.path))
-        return pos, anchor
+        return pos
 
     def _untap(self) -> None:
         try:
@@ -336,7 +329,7 @@ class Teacher:
         if payload:  # checked before the recording stops: a bad payload can be sent again
             from lensd import route, teach
 
-            origin = teach.map_origin(self.d.loaded.map) if (self.extend and self.d.loaded) else None
+            origin = self._origin()
             clock = params.get("positions_clock", "auto")
             if clock not in route.CLOCKS:
                 raise ValueError(f"positions_clock must be one of {', '.join(route.CLOCKS)}, got {clock!r}")
@@ -344,12 +337,12 @@ class Teacher:
                 track = route.parse_positions(payload.decode("utf-8"), origin=origin, where="positions payload")
             except UnicodeDecodeError:
                 raise ValueError("the positions payload must be UTF-8 CSV text") from None
-            rec = self._recorder
-            if route.track_clock(track, clock) == "wall" and self._anchor is None:
+            rec, anchor = self._recorder, self._clock.anchor()
+            if route.track_clock(track, clock) == "wall" and anchor is None:
                 raise ValueError("wall-clock positions need the recording's clock anchor, and no bin has closed "
                                  "since the teach started; stop again after a bin")
             if rec.count:
-                track = teach.device_track(track, rec.path, clock, anchor=self._anchor, where="positions payload",
+                track = teach.device_track(track, rec.path, clock, anchor=anchor, where="positions payload",
                                            span=(rec.t_first, rec.t_last))
         self._untap()
         if track is None and self._pos_summary is not None:
@@ -364,17 +357,22 @@ class Teacher:
         log.info("teach stopped; building", seconds=self.seconds, events=self.events, extend=self.extend)
         return self.body()
 
+    def _origin(self):
+        """The local frame GPS positions are projected into: the serving map's when extending."""
+        from lensd import teach
+
+        return teach.map_origin(self.d.loaded.map) if (self.extend and self.d.loaded) else None
+
     def _recorded_track(self):
         """The positions recorded from ROS 2 beside the recording, as a track; None (and a
         log line) when there are too few or they do not make one (the map is then built
         without positions, or refused if distance places were asked for)."""
-        from lensd import route, teach
+        from lensd import route
         from lensd.rospositions import beside_path
 
         path = beside_path(self._recorder.path)
-        origin = teach.map_origin(self.d.loaded.map) if (self.extend and self.d.loaded) else None
         try:
-            return route.parse_positions(path.read_text(encoding="utf-8"), origin=origin, where=str(path))
+            return route.parse_positions(path.read_text(encoding="utf-8"), origin=self._origin(), where=str(path))
         except (OSError, LensdError) as e:
             log.warning("teach positions not used", file=str(path), reason=describe(e, 200),
                         topic=self._pos_summary.get("topic") if self._pos_summary else None)

@@ -115,3 +115,18 @@ def free_port() -> int:
                 continue
             return port
     raise RuntimeError("no free port")
+
+
+def listening_peer(robot_id: str | None = None, attempts: int = 10):
+    """``(bus, endpoint)``: a zenoh peer listening on a free loopback port (scouting and
+    gossip off), retried on another port when the one picked was taken meanwhile."""
+    from lensd.bus import Bus, BusError
+    from lensd.config import ZenohConfig
+
+    for _ in range(attempts):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        try:
+            return Bus.open(ZenohConfig(mode="peer", listen=(ep,), scouting=False, gossip=False), robot_id), ep
+        except BusError:
+            continue
+    raise RuntimeError(f"no loopback port to listen on after {attempts} tries")

@@ -22,10 +22,10 @@ from zenoh.ext import Int64, UInt8, z_deserialize
 
 from lensd import protocol as P
 from lensd import ros
-from lensd.bus import Bus, BusError
+from lensd.bus import Bus
 from lensd.config import ConfigError, RosConfig, ZenohConfig, load_config
 from lensd.errors import missing_package
-from conftest import free_port as _free_port
+from conftest import listening_peer
 
 JAZZY_POSE_HASH = "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e"  # the reference's
 POSE_DDS = "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"
@@ -291,13 +291,7 @@ def pair() -> Iterator[tuple[Bus, Bus, str]]:
     """A listening peer (the robot's bus) and a client connected to it."""
     opened: list[Bus] = []
     try:
-        for _ in range(10):
-            ep = f"tcp/127.0.0.1:{_free_port()}"
-            try:
-                robot = Bus.open(ZenohConfig(mode="peer", listen=(ep,), scouting=False, gossip=False), "r1")
-                break
-            except BusError:
-                continue
+        robot, ep = listening_peer("r1")
         opened.append(robot)
         other = Bus.open(ZenohConfig(mode="client", listen=(), connect=(ep,), scouting=False, gossip=False))
         opened.append(other)

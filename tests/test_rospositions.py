@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from lensd import cli, mapfile, ros, rospositions, route, synth
-from lensd.bus import Bus, BusError, Received
-from lensd.config import RosConfig, ZenohConfig
+from lensd.bus import Bus, Received
+from lensd.config import RosConfig
 from lensd.events import EVENT_DTYPE, write_events_npz
 from lensd.recording import EventRecorder
-from conftest import free_port
+from conftest import listening_peer
 
 ODOM_DDS = "nav_msgs::msg::dds_::Odometry_"
 FIX_DDS = "sensor_msgs::msg::dds_::NavSatFix_"
@@ -186,13 +186,7 @@ def test_recorder_appends_under_the_same_header_and_refuses_another(codec, tmp_p
 @pytest.fixture
 def robot() -> Iterator[tuple[Bus, str]]:
     """The peer standing for the ROS graph's router: it listens, lensd record connects."""
-    for _ in range(10):
-        ep = f"tcp/127.0.0.1:{free_port()}"
-        try:
-            bus = Bus.open(ZenohConfig(mode="peer", listen=(ep,), scouting=False, gossip=False), "ros")
-            break
-        except BusError:
-            continue
+    bus, ep = listening_peer("ros")
     try:
         yield bus, ep
     finally:
