@@ -134,10 +134,12 @@ def cmd_record(a) -> int:
             if bus is not None:
                 bus.close()
             dev.close()
-    # the recording's anchor: one (wall, device) pair read back to back (the first), and the rate
-    w0, d0 = clock.first or (time.time_ns(), 0)
+    # the recording's anchor: one (wall, device) pair read back to back (the first), and the
+    # rate; none when no pair was read (the sidecar then has none rather than a made-up one)
+    anchor = clock.anchor()
     extra = {"device": info} if summary is None else {"device": info, "positions": summary}
-    write_sidecar(a.out, events=rec.count, wall_time_s=w0 / 1e9, device_t_us=d0, rate=clock.rate, **extra)
+    write_sidecar(a.out, events=rec.count, wall_time_s=None if anchor is None else anchor.wall_s,
+                  device_t_us=None if anchor is None else anchor.device_us, rate=clock.rate, **extra)
     span = (rec.t_last or 0) / 1e6
     print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
           f"(appendable .npy; numpy.load and lensd read it)")
