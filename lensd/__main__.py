@@ -1,5 +1,5 @@
 import sys
 
-from lensd.cli import main
+from lensd.cli.main import main
 
 sys.exit(main())

@@ -7,7 +7,7 @@ whose message names the dotted key, the value and what is allowed. The daemon ex
 with :data:`EX_CONFIG` (78, sysexits.h; systemd shows it as ``status=78/CONFIG``).
 
 Why a frozen dataclass tree: the daemon hands sections to the adapters that need them
-(``cfg.zenoh`` to :class:`lensd.bus.Bus`, ``cfg.matcher`` to the matcher) and nothing
+(``cfg.zenoh`` to :class:`lensd.bus.session.Bus`, ``cfg.matcher`` to the matcher) and nothing
 can change them behind its back; a reload builds a new tree and swaps it.
 
 The schema is the dataclasses themselves: a field's type annotation is its TOML type
@@ -378,7 +378,7 @@ class AccessConfig:
     """zenoh's access control on this session (``access_control``).
 
     With ``enabled`` and no ``file``, lensd writes the rules itself (see
-    :func:`lensd.bus.access_control`): everyone it lets connect may subscribe and
+    :func:`lensd.bus.session.access_control`): everyone it lets connect may subscribe and
     query this robot's keys, only the users in ``map_loaders`` (zenoh usernames,
     needs ``zenoh.auth.dictionary_file``) or certificates in ``map_loader_certs``
     (common names, needs mutual TLS) may query ``map/load``, and nobody but this
@@ -421,19 +421,19 @@ class PowerConfig:
 
 
 def _ros_namespace(v: str) -> str | None:
-    from lensd.ros import namespace_problem
+    from lensd.ros.formats import namespace_problem
 
     return namespace_problem(v)
 
 
 def _ros_topic(v: str) -> str | None:
-    from lensd.ros import topic_problem
+    from lensd.ros.formats import topic_problem
 
     return topic_problem(v)
 
 
 def _ros_node(v: str) -> str | None:
-    from lensd.ros import node_problem
+    from lensd.ros.formats import node_problem
 
     return node_problem(v)
 

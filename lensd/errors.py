@@ -3,7 +3,7 @@
 Callers that only need "lensd refused this, with a reason" catch :class:`LensdError`;
 callers that need to tell kinds apart catch a subclass. Each class carries the process exit
 code the command line uses for it (sysexits.h where one fits), so the one top-level
-handler in :mod:`lensd.cli` maps an error to an exit code without a table of its own, and
+handler in :mod:`lensd.cli.main` maps an error to an exit code without a table of its own, and
 ``lensd --help`` and the README list the same codes from :data:`EXIT_CODES`.
 
 A Python exception that is *not* a ``LensdError`` reaching the top is a bug in lensd: the

@@ -8,9 +8,9 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from lensd.chip import ChipNetwork
-from lensd.mapfile import Place, PlaceMap, Preprocessing
-from lensd.network import LensNetwork
+from lensd.core.chip import ChipNetwork
+from lensd.io.mapfile import Place, PlaceMap, Preprocessing
+from lensd.core.network import LensNetwork
 
 
 def _make_small_map(seed: int = 0) -> PlaceMap:
@@ -92,8 +92,8 @@ def toy_places() -> tuple[np.ndarray, np.ndarray]:
 def toy_map(toy_places) -> PlaceMap:
     """A map trained, quantised and calibrated on ``toy_places`` (seed 0, input_scale 1/255).
     Shared by the session: do not mutate."""
-    from lensd import pipeline
-    from lensd.network import TrainConfig
+    from lensd.core import pipeline
+    from lensd.core.network import TrainConfig
 
     return pipeline.make_map(toy_places[0], TrainConfig(seed=0), input_scale=1.0 / 255.0)
 
@@ -120,7 +120,7 @@ def free_port() -> int:
 def listening_peer(robot_id: str | None = None, attempts: int = 10):
     """``(bus, endpoint)``: a zenoh peer listening on a free loopback port (scouting and
     gossip off), retried on another port when the one picked was taken meanwhile."""
-    from lensd.bus import Bus, BusError
+    from lensd.bus.session import Bus, BusError
     from lensd.config import ZenohConfig
 
     for _ in range(attempts):

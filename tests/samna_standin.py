@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from lensd.chip import ChipNetwork, SoftSpeck
+from lensd.core.chip import ChipNetwork, SoftSpeck
 from lensd.devices.speck_config import N_CORES, read_back
 
 SPIKE_T = "speck2f::event::Spike"
@@ -353,7 +353,7 @@ class StandinSamna:
         return int((self.clock() - self._t_sw0) * 1e6) if self.sw_running else 0
 
     def sensor_window(self, t0, t1):
-        from lensd.events import EVENT_DTYPE
+        from lensd.io.events import EVENT_DTYPE
 
         if self.sensor is None:
             return np.zeros(0, EVENT_DTYPE)

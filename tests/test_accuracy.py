@@ -4,7 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lensd import chip, mapfile, matching, metrics, models, pipeline
+from lensd.core import chip
+from lensd.io import mapfile
+from lensd.core import matching
+from lensd.core import metrics
+from lensd.core import models
+from lensd.core import pipeline
 from lensd.config import MatcherConfig
 from lensd.errors import DataError
 
@@ -271,7 +276,7 @@ def test_extend_places_adds_templates_and_leaves_old_places_alone():
 
 
 def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
-    from lensd import localiser
+    from lensd.daemon import localiser
 
     _, m = _template_map()
     assert isinstance(localiser.new_matcher(m, MatcherConfig()), matching.FlexibleMatcher)
@@ -289,9 +294,9 @@ def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
 
 @pytest.fixture(scope="module")
 def template_route(tmp_path_factory):
-    from lensd import synth
-    from lensd.demo import train_route_map
-    from lensd.events import write_events_npz
+    from lensd.io import synth
+    from lensd.io.demo import train_route_map
+    from lensd.io.events import write_events_npz
 
     d = tmp_path_factory.mktemp("troute")
     pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=40.0))
@@ -303,7 +308,7 @@ def template_route(tmp_path_factory):
 
 def test_the_daemon_localises_with_a_template_map_on_the_software_speck(template_route, tmp_path):
     from lensd.devices.sim import SimDevice, source_from_events
-    from lensd.events import read_events
+    from lensd.io.events import read_events
     from test_daemon import places
     from test_daemon_hardening import live
 
@@ -402,8 +407,9 @@ def test_eval_brings_demo_png_frames_back_to_the_maps_units(template_route, tmp_
     """demo-data's PNG frames are event counts x 8 (8-bit) beside a map made from the counts:
     lensd eval divides them by the map's recorded frame scale, so a map that keeps the level
     sees its own units (without it the quick start's LENS fell below SAD: 0.564 vs 0.723)."""
-    from lensd import cli, synth
-    from lensd.events import FrontEnd
+    from lensd.cli import main as cli
+    from lensd.io import synth
+    from lensd.io.events import FrontEnd
 
     d, m, pair = template_route
     assert m.training["frame_scale"] == synth.FRAME_SCALE and cli.frame_scale(m) == 8.0

@@ -23,10 +23,10 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import pytest
 
-from lensd import protocol as P
-from lensd.bus import Bus, BusError, QueryError, Received, zenoh_config
+from lensd.bus import protocol as P
+from lensd.bus.session import Bus, BusError, QueryError, Received, zenoh_config
 from lensd.config import ZenohConfig
-from lensd.cli import build_parser
+from lensd.cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -329,9 +329,9 @@ def test_a_bus_left_open_does_not_hang_interpreter_exit(buses: Buses) -> None:
     _, ep = buses.listener("r1")
     script = textwrap.dedent(
         f"""
-        from lensd.bus import Bus
+        from lensd.bus.session import Bus
         from lensd.config import ZenohConfig
-        from lensd import protocol as P
+        from lensd.bus import protocol as P
         bus = Bus.open(ZenohConfig(listen=(), connect=({ep!r},), gossip=False), "child")
         bus.subscribe("lensd/**", lambda r: None)
         bus.subscribe_liveliness("lensd/*/alive", lambda k, a: None)

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lensd import pipeline
-from lensd.chip import (
+from lensd.core import pipeline
+from lensd.core.chip import (
     INT8,
     INT16,
     SPECK2F_CORES,
@@ -20,8 +20,8 @@ from lensd.chip import (
     run_frames,
     spread_counts,
 )
-from lensd.mapfile import Preprocessing
-from lensd.network import LensNetwork
+from lensd.io.mapfile import Preprocessing
+from lensd.core.network import LensNetwork
 
 KI = 1024
 

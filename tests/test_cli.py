@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from lensd.errors import EX_DATAERR
-from lensd import mapfile
-from lensd.cli import main
-from lensd.frames import write_png_gray
+from lensd.io import mapfile
+from lensd.cli.main import main
+from lensd.io.frames import write_png_gray
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 BRISBANE = DATA / "brisbane-event-vpr"
@@ -94,8 +94,8 @@ def test_map_check_exit_0_for_a_fitting_map(trained, capsys):
 
 
 def test_map_check_exit_1_for_a_map_that_does_not_fit(tmp_path, capsys):
-    from lensd.chip import quantize
-    from lensd.network import LensNetwork
+    from lensd.core.chip import quantize
+    from lensd.core.network import LensNetwork
 
     rng = np.random.default_rng(0)
     net = LensNetwork(
@@ -270,7 +270,7 @@ def test_eval_track_json_has_the_track_beside_the_raw_matcher(frames, trained, c
 
 
 def test_train_loop_marks_a_closed_route_for_the_pose_track(frames, tmp_path):
-    from lensd import track
+    from lensd.core import track
 
     out = tmp_path / "loop.lensmap"
     assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), "--loop", *FAST]) == 0

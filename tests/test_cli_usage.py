@@ -13,10 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd import cli, errors, protocol as P, watch as W
-from lensd.cli import main
-from lensd.frames import write_png_gray
-from lensd.text import printable
+from lensd import errors
+from lensd.cli import main as cli
+from lensd.bus import protocol as P
+from lensd.cli import watch as W
+from lensd.cli.main import main
+from lensd.io.frames import write_png_gray
+from lensd.cli.text import printable
 
 R, Q = 16, 18
 FAST = ["--features", "8", "--epochs-feat", "4", "--epochs-out", "8", "--quiet"]
@@ -197,7 +200,7 @@ def test_progress_only_on_a_terminal_and_not_under_systemd(monkeypatch):
 
 
 def test_route_generation_reports_progress_up_to_its_total():
-    from lensd import synth
+    from lensd.io import synth
 
     calls = []
     synth.generate_route(synth.RouteConfig(seed=3, duration_s=4.0), progress=lambda d, t, w: calls.append((d, t, w)))
@@ -352,9 +355,9 @@ def test_run_honours_lensd_config_and_config_wins_over_it(tmp_path, monkeypatch)
 def test_a_second_daemon_under_a_taken_robot_id_refuses(tmp_path):
     import socket
 
-    from lensd.bus import Bus
+    from lensd.bus.session import Bus
     from lensd.config import ConfigError, ZenohConfig, load_config
-    from lensd.daemon import Daemon
+    from lensd.daemon.service import Daemon
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -412,7 +415,7 @@ def test_watch_on_a_terminal_restores_it_on_sigterm_and_ctrl_c(tmp_path, how):
     import subprocess
     import time
 
-    from lensd.bus import Bus
+    from lensd.bus.session import Bus
     from lensd.config import ZenohConfig
 
     with socket.socket() as s:

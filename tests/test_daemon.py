@@ -13,11 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd import mapfile, protocol, synth
-from lensd.bus import Bus
+from lensd.io import mapfile
+from lensd.bus import protocol
+from lensd.io import synth
+from lensd.bus.session import Bus
 from lensd.config import ZenohConfig
-from lensd.demo import train_route_map
-from lensd.events import write_events_npz
+from lensd.io.demo import train_route_map
+from lensd.io.events import write_events_npz
 
 
 def free_port() -> int:
@@ -316,10 +318,10 @@ def test_a_vanished_device_is_reported_and_reopened(route, tmp_path):
     status, reopens the device and goes on localising; nothing crashes."""
     import threading
 
-    from lensd import daemon
+    from lensd.daemon import service as daemon
     from lensd.config import load_config
     from lensd.devices.sim import DeviceError, SimDevice, source_from_events
-    from lensd.events import read_events
+    from lensd.io.events import read_events
 
     d, map_a, _ = route
     ev = read_events(d / "query.npz")
@@ -366,7 +368,7 @@ def test_a_vanished_device_is_reported_and_reopened(route, tmp_path):
 def test_a_bad_map_at_start_is_an_error_not_the_demo(tmp_path):
     """An explicitly given map that is corrupt stops the start (exit 65, EX_DATAERR) with
     the reason, rather than the daemon quietly localising on the demo map."""
-    from lensd.events import EVENT_DTYPE
+    from lensd.io.events import EVENT_DTYPE
 
     bad = tmp_path / "bad.lensmap"
     bad.write_bytes(b"LENSMAP\x00" + b"\x00" * 40)
@@ -498,7 +500,7 @@ def test_ros_output_of_a_running_daemon_is_decoded_by_rosbags(route, tmp_path):
     """`lensd run` with [ros] on (rmw_zenoh, Jazzy, domain 0): diagnostics arrive on the rmw_zenoh
     key with the 33-byte attachment and rosbags decodes them; the status says the output is on;
     with no pose track on main yet, no pose is published (and the status says so)."""
-    from lensd import ros
+    from lensd.ros import formats as ros
 
     d, map_a, _ = route
     cfg = tmp_path / "ros.toml"
@@ -537,7 +539,8 @@ def test_ros_output_publishes_the_pose_a_track_hands_it(route, tmp_path):
     import threading
     from dataclasses import dataclass
 
-    from lensd import daemon, ros
+    from lensd.daemon import service as daemon
+    from lensd.ros import formats as ros
     from lensd.config import load_config
 
     @dataclass

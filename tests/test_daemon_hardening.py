@@ -12,13 +12,15 @@ import threading
 import numpy as np
 import pytest
 
-from lensd import mapfile, protocol, synth
-from lensd.bus import Bus
+from lensd.io import mapfile
+from lensd.bus import protocol
+from lensd.io import synth
+from lensd.bus.session import Bus
 from lensd.config import ZenohConfig, load_config
-from lensd.daemon import Daemon
-from lensd.demo import train_route_map
+from lensd.daemon.service import Daemon
+from lensd.io.demo import train_route_map
 from lensd.devices.sim import SimDevice, source_from_events
-from lensd.events import read_events, write_events_npz
+from lensd.io.events import read_events, write_events_npz
 from test_daemon import Collector, free_port, places
 
 
@@ -186,7 +188,7 @@ def test_a_remote_map_with_a_bad_sequence_length_is_rejected_with_a_reply(route,
 
 
 def test_a_reload_names_the_settings_that_need_a_restart():
-    from lensd.daemon import needs_restart
+    from lensd.daemon.service import needs_restart
 
     old = load_config(None, {})
     new = load_config(None, {"track.enabled": True, "map.allow_remote_load": True, "matcher.top_k": 3})

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd.dataset import DatasetError, frame_files, load_frames, load_ground_truth, select_pixels
-from lensd.frames import write_png_gray
+from lensd.io.dataset import DatasetError, frame_files, load_frames, load_ground_truth, select_pixels
+from lensd.io.frames import write_png_gray
 
 
 def _write(d: Path, names, shape=(7, 7), seed=0) -> dict[str, np.ndarray]:
@@ -188,7 +188,7 @@ def test_load_frames_rejects_frames_it_can_only_crop(tmp_path, shape, input_shap
 
 
 def test_load_frames_with_a_map_preprocessing_takes_sensor_roi_or_input_frames(tmp_path):
-    from lensd.mapfile import Preprocessing
+    from lensd.io.mapfile import Preprocessing
 
     pre = Preprocessing()  # 128x128 sensor, ROI (23,0)-(102,79), stride 8, pixel (3,3)
     img = np.zeros((128, 128), np.uint8)
@@ -196,7 +196,7 @@ def test_load_frames_with_a_map_preprocessing_takes_sensor_roi_or_input_frames(t
         for i in range(10):
             img[0 + 8 * j + 3, 23 + 8 * i + 3] = 10 * j + i  # the selected pixel of each block
     img[0, 0] = 255  # outside the ROI: must not leak in
-    from lensd.frames import write_png_gray
+    from lensd.io.frames import write_png_gray
 
     for name, frame in (("sensor", img), ("roi", img[0:80, 23:103]), ("input", img[3:80:8, 26:103:8])):
         d = tmp_path / name

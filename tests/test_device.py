@@ -6,14 +6,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd import pipeline
-from lensd.chip import SoftSpeck, count_spikes
+from lensd.core import pipeline
+from lensd.core.chip import SoftSpeck, count_spikes
 from lensd.devices.sim import (
     ArraySource, DeviceError, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
 )
-from lensd.events import EVENT_DTYPE
-from lensd.mapfile import Preprocessing
-from lensd.network import TrainConfig
+from lensd.io.events import EVENT_DTYPE
+from lensd.io.mapfile import Preprocessing
+from lensd.core.network import TrainConfig
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -70,7 +70,7 @@ def test_sim_device_paces_in_device_time_and_matches_the_soft_speck():
     allsp = np.concatenate(got)
     # the same events through a bare SoftSpeck give the same counts per bin
     ref = SoftSpeck(m.chip)
-    from lensd.events import FrontEnd
+    from lensd.io.events import FrontEnd
 
     t, idx = FrontEnd.from_preprocessing(m.preprocessing)(ev)
     want = count_spikes(ref.feed(t, idx), m.shape[2], 0, 1_000_000, len(counts))
@@ -157,7 +157,7 @@ def _windows(src, t_end, step):
 @pytest.mark.parametrize("loop", [True, False])
 def test_a_streamed_file_source_gives_what_the_in_memory_one_gives(tmp_path, loop):
     from lensd.devices.sim import StreamSource, source_from_file
-    from lensd.events import open_events
+    from lensd.io.events import open_events
 
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing, seed=2)
@@ -217,8 +217,10 @@ def test_frame_source_draws_each_bin_the_same_whatever_the_windows():
 
 
 def test_the_demo_cache_is_a_streamable_npy_named_by_map_kind(tmp_path):
-    from lensd import demo, mapfile, models
-    from lensd.events import read_events, write_events_npy
+    from lensd.io import demo
+    from lensd.io import mapfile
+    from lensd.core import models
+    from lensd.io.events import read_events, write_events_npy
 
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing)

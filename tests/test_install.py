@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from lensd import install as I
+from lensd.cli import install as I
 from lensd.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -6,13 +6,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from lensd import mapfile, metrics, synth
-from lensd.chip import SoftSpeck
+from lensd.io import mapfile
+from lensd.core import metrics
+from lensd.io import synth
+from lensd.core.chip import SoftSpeck
 from lensd.config import MatcherConfig
-from lensd.demo import train_route_map
-from lensd.events import FrontEnd
-from lensd.localiser import MAX_SEQUENCE_LENGTH, Localiser, prepare_map
-from lensd.mapfile import MapError, Place
+from lensd.io.demo import train_route_map
+from lensd.io.events import FrontEnd
+from lensd.daemon.localiser import MAX_SEQUENCE_LENGTH, Localiser, prepare_map
+from lensd.io.mapfile import MapError, Place
 
 CFG = MatcherConfig()
 
@@ -88,7 +90,7 @@ def test_garbage_is_a_map_error(small_map):
 
 
 def _spikes(places_and_times):
-    from lensd.chip import SPIKE_DTYPE
+    from lensd.core.chip import SPIKE_DTYPE
 
     a = np.zeros(len(places_and_times), SPIKE_DTYPE)
     for i, (p, t) in enumerate(places_and_times):

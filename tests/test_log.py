@@ -11,7 +11,7 @@ from typing import Iterator
 import pytest
 import structlog
 
-from lensd import log as L
+from lensd.daemon import log as L
 
 
 @pytest.fixture(autouse=True)

@@ -20,9 +20,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lensd import mapfile as mf
-from lensd.chip import ChipNetwork
-from lensd.mapfile import MapError, Place, PlaceMap
+from lensd.io import mapfile as mf
+from lensd.core.chip import ChipNetwork
+from lensd.io.mapfile import MapError, Place, PlaceMap
 
 PREAMBLE = struct.Struct("<8sHHI")
 FUZZ = settings(max_examples=150, deadline=1000, suppress_health_check=[HealthCheck.too_slow])

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lensd.matching import (
+from lensd.core.matching import (
     Match,
     OnlineMatcher,
     place_scores,

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lensd.metrics import (
+from lensd.core.metrics import (
     evaluate,
     pr_auc,
     pr_curve,

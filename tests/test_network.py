@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd import metrics, pipeline
-from lensd.network import LensNetwork, TrainConfig, infer, train, train_feature_layer, train_output_layer
+from lensd.core import metrics
+from lensd.core import pipeline
+from lensd.core.network import LensNetwork, TrainConfig, infer, train, train_feature_layer, train_output_layer
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 ROOT = Path(__file__).resolve().parents[1]
@@ -203,10 +204,7 @@ def test_original_inference_clamps_the_membrane_at_minus_one():
 @pytest.mark.skipif(not (RAW_OUT.is_file() and MODEL.is_file() and BRISBANE.is_dir()),
                     reason=f"shared LENS data not available ({DATA} absent)")
 def test_imported_original_model_reproduces_the_shipped_raw_outputs():
-    pth = pytest.importorskip("lensd.pth", reason="lensd.pth not importable yet")
-    if not hasattr(pth, "import_lens_pth"):
-        pytest.skip("lensd.pth.import_lens_pth not available yet")
-    from lensd import dataset
+    from lensd.io import dataset, pth
 
     m = pth.import_lens_pth(MODEL)
     q = dataset.load_frames(BRISBANE / "sunset1", BRISBANE / "sunset1.csv")

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lensd import protocol as P
-from lensd import watch as W
+from lensd.bus import protocol as P
+from lensd.cli import watch as W
 
 
 def stamped(body: dict[str, Any], schema: str, seq: int = 0) -> dict[str, Any]:

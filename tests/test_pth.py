@@ -22,8 +22,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lensd import mapfile as mf
-from lensd.pth import PthError, import_lens_pth, read_state_dict
+from lensd.io import mapfile as mf
+from lensd.io.pth import PthError, import_lens_pth, read_state_dict
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MODELS = DATA / "lens-models"

@@ -20,9 +20,9 @@ import pytest
 import zenoh
 from zenoh.ext import Int64, UInt8, z_deserialize
 
-from lensd import protocol as P
-from lensd import ros
-from lensd.bus import Bus
+from lensd.bus import protocol as P
+from lensd.ros import formats as ros
+from lensd.bus.session import Bus
 from lensd.config import ConfigError, RosConfig, ZenohConfig, load_config
 from lensd.errors import missing_package
 from conftest import listening_peer
@@ -354,7 +354,7 @@ def test_live_rmw_zenoh_samples_carry_attachments_and_decode(pair, codecs):
 
 
 def test_live_bridge_keys_have_no_attachment_and_ros_echo_decodes(pair, codecs):
-    from lensd import rosecho
+    from lensd.cli import ros_echo as rosecho
 
     robot, other, ep = pair
     cfg = RosConfig(enabled=True, flavour="bridge", namespace="/bot1")
@@ -409,7 +409,7 @@ def test_ros_echo_says_when_the_distro_does_not_match(pair, codecs):
     """A Humble graph and a Jazzy echo: the samples are there under another hash; say so."""
     import threading
 
-    from lensd import rosecho
+    from lensd.cli import ros_echo as rosecho
 
     robot, _other, ep = pair
     pub = ros.RosPublisher(robot, RosConfig(enabled=True, distro="humble", domain_id=0), "r1", codec=codecs["humble"], env={})
@@ -442,7 +442,7 @@ def test_ros_echo_says_when_the_distro_does_not_match(pair, codecs):
 
 
 def test_daemon_hook_without_rosbags_stays_off_and_the_status_says_why(pair):
-    from lensd.rosout import RosOutput
+    from lensd.daemon.rosout import RosOutput
 
     robot, other, _ep = pair
 
@@ -461,7 +461,7 @@ def test_daemon_hook_without_rosbags_stays_off_and_the_status_says_why(pair):
 
 
 def test_status_text_for_lensd_status():
-    from lensd.watch import render_status
+    from lensd.cli.watch import render_status
 
     off = ros.status_text({"enabled": False, "reason": "the ROS 2 output needs the optional package 'rosbags'"})
     assert off.startswith("off: ") and "rosbags" in off
@@ -479,7 +479,7 @@ def test_status_text_for_lensd_status():
 def test_pose_source_reads_the_track_output_of_the_same_bin_only():
     from types import SimpleNamespace
 
-    from lensd.rosout import pose_source_from
+    from lensd.daemon.rosout import pose_source_from
 
     class Pose:
         def __init__(self, t):

@@ -17,11 +17,16 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 
-from lensd import cli, mapfile, ros, rospositions, route, synth
-from lensd.bus import Bus, Received
+from lensd.cli import main as cli
+from lensd.io import mapfile
+from lensd.ros import formats as ros
+from lensd.ros import positions as rospositions
+from lensd.teach import route
+from lensd.io import synth
+from lensd.bus.session import Bus, Received
 from lensd.config import RosConfig
-from lensd.events import EVENT_DTYPE, write_events_npz
-from lensd.recording import EventRecorder
+from lensd.io.events import EVENT_DTYPE, write_events_npz
+from lensd.io.recording import EventRecorder
 from conftest import listening_peer
 
 ODOM_DDS = "nav_msgs::msg::dds_::Odometry_"
@@ -347,7 +352,7 @@ def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path):
     from tests.test_teach_daemon import map_events, teach
 
     pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
-    from lensd.demo import train_route_map
+    from lensd.io.demo import train_route_map
 
     mapfile.save(train_route_map(pair, sequence_length=3), tmp_path / "a.lensmap")
     write_events_npz(tmp_path / "query.npz", pair.query.events)

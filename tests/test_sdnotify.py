@@ -10,7 +10,7 @@ from typing import Iterator
 
 import pytest
 
-from lensd import sdnotify
+from lensd.daemon import sdnotify
 
 
 @pytest.fixture

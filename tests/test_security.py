@@ -2,7 +2,7 @@
 configured through lensd's ``[zenoh.tls]``, ``[zenoh.auth]`` and ``[zenoh.access]``,
 exercised on loopback with a certificate authority made here.
 
-The robot is a real :class:`lensd.bus.Bus` with the daemon's keys (a place publisher, a
+The robot is a real :class:`lensd.bus.session.Bus` with the daemon's keys (a place publisher, a
 status and a map/load queryable, a liveliness token); the clients are what ``lensd
 status`` / ``lensd map push`` open from a ``--config`` file (:func:`client_zenoh`). The
 worked example of docs/protocol.md (robot -> router <- laptop) runs with the shipped
@@ -20,8 +20,8 @@ from typing import Any
 
 import pytest
 
-from lensd import protocol as P
-from lensd.bus import READ_QUERY_KEYS, Bus, BusError, access_control
+from lensd.bus import protocol as P
+from lensd.bus.session import READ_QUERY_KEYS, Bus, BusError, access_control
 from lensd.config import ConfigError, ZenohConfig, client_zenoh, client_zenoh_from_file, load_config
 
 x509 = pytest.importorskip("cryptography.x509", reason="the TLS tests need the 'cryptography' package (pip install 'lensd[test]')")
@@ -265,7 +265,8 @@ def test_user_password_and_named_map_loaders(pki: dict[str, Any]) -> None:
 def test_status_and_map_push_from_a_config_file(pki: dict[str, Any], tmp_path: Path, small_map_factory,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     """``lensd status --config`` and ``lensd map push --config`` use the file's TLS."""
-    from lensd import cli, mapfile
+    from lensd.cli import main as cli
+    from lensd.io import mapfile
 
     m = tmp_path / "m.lensmap"
     mapfile.save(small_map_factory(), m)

@@ -205,8 +205,8 @@ def test_chip_check_without_a_devkit_exits_69(tmp_path):
     import subprocess
     import sys
 
-    from lensd import mapfile
-    from lensd.events import write_events_npz
+    from lensd.io import mapfile
+    from lensd.io.events import write_events_npz
 
     mapfile.save(synthetic_map(), tmp_path / "m.lensmap")
     write_events_npz(tmp_path / "e.npz", sensor_events(seconds=1))
@@ -343,10 +343,10 @@ def test_daemon_on_the_standin_places_power_swap_unplug_and_return(tmp_path):
 
     from test_daemon import Collector, free_port, places
 
-    from lensd import mapfile
-    from lensd.bus import Bus
+    from lensd.io import mapfile
+    from lensd.bus.session import Bus
     from lensd.config import ZenohConfig
-    from lensd.daemon import Daemon
+    from lensd.daemon.service import Daemon
 
     a, b = synthetic_map(), synthetic_map(features=8, places=4)
     mapfile.save(a, tmp_path / "a.lensmap")

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd.chip import ChipNetwork, SoftSpeck
+from lensd.core.chip import ChipNetwork, SoftSpeck
 from lensd.devices.sim import SimDevice, source_from_events
 from lensd.devices.speck_config import ChipConfigError, apply_to, build_config, read_back
-from lensd.events import EVENT_DTYPE, FrontEnd
-from lensd.mapfile import Place, PlaceMap, Preprocessing
-from lensd.network import LensNetwork
+from lensd.io.events import EVENT_DTYPE, FrontEnd
+from lensd.io.mapfile import Place, PlaceMap, Preprocessing
+from lensd.core.network import LensNetwork
 
 # ../shared/data beside the project (a worktree one level deeper also finds it)
 SHARED = next((p / "shared" / "data" for p in Path(__file__).resolve().parents[1:4] if (p / "shared" / "data").is_dir()),
@@ -173,7 +173,7 @@ def test_round_trip_synthetic_map_same_spikes():
 def test_round_trip_chains_of_one_and_three_layers(sizes):
     """Maps of other kinds than the paper's two layers: the first layer a kernel on the grid,
     every later one a 1x1 convolution on the previous layer's channels."""
-    from lensd.chip import ChipLayer
+    from lensd.core.chip import ChipLayer
 
     base = synthetic_map()
     layers, n_in = [], 100
@@ -211,7 +211,7 @@ def test_apply_to_sets_samna_fields_and_refuses_unknown_ones():
 @needs_models
 @pytest.mark.parametrize("name", ["sunset2_LENS_IN49_FN63_DB641.pth", "example-reference_LENS_IN100_FN200_DB100.pth"])
 def test_original_lens_models_by_hand(name):
-    from lensd.pth import import_lens_pth, read_state_dict
+    from lensd.io.pth import import_lens_pth, read_state_dict
 
     m = import_lens_pth(MODELS / name)
     sd = read_state_dict(MODELS / name)
@@ -261,7 +261,7 @@ def test_original_lens_models_by_hand(name):
 
 
 def test_cli_chip_config_json_and_text(tmp_path):
-    from lensd import mapfile
+    from lensd.io import mapfile
 
     p = tmp_path / "s.lensmap"
     mapfile.save(synthetic_map(), p)

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd.events import read_events, validate
-from lensd.frames import PngError, decode_png, encode_png_gray, read_png, write_png_gray
-from lensd.synth import (
+from lensd.io.events import read_events, validate
+from lensd.io.frames import PngError, decode_png, encode_png_gray, read_png, write_png_gray
+from lensd.io.synth import (
     FRAME_SCALE,
     Camera,
     DvsSensor,
@@ -297,7 +297,7 @@ def test_png_errors(tmp_path):
 
 @pytest.mark.parametrize("profile", ["steady", "speed-change"])
 def test_query_profiles(profile):
-    from lensd import synth
+    from lensd.io import synth
 
     cfg = RouteConfig(seed=2, duration_s=6.0, reference_stops=0, query_stops=1, stop_s=1.0,
                       query_profile=profile, speed_change_s=3.0)
@@ -311,7 +311,7 @@ def test_query_profiles(profile):
 
 
 def test_unknown_query_profile_is_refused():
-    from lensd import synth
+    from lensd.io import synth
 
     with pytest.raises(ValueError, match="query_profile"):
         synth.generate_route(RouteConfig(duration_s=2.0, query_profile="zigzag"))

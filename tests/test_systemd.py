@@ -29,7 +29,7 @@ from pathlib import Path
 
 import pytest
 
-from lensd import install as I
+from lensd.cli import install as I
 from conftest import free_port as _free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -156,8 +156,10 @@ np.fft.rfft(a)
 import msgpack, structlog, json
 assert msgpack.unpackb(msgpack.packb({"a": [1, 2.5]})) == {"a": [1, 2.5]}
 import zenoh
-from lensd import chip, mapfile, protocol
-from lensd.bus import Bus
+from lensd.core import chip
+from lensd.io import mapfile
+from lensd.bus import protocol
+from lensd.bus.session import Bus
 from lensd.config import ZenohConfig
 ep = "tcp/127.0.0.1:%(port)d"
 with Bus.open(ZenohConfig(listen=(ep,), scouting=False, gossip=False), "mdwe") as robot, \
@@ -265,9 +267,10 @@ def test_the_installed_unit_runs_under_a_real_systemd(installed: Path, tmp_path:
     if missing:
         pytest.skip(f"cannot start a systemd manager here: {missing} (PID 1 is {_pid1()!r}; "
                     "verify, security and the MemoryDenyWriteExecute seccomp test still ran)")
-    from lensd import mapfile, synth
-    from lensd.demo import train_route_map
-    from lensd.events import write_events_npz
+    from lensd.io import mapfile
+    from lensd.io import synth
+    from lensd.io.demo import train_route_map
+    from lensd.io.events import write_events_npz
 
     data = Path(tempfile.mkdtemp(prefix="lensd-unit-", dir="/tmp"))
     rt = Path(tempfile.mkdtemp(prefix="lensd-sdtest-", dir="/run"))  # not under /tmp: PrivateTmp would hide it

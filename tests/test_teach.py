@@ -8,11 +8,16 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from lensd import cli, mapfile, pipeline, route, synth, teach
+from lensd.cli import main as cli
+from lensd.io import mapfile
+from lensd.core import pipeline
+from lensd.teach import route
+from lensd.io import synth
+from lensd.teach import build as teach
 from lensd.devices.sim import SimDevice, source_from_events
-from lensd.events import EVENT_DTYPE, EventError, read_events, slice_time
-from lensd.network import TrainConfig
-from lensd.recording import HEADER_BYTES, EventRecorder, iter_event_chunks, open_events
+from lensd.io.events import EVENT_DTYPE, EventError, read_events, slice_time
+from lensd.core.network import TrainConfig
+from lensd.io.recording import HEADER_BYTES, EventRecorder, iter_event_chunks, open_events
 
 
 class FakeClock:
@@ -171,7 +176,7 @@ def test_wall_clock_positions_move_onto_the_device_clock():
 
 
 def test_a_recordings_sidecar_anchors_its_clock(tmp_path):
-    from lensd.recording import read_anchor, sidecar_path, write_sidecar
+    from lensd.io.recording import read_anchor, sidecar_path, write_sidecar
 
     rec = tmp_path / "r.npy"
     with pytest.raises(route.PositionsError, match=r"r\.npy\.json: no such file: wall-clock positions need"):
@@ -255,7 +260,7 @@ def test_train_and_eval_from_events(drive, tmp_path, capsys):
     # time places sit where the synthetic route says the camera was at each bin centre
     err = np.hypot(*(np.array([p.position for p in mt.places]) - pair.reference.place_positions).T)
     assert err.max() < 0.5
-    from lensd.chip import check_network_fit
+    from lensd.core.chip import check_network_fit
 
     assert check_network_fit(*md.shape, preprocessing=md.preprocessing).fits
     for m_path in (out_t, out_d):
@@ -290,7 +295,7 @@ def test_train_and_eval_from_events(drive, tmp_path, capsys):
 
 
 def test_positions_on_the_wall_clock_train_eval_and_extend(drive, tmp_path, capsys):
-    from lensd.recording import write_sidecar
+    from lensd.io.recording import write_sidecar
 
     d, pair = drive
     ref, q = tmp_path / "reference.npy", tmp_path / "query.npy"
@@ -401,7 +406,7 @@ def test_extend_refuses_saying_how_many_places_fit():
                           preprocessing=mapfile.Preprocessing())
     most = pipeline.max_places(*m.shape[:2], m.preprocessing)
     assert most >= 6
-    from lensd.chip import check_network_fit
+    from lensd.core.chip import check_network_fit
 
     assert check_network_fit(m.shape[0], m.shape[1], most, m.preprocessing).fits
     assert not check_network_fit(m.shape[0], m.shape[1], most + 1, m.preprocessing).fits
@@ -413,7 +418,7 @@ def test_extend_refuses_saying_how_many_places_fit():
 
 
 def test_lensd_record_from_the_sim_device(tmp_path, capsys):
-    from lensd.events import write_events_npz
+    from lensd.io.events import write_events_npz
 
     ev = random_events(20_000, 2_000_000, seed=6)
     src = tmp_path / "src.npz"
@@ -432,8 +437,8 @@ def test_lensd_record_from_the_sim_device(tmp_path, capsys):
 # --- extend a template map ---------------------------------------------------------------------
 
 def test_template_map_extended_keeps_old_rows_and_round_trips(drive, tmp_path, capsys):
-    from lensd import chip as chipmod
-    from lensd import matching
+    from lensd.core import chip as chipmod
+    from lensd.core import matching
 
     d, _ = drive
     ev = open_events(d / "reference.npy")

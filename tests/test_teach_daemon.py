@@ -8,9 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd import cli, mapfile, protocol, synth
-from lensd.demo import train_route_map
-from lensd.events import write_events_npz
+from lensd.cli import main as cli
+from lensd.io import mapfile
+from lensd.bus import protocol
+from lensd.io import synth
+from lensd.io.demo import train_route_map
+from lensd.io.events import write_events_npz
 from tests.test_daemon import Collector, connect_when_up, places, start_daemon, stop
 
 
@@ -137,9 +140,9 @@ def test_teach_is_off_unless_allowed(route, tmp_path):
 @pytest.fixture(scope="module")
 def template_route(tmp_path_factory):
     """The 12 s route with a template map serving (a.lensmap), calibrated on its events."""
-    from lensd import pipeline
-    from lensd.events import FrontEnd
-    from lensd.mapfile import Place, Preprocessing
+    from lensd.core import pipeline
+    from lensd.io.events import FrontEnd
+    from lensd.io.mapfile import Place, Preprocessing
 
     d = tmp_path_factory.mktemp("teachtemplate")
     pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
@@ -156,7 +159,7 @@ def template_route(tmp_path_factory):
 
 
 def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_path):
-    from lensd import pipeline
+    from lensd.core import pipeline
 
     d, served = template_route
     p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach",))

@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from lensd import protocol, track
+from lensd.bus import protocol
+from lensd.core import track
 from lensd.config import Config, TrackConfig
 from lensd.errors import missing_package
 
@@ -250,7 +251,7 @@ def _loaded(map_id, positions):
 
 
 def _est(i, place):
-    from lensd.localiser import Estimate
+    from lensd.daemon.localiser import Estimate
 
     ok = place is not None
     return Estimate(bin=i, bin_start_us=i * 10**6, bin_end_us=(i + 1) * 10**6, status="ok" if ok else "no_estimate",
@@ -260,7 +261,7 @@ def _est(i, place):
 
 
 def test_pose_output_resets_on_a_map_swap_and_takes_new_noise_settings():
-    from lensd.pose import PoseOutput
+    from lensd.daemon.pose import PoseOutput
 
     cfg = Config(track=TrackConfig(enabled=True))
     out = PoseOutput(cfg)
@@ -286,8 +287,8 @@ def test_pose_output_resets_on_a_map_swap_and_takes_new_noise_settings():
 
 
 def test_without_filterpy_the_pose_is_off_and_status_says_why():
-    from lensd.daemon import Daemon
-    from lensd.pose import PoseOutput
+    from lensd.daemon.service import Daemon
+    from lensd.daemon.pose import PoseOutput
 
     def absent():
         raise missing_package("the pose track", "filterpy", "track")
@@ -303,20 +304,20 @@ def test_without_filterpy_the_pose_is_off_and_status_says_why():
     st = d.status_body()
     protocol.validate(protocol.stamp(st, protocol.SCHEMA_STATUS, "r1", 0))
     assert st["track"]["enabled"] is True and "pip install 'lensd[track]'" in st["track"]["reason"]
-    from lensd.watch import render_status
+    from lensd.cli.watch import render_status
 
     assert any(line.startswith("pose track pose off:") and "lensd[track]" in line for line in render_status(st))
 
 
 def test_daemon_adds_the_pose_output_only_with_the_track_on():
-    from lensd.daemon import Daemon
+    from lensd.daemon.service import Daemon
 
     assert not any(o.name == "track" for o in Daemon(Config()).outputs)
     assert [o.name for o in Daemon(Config(track=TrackConfig(enabled=True))).outputs] == ["track"]
 
 
 def test_watch_shows_the_pose_and_its_state():
-    from lensd.watch import pose_text
+    from lensd.cli.watch import pose_text
 
     tr = tracker(positions=[(float(i), 0.0) for i in range(30)])
     p = feed(tr, [3, 4, 5, 6])[-1]
@@ -365,7 +366,8 @@ def test_every_measurement_reaches_filterpy_as_a_column_beside_a_column_state():
 def test_eval_figures_agree_with_the_matcher_metrics_and_give_metres_with_positions():
     from types import SimpleNamespace
 
-    from lensd import metrics, pipeline
+    from lensd.core import metrics
+    from lensd.core import pipeline
 
     rng = np.random.default_rng(1)
     R, Q, L = 60, 80, 4

@@ -5,12 +5,12 @@
 
 Routes: Brisbane Event VPR forward (sunset2 map -> sunset1 queries) and reverse (sunset1
 map -> sunset2 queries, ground truth transposed), tolerance +/-3 places, strict; the
-synthetic street (:mod:`lensd.synth`, 90 s) over route seeds and query driving profiles
+synthetic street (:mod:`lensd.io.synth`, 90 s) over route seeds and query driving profiles
 (``random`` = the default, ``steady``, ``stop-and-go``, ``speed-change``), tolerance +/-2.
 Methods: ``stdp`` (the paper's network, chip numerics; Brisbane 49-63-641 as the paper,
-synthetic as many features as fit), ``template`` (:mod:`lensd.models`, chip numerics) and
+synthetic as many features as fit), ``template`` (:mod:`lensd.core.models`, chip numerics) and
 ``SAD`` (pixels); matchers ``diagonal`` (the paper's, online), ``flexible``
-(:class:`lensd.matching.FlexibleMatcher` with its online speed prior, gate from each
+(:class:`lensd.core.matching.FlexibleMatcher` with its online speed prior, gate from each
 method's own map traverse: place layer spike totals for the models, pixel totals for SAD)
 and ``flex-c1`` (the same with round 1's fixed step cost 1.0, for comparison). Recall@1 at L = 1, 4, 10, 30
 (synthetic: up to half the query length). Synthetic rows are means over the seeds.
@@ -45,9 +45,10 @@ SYNTH_SECONDS = 90.0
 
 def synthetic_route(seed: int, profile: str) -> dict:
     """(reference counts, query counts, ground truth) of one synthetic route, cached."""
-    from lensd import demo, synth
-    from lensd.events import FrontEnd
-    from lensd.mapfile import Preprocessing
+    from lensd.io import demo
+    from lensd.io import synth
+    from lensd.io.events import FrontEnd
+    from lensd.io.mapfile import Preprocessing
 
     cfg = synth.RouteConfig(seed=seed, duration_s=SYNTH_SECONDS, query_profile=profile)
     key = hashlib.sha256(json.dumps(cfg.to_json(), sort_keys=True).encode()).hexdigest()[:16]
@@ -67,7 +68,7 @@ def synthetic_route(seed: int, profile: str) -> dict:
 
 
 def brisbane(data_dir: Path, reverse: bool) -> dict:
-    from lensd import dataset
+    from lensd.io import dataset
 
     d = data_dir / "brisbane-event-vpr"
     r = dataset.load_frames(d / "sunset2", d / "sunset2.csv").reshape(641, -1).astype(np.float64)
@@ -77,10 +78,10 @@ def brisbane(data_dir: Path, reverse: bool) -> dict:
 
 
 def build_map(method: str, ref: np.ndarray, brisbane_route: bool, seed: int = 0):
-    from lensd import pipeline
-    from lensd.chip import max_features
-    from lensd.mapfile import Preprocessing
-    from lensd.network import TrainConfig
+    from lensd.core import pipeline
+    from lensd.core.chip import max_features
+    from lensd.io.mapfile import Preprocessing
+    from lensd.core.network import TrainConfig
 
     if method == "template":
         return pipeline.make_map(ref, model="template")
@@ -93,7 +94,9 @@ def build_map(method: str, ref: np.ndarray, brisbane_route: bool, seed: int = 0)
 
 def evaluate_route(route: dict, tolerance: int, lengths, brisbane_route: bool, seed: int = 0) -> dict:
     """method -> matcher -> L -> Recall@1 for one route."""
-    from lensd import matching, metrics, pipeline
+    from lensd.core import matching
+    from lensd.core import metrics
+    from lensd.core import pipeline
 
     ref, query = route["ref"].astype(np.float64), route["query"].astype(np.float64)
     truth = metrics.tolerance_truth(route["gt"], tolerance, "strict")
@@ -124,7 +127,7 @@ def evaluate_route(route: dict, tolerance: int, lengths, brisbane_route: bool, s
 
 def matcher_time(places: int = 641, length: int = 30, bins: int = 200, step_cost=None) -> float:
     """Milliseconds per bin of the flexible matcher (push + decide; default: speed prior)."""
-    from lensd.matching import FlexibleMatcher
+    from lensd.core.matching import FlexibleMatcher
 
     rng = np.random.default_rng(0)
     s = rng.normal(size=(bins, places))

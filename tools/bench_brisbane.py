@@ -5,14 +5,14 @@
 
 Trains a 49-63-641 map on sunset2 (``pipeline.make_map``, input_scale 1/255) and evaluates it
 on sunset1 with a ground-truth tolerance of +/-3 places, in both tolerance readings
-(``strict`` and ``square``, see :func:`lensd.metrics.tolerance_truth`), for sequence lengths
+(``strict`` and ``square``, see :func:`lensd.core.metrics.tolerance_truth`), for sequence lengths
 1, 4, 10, 30, with the offline and the online matcher, in float and chip numerics; the SAD
 baseline (pixel-wise sum of absolute differences) goes through the same matchers. The
 original LENS model shipped with the paper is evaluated twice: run exactly the original's way
 (:func:`original_inference`: random rate code, sinabs-style IAF layers, raw spike counts as
-the scores, offline matcher) and imported into lensd (``lensd.pth.import_lens_pth``) and run
+the scores, offline matcher) and imported into lensd (``lensd.io.pth.import_lens_pth``) and run
 through lensd's pipeline (calibrated, float and chip numerics). The default map kind
-(template, :mod:`lensd.models`) is evaluated with its own flexible matcher, on the frames
+(template, :mod:`lensd.core.models`) is evaluated with its own flexible matcher, on the frames
 (chip numerics) and on the event path (software Speck, rate-coded events).
 
 Data: ``../shared/data/brisbane-event-vpr`` relative to the project root (or ``--data``);
@@ -139,7 +139,7 @@ class Brisbane:
 
 
 def load_brisbane(data_dir: Path = DEFAULT_DATA) -> Brisbane:
-    from lensd import dataset
+    from lensd.io import dataset
 
     d = Path(data_dir) / "brisbane-event-vpr"
     r = dataset.load_frames(d / "sunset2", d / "sunset2.csv")
@@ -173,13 +173,13 @@ class Context:
     """What every row function gets: the data, the trained map and the settings."""
 
     data: Brisbane
-    trained_map: object  # lensd.mapfile.PlaceMap
+    trained_map: object  # lensd.io.mapfile.PlaceMap
     lengths: tuple[int, ...] = LENGTHS
     tolerance: int = TOLERANCE
     truths: dict[str, np.ndarray] = field(default_factory=dict)  # mode -> widened truth
 
     def truth(self, mode: str) -> np.ndarray:
-        from lensd.metrics import tolerance_truth
+        from lensd.core.metrics import tolerance_truth
 
         if mode not in self.truths:
             self.truths[mode] = tolerance_truth(self.data.gt, self.tolerance, mode)
@@ -188,8 +188,8 @@ class Context:
 
 def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher: str):
     """Sequence-match one single-bin score matrix and evaluate it (Recall@1 only): the
-    same alignment as ``lensd eval`` (:func:`lensd.pipeline.evaluate_sequence`)."""
-    from lensd import pipeline
+    same alignment as ``lensd eval`` (:func:`lensd.core.pipeline.evaluate_sequence`)."""
+    from lensd.core import pipeline
 
     return pipeline.evaluate_sequence(single, truth, length, matcher, ns=(1,))[0]
 
@@ -212,7 +212,7 @@ def evaluate_single(method: str, numerics: str, matcher: str, single: np.ndarray
 
 def lens_scores(m, counts: np.ndarray, numerics: str) -> tuple[np.ndarray, float]:
     """Single-bin scores of a map on counts, and the inference seconds (responses only)."""
-    from lensd import pipeline
+    from lensd.core import pipeline
 
     t0 = time.perf_counter()
     resp = pipeline.responses(m, counts, numerics)
@@ -222,8 +222,8 @@ def lens_scores(m, counts: np.ndarray, numerics: str) -> tuple[np.ndarray, float
 
 def train_map(data: Brisbane, seed: int = 0):
     """The 49-63-641 map on sunset2 and the seconds make_map took (train + quantise + calibrate)."""
-    from lensd import pipeline
-    from lensd.network import TrainConfig
+    from lensd.core import pipeline
+    from lensd.core.network import TrainConfig
 
     t0 = time.perf_counter()
     m = pipeline.make_map(data.reference, TrainConfig(features=63, seed=seed), input_scale=1.0 / 255.0, model="stdp")
@@ -243,7 +243,7 @@ def trained_rows(ctx: Context, times: dict) -> list[Row]:
 
 
 def sad_rows(ctx: Context, times: dict) -> list[Row]:
-    from lensd import matching
+    from lensd.core import matching
 
     t0 = time.perf_counter()
     single = matching.standardise_rows(-matching.sad_distance(ctx.data.query, ctx.data.reference))
@@ -258,11 +258,11 @@ def original_rows(ctx: Context, times: dict, extra: dict) -> list[Row]:
         extra["original"] = f"skipped: {path} absent"
         return []
     try:
-        from lensd.pth import import_lens_pth
+        from lensd.io.pth import import_lens_pth
     except ImportError as e:  # lensd.pth may still be in progress
         extra["original"] = f"skipped: lensd.pth not importable ({e})"
         return []
-    from lensd import pipeline
+    from lensd.core import pipeline
 
     m = import_lens_pth(path)
     rows = []
@@ -295,7 +295,7 @@ def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
     """
     import copy
 
-    from lensd import chip
+    from lensd.core import chip
     from lensd.devices.sim import rate_coded_events
 
     m = copy.copy(ctx.trained_map)
@@ -314,7 +314,7 @@ def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
     times["softspeck_input_events"] = int(len(tr) + len(tq))
     m.calibration = {"place_mean": out_r.mean(axis=0).astype(np.float32),
                      "place_std": np.maximum(out_r.std(axis=0), 1e-3).astype(np.float32)}
-    from lensd import pipeline
+    from lensd.core import pipeline
 
     single = pipeline.scores(m, out_q, "chip")
     return [evaluate_single("LENS software Speck, events", "chip", "online", single, ctx)]
@@ -323,7 +323,7 @@ def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
 def evaluate_made(method: str, numerics: str, label: str, single: np.ndarray, ctx: Context, make, activity) -> Row:
     """As :func:`evaluate_single` for a matcher object per length (``make(L)``), fed the
     per-bin ``activity`` (the flexible matcher's gate)."""
-    from lensd import pipeline
+    from lensd.core import pipeline
 
     recall: dict[str, dict[int, float]] = {}
     auc: dict[str, float] = {}
@@ -339,12 +339,15 @@ def evaluate_made(method: str, numerics: str, label: str, single: np.ndarray, ct
 
 
 def template_rows(ctx: Context, times: dict) -> list[Row]:
-    """The default map kind (:mod:`lensd.models` template) with its own (flexible) matcher:
+    """The default map kind (:mod:`lensd.core.models` template) with its own (flexible) matcher:
     chip numerics on the frames, and the event path as :func:`softspeck_rows` (the paper's
     rate code, the chain quantised for that input rate and calibrated on the reference
     traverse's events through the same software Speck, query events run with state carried
     across bins)."""
-    from lensd import chip, matching, models, pipeline
+    from lensd.core import chip
+    from lensd.core import matching
+    from lensd.core import models
+    from lensd.core import pipeline
     from lensd.devices.sim import rate_coded_events
 
     t0 = time.perf_counter()

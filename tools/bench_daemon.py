@@ -27,11 +27,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lensd import mapfile, synth  # noqa: E402
-from lensd.bus import Bus  # noqa: E402
+from lensd.io import mapfile
+from lensd.io import synth  # noqa: E402
+from lensd.bus.session import Bus  # noqa: E402
 from lensd.config import ZenohConfig  # noqa: E402
-from lensd.demo import train_route_map  # noqa: E402
-from lensd.events import write_events_npz  # noqa: E402
+from lensd.io.demo import train_route_map  # noqa: E402
+from lensd.io.events import write_events_npz  # noqa: E402
 
 
 def free_port() -> int:
@@ -126,7 +127,7 @@ def run(workdir: Path, speed: float, seconds: float, swaps: int) -> dict:
 
 
 def main() -> int:
-    from lensd.log import configure_logging
+    from lensd.daemon.log import configure_logging
 
     configure_logging("warning", "console", stream=sys.stderr)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

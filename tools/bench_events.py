@@ -28,8 +28,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
-from lensd.events import EVENT_DTYPE, FrontEnd  # noqa: E402
-from lensd.mapfile import Preprocessing  # noqa: E402
+from lensd.io.events import EVENT_DTYPE, FrontEnd  # noqa: E402
+from lensd.io.mapfile import Preprocessing  # noqa: E402
 
 INPUT_EVENTS_PER_S = 500_000  # input-layer event rate the chip benchmark feeds
 CHIP_SHAPES = {"49-63-641": (49, 63, 641), "100-200-256": (100, 200, 256)}
@@ -71,9 +71,13 @@ def route_localisation(pair, tolerance: int = 2, lengths=(1, 4, 10)) -> dict:
     """Recall@1 on a synthetic route: LENS on the software Speck (the daemon's path:
     query events -> front end -> chip -> counts per bin -> online matcher) and SAD on the
     same bins' 10x10 event-count frames, tolerance +/- ``tolerance`` places."""
-    from lensd import chip, matching, metrics, pipeline, synth
-    from lensd.demo import train_route_map
-    from lensd.mapfile import Preprocessing
+    from lensd.core import chip
+    from lensd.core import matching
+    from lensd.core import metrics
+    from lensd.core import pipeline
+    from lensd.io import synth
+    from lensd.io.demo import train_route_map
+    from lensd.io.mapfile import Preprocessing
 
     m = train_route_map(pair)
     fe = FrontEnd.from_preprocessing(Preprocessing())
@@ -99,7 +103,7 @@ def route_localisation(pair, tolerance: int = 2, lengths=(1, 4, 10)) -> dict:
 
 def bench_route_generation(repeat: int = 1) -> dict:
     """The default synthetic route (both traverses), and what it produced."""
-    from lensd.synth import RouteConfig, generate_route
+    from lensd.io.synth import RouteConfig, generate_route
 
     out: dict = {}
 
@@ -129,8 +133,8 @@ def _trained_chip_network(shape: tuple[int, int, int], counts_per_bin: float, se
     place patterns at the stream's per-input event count, then :func:`quantize` it with
     those counts, exactly as ``lensd train`` does.
     """
-    from lensd.chip import quantize
-    from lensd.network import TrainConfig, train
+    from lensd.core.chip import quantize
+    from lensd.core.network import TrainConfig, train
 
     n_in, n_feat, n_out = shape
     rng = np.random.default_rng(seed)
@@ -152,7 +156,7 @@ def bench_chip(duration_s: float = 4.0, repeat: int = 3) -> dict:
     front end (hot-pixel filter, polarity merge, ROI, stride-8 selection) and the software
     Speck, in 100 ms chunks as the daemon's sim device feeds it.
     """
-    from lensd.chip import SoftSpeck
+    from lensd.core.chip import SoftSpeck
 
     factors: dict[str, float] = {}
     spikes: dict[str, float] = {}

@@ -55,13 +55,13 @@ def main() -> int:
 
     rss0 = _rss_mb()
     t0 = time.perf_counter()
-    from lensd import ros
+    from lensd.ros import formats as ros
 
     codec = ros.Codec(ros.load_typestore(a.distro), a.distro)
     import_s = time.perf_counter() - t0
     rss1 = _rss_mb()
 
-    from lensd.bus import Bus
+    from lensd.bus.session import Bus
     from lensd.config import RosConfig, ZenohConfig
 
     status = {"state": "running", "device": {"backend": "sim", "name": "software Speck2f", "detail": "x"},

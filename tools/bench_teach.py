@@ -8,7 +8,7 @@ For each route, per seed:
 
 * **full**: a map trained on the whole reference traverse (the full retrain);
 * **part**: a map trained on its first ``--split`` (default 0.5) of places only;
-* **extended**: ``part`` extended with the rest (:func:`lensd.pipeline.extend_map`: the
+* **extended**: ``part`` extended with the rest (:func:`lensd.core.pipeline.extend_map`: the
   feature layer and the old places stay bit-identical, only the new places' output neurons
   are trained, then recalibrated), twice: recalibrated on both drives (the earlier drive
   at hand, as a robot that keeps its teach recordings has it; timed) and on the new drive
@@ -20,12 +20,12 @@ among the first part's places, *new* ones among the rest. Reported: Recall@1 of 
 the new places' competition alone costs a map of the whole route), of *full* and *extended* on
 new queries (extension against a full retrain), and the wall time of the full retrain
 against the extension (and of the network training alone within each). Each map's own
-online matcher (:func:`lensd.matching.matcher_for_map`: the diagonal one for ``stdp``, the
+online matcher (:func:`lensd.core.matching.matcher_for_map`: the diagonal one for ``stdp``, the
 flexible one gated by the map's ``place_activity`` for ``template``), chip numerics.
 ``--model``: the map kind (``both``, the default, runs each; ``template`` is
 deterministic, so it runs one seed).
 
-Routes: the synthetic route (``lensd.synth``, default 180 s, seed 0; events through the
+Routes: the synthetic route (``lensd.io.synth``, default 180 s, seed 0; events through the
 software Speck front end and chip, places every 1 s; tolerance ±2 places) and Brisbane
 Event VPR sunset2 -> sunset1 (49-63-641, frames, tolerance ±3 places, strict), read from
 ``../shared/data`` (or ``--data``), skipped with a note when absent.
@@ -44,10 +44,14 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from lensd import matching, metrics, pipeline, synth, teach  # noqa: E402
-from lensd.events import slice_time  # noqa: E402
-from lensd.mapfile import Place, Preprocessing  # noqa: E402
-from lensd.network import TrainConfig  # noqa: E402
+from lensd.core import matching
+from lensd.core import metrics
+from lensd.core import pipeline
+from lensd.io import synth
+from lensd.teach import build as teach  # noqa: E402
+from lensd.io.events import slice_time  # noqa: E402
+from lensd.io.mapfile import Place, Preprocessing  # noqa: E402
+from lensd.core.network import TrainConfig  # noqa: E402
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 

@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
-"""Fit the pose track's measurement noise model (lensd.track.NOISE_MODEL) on synthetic routes.
+"""Fit the pose track's measurement noise model (lensd.core.track.NOISE_MODEL) on synthetic routes.
 
     python tools/fit_track_noise.py [--seeds 1 2] [--seconds 180] [--lengths 1 2 4 8 16 30]
 
 For each seed: a synthetic route pair (lensd.synth, the demo route's generator), a map trained
-on its mapping traverse exactly as the demo map is (lensd.demo.train_route_map), the query
+on its mapping traverse exactly as the demo map is (lensd.io.demo.train_route_map), the query
 traverse's frames through the chip numerics, and the online matcher at each sequence length.
 Every estimate (warm-up included, as the daemon sees them) gives one sample: its quality
-features as the tracker computes them (lensd.track.QualityNormaliser: margin and output
+features as the tracker computes them (lensd.core.track.QualityNormaliser: margin and output
 spikes relative to their running medians in that run; the bins in the sequence) and whether
 it is right (within ``--inlier`` places of the true place). Fitted:
 
@@ -37,7 +37,8 @@ if str(ROOT) not in sys.path:
 
 def samples(single: np.ndarray, spikes: np.ndarray, truth_place: np.ndarray, lengths, min_spikes: int = 1):
     """Rows (log margin ratio, log spike ratio, log bins, |error| places) for every estimate."""
-    from lensd import pipeline, track
+    from lensd.core import pipeline
+    from lensd.core import track
 
     rows = []
     for L in lengths:
@@ -69,7 +70,9 @@ def logistic_fit(X: np.ndarray, y: np.ndarray, ridge: float = 1e-3, iters: int =
 
 def route_data(seed: int, seconds: float):
     """(map, single-bin scores, output spikes per bin, ground truth) of one synthetic route."""
-    from lensd import demo, pipeline, synth
+    from lensd.io import demo
+    from lensd.core import pipeline
+    from lensd.io import synth
 
     pair = synth.generate_route(demo.route_config(seconds, seed))
     m = demo.train_route_map(pair)
@@ -89,7 +92,8 @@ def sweep(routes, model, values, overlaps, lengths=(1, 4, 10, 30)) -> dict[tuple
     within 2 sigma) over the routes and lengths, tolerance 3."""
     from dataclasses import replace
 
-    from lensd import pipeline, track
+    from lensd.core import pipeline
+    from lensd.core import track
 
     out = {}
     for q in values:
@@ -120,7 +124,7 @@ def main(argv=None) -> int:
     ap.add_argument("--process-noise", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.5])
     ap.add_argument("--overlap", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
     a = ap.parse_args(argv)
-    from lensd import track
+    from lensd.core import track
 
     routes = [route_data(s, a.seconds) for s in a.seeds]
     data = np.vstack([samples(single, spk, truth_places(gt), a.lengths) for _, single, spk, gt in routes])

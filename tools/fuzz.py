@@ -18,7 +18,7 @@ mutated record, a msgpack message is re-packed after its tree is edited, a TOML 
     python tools/fuzz.py --target map --cases 2000 --seed 7
     python tools/fuzz.py --json                   # one JSON object on the last line
 
-``map`` goes through ``mapfile.loads`` and, where ``lensd.localiser`` exists, on to a swap
+``map`` goes through ``mapfile.loads`` and, where ``lensd.daemon.localiser`` exists, on to a swap
 on a live Localiser (the daemon's own path). tests/test_fuzz.py runs a few hundred cases
 per target in CI.
 """
@@ -240,9 +240,9 @@ class Target:
 
 
 def _small_maps() -> list[bytes]:
-    from lensd import pipeline
-    from lensd.mapfile import Place, Preprocessing, dumps
-    from lensd.network import TrainConfig
+    from lensd.core import pipeline
+    from lensd.io.mapfile import Place, Preprocessing, dumps
+    from lensd.core.network import TrainConfig
 
     out = []
     for seed, (inputs, places, pre) in enumerate([
@@ -260,7 +260,7 @@ def _small_maps() -> list[bytes]:
 
 
 def _split_map(data: bytes) -> tuple[dict, bytes]:
-    from lensd import mapfile as mf
+    from lensd.io import mapfile as mf
 
     _, _, _, hlen = mf._PREAMBLE.unpack_from(data)
     header = json.loads(data[mf._PREAMBLE.size : mf._PREAMBLE.size + hlen])
@@ -268,7 +268,7 @@ def _split_map(data: bytes) -> tuple[dict, bytes]:
 
 
 def _join_map(header: dict, payload: bytes, *, fix_sizes: bool = True) -> bytes:
-    from lensd import mapfile as mf
+    from lensd.io import mapfile as mf
 
     if fix_sizes and isinstance(header, dict):
         header = dict(header, payload_nbytes=len(payload))
@@ -283,13 +283,13 @@ def _join_map(header: dict, payload: bytes, *, fix_sizes: bool = True) -> bytes:
 
 class MapTarget(Target):
     """``mapfile.loads``; accepted maps then go to a swap on a live Localiser when that
-    module exists (``lensd.localiser``), as the daemon does with a map it is sent."""
+    module exists (``lensd.daemon.localiser``), as the daemon does with a map it is sent."""
 
     name = "map"
 
     def __init__(self, work: Path) -> None:
         super().__init__(work)
-        from lensd.mapfile import MapError
+        from lensd.io.mapfile import MapError
 
         self.expected = MapError
         self.seeds = _small_maps()
@@ -312,7 +312,7 @@ class MapTarget(Target):
         return Case(_join_map_text(mut.text(text), payload), note="header text")
 
     def run(self, case: Case) -> None:
-        from lensd import mapfile
+        from lensd.io import mapfile
 
         try:
             m = mapfile.loads(case.data)
@@ -324,7 +324,7 @@ class MapTarget(Target):
 
 
 def _join_map_text(text: str, payload: bytes) -> bytes:
-    from lensd import mapfile as mf
+    from lensd.io import mapfile as mf
 
     hb = text.encode("utf-8", "surrogatepass")
     body = mf._PREAMBLE.pack(mf.MAGIC, mf.FORMAT_VERSION, 0, len(hb)) + hb + payload
@@ -334,7 +334,7 @@ def _join_map_text(text: str, payload: bytes) -> bytes:
 def _localiser_swap() -> Callable[[Any, bytes], None] | None:
     """The daemon's swap path, when lensd.localiser exists (see MapTarget)."""
     try:
-        from lensd import localiser  # noqa: F401
+        from lensd.daemon import localiser  # noqa: F401
     except ImportError:
         return None
     return _swap_hook(localiser)
@@ -355,11 +355,11 @@ def _swap_hook(localiser: types.ModuleType) -> Callable[[Any, bytes], None] | No
     device's output and each estimate encoded as the place message the daemon would send.
     Anything raised after the map was accepted is a bug: that map would stop the loop
     (or, since the split, be rolled back after failing in use)."""
-    from lensd import protocol
+    from lensd.bus import protocol
     from lensd.config import MatcherConfig
     from lensd.devices.base import DeviceMapError
     from lensd.devices.sim import SimDevice, source_from_events
-    from lensd.events import EVENT_DTYPE
+    from lensd.io.events import EVENT_DTYPE
 
     rng = np.random.default_rng(0)
     n = 40_000
@@ -402,7 +402,7 @@ def _swap_hook(localiser: types.ModuleType) -> Callable[[Any, bytes], None] | No
             raise AcceptedMapFailed(f"accepted map failed in use: {type(e).__name__}: {e}") from e
         stages["swapped and localised"] += 1
 
-    from lensd.mapfile import MapError as MapErrorType
+    from lensd.io.mapfile import MapError as MapErrorType
 
     return swap
 
@@ -524,7 +524,7 @@ class PthTarget(Target):
 
     def __init__(self, work: Path) -> None:
         super().__init__(work)
-        from lensd.pth import PthError
+        from lensd.io.pth import PthError
 
         self.expected = PthError
         rng = np.random.default_rng(0)
@@ -556,7 +556,7 @@ class PthTarget(Target):
         return Case(_zip_pth(pkl, rec, method=method, prefix=prefix, extra=extra), ".pth", "pickle/records")
 
     def run(self, case: Case) -> None:
-        from lensd.pth import import_lens_pth
+        from lensd.io.pth import import_lens_pth
 
         import_lens_pth(self.file(case))
 
@@ -591,7 +591,7 @@ class EventsTarget(Target):
 
     def __init__(self, work: Path) -> None:
         super().__init__(work)
-        from lensd.events import EVENT_DTYPE, EventError
+        from lensd.io.events import EVENT_DTYPE, EventError
 
         self.expected = EventError
         rng = np.random.default_rng(0)
@@ -653,7 +653,7 @@ class EventsTarget(Target):
         return Case(mut.text(text).encode("utf-8", "surrogatepass"), ".csv", "csv text")
 
     def run(self, case: Case) -> None:
-        from lensd import events
+        from lensd.io import events
 
         p = self.file(case)
         events.read_events(p)
@@ -707,7 +707,7 @@ class ConfigTarget(Target):
 
 
 def _bus_seeds() -> list[dict]:
-    from lensd import protocol as P
+    from lensd.bus import protocol as P
 
     def stamped(body, schema):
         return P.stamp(body, schema, "r1", 3, wall=1_700_000_000.5, mono=123.25)
@@ -745,7 +745,7 @@ class BusTarget(Target):
         super().__init__(work)
         import msgpack
 
-        from lensd.protocol import SCHEMAS, ProtocolError
+        from lensd.bus.protocol import SCHEMAS, ProtocolError
 
         self.expected = ProtocolError
         self.msgpack = msgpack
@@ -777,7 +777,7 @@ class BusTarget(Target):
         return Case(hdr + mut.bytes(b"\x00" * mut.randint(0, 32), rounds=1), note, "header")
 
     def run(self, case: Case) -> None:
-        from lensd.protocol import decode
+        from lensd.bus.protocol import decode
 
         decode(case.data, case.ext or None)
 

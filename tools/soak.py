@@ -74,7 +74,7 @@ def rss_mb(pid: int) -> float:
 
 
 def client_bus(endpoint: str, timeout: float = 30.0):
-    from lensd.bus import Bus
+    from lensd.bus.session import Bus
     from lensd.config import ZenohConfig
 
     t0 = time.monotonic()
@@ -173,7 +173,8 @@ status_period_s = 1.0
 
 def make_maps(work: Path) -> tuple[Path, Path]:
     """The demo map the daemon starts with, and a second one (other sequence length)."""
-    from lensd import demo, mapfile
+    from lensd.io import demo
+    from lensd.io import mapfile
 
     mp, _ = demo.demo_assets()
     a = mapfile.load(mp)
@@ -186,7 +187,7 @@ def make_maps(work: Path) -> tuple[Path, Path]:
 
 
 def soak(a) -> dict:
-    from lensd.log import configure_logging
+    from lensd.daemon.log import configure_logging
 
     configure_logging("warning", "console", stream=sys.stderr)
     work = Path(tempfile.mkdtemp(prefix="lensd-soak-"))

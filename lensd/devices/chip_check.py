@@ -13,13 +13,13 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from lensd.chip import count_spikes
+from lensd.core.chip import count_spikes
 from lensd.devices.base import Device, DeviceError
 from lensd.errors import UnavailableError
 
 if TYPE_CHECKING:
     from lensd.config import Config
-    from lensd.mapfile import PlaceMap
+    from lensd.io.mapfile import PlaceMap
 
 
 def _winner(counts: np.ndarray) -> np.ndarray:

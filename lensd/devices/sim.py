@@ -9,13 +9,13 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from lensd.chip import SPIKE_DTYPE, SoftSpeck, check_chip_fit
+from lensd.core.chip import SPIKE_DTYPE, SoftSpeck, check_chip_fit
 from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
-from lensd.events import EVENT_DTYPE, EventError, FrontEnd, HotPixelTracker
+from lensd.io.events import EVENT_DTYPE, EventError, FrontEnd, HotPixelTracker
 
 if TYPE_CHECKING:
     from lensd.config import Config
-    from lensd.mapfile import PlaceMap
+    from lensd.io.mapfile import PlaceMap
 
 
 # --- event sources for the software Speck -------------------------------------------------
@@ -188,7 +188,7 @@ def source_from_file(path: str | Path, *, loop: bool = True, description: str = 
     A file out of time order by more than a few chunks cannot be streamed: a small one is
     sorted in memory instead, a large one refused with the reason.
     """
-    from lensd.events import CHUNK_EVENTS, EventOrderError, open_events
+    from lensd.io.events import CHUNK_EVENTS, EventOrderError, open_events
 
     f = open_events(path, chunk_events=chunk_events or CHUNK_EVENTS)
     try:
@@ -344,14 +344,14 @@ class SimDevice(Device):
         """The software Speck on the configured source (``device.sim``)."""
         sim = cfg.device.sim
         if sim.source == "synthetic":
-            from lensd import demo
+            from lensd.io import demo
 
             _, qpath = demo.demo_assets(seed=sim.seed)
             src = source_from_file(qpath, loop=True, description="synthetic demo route")
         elif sim.source == "events":
             src = source_from_file(sim.path, loop=sim.loop, description=f"events {Path(sim.path).name}")
         elif sim.source == "frames":
-            from lensd import dataset
+            from lensd.io import dataset
 
             frames = dataset.load_frames(sim.path)
             flat = frames.reshape(len(frames), -1) / 255.0

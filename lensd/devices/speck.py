@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from lensd.chip import SPIKE_DTYPE
+from lensd.core.chip import SPIKE_DTYPE
 from lensd.devices import speck_config
 from lensd.devices.base import (
     SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading,
@@ -30,7 +30,7 @@ from lensd.errors import MissingPackageError, describe
 
 if TYPE_CHECKING:
     from lensd.config import Config, SpeckConfig
-    from lensd.mapfile import PlaceMap
+    from lensd.io.mapfile import PlaceMap
 
 #: SynSense's own package index, where the real samna lives [RUN/3P, doc 1f]
 SAMNA_INDEX = "https://gitlab.com/api/v4/projects/27423070/packages/pypi/simple"
@@ -434,8 +434,8 @@ def spikes_from_samna(evs: list, core: int) -> np.ndarray:
 
 
 def dvs_to_events(evs: list) -> np.ndarray:
-    """``DvsEvent`` (x, y, p, timestamp) -> ``lensd.events.EVENT_DTYPE``."""
-    from lensd.events import EVENT_DTYPE
+    """``DvsEvent`` (x, y, p, timestamp) -> ``lensd.io.events.EVENT_DTYPE``."""
+    from lensd.io.events import EVENT_DTYPE
 
     out = np.zeros(len(evs), EVENT_DTYPE)
     if evs:

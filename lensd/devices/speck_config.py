@@ -1,6 +1,6 @@
 """The Speck2f configuration of a place map, as plain Python data with samna's field names.
 
-Pure: a :class:`~lensd.mapfile.PlaceMap` in, a dict out; no samna, no I/O. The samna
+Pure: a :class:`~lensd.io.mapfile.PlaceMap` in, a dict out; no samna, no I/O. The samna
 adapter (:mod:`lensd.devices.speck`) copies the ``dvs_layer``, ``dvs_filter`` and
 ``cnn_layers`` parts onto a ``samna.speck2f.configuration.SpeckConfiguration`` field by
 field (:func:`apply_to`), so what ``lensd map chip-config`` prints is exactly what goes to
@@ -13,12 +13,12 @@ How a LENS network becomes chip layers (the same numbers the software Speck uses
   both polarities merged into one channel;
 - a stride > 1 adds the *selection* core: a k x k convolution with stride k on one channel
   whose only non-zero weight (1) sits at the map's ``pixel``, threshold 1, so every event
-  on a selected pixel is one spike on the input grid (what :class:`lensd.events.FrontEnd`
+  on a selected pixel is one spike on the input grid (what :class:`lensd.io.events.FrontEnd`
   does in software);
 - each dense layer of ``m.chip.layers``: the first, on a k x k input grid, is a k x k
   convolution on one channel (output 1 x 1 x features); every later one, on a 1-D input,
   is a 1 x 1 convolution on c channels;
-- cores come from the fits-on-chip check (:func:`lensd.chip.check_chip_fit`), so
+- cores come from the fits-on-chip check (:func:`lensd.core.chip.check_chip_fit`), so
   ``lensd map check`` and the chip agree; the place layer alone is monitored.
 
 Where ``../shared/docs/speck2f-samna-ros2.md`` marks a fact as uncertain, the choice sits
@@ -32,11 +32,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lensd.chip import ChipLayer, check_chip_fit
+from lensd.core.chip import ChipLayer, check_chip_fit
 from lensd.devices.base import DeviceMapError
 
 if TYPE_CHECKING:
-    from lensd.mapfile import PlaceMap
+    from lensd.io.mapfile import PlaceMap
 
 #: the Speck2f: 9 cores, a 128 x 128 sensor [DOC overview.md]
 N_CORES = 9
@@ -125,7 +125,7 @@ def behaviour_notes(m: "PlaceMap") -> list[str]:
 
 def kernel_from_dense(w: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """Dense weights (out, W*H) on a (W, H) grid, input index y*W + x (as
-    :class:`lensd.events.FrontEnd` numbers inputs) -> a kernel (out, 1, kx, ky) in
+    :class:`lensd.io.events.FrontEnd` numbers inputs) -> a kernel (out, 1, kx, ky) in
     :data:`KERNEL_ORDER`."""
     gw, gh = grid
     k = np.asarray(w).reshape(len(w), gh, gw)  # [out][y][x]

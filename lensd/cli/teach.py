@@ -1,0 +1,493 @@
+"""Command line of teach and repeat: ``lensd record``, ``train --events``, ``eval --events``,
+``map extend`` and the ``lensd teach`` client of a daemon's ``map/teach``."""
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lensd.ros import positions as rospositions
+from lensd.teach import route
+from lensd.errors import EX_FAILURE, EX_USAGE, LensdError, UsageError, describe
+
+
+def _errors(fn):
+    """A LensdError ends the command with one line and its exit code."""
+
+    @functools.wraps(fn)
+    def run(a) -> int:
+        try:
+            return int(fn(a) or 0)
+        except LensdError as e:
+            print(f"lensd: {describe(e)}", file=sys.stderr)
+            return e.exit_code
+
+    return run
+
+
+def _progress(a):
+    from lensd.cli.main import Progress
+
+    return Progress(None if not getattr(a, "quiet", False) else False)
+
+
+def _track(a, events, origin=None):
+    """``--positions`` on the device clock of the recording ``events`` (``--positions-clock``)."""
+    from lensd.teach.build import read_positions
+
+    if not a.positions:
+        return None
+    return read_positions(a.positions, origin=origin, recording=events, clock=a.positions_clock)
+
+
+def _positions_beside(a) -> None:
+    """No --positions: use FILE.positions.csv beside the --events recording when there is one
+    (``lensd record --positions-topic`` writes it, on the device clock), and say so."""
+    from lensd.ros.positions import beside_path
+
+    if getattr(a, "positions", None) or not getattr(a, "events", None) or getattr(a, "ground_truth", None):
+        return
+    p = beside_path(a.events)
+    if p.is_file():
+        a.positions = str(p)
+        print(f"positions: {p} (beside the recording)", file=sys.stderr)
+
+
+def _spacing(a) -> dict:
+    if a.place_every is not None and a.place_every_m is not None:
+        raise UsageError("give --place-every SECONDS or --place-every-m METRES, not both")
+    for name, v in (("--place-every", a.place_every), ("--place-every-m", a.place_every_m)):
+        if v is not None and not v > 0:
+            raise UsageError(f"{name} must be > 0, got {v}")
+    return {"every_s": a.place_every, "every_m": a.place_every_m}
+
+
+def _hot(v: str):
+    if v in ("auto", "off"):
+        return v
+    try:
+        return float(v)
+    except ValueError:
+        raise UsageError(f"--hot-pixel-hz must be a number, 'auto' or 'off', got {v!r}") from None
+
+
+# --- record ---------------------------------------------------------------------------------
+
+@_errors
+def cmd_record(a) -> int:
+    """Stream the device's sensor events to an appendable .npy until --seconds of device
+    time have passed, the source ends, or Ctrl-C; with --positions-topic, the robot's ROS 2
+    positions beside it on the device clock (lensd/rospositions.py)."""
+    from lensd.io import mapfile
+    from lensd.config import load_config
+    from lensd.devices import open_device
+    from lensd.io.recording import EventRecorder, write_sidecar
+
+    overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
+                                   ("device.sim.path", a.source_path), ("device.sim.speed", a.speed)) if v is not None}
+    cfg = load_config(a.config, overrides)
+    beside = rospositions.beside_path(a.out)
+    if not a.append and beside.exists():
+        beside.unlink()  # a new recording: positions of an earlier one must not be picked up with it
+        print(f"removed {beside} (an earlier recording's positions)", file=sys.stderr)
+    dev = open_device(cfg)
+    n0 = 0
+    pos = None
+    bus = None
+    summary = None
+    try:
+        clock = rospositions.LiveClock(dev.clock_rate)
+        rospositions.observe_device(clock, dev)
+        if getattr(a, "positions_topic", None):
+            bus, pos = _positions_recorder(a, cfg, clock, beside)
+        if a.map:
+            dev.load_map(mapfile.load(a.map))
+        rec = EventRecorder(a.out, append=a.append)
+        n0 = rec.count
+        info = dev.info()
+        try:
+            dev.set_event_tap(rec)
+            start = None
+            end = None
+            while True:
+                try:
+                    _, mark = dev.read(0.2)
+                except KeyboardInterrupt:
+                    break
+                rospositions.observe_device(clock, dev, mark=mark)
+                if start is None:
+                    start = mark
+                    end = None if a.seconds is None else start + int(a.seconds * 1e6)
+                if (end is not None and mark >= end) or dev.finished:
+                    break
+        finally:
+            dev.set_event_tap(None)
+            rec.close()
+    finally:
+        try:
+            if pos is not None:
+                summary = pos.close()
+        finally:
+            if bus is not None:
+                bus.close()
+            dev.close()
+    # the recording's anchor: one (wall, device) pair read back to back (the first), and the
+    # rate; none when no pair was read (the sidecar then has none rather than a made-up one)
+    anchor = clock.anchor()
+    extra = {"device": info} if summary is None else {"device": info, "positions": summary}
+    write_sidecar(a.out, events=rec.count, wall_time_s=None if anchor is None else anchor.wall_s,
+                  device_t_us=None if anchor is None else anchor.device_us, rate=clock.rate, **extra)
+    span = (rec.t_last or 0) / 1e6
+    print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
+          f"(appendable .npy; numpy.load and lensd read it)")
+    if summary is not None:
+        print(rospositions.summary_text(summary))
+        if not summary["rows"]:
+            print(f"lensd: no positions received on {summary['topic']} ({summary['key']}): check the topic, "
+                  "[ros] flavour/distro/domain and --connect (lensd ros-echo uses the same settings)", file=sys.stderr)
+    return 0
+
+
+def _positions_recorder(a, cfg, clock, path):
+    """The bus and the positions recorder of ``record --positions-topic``."""
+    from lensd.ros import formats as ros
+    from lensd.bus.session import Bus
+    from lensd.config import client_zenoh_from_file
+
+    kind = None if a.positions_type == "auto" else a.positions_type
+    try:
+        codec = ros.Codec(ros.load_typestore(cfg.ros.distro), cfg.ros.distro)
+        rospositions.subscription(cfg.ros, a.positions_topic, kind)  # a bad topic or domain: before connecting
+    except ros.RosError as e:
+        raise UsageError(f"--positions-topic: {e}") from None
+    bus = Bus.open(client_zenoh_from_file(a.config, tuple(a.connect or ())))
+    try:
+        pos = rospositions.PositionsRecorder(bus, cfg.ros, a.positions_topic, path, clock, kind=kind,
+                                             stamp=a.positions_stamp, append=a.append, codec=codec)
+    except BaseException:
+        bus.close()
+        raise
+    print(f"positions: {pos.topic} on {pos.key} -> {path}", file=sys.stderr)
+    return bus, pos
+
+
+# --- train --events -----------------------------------------------------------------------------
+
+@_errors
+def cmd_train_events(a) -> int:
+    _positions_beside(a)
+    from lensd.io import mapfile
+    from lensd.teach import build as teach
+    from lensd.core.chip import check_network_fit
+    from lensd.core.network import TrainConfig
+
+    if a.features != "auto":
+        try:
+            if int(a.features) < 1:
+                raise ValueError
+        except ValueError:
+            raise UsageError(f"--features must be 'auto' or an integer >= 1, got {a.features!r}") from None
+    track = _track(a, a.events)
+    cfg = TrainConfig(seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
+    m, rep = teach.build_map(
+        a.events, track=track, hot_pixel_hz=_hot(a.hot_pixel_hz), features=a.features, cfg=cfg,
+        sequence_length=a.sequence_length, source_note=f"lensd train --events {Path(a.events).name}",
+        model=getattr(a, "model", "stdp"), progress=_progress(a), **_spacing(a))
+    mapfile.save(m, a.out)
+    fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
+    what = f"every {rep['spacing']:g} {'m' if rep['place_kind'] == 'distance' else 's'}"
+    print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} from {rep['seconds']:.1f} s of events ({rep['places']} places, "
+          f"one {what}{', with positions' if track is not None else ''}) in {m.training['train_seconds']:.2f} s; "
+          f"map {m.map_id} -> {a.out}; {'fits' if fit.fits else 'does NOT fit'} on Speck2f")
+    return 0
+
+
+# --- eval --events ----------------------------------------------------------------------------
+
+@_errors
+def cmd_eval_events(a) -> int:
+    _positions_beside(a)
+    from lensd.io import dataset
+    from lensd.io import mapfile
+    from lensd.core import pipeline
+    from lensd.teach import build as teach
+    from lensd.cli.main import evaluate_all
+
+    if getattr(a, "reference", None):
+        raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
+    m = mapfile.load(a.map)
+    track = _track(a, a.events, origin=teach.map_origin(m))
+    drive, q, qpos = teach.query_bins(m, a.events, track)
+    if a.ground_truth:
+        gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
+        tol, tol_note = a.tolerance, {"tolerance": a.tolerance}
+    elif qpos is not None:
+        gt, tol_m = teach.truth_from_positions(m, qpos, a.tolerance_m)
+        tol, tol_note = 0, {"tolerance_m": round(tol_m, 3), "ground_truth": "positions"}
+    else:
+        raise UsageError("eval --events needs --positions CSV (ground truth from positions) or --ground-truth GT.npy")
+    refs = None
+    if a.reference_events:
+        from lensd.teach.build import read_positions
+
+        rtracks = [read_positions(p, origin=teach.map_origin(m), recording=r, clock=a.positions_clock)
+                   for r, p in zip(a.reference_events, a.reference_positions or [])]
+        refs = teach.reference_frames(m, a.reference_events, rtracks)
+    elif a.reference_positions:
+        raise UsageError("--reference-positions goes with --reference-events")
+    resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
+    L = a.sequence_length or int(m.matching.get("sequence_length", 10))
+    res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
+                       tolerance_mode=a.tolerance_mode, responses=resp)
+    head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "
+            + (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note else
+               f"tolerance ±{a.tolerance} ({a.tolerance_mode})") + f", {a.matcher} matcher, {a.numerics} numerics"
+            + (" (software Speck on the events)" if a.numerics == "chip" else ""))
+    extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
+             "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
+    if refs is None:
+        known = teach.earlier_recordings(m)
+        extra["sad_absent"] = ("a map keeps no reference frames: SAD needs the drive(s) the map was made from, "
+                               "--reference-events FILE" + (f" (this map names {', '.join(known)})" if known else ""))
+    _print_evaluation(a, head, res, extra)
+    return 0
+
+
+def _print_evaluation(a, head, res, extra) -> None:
+    """The eval table (on stderr with --json, so stdout is the JSON alone) and --json;
+    ``extra["sad_absent"]`` says why there is no SAD row."""
+    ns = (1, 5, 10, 15, 20, 25)
+    table = sys.stderr if a.json else sys.stdout
+    print(head, file=table)
+    print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}", file=table)
+    for name, (ev, _, _) in res.items():
+        print(f"{name.upper():6s}" + "".join(f"{ev.recall[n]:8.3f}" for n in ns) + f"{ev.pr_auc:8.3f}{ev.recall_at_100p:8.3f}",
+              file=table)
+    if "sad_absent" in extra:
+        print(f"(no SAD row: {extra['sad_absent']})", file=table)
+    if a.save_similarity:
+        for name, (_, seq, _) in res.items():
+            np.save(f"{a.save_similarity}.{name}.npy", seq)
+    if a.json:
+        obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
+        obj.update(extra)
+        print(json.dumps(obj))
+
+
+# --- map extend ---------------------------------------------------------------------------------
+
+@_errors
+def cmd_map_extend(a) -> int:
+    _positions_beside(a)
+    from lensd.io import mapfile
+    from lensd.teach import build as teach
+
+    m = mapfile.load(a.map)
+    track = _track(a, a.events, origin=teach.map_origin(m))
+    t0 = time.perf_counter()
+    earlier = a.earlier_events or ("auto" if not a.no_earlier else None)
+    out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a), **_spacing(a))
+    dt = time.perf_counter() - t0
+    mapfile.save(out, a.out)
+    n_old = m.shape[2]
+    from lensd.core import pipeline
+
+    same = pipeline.old_rows_unchanged(m, out)
+    print(f"extended map {m.map_id} ({n_old} places) with {rep['places']} new places -> {out.map_id} "
+          f"({out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old places' weights "
+          f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}; fits on Speck2f -> {a.out}")
+    return 0 if same else EX_FAILURE
+
+
+# --- teach client -------------------------------------------------------------------------------
+
+@_errors
+def cmd_teach(a) -> int:
+    """``lensd teach start|stop|status ROBOT``: a daemon's map/teach queryable."""
+    from lensd.bus import protocol
+    from lensd.bus.session import Bus
+    from lensd.config import client_zenoh_from_file
+
+    params = {"action": a.action}
+    if a.action == "start":
+        if a.extend:
+            params["extend"] = "1"
+        if a.place_every is not None:
+            params["place_every"] = str(a.place_every)
+        if a.place_every_m is not None:
+            params["place_every_m"] = str(a.place_every_m)
+        if a.no_load:
+            params["load"] = "0"
+        if a.name:
+            params["name"] = a.name
+        if a.positions_topic:
+            params.update(positions_topic=a.positions_topic, positions_type=a.positions_type,
+                          positions_stamp=a.positions_stamp)
+    payload = None
+    if a.action == "stop" and a.positions:
+        try:
+            payload = Path(a.positions).read_bytes()
+        except OSError as e:
+            raise UsageError(f"--positions {a.positions}: cannot read ({e})") from None
+        params["positions_clock"] = a.positions_clock
+    # the daemon's default endpoint, no scouting; TLS and user/password from --config
+    zc = client_zenoh_from_file(getattr(a, "config", None), tuple(a.connect or ()))
+    key = protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_TEACH)
+    with Bus.open(zc) as bus:
+        replies = bus.get(key, payload=payload, timeout=a.timeout, params=params)
+        if not replies:
+            print(f"lensd: no reply from {a.robot_id} (is it up, and is map.allow_teach on?)", file=sys.stderr)
+            return EX_FAILURE
+        msg = _teach_reply(a, replies[0])
+        t_end = time.monotonic() + a.wait
+        while msg is not None and msg.get("state") == "building" and time.monotonic() < t_end:
+            time.sleep(0.5)  # --wait: follow the build to its outcome
+            replies = bus.get(key, timeout=a.timeout, params={"action": "status"})
+            msg = _teach_reply(a, replies[0]) if replies else msg
+    if msg is None:
+        return EX_FAILURE
+    if a.json:
+        print(json.dumps(msg))
+    else:
+        print(f"{a.robot_id}: teach {msg.get('state')}" + "".join(
+            f", {k} {msg[k]}" for k in ("seconds", "events", "positions", "places", "stage", "map_id", "file", "reason")
+            if msg.get(k) not in (None, "")))
+    return EX_FAILURE if msg.get("state") == "failed" else 0
+
+
+def _teach_reply(a, r):
+    from lensd.bus import protocol
+
+    if not r.ok:
+        print(f"lensd: {a.robot_id} refused: {r.error_reason()}", file=sys.stderr)
+        return None
+    return r.decode(protocol.SCHEMA_TEACH)
+
+
+# --- parsers ----------------------------------------------------------------------------------
+
+_CLOCK_HELP = ("the clock of the positions' t column: device (seconds of the recording's device time), wall "
+               "(unix seconds, as odometry, GPS and a ROS 2 bag exported to CSV log them; converted with the anchor "
+               "in the recording's FILE.npy.json) or auto (wall when t is past 1e9 s, else device; the default)")
+
+
+#: the choices the parsers offer are the ones the code knows (lensd.route, lensd.rospositions)
+_POSITION_TYPES = ("auto", *rospositions.KINDS)
+_STAMPS = rospositions.STAMP_SOURCES
+
+
+def _add_clock(p) -> None:
+    p.add_argument("--positions-clock", choices=route.CLOCKS, default="auto", help=_CLOCK_HELP)
+
+
+def add_train_arguments(t) -> None:
+    """``train --events`` options (the train parser is lensd.cli's)."""
+    t.add_argument("--events", metavar="FILE", help="train from an event recording instead of frames")
+    t.add_argument("--positions", metavar="CSV", help="t,x,y (or t,lat,lon) of the recording; places carry positions")
+    _add_clock(t)
+    t.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default 1 s)")
+    t.add_argument("--place-every-m", type=float, metavar="METRES", help="one place every METRES of travel (needs --positions)")
+    t.add_argument("--hot-pixel-hz", default="auto", metavar="HZ|auto|off",
+                   help="mute pixels above this rate (auto: from the recording)")
+
+
+def add_eval_arguments(e) -> None:
+    e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
+    e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
+    _add_clock(e)
+    e.add_argument("--reference-events", action="append", metavar="FILE",
+                   help="the drive(s) the map was made from, in order: their places' frames (the map's front end and "
+                        "spacing) are the SAD baseline's references (a map keeps no frames of its own)")
+    e.add_argument("--reference-positions", action="append", metavar="CSV",
+                   help="positions of each --reference-events drive (needed for a map of distance places)")
+    e.add_argument("--tolerance-m", type=float, metavar="METRES",
+                   help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
+
+
+def add_arguments(sub, map_sub) -> None:
+    from lensd.cli.main import command
+
+    r = command(sub, "record", "record the device's DVS events to an appendable .npy",
+                "Stream the device's sensor events (on a Speck the raw sensor monitor; in sim the source) to an "
+                "appendable .npy that numpy.load and lensd read, in bounded memory, until --seconds of device time, "
+                "the end of the source, or Ctrl-C. FILE.npy.json beside it anchors device time to wall time "
+                "(for --positions-clock wall). "
+                "With --positions-topic, the robot's odometry, pose or GPS (a ROS 2 topic, over zenoh, with the "
+                "config's [ros] flavour, distro, domain and namespace) is written beside it as FILE.npy.positions.csv: "
+                "t,x,y (or t,lat,lon) with t on the device clock, which train, eval and map extend --events FILE "
+                "then use when --positions is not given.")
+    r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
+    r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
+    r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
+    r.add_argument("--config", help="TOML configuration (its [device] section is used)")
+    r.add_argument("--device", choices=("auto", "sim", "speck"), help="device backend (device.backend)")
+    r.add_argument("--source", choices=("synthetic", "events"), help="sim: event source (device.sim.source)")
+    r.add_argument("--source-path", help="sim: the event file (device.sim.path)")
+    r.add_argument("--speed", type=float, help="sim: times real time (device.sim.speed)")
+    r.add_argument("--map", help="a map to run meanwhile (for devices that need one to stream)")
+    r.add_argument("--positions-topic", metavar="TOPIC",
+                   help="record this ROS 2 topic's positions beside the events (e.g. /odom, /gps/fix)")
+    r.add_argument("--positions-type", default="auto", choices=_POSITION_TYPES,
+                   help="nav_msgs/Odometry, geometry_msgs/PoseStamped, PoseWithCovarianceStamped or sensor_msgs/NavSatFix "
+                        "(auto: from the rmw_zenoh key; the bridge flavour needs it given)")
+    r.add_argument("--positions-stamp", default="header", choices=_STAMPS,
+                   help="time of a position: its header.stamp (default; the robot's clock must agree with this host's) "
+                        "or its arrival here")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="with --positions-topic: the zenoh router or peer to reach the ROS graph through, repeatable "
+                        "(default: the config's zenoh.connect, else tcp/127.0.0.1:7447)")
+    r.set_defaults(func=cmd_record)
+
+    x = command(map_sub, "extend", "add the places of a new drive to a map (old places kept bit-identical)",
+                "Train output neurons for the places of a new drive and append them to MAP: the feature layer and "
+                "every old place stay bit-identical; recalibrated (exactly when the drives MAP was made from are "
+                "at hand); refused, saying how many places would fit, when the result does not fit on Speck2f.")
+    x.add_argument("map", help="the map to extend")
+    x.add_argument("--events", required=True, metavar="NEW", help="the new drive's event recording")
+    x.add_argument("--positions", metavar="CSV", help="the new drive's positions (t,x,y or t,lat,lon)")
+    _add_clock(x)
+    x.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default: the map's spacing)")
+    x.add_argument("--place-every-m", type=float, metavar="METRES", help="distance places (needs --positions)")
+    x.add_argument("--out", required=True, metavar="MAP2", help="the extended map to write")
+    x.add_argument("--earlier-events", action="append", metavar="FILE",
+                   help="the drive(s) MAP was made from, for an exact recalibration (default: the recordings "
+                        "the map names, if they are all still there)")
+    x.add_argument("--no-earlier", action="store_true", help="estimate instead of reading earlier drives")
+    x.add_argument("--quiet", action="store_true", help="no progress bar")
+    x.set_defaults(func=cmd_map_extend)
+
+    c = command(sub, "teach", "teach a running daemon a route: start, stop (build and load), status, cancel",
+                "A daemon's map/teach (map.allow_teach): start records what the device sees, stop builds the map in "
+                "the background (the daemon keeps localising), writes it into map.dir and loads it; status says "
+                "where it is; cancel drops the recording. Exit 1 when the daemon refused or the teach failed.")
+    c.add_argument("action", choices=("start", "stop", "status", "cancel"), help="what to do")
+    c.add_argument("robot_id", help="the daemon's robot id")
+    c.add_argument("--extend", action="store_true", help="start: extend the serving map instead of a new map")
+    c.add_argument("--place-every", type=float, metavar="SECONDS", help="start: time places (default 1 s)")
+    c.add_argument("--place-every-m", type=float, metavar="METRES", help="start: distance places (needs positions)")
+    c.add_argument("--positions", metavar="CSV", help="stop: the drive's positions, sent with the request")
+    c.add_argument("--positions-topic", metavar="TOPIC",
+                   help="start: the daemon records this ROS 2 topic's positions (its [ros] settings) beside the "
+                        "events and builds with them unless stop sends --positions")
+    c.add_argument("--positions-type", default="auto", choices=_POSITION_TYPES,
+                   help="start: the positions topic's message type (auto: from the rmw_zenoh key)")
+    c.add_argument("--positions-stamp", default="header", choices=_STAMPS,
+                   help="start: a position's time: its header.stamp or its arrival at the daemon")
+    _add_clock(c)
+    c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
+    c.add_argument("--name", help="start: file name of the new map in the map directory")
+    c.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="the daemon's zenoh endpoint (default: tcp/127.0.0.1:7447)")
+    c.add_argument("--config", metavar="FILE", help="a lensd.toml whose [zenoh] section (connect, tls, auth) is used")
+    c.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the reply")
+    c.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="stop: follow the build until it is done or failed, at most SECONDS")
+    c.add_argument("--json", action="store_true", help="print the reply as JSON")
+    c.set_defaults(func=cmd_teach)
+
+
+__all__ = ["EX_USAGE", "add_arguments", "add_eval_arguments", "add_train_arguments"]

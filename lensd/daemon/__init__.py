@@ -1,0 +1,1 @@
+"""The daemon: the loop, the localiser, its outputs (pose, ROS 2, teach) and service plumbing."""

@@ -1,0 +1,780 @@
+"""``lensd run``: the daemon. Owns the device, localises once per bin, tells the world.
+
+Three kinds of thread, each with one job:
+
+- the **loop** (the caller of :meth:`Daemon.run`): reads spikes from the device, closes
+  every bin whose end the device watermark has passed (:class:`~lensd.daemon.localiser.Localiser`
+  -> an estimate -> the place message), swaps in a prepared map between two bins,
+  publishes power and status on their periods. Nothing it does waits on the network or
+  on a file.
+- the **map loader** (:class:`MapLoader`): polls the map directory, reads candidate files
+  (regular files only, with a bound, never blocking on a FIFO), parses and validates
+  them, and hands the loop either a ready :class:`~lensd.daemon.localiser.LoadedMap` or a
+  refusal with its reason. Every file that appears is loaded or rejected with an event.
+- zenoh's threads: they only hand work to the loader through bounded queues (map loads)
+  or read state the loop publishes by single assignments (status, the loaded map).
+"""
+from __future__ import annotations
+
+import os
+import queue
+import stat
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import structlog
+
+from lensd import __version__
+from lensd.bus import protocol
+from lensd.daemon import sdnotify
+from lensd.config import Config, ConfigError, load_config
+from lensd.devices import Device, DeviceError, open_device
+from lensd.errors import DataError, LensdError, describe
+from lensd.daemon.localiser import Estimate, LoadedMap, Localiser, prepare_map, with_matcher_settings
+from lensd.io.mapfile import MapError
+
+log = structlog.get_logger("lensd.daemon")
+
+#: remote map loads that may wait at once; more are refused as busy
+MAX_PENDING_REMOTE = 4
+#: how long a map/load query waits for the loop to try the map
+REMOTE_LOAD_TIMEOUT_S = 10.0
+
+
+class NoMapError(DataError):
+    """Nothing to localise with at start: every map offered was refused, or none was."""
+
+
+class Output:
+    """Something the daemon feeds every bin, status and map change (the pose track, ROS).
+
+    Subclasses override what they need. Each call runs on the loop thread and must be
+    quick; an exception is logged and counted, never stops localisation.
+    """
+
+    name = "output"
+
+    def on_map(self, loaded: LoadedMap) -> None:
+        """A map was swapped in (also the first one)."""
+
+    def on_estimate(self, est: Estimate, loaded: LoadedMap) -> None:
+        """One bin's estimate has been published."""
+
+    def on_status(self, status: dict[str, Any]) -> None:
+        """A status body has been published."""
+
+    def on_config(self, cfg: Config) -> None:
+        """The configuration was reloaded (SIGHUP)."""
+
+    def on_bus(self, bus) -> None:
+        """The bus is open: declare publishers on it."""
+
+    def status(self) -> dict[str, Any] | None:
+        """A field for the status message, under the output's ``name`` (None: none)."""
+        return None
+
+    def close(self) -> None:
+        """The daemon stops."""
+
+
+# --- map candidates ---------------------------------------------------------------------------
+
+@dataclass
+class MapCandidate:
+    origin: str  # what the map event's origin says: a file path, "remote", "demo"
+    data: bytes | None = None
+    path: Path | None = None
+    reply: "queue.Queue | None" = None  # where map/load waits for the outcome
+
+
+@dataclass
+class Outcome:
+    """What the loader made of a candidate: a map ready to swap in, or why not."""
+
+    candidate: MapCandidate
+    loaded: LoadedMap | None = None
+    reason: str | None = None
+
+
+def read_map_file(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a map file: a regular file (symlinks followed) of at most ``max_bytes``.
+
+    Opened non-blocking, so a FIFO named ``*.lensmap`` is refused at once instead of
+    stalling; the type is checked on the open descriptor, and at most ``max_bytes + 1``
+    bytes are ever read, so ``/dev/zero`` behind a symlink costs nothing.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as e:
+        raise MapError(f"{path}: cannot open: {e.strerror or e}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise MapError(f"{path}: not a regular file")
+        if st.st_size > max_bytes:
+            raise MapError(f"{path}: {st.st_size} bytes is over the limit of {max_bytes} (map.max_bytes)")
+        chunks, got = [], 0
+        while got <= max_bytes:
+            b = os.read(fd, min(1 << 20, max_bytes + 1 - got))
+            if not b:
+                break
+            chunks.append(b)
+            got += len(b)
+        if got > max_bytes:
+            raise MapError(f"{path}: grew past the limit of {max_bytes} bytes while being read")
+        return b"".join(chunks)
+    except OSError as e:
+        raise MapError(f"{path}: cannot read: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+
+
+class MapWatcher:
+    """Polls the map directory for new or changed ``*.lensmap`` entries (no inotify needed).
+
+    An entry is offered once per (size, mtime); files are written by rename, so a file seen
+    under its final name is complete. Hidden files (``.name.tmp``) are ignored. Entries
+    that are not regular files are offered too, so that they are rejected with a reason.
+    """
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+        self._seen: dict[Path, tuple[int, int]] = {}
+
+    def prime(self) -> list[Path]:
+        """Note everything present now; return it newest first."""
+        found = self._scan()
+        self._seen.update(found)
+        return sorted(found, key=lambda p: found[p][1], reverse=True)
+
+    def _scan(self) -> dict[Path, tuple[int, int]]:
+        out = {}
+        try:
+            entries = list(self.directory.iterdir())
+        except OSError:
+            return out
+        for p in entries:
+            if p.suffix != ".lensmap" or p.name.startswith("."):
+                continue
+            try:
+                st = p.stat()
+            except OSError:
+                try:
+                    st = p.lstat()  # a dangling symlink: offer it, to say so
+                except OSError:
+                    continue
+            out[p] = (st.st_size, st.st_mtime_ns)
+        return out
+
+    def changed(self) -> list[Path]:
+        found = self._scan()
+        new = [p for p, sig in found.items() if self._seen.get(p) != sig]
+        self._seen = found
+        return sorted(new, key=lambda p: found[p][1])
+
+
+class MapLoader:
+    """Reads and validates map candidates on its own thread; the loop only swaps.
+
+    Candidates come from the watched directory (every new file, none dropped: the
+    loader waits for the loop rather than discarding), from ``map/load`` (at most
+    :data:`MAX_PENDING_REMOTE` waiting) and from SIGHUP (the directory re-read).
+    """
+
+    def __init__(self, daemon: "Daemon", watcher: MapWatcher):
+        self._daemon = daemon
+        self.watcher = watcher
+        self.inbox: queue.Queue[MapCandidate | tuple[str, Path]] = queue.Queue()
+        self.ready: queue.Queue[Outcome] = queue.Queue(maxsize=2)
+        self._remote = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="lensd-map-loader", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def offer_remote(self, data: bytes, reply: queue.Queue) -> bool:
+        """Queue a remote map; False if too many are waiting already."""
+        with self._lock:
+            if self._remote >= MAX_PENDING_REMOTE:
+                return False
+            self._remote += 1
+        self.inbox.put(MapCandidate("remote", data=data, reply=reply))
+        return True
+
+    def offer_install(self, tmp: Path, final: Path, load: bool, reply: queue.Queue) -> None:
+        """A taught map written at ``tmp``: rename it to ``final`` and (``load``) load it, on
+        the loader thread, so that the watcher does not offer the same file a second time.
+        ``reply`` gets the map event body, or ``{"event": "written"}`` without ``load``."""
+        self.inbox.put(("install", tmp, final, load, reply))
+
+    def _install(self, tmp: Path, final: Path, load: bool, reply: queue.Queue) -> None:
+        try:
+            os.replace(tmp, final)
+            st = final.stat()
+        except OSError as e:
+            reply.put({"event": "rejected", "reason": f"cannot install {final}: {e.strerror or e}"})
+            return
+        self.watcher._seen[final] = (st.st_size, st.st_mtime_ns)
+        if load:
+            self._handle(MapCandidate(str(final), path=final, reply=reply))
+        else:
+            reply.put({"event": "written", "reason": None})
+
+    def rescan(self, directory: Path) -> None:
+        """SIGHUP: watch ``directory`` (perhaps new) and offer its newest map again."""
+        self.inbox.put(("rescan", directory))
+
+    def prepare(self, cand: MapCandidate) -> Outcome:
+        """Read and validate one candidate (also used at start, before the thread runs)."""
+        cfg = self._daemon.cfg
+        try:
+            data = cand.data if cand.data is not None else read_map_file(cand.path, cfg.map.max_bytes)
+            loaded = prepare_map(data, cand.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
+        except LensdError as e:
+            return Outcome(cand, reason=describe(e))
+        except Exception as e:  # noqa: BLE001 - a bug in validation must not kill the loader
+            log.exception("map validation failed unexpectedly", origin=cand.origin)
+            return Outcome(cand, reason=f"internal error while validating: {type(e).__name__}: {describe(e, 200)}")
+        return Outcome(cand, loaded=loaded)
+
+    def _run(self) -> None:
+        t_poll = 0.0
+        while not self._stop.is_set():
+            poll_s = self._daemon.cfg.map.poll_s
+            try:
+                item = self.inbox.get(timeout=max(0.01, min(0.2, t_poll + poll_s - time.monotonic())))
+            except queue.Empty:
+                item = None
+            if isinstance(item, tuple) and item[0] == "install":  # a taught map (teacher.py)
+                self._install(*item[1:])
+            elif isinstance(item, tuple):  # ("rescan", directory)
+                self.watcher = MapWatcher(item[1])
+                for p in self.watcher.prime()[:1]:
+                    self._handle(MapCandidate(str(p), path=p))
+            elif item is not None:
+                if item.origin == "remote":
+                    with self._lock:
+                        self._remote -= 1
+                self._handle(item)
+            if time.monotonic() - t_poll >= poll_s:
+                t_poll = time.monotonic()
+                for p in self.watcher.changed():
+                    if self._stop.is_set():
+                        return
+                    self._handle(MapCandidate(str(p), path=p))
+
+    def _handle(self, cand: MapCandidate) -> None:
+        out = self.prepare(cand)
+        while not self._stop.is_set():  # wait for the loop: nothing is dropped
+            try:
+                self.ready.put(out, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+
+
+# --- the daemon ---------------------------------------------------------------------------------
+
+#: settings read once at start: the session, the device, logging, and what the daemon
+#: declares on the bus or builds as an output (a SIGHUP that changes them says so)
+RESTART_SETTINGS = ("zenoh", "device", "log", "ros", "track.enabled", "map.allow_remote_load", "map.allow_teach")
+
+
+def needs_restart(old: Config, new: Config) -> list[str]:
+    """The settings that differ between ``old`` and ``new`` and take effect only on a restart."""
+    def get(cfg: Config, dotted: str) -> Any:
+        v: Any = cfg
+        for part in dotted.split("."):
+            v = getattr(v, part, None)
+        return v
+
+    return [k for k in RESTART_SETTINGS if get(old, k) != get(new, k)]
+
+class Daemon:
+    def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None,
+                 device_factory: Callable[[Config], Device] = open_device,
+                 outputs: list[Output] | None = None):
+        self.cfg = cfg
+        self.config_path = config_path
+        self.overrides = overrides or {}
+        self.device_factory = device_factory
+        self.outputs: list[Output] = list(outputs or [])
+        if cfg.track.enabled and not any(o.name == "track" for o in self.outputs):
+            from lensd.daemon.pose import PoseOutput
+
+            self.outputs.append(PoseOutput(cfg))
+        if cfg.ros.enabled and not any(o.name == "ros" for o in self.outputs):  # after the track: it reads its pose
+            from lensd.daemon.rosout import RosOutput
+
+            self.outputs.append(RosOutput.for_daemon(cfg, self.outputs))
+        self.stop_requested = threading.Event()
+        self.reload_requested = threading.Event()
+        self.state = "starting"
+        self.counters = dict(bins=0, estimates=0, no_estimates=0, maps_loaded=0, maps_rejected=0, errors=0)
+        self.last_error: str | None = None
+        self.t_start = time.monotonic()
+        self.localiser = Localiser(cfg.matcher)
+        self.device: Device | None = None
+        self.device_state = "none"  # "ok" | "lost" once a device was opened
+        self.bus = None
+        self.loader = MapLoader(self, MapWatcher(Path(cfg.map.dir)))
+        self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
+        self.bin_index = 0
+        self._rollback: LoadedMap | None = None  # the map before the last swap, until a bin succeeds
+        self._status_dirty = True
+        self._t_status = 0.0
+        self._inputs_mark = 0  # device input events counted up to the last closed bin
+        self._rate_snap = (self.t_start, 0, 0, 0)  # (time, bins, inputs, spikes) at the last status
+        self.teacher = None  # map/teach (lensd/teacher.py), with map.allow_teach
+        if cfg.map.allow_teach:
+            from lensd.daemon.teacher import Teacher
+
+            self.teacher = Teacher(self)
+            self.outputs.append(self.teacher)
+
+    @property
+    def loaded(self) -> LoadedMap | None:
+        return self.localiser.loaded
+
+    # -- errors and publishing ---------------------------------------------------------
+
+    def _error(self, message: str, **kw: Any) -> None:
+        self.counters["errors"] += 1
+        self.last_error = message
+        log.error(message, **kw)
+
+    def _safe_put(self, pub, body) -> None:
+        if pub is None:
+            return
+        try:
+            pub.put(body)
+        except Exception as e:  # noqa: BLE001 - telemetry must never stop localisation
+            self._error(f"publish {pub.name}: {describe(e, 200)}", key=pub.name)
+
+    def _each_output(self, method: str, *args: Any) -> None:
+        for out in self.outputs:
+            try:
+                getattr(out, method)(*args)
+            except Exception as e:  # noqa: BLE001 - an output must never stop localisation
+                self._error(f"output {out.name}: {type(e).__name__}: {describe(e, 200)}", output=out.name)
+
+    def _publish_map_event(self, event: str, origin: str, map_id: str | None, reason: str | None,
+                           swap_ms: float | None, summary: dict | None = None, **extra: Any) -> dict:
+        body = protocol.map_event_body(event=event, origin=origin, map_id=map_id, reason=reason, swap_ms=swap_ms,
+                                       **({"map": summary} if summary else {}), **extra)
+        self._safe_put(getattr(self, "pub_map_event", None), body)
+        return body
+
+    def _rates(self) -> dict:
+        """Per-second rates over the time since the last status message."""
+        st = self.device.stats() if self.device else {}
+        now = time.monotonic()
+        snap = (now, self.counters["bins"], st.get("input_events", 0), st.get("output_spikes", 0))
+        prev = self._rate_snap
+        dt = max(now - prev[0], 1e-6)
+        self._rate_snap = snap
+        return {
+            "bins_per_s": (snap[1] - prev[1]) / dt,
+            "input_events_per_s": (snap[2] - prev[2]) / dt,
+            "output_spikes_per_s": (snap[3] - prev[3]) / dt,
+        }
+
+    def device_info(self) -> dict:
+        if self.device is None:
+            return {"backend": "none", "name": "", "detail": "opening" if self.state == "starting" else "", "state": "none"}
+        info = dict(self.device.info())
+        info["state"] = self.device_state
+        return info
+
+    def status_body(self, rates: dict | None = None) -> dict:
+        lm = self.loaded
+        return protocol.status_body(
+            state=self.state,
+            device=self.device_info(),
+            map=None if lm is None else dict(lm.summary, loaded_stamp=lm.loaded_stamp),
+            rates=rates if rates is not None else self._rates(),
+            counters=dict(self.counters),
+            last_error=self.last_error,
+            uptime_s=time.monotonic() - self.t_start,
+            version=__version__,
+            cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
+            bus=self.bus.stats.as_dict() if self.bus is not None else {},
+            **self._output_status(),
+        )
+
+    def _output_status(self) -> dict[str, Any]:
+        out = {}
+        for o in self.outputs:
+            try:
+                st = o.status()
+            except Exception:  # noqa: BLE001 - status must go out whatever an output does
+                st = None
+            if st is not None:
+                out[o.name] = st
+        return out
+
+    def _publish_status(self) -> None:
+        body = self.status_body()
+        self._safe_put(getattr(self, "pub_status", None), body)
+        self._status_dirty = False
+        self._t_status = time.monotonic()
+        self._each_output("on_status", body)
+
+    def _set_state(self, state: str) -> None:
+        self.state = state
+        self._status_dirty = True
+        if self.bus is not None:
+            self._publish_status()
+
+    def _refuse_a_taken_robot_id(self, b) -> None:
+        """A second daemon under one robot id would interleave its messages with the first's
+        on the same keys: ask the bus (liveliness) before declaring anything, and refuse."""
+        from lensd.bus.session import BusError
+
+        key = b.key(protocol.KEY_ALIVE)
+        try:
+            taken = b.alive_tokens(key, timeout=1.0)
+        except BusError as e:
+            log.warning("could not check whether the robot id is taken", robot_id=self.cfg.robot_id, error=describe(e))
+            return
+        if taken:
+            b.close()
+            self.bus = None
+            raise ConfigError(f"robot id {self.cfg.robot_id!r} is already on the bus ({key} is alive): another lensd "
+                              "runs under it; give this one its own (--robot-id, or robot_id in the configuration)",
+                              key="robot_id", value=self.cfg.robot_id)
+
+    def _open_bus(self) -> None:
+        from lensd.bus.session import Bus, QueryError
+
+        # the largest thing the daemon accepts from the network is a map (when remote loads
+        # are on); anything larger is dropped by zenoh's transport before it is buffered
+        biggest = self.cfg.map.max_bytes if self.cfg.map.allow_remote_load else 0
+        self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id, max_message_bytes=max(biggest, 1 << 20) + (1 << 16))
+        b = self.bus
+        self._refuse_a_taken_robot_id(b)
+        # express: a place message goes out at once, not batched with what follows
+        self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
+        self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
+        self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
+        self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
+        self._each_output("on_bus", b)  # outputs declare their own publishers (the pose track)
+
+        def on_status(params, payload):
+            # built fresh, but without touching the rate snapshot the published status keeps
+            last = self.pub_status.last
+            rates = last["rates"] if last else {"bins_per_s": 0.0, "input_events_per_s": 0.0, "output_spikes_per_s": 0.0}
+            return b.encode(protocol.SCHEMA_STATUS, self.status_body(rates=rates), seq=max(self.pub_status.next_seq - 1, 0))
+
+        def on_map(params, payload):
+            lm = self.loaded  # one read: this map or the next, never a mix
+            if lm is None:
+                raise QueryError("no map loaded")
+            if protocol.wants_map_bytes(params):
+                return lm.data, protocol.OCTET_STREAM
+            return b.encode(protocol.SCHEMA_MAPINFO, lm.info)
+
+        def on_map_load(params, payload):
+            if not payload:
+                raise QueryError("map/load needs the .lensmap bytes as the query payload")
+            reply: queue.Queue = queue.Queue(maxsize=1)
+            if not self.loader.offer_remote(bytes(payload), reply):
+                raise QueryError("busy: map loads are already pending", error="busy")
+            try:
+                body = reply.get(timeout=REMOTE_LOAD_TIMEOUT_S)
+            except queue.Empty:
+                raise QueryError(f"the daemon did not try the map within {REMOTE_LOAD_TIMEOUT_S:g} s") from None
+            return b.encode(protocol.SCHEMA_MAP, body)
+
+        b.queryable(protocol.KEY_STATUS, on_status)
+        b.queryable(protocol.KEY_MAP, on_map)
+        if self.cfg.map.allow_remote_load:
+            b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
+        if self.teacher is not None:  # positions CSV as the payload of a stop
+            b.queryable(protocol.KEY_MAP_TEACH, self.teacher.on_query, max_payload=self.cfg.map.max_bytes)
+        self.token = b.liveliness_token()
+
+    # -- maps ------------------------------------------------------------------------------
+
+    def _reject(self, cand: MapCandidate, reason: str) -> None:
+        self.counters["maps_rejected"] += 1
+        self.last_error = f"map rejected ({cand.origin}): {reason}"
+        log.warning("map rejected", origin=cand.origin, reason=reason)
+        body = self._publish_map_event("rejected", cand.origin, None, reason, None)
+        if cand.reply is not None:
+            cand.reply.put(body)
+        self._status_dirty = True
+
+    def _apply(self, out: Outcome) -> bool:
+        """Swap in a prepared map (on the loop thread, between two bins) or report why not."""
+        cand = out.candidate
+        if out.loaded is None:
+            self._reject(cand, out.reason or "unusable")
+            return False
+        lm = out.loaded
+        t0 = time.perf_counter()
+        try:
+            self.device.load_map(lm.map)  # DeviceMapError if it cannot run it (size, fit)
+        except DeviceError as e:
+            previous = self.loaded
+            if previous is not None:  # a device that refused part-way gets the old map back
+                try:
+                    self.device.load_map(previous.map)
+                except DeviceError:
+                    pass
+            self._reject(cand, describe(e))
+            return False
+        previous = self.localiser.swap(lm)
+        self._rollback = previous
+        ms = (time.perf_counter() - t0) * 1000
+        self.counters["maps_loaded"] += 1
+        log.info("map loaded", map_id=lm.map_id, origin=cand.origin, shape=list(lm.map.shape), swap_ms=round(ms, 2))
+        body = self._publish_map_event("loaded", cand.origin, lm.map_id, None, ms, lm.summary)
+        if cand.reply is not None:
+            cand.reply.put(body)
+        self._status_dirty = True
+        self._each_output("on_map", lm)
+        return True
+
+    def _roll_back(self, err: BaseException) -> bool:
+        """The first bin after a swap failed: put the previous map back. True if done."""
+        bad, prev = self.loaded, self._rollback
+        self._rollback = None
+        if prev is None or bad is None:
+            return False
+        reason = f"failed in use, rolled back to {prev.map_id}: {type(err).__name__}: {describe(err, 200)}"
+        try:
+            self.device.load_map(prev.map)
+        except DeviceError as e:
+            self._error(f"rollback to {prev.map_id} failed: {describe(e, 200)}")
+            return False
+        self.localiser.swap(prev)
+        self.counters["maps_rejected"] += 1
+        self.last_error = f"map {bad.map_id} ({bad.origin}) {reason}"
+        log.error("map failed in use; rolled back", map_id=bad.map_id, previous=prev.map_id, error=describe(err))
+        self._publish_map_event("rejected", bad.origin, bad.map_id, reason, None)
+        self._each_output("on_map", prev)
+        return True
+
+    def _initial_map(self) -> None:
+        cands = []
+        if self.cfg.map.file:
+            cands.append(MapCandidate(self.cfg.map.file, path=Path(self.cfg.map.file)))
+        cands += [MapCandidate(str(p), path=p) for p in self.loader.watcher.prime()]
+        for c in cands:
+            if self._apply(self.loader.prepare(c)):
+                return
+        # The demo map only stands in when no map was asked for at all: a robot given a
+        # map that turns out bad must not quietly localise on a synthetic route instead.
+        if cands:
+            raise NoMapError(f"no usable map: {len(cands)} tried ({self.last_error})")
+        if self.cfg.map.demo_if_empty and self.device.backend == "sim":
+            from lensd.io import demo
+
+            mp, _ = demo.demo_assets(seed=self.cfg.device.sim.seed)
+            if self._apply(self.loader.prepare(MapCandidate("demo", path=mp))):
+                return
+        raise NoMapError(f"no usable map: none given, none in {self.cfg.map.dir}"
+                         + ("" if self.cfg.map.demo_if_empty else ", and map.demo_if_empty is off"))
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def _close_bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
+        closed = time.monotonic()  # the moment the bin is known complete
+        n_in = self.device.stats().get("input_events", 0)
+        bin_inputs = max(n_in - self._inputs_mark, 0)  # up to the watermark: ~ this bin
+        self._inputs_mark = n_in
+        lm = self.loaded
+        est = self.localiser.close_bin(spikes, t0, bin_us, bin_index=self.bin_index, input_events=bin_inputs)
+        self.counters["bins"] += 1
+        self.counters["no_estimates" if est.status == "no_estimate" else "estimates"] += 1
+        self._rollback = None  # the map works: no way back needed
+        self._safe_put(self.pub_place, est.body(closed_mono=closed, latency_ms=(time.monotonic() - closed) * 1000.0))
+        self._each_output("on_estimate", est, lm)
+
+    def _bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
+        """Close one bin; a failure is counted, and right after a swap it rolls the map back."""
+        try:
+            self._close_bin(spikes, t0, bin_us)
+        except Exception as e:  # noqa: BLE001 - one bad bin must not stop the daemon
+            self._error(f"bin {self.bin_index}: {type(e).__name__}: {describe(e, 300)}", bin=self.bin_index)
+            self._roll_back(e)
+        self.bin_index += 1
+
+    def _reload(self) -> None:
+        sdnotify.reloading("reloading configuration and maps")
+        self._set_state("reloading")
+        try:
+            cfg = load_config(self.config_path, self.overrides)
+            restart = needs_restart(self.cfg, cfg)
+            self.cfg = cfg  # matcher, map, power settings now; bus, device, log on restart
+            self.localiser.cfg = cfg.matcher
+            if self.loaded is not None:  # the matcher settings may have changed
+                self.localiser.swap(with_matcher_settings(self.loaded, cfg.matcher))
+            log.info("configuration reloaded", path=self.config_path, needs_restart=restart or None)
+            self._each_output("on_config", cfg)
+        except ConfigError as e:
+            self.last_error = f"reload refused: {describe(e)}"
+            log.error("configuration reload refused; keeping the old one", error=describe(e))
+        self.loader.rescan(Path(self.cfg.map.dir))
+        self._set_state("running")
+        sdnotify.ready("running")
+
+    def _recover_device(self, err: Exception) -> bool:
+        """The device vanished: say so, keep the bus serving, reopen it when it is back.
+
+        Status and queries keep answering (device state ``lost``, ``last_error`` set); no
+        place is invented meanwhile. Returns False if a stop was asked for before the
+        device came back.
+        """
+        self.device_state = "lost"
+        self._error(f"device lost: {describe(err)}")
+        try:
+            self.device.close()
+        except Exception:  # noqa: BLE001
+            pass
+        self._publish_status()
+        wd = sdnotify.watchdog_interval_s()
+        while not self.stop_requested.is_set():
+            self.stop_requested.wait(1.0)
+            if wd:
+                sdnotify.watchdog()  # we are alive and handling it: not a hang
+            try:
+                dev = self.device_factory(self.cfg)
+                dev.load_map(self.loaded.map)
+            except LensdError as e:
+                self.last_error = f"device lost: {describe(err, 200)}; reopening: {describe(e, 200)}"
+                if time.monotonic() - self._t_status >= self.cfg.zenoh.status_period_s:
+                    self._publish_status()
+                continue
+            self.device = dev
+            self.device_state = "ok"
+            self._inputs_mark = 0
+            self.localiser.reset()
+            log.info("device back", device=dev.info())
+            self.last_error = f"device was lost ({describe(err, 200)}); reopened"
+            self._publish_status()
+            return True
+        return False
+
+    def run(self) -> int:
+        cfg = self.cfg
+        z = cfg.zenoh
+        self._open_bus()  # on the bus, state "starting", before anything slow
+        log.info("lensd starting", robot_id=cfg.robot_id, mode=z.mode, listen=list(z.listen) or None,
+                 connect=list(z.connect) or None, key_prefix=z.key_prefix, version=__version__)
+        self._publish_status()
+        try:
+            self.device = self.device_factory(cfg)
+            self.device_state = "ok"
+            log.info("device open", **self.device.info())
+            self._initial_map()
+            self.loader.start()
+            self._loop()
+            self._set_state("stopping")
+            log.info("stopped", **self.counters)
+            return 0
+        finally:
+            self.close()
+
+    def _loop(self) -> None:
+        cfg = self.cfg
+        bin_us = int(round(cfg.matcher.bin_s * 1e6))
+        bin_start = 0
+        buf: list[np.ndarray] = []
+        self._set_state("running")
+        sdnotify.ready("localising")
+        wd = sdnotify.watchdog_interval_s()
+        t_wd = t_power = time.monotonic()
+        stopping_at: int | None = None
+        while True:
+            c0 = time.thread_time()  # this thread only: the device runs in it
+            try:
+                spikes, wm = self.device.read(0.05)
+            except DeviceError as e:
+                if not self._recover_device(e):
+                    return  # asked to stop while the device was gone
+                bin_start, buf = 0, []  # a reopened device starts its clock again
+                continue
+            self.cpu_device_s += time.thread_time() - c0
+            if len(spikes):
+                buf.append(spikes)
+            while wm >= bin_start + bin_us:  # close every bin the watermark has passed
+                allsp = np.concatenate(buf) if buf else spikes[:0]
+                end = bin_start + bin_us
+                self._bin(allsp[allsp["t"] < end], bin_start, bin_us)
+                rest = allsp[allsp["t"] >= end]
+                buf = [rest] if len(rest) else []
+                bin_start = end
+                if stopping_at is not None:
+                    return
+                try:
+                    out = self.loader.ready.get_nowait()  # swap between two bins
+                except queue.Empty:
+                    pass
+                else:
+                    if self._apply(out):
+                        buf = []  # spikes of the old network past the bin: not the new map's
+            if stopping_at is not None and bin_start > stopping_at:
+                return
+            if self.stop_requested.is_set() and stopping_at is None:
+                self._set_state("stopping")
+                sdnotify.stopping("finishing the current bin")
+                stopping_at = bin_start
+                if self.device.finished:
+                    return
+            now = time.monotonic()
+            if self.reload_requested.is_set():
+                self.reload_requested.clear()
+                self._reload()
+            if now - t_power >= self.cfg.power.period_s:
+                t_power = now
+                try:
+                    pw = self.device.power()
+                except DeviceError as e:
+                    self._error(f"power reading failed: {describe(e, 200)}")
+                    pw = None
+                if pw is not None:
+                    self._safe_put(self.pub_power, protocol.power_body(
+                        tracks=pw.tracks, source=pw.source, period_s=self.cfg.power.period_s))
+            if self._status_dirty or now - self._t_status >= self.cfg.zenoh.status_period_s:
+                self._publish_status()
+            if wd and now - t_wd >= wd:
+                t_wd = now
+                sdnotify.watchdog()
+            if self.device.finished and self.loader.ready.empty() and stopping_at is None:
+                if wm < bin_start + bin_us:
+                    # a finished recording: close the last partial bin and stop
+                    log.info("the event source has ended (no --loop): stopping", bins=self.counters["bins"])
+                    self.stop_requested.set()
+                    stopping_at = bin_start - 1
+
+    def close(self) -> None:
+        self.loader.stop()
+        for out in self.outputs:
+            try:
+                out.close()
+            except Exception:  # noqa: BLE001
+                pass
+        if self.bus is not None:
+            try:
+                self.bus.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.bus = None
+        if self.device is not None:
+            try:
+                self.device.close()
+            except Exception:  # noqa: BLE001
+                pass

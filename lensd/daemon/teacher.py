@@ -1,0 +1,468 @@
+"""The daemon's teach component: ``map/teach`` records a drive and builds its map meanwhile.
+
+One small adapter around :mod:`lensd.teach.build` (the numerical core) and
+:class:`lensd.io.recording.EventRecorder`, plugged into the daemon as an
+:class:`~lensd.daemon.service.Output` (its per-bin hook runs on the loop thread, which owns the
+device) plus one queryable:
+
+- ``start``: from the next bin on, the device hands its sensor events to a recorder
+  (``Device.set_event_tap``; on a Speck the raw sensor monitor, so the chip keeps
+  localising) that appends them to an ``.npy`` in ``map.teach_dir`` — nothing is held in
+  memory. ``extend=1`` makes the drive extend the serving map instead of a new one.
+- ``stop``: the tap is removed at the next bin, and a background thread (lowered priority)
+  builds the map (or the extension), validates it for use, fit-checks it, writes it into
+  ``map.dir`` and has the map loader load it (``load=0``: written, not loaded). The loop
+  keeps closing every bin meanwhile. An optional positions CSV travels as the payload, its
+  times on the device clock or the wall clock (``positions_clock`` device|wall|auto): the
+  recording's first bin anchors one to the other, and is kept in its sidecar
+  ``FILE.npy.json`` as ``lensd record`` does (:mod:`lensd.io.recording`). Without a payload,
+  the positions recorded from ROS 2 (``start positions_topic=/odom``, with the daemon's
+  ``[ros]`` settings, :mod:`lensd.ros.positions`) beside the recording are used.
+- ``status``: where the teach is. ``cancel``: drop the recording, build nothing.
+
+Progress and the outcome are ``lensd.map/1`` events on ``map/event`` (``teach_started``,
+``teach_progress``, ``teach_built``, ``teach_failed``, with a ``teach`` field); the new map's
+own ``loaded``/``rejected`` follows as for any map. A teach that fails says why and leaves
+the serving map alone.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import re
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import structlog
+
+from lensd.bus import protocol
+from lensd.errors import LensdError, describe
+
+log = structlog.get_logger("lensd.teach")
+
+#: how long a start/stop/cancel query waits for the loop to take it (it does at each bin)
+REQUEST_TIMEOUT_S = 5.0
+#: how long the builder waits for the map loader to try the new map
+INSTALL_TIMEOUT_S = 30.0
+#: at most one progress event per this many seconds
+PROGRESS_PERIOD_S = 1.0
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def _flag(params: dict[str, str], key: str, default: bool) -> bool:
+    v = params.get(key)
+    if v is None:
+        return default
+    if v.lower() in ("1", "true", "yes", "on", ""):
+        return True
+    if v.lower() in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"{key} must be 1 or 0, got {v!r}")
+
+
+def _positive(params: dict[str, str], key: str) -> float | None:
+    v = params.get(key)
+    if v is None:
+        return None
+    try:
+        x = float(v)
+    except ValueError:
+        raise ValueError(f"{key} must be a number, got {v!r}") from None
+    if not (x > 0 and np.isfinite(x)):
+        raise ValueError(f"{key} must be > 0, got {v!r}")
+    return x
+
+
+class Teacher:
+    """See the module docstring. Thread use: ``on_query`` on zenoh's threads (hands
+    requests to the loop and waits), ``on_estimate`` on the loop thread (owns the device
+    and the recorder), the builder on its own thread (publishes progress, talks to the
+    map loader through its queue)."""
+
+    name = "teach"
+
+    def __init__(self, daemon) -> None:
+        self.d = daemon
+        self._requests: queue.Queue = queue.Queue(maxsize=4)
+        self.state = "idle"
+        self.extend = False
+        self.events = 0
+        self.seconds = 0.0
+        self.detail: dict[str, Any] = {}  # places, map_id, file, loaded, reason, stage...
+        self._recorder = None
+        self._device = None
+        self._t_start_us: int | None = None
+        self._clock = None  # rospositions.LiveClock of the recording: its first pair anchors the sidecar
+        self._params: dict[str, str] = {}
+        self._tap_error: str | None = None
+        self._builder: threading.Thread | None = None
+        self._t_progress = 0.0
+        self._positions = None  # a rospositions.PositionsRecorder while recording with positions_topic
+        self._pos_summary: dict[str, Any] | None = None
+
+    # -- what it says ------------------------------------------------------------------
+
+    def _set(self, **kw: Any) -> None:
+        """Update the details by one assignment (other threads read them): None removes."""
+        d = {**self.detail, **kw}
+        self.detail = {k: v for k, v in d.items() if v is not None}
+
+    def body(self) -> dict[str, Any]:
+        return protocol.teach_body(state=self.state, extend=self.extend, seconds=self.seconds, events=self.events,
+                                   **self.detail)
+
+    def _event(self, event: str, reason: str | None = None, map_id: str | None = None) -> None:
+        self.d._publish_map_event(event, "teach", map_id, reason, None, teach=self.body())
+
+    # -- zenoh side ------------------------------------------------------------------------
+
+    def on_query(self, params: dict[str, str], payload: bytes | None):
+        from lensd.bus.session import QueryError
+
+        action = params.get("action", "status")
+        if action == "status":
+            return self.d.bus.encode(protocol.SCHEMA_TEACH, self.body())
+        if action not in ("start", "stop", "cancel"):
+            raise QueryError(f"unknown teach action {action!r} (start, stop, status, cancel)", error="bad_request")
+        reply: queue.Queue = queue.Queue(maxsize=1)
+        try:
+            self._requests.put_nowait((action, dict(params), bytes(payload) if payload else None, reply))
+        except queue.Full:
+            raise QueryError("busy: teach requests are already pending", error="busy") from None
+        try:
+            res = reply.get(timeout=REQUEST_TIMEOUT_S)
+        except queue.Empty:
+            raise QueryError(f"the daemon did not take the request within {REQUEST_TIMEOUT_S:g} s") from None
+        if isinstance(res, str):
+            raise QueryError(res)
+        return self.d.bus.encode(protocol.SCHEMA_TEACH, res)
+
+    # -- loop side -------------------------------------------------------------------------
+
+    def on_map(self, loaded) -> None:
+        pass
+
+    def on_status(self, status) -> None:
+        pass
+
+    def on_config(self, cfg) -> None:
+        pass
+
+    def on_estimate(self, est, loaded) -> None:
+        """Each closed bin: take pending requests, keep the recording's figures."""
+        if self.state == "recording":
+            from lensd.ros.positions import observe_device
+
+            observe_device(self._clock, self.d.device, mark=est.bin_end_us)  # the wall/device pair, every bin
+            if self._t_start_us is None:
+                self._t_start_us = est.bin_start_us
+                self._write_sidecar()  # anchored at once: a recording a crash leaves is anchored too
+            self.seconds = max(0.0, (est.bin_end_us - self._t_start_us) / 1e6)
+            if self._positions is not None:
+                self._set(positions=self._positions.counters["written"])
+            if self._tap_error is not None:
+                self._abort(f"recording failed: {self._tap_error}")
+            elif self.d.device is not self._device:
+                self._abort("the device was lost and reopened during the recording; teach again")
+            elif self.seconds >= self.d.cfg.map.teach_max_s:
+                log.warning("teach recording reached map.teach_max_s; building", seconds=self.seconds)
+                self._stop_and_build({}, None)
+        while True:
+            try:
+                action, params, payload, reply = self._requests.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                res = getattr(self, f"_do_{action}")(params, payload)
+            except (ValueError, LensdError) as e:
+                res = describe(e)
+            except Exception as e:
+                log.exception("teach request failed", action=action)
+                res = f"internal error: {type(e).__name__}: {describe(e, 200)}"
+            try:
+                reply.put_nowait(res)
+            except queue.Full:
+                pass
+
+    def _write_sidecar(self) -> None:
+        from lensd.io.recording import write_sidecar
+
+        a = self._clock.anchor()
+        try:
+            write_sidecar(self._recorder.path, events=self._recorder.count, wall_time_s=None if a is None else a.wall_s,
+                          device_t_us=None if a is None else a.device_us, rate=1.0 if a is None else a.rate,
+                          device=self._device.info())
+        except OSError as e:
+            log.warning("cannot write the recording's sidecar", file=str(self._recorder.path), error=describe(e, 200))
+
+    def _tap(self, ev: np.ndarray) -> None:
+        """The device's event tap (loop thread): append, never raise into the device."""
+        if self._recorder is None or self._tap_error is not None:
+            return
+        try:
+            self._recorder.append(ev)
+            self.events = self._recorder.count
+        except Exception as e:
+            self._tap_error = describe(e, 200)
+
+    def _do_start(self, params: dict[str, str], payload) -> dict:
+        if self.state in ("recording", "building"):
+            raise ValueError(f"a teach is already {self.state}; stop (or cancel) it first")
+        extend = _flag(params, "extend", False)
+        if extend and self.d.loaded is None:
+            raise ValueError("extend needs a serving map")
+        _positive(params, "place_every"), _positive(params, "place_every_m"), _flag(params, "load", True)
+        if "place_every" in params and "place_every_m" in params:
+            raise ValueError("give place_every (seconds) or place_every_m (metres), not both")
+        name = params.get("name")
+        if name is not None and (not _NAME_RE.match(name) or name.startswith(".")):
+            raise ValueError("name: 1-64 characters from A-Z a-z 0-9 _ . - (not starting with '.')")
+        from lensd.io.recording import EventRecorder
+
+        tdir = Path(self.d.cfg.map.teach_dir)
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        try:
+            tdir.mkdir(parents=True, exist_ok=True)
+            rec = EventRecorder(tdir / f"teach-{stamp}.npy")
+        except (OSError, LensdError) as e:
+            raise ValueError(f"cannot record into map.teach_dir {tdir}: {describe(e, 200)}") from None
+        try:
+            self.d.device.set_event_tap(self._tap)
+        except LensdError as e:
+            rec.close()
+            os.unlink(rec.path)
+            raise ValueError(f"cannot record from this device: {describe(e, 200)}") from None
+        from lensd.ros.positions import LiveClock
+
+        clock = LiveClock(self.d.device.clock_rate)
+        try:
+            self._positions = self._open_positions(params, rec.path, clock)
+        except (ValueError, LensdError) as e:
+            self.d.device.set_event_tap(None)
+            rec.close()
+            os.unlink(rec.path)
+            raise ValueError(f"positions_topic: {describe(e, 300)}") from None
+        self._pos_summary = None
+        self._recorder, self._device = rec, self.d.device
+        self._params, self._tap_error, self._t_start_us, self._clock = params, None, None, clock
+        self.state, self.extend, self.events, self.seconds = "recording", extend, 0, 0.0
+        self.detail = {"file": str(rec.path)}
+        if self._positions is not None:
+            self.detail["positions"] = 0
+        log.info("teach started", extend=extend, recording=str(rec.path))
+        self._event("teach_started")
+        return self.body()
+
+    def _open_positions(self, params: dict[str, str], path: Path, clock):
+        """The recorder for ``positions_topic`` (and ``positions_type``, ``positions_stamp``)
+        on the daemon's bus with its ``[ros]`` settings, its stamps put on the device clock
+        by ``clock`` (observed now); None without a topic."""
+        topic = params.get("positions_topic")
+        if not topic:
+            return None
+        from lensd.ros import formats as ros
+        from lensd.ros import positions as rospositions
+
+        kind = params.get("positions_type", "auto")
+        if kind != "auto" and kind not in rospositions.KINDS:
+            raise ValueError(f"positions_type must be auto or one of {', '.join(rospositions.KINDS)}, got {kind!r}")
+        rcfg = self.d.cfg.ros
+        rospositions.observe_device(clock, self.d.device)
+        codec = ros.Codec(ros.load_typestore(rcfg.distro), rcfg.distro)
+        pos = rospositions.PositionsRecorder(self.d.bus, rcfg, topic, rospositions.beside_path(path), clock,
+                                             kind=None if kind == "auto" else kind,
+                                             stamp=params.get("positions_stamp", "header"), codec=codec)
+        log.info("teach records positions", topic=pos.topic, key=pos.key, file=str(pos.csv.path))
+        return pos
+
+    def _untap(self) -> None:
+        try:
+            if self._device is not None:
+                self._device.set_event_tap(None)
+        except LensdError:
+            pass
+        if self._recorder is not None and not self._recorder.closed:
+            self._recorder.close()
+            self._write_sidecar()
+        if self._positions is not None:
+            pos, self._positions = self._positions, None
+            try:
+                self._pos_summary = pos.close()
+                self._set(positions=self._pos_summary["rows"])
+            except Exception as e:  # noqa: BLE001 - the events are what matters; say why
+                log.warning("teach positions did not close cleanly", error=describe(e, 200))
+
+    def _abort(self, reason: str) -> None:
+        self._untap()
+        self._set(reason=reason)
+        self.state = "failed"
+        log.error("teach failed", reason=reason)
+        self._event("teach_failed", reason)
+
+    def _do_cancel(self, params, payload) -> dict:
+        if self.state != "recording":
+            raise ValueError(f"no teach is recording (state {self.state})")
+        self._untap()
+        from lensd.io.recording import sidecar_path
+        from lensd.ros.positions import beside_path
+
+        for f in (self._recorder.path, beside_path(self._recorder.path), sidecar_path(self._recorder.path)):
+            try:
+                os.unlink(f)
+            except OSError:
+                pass
+        self.state = "idle"
+        self.detail = {"reason": "cancelled"}
+        self._event("teach_failed", "cancelled")
+        return self.body()
+
+    def _do_stop(self, params, payload) -> dict:
+        if self.state != "recording":
+            raise ValueError(f"no teach is recording (state {self.state})")
+        return self._stop_and_build(params, payload)
+
+    def _stop_and_build(self, params, payload) -> dict:
+        track = None
+        if payload:  # checked before the recording stops: a bad payload can be sent again
+            from lensd.teach import route
+            from lensd.teach import build as teach
+
+            origin = self._origin()
+            clock = params.get("positions_clock", "auto")
+            if clock not in route.CLOCKS:
+                raise ValueError(f"positions_clock must be one of {', '.join(route.CLOCKS)}, got {clock!r}")
+            try:
+                track = route.parse_positions(payload.decode("utf-8"), origin=origin, where="positions payload")
+            except UnicodeDecodeError:
+                raise ValueError("the positions payload must be UTF-8 CSV text") from None
+            rec, anchor = self._recorder, self._clock.anchor()
+            if route.track_clock(track, clock) == "wall" and anchor is None:
+                raise ValueError("wall-clock positions need the recording's clock anchor, and no bin has closed "
+                                 "since the teach started; stop again after a bin")
+            if rec.count:
+                track = teach.device_track(track, rec.path, clock, anchor=anchor, where="positions payload",
+                                           span=(rec.t_first, rec.t_last))
+        self._untap()
+        if track is None and self._pos_summary is not None:
+            track = self._recorded_track()
+        self.state = "building"
+        self.detail = {"file": str(self._recorder.path), "stage": "recorded",
+                       "positions": None if self._pos_summary is None else self._pos_summary["rows"]}
+        serving = self.d.loaded
+        args = (self._recorder.path, track, dict(self._params, **params), serving, self.d.cfg)
+        self._builder = threading.Thread(target=self._build, args=args, name="lensd-teach-build", daemon=True)
+        self._builder.start()
+        log.info("teach stopped; building", seconds=self.seconds, events=self.events, extend=self.extend)
+        return self.body()
+
+    def _origin(self):
+        """The local frame GPS positions are projected into: the serving map's when extending."""
+        from lensd.teach import build as teach
+
+        return teach.map_origin(self.d.loaded.map) if (self.extend and self.d.loaded) else None
+
+    def _recorded_track(self):
+        """The positions recorded from ROS 2 beside the recording, as a track; None (and a
+        log line) when there are too few or they do not make one (the map is then built
+        without positions, or refused if distance places were asked for)."""
+        from lensd.teach import route
+        from lensd.ros.positions import beside_path
+
+        path = beside_path(self._recorder.path)
+        try:
+            return route.parse_positions(path.read_text(encoding="utf-8"), origin=self._origin(), where=str(path))
+        except (OSError, LensdError) as e:
+            log.warning("teach positions not used", file=str(path), reason=describe(e, 200),
+                        topic=self._pos_summary.get("topic") if self._pos_summary else None)
+            return None
+
+    # -- builder thread --------------------------------------------------------------------
+
+    def _progress(self, done: int, total: int, what: str = "") -> None:
+        self._set(stage=what or "training", done=int(done), total=int(total))
+        now = time.monotonic()
+        if now - self._t_progress >= PROGRESS_PERIOD_S or done >= total:
+            self._t_progress = now
+            self._event("teach_progress")
+
+    def _build(self, path: Path, track, params: dict[str, str], serving, cfg) -> None:
+        from lensd.io import mapfile
+        from lensd.teach import build as teach
+        from lensd.io.fileio import atomic_write
+        from lensd.daemon.localiser import prepare_map, sequence_length
+        from lensd.io.mapfile import Preprocessing
+
+        try:  # build at a lower priority than the loop (Linux: per thread)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        except (AttributeError, OSError):
+            pass
+        t0 = time.monotonic()
+        try:
+            every_s, every_m = _positive(params, "place_every"), _positive(params, "place_every_m")
+            if self.events == 0:
+                raise ValueError("the recording holds no events (was the device seeing anything?)")
+            note = f"teach on {cfg.robot_id}"
+            if self.extend:
+                m, rep = teach.extend(serving.map, path, track=track, every_s=every_s, every_m=every_m,
+                                      progress=self._progress)
+            else:
+                pre = serving.map.preprocessing if serving is not None else Preprocessing()
+                length = sequence_length(serving.map, cfg.matcher) if serving is not None else 10
+                kind = serving.map.kind if serving is not None else "stdp"  # a map like the serving one
+                m, rep = teach.build_map(path, pre=pre, track=track, every_s=every_s, every_m=every_m,
+                                         sequence_length=length, source_note=note, model=kind,
+                                         progress=self._progress)
+            self._set(places=int(m.shape[2]), stage="validating", done=None, total=None)
+            data = mapfile.dumps(m)
+            prepare_map(data, "teach", cfg.matcher, max_bytes=cfg.map.max_bytes)  # what the loader will check
+            name = params.get("name") or f"{path.stem}{'-extended' if self.extend else ''}"
+            final = Path(cfg.map.dir) / f"{name}.lensmap"
+            tmp = final.with_name(f".{final.name}.teach")
+            try:
+                Path(cfg.map.dir).mkdir(parents=True, exist_ok=True)
+                atomic_write(tmp, data)
+            except OSError as e:
+                raise ValueError(f"cannot write into map.dir {cfg.map.dir}: {describe(e, 200)}") from None
+            load = _flag(params, "load", True)
+            self._set(map_id=m.map_id, file=str(final), build_s=round(time.monotonic() - t0, 3),
+                      stage="loading" if load else "written")
+            reply: queue.Queue = queue.Queue(maxsize=1)
+            self.d.loader.offer_install(tmp, final, load, reply)
+            if load:
+                try:
+                    outcome = reply.get(timeout=INSTALL_TIMEOUT_S)
+                except queue.Empty:
+                    raise ValueError(f"the daemon did not load the new map within {INSTALL_TIMEOUT_S:g} s") from None
+                if outcome.get("event") != "loaded":
+                    raise ValueError(f"the new map was refused: {outcome.get('reason')}")
+            else:
+                outcome = reply.get(timeout=INSTALL_TIMEOUT_S)
+                if outcome.get("event") != "written":
+                    raise ValueError(f"the new map could not be written: {outcome.get('reason')}")
+            self._set(loaded=load, stage="done")
+            self.state = "done"
+            log.info("teach built", map_id=m.map_id, file=str(final), loaded=load, **rep)
+            self._event("teach_built", map_id=m.map_id)
+        except (ValueError, LensdError) as e:
+            self._fail_build(describe(e))
+        except Exception as e:
+            log.exception("teach build failed unexpectedly")
+            self._fail_build(f"internal error: {type(e).__name__}: {describe(e, 200)}")
+
+    def _fail_build(self, reason: str) -> None:
+        self._set(reason=reason, done=None, total=None)
+        self.state = "failed"
+        log.error("teach failed", reason=reason)
+        self._event("teach_failed", reason)
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._builder is not None:
+            self._builder.join(timeout)
+
+    def close(self) -> None:
+        if self.state == "recording":
+            self._untap()

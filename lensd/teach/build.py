@@ -1,0 +1,350 @@
+"""Teach and repeat: a map from one drive's events, a drive's ground truth, a map extended.
+
+The numerical core of ``lensd train --events``, ``lensd eval --events``, ``lensd map extend``
+and the daemon's ``map/teach``: events in (an array, or a recording read in bounded
+chunks), maps and arrays out; no bus, no device. Every drive goes through the map's own
+front end exactly as the software Speck does (:func:`lensd.teach.route.front_end_events`), places
+are time or distance bins (:mod:`lensd.teach.route`), maps are made by
+:func:`lensd.core.pipeline.make_map` / extended by :func:`lensd.core.pipeline.extend_map`, calibrated
+on the drive's own 1 s bins through the chip's event path, and fit-checked for Speck2f.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from lensd.core import chip as chipmod
+from lensd.core import pipeline
+from lensd.teach import route
+from lensd.errors import DataError
+from lensd.io.events import EVENT_DTYPE, FrontEnd
+from lensd.io.mapfile import Place, PlaceMap, Preprocessing
+from lensd.core.network import TrainConfig
+
+CHUNK_EVENTS = 1 << 20
+MAX_RECORDINGS = 32
+
+
+class TeachError(DataError):
+    """A drive that cannot make (or extend) a map: too short, no events, does not fit."""
+
+
+def chunks_of(source, chunk_events: int = CHUNK_EVENTS) -> Iterator[np.ndarray]:
+    """Events in bounded chunks from an EVENT_DTYPE array or an event file."""
+    if isinstance(source, np.ndarray):
+        if source.dtype != EVENT_DTYPE:
+            raise TeachError(f"expected EVENT_DTYPE events, got {source.dtype}")
+        for i in range(0, len(source), chunk_events):
+            yield source[i : i + chunk_events]
+        return
+    from lensd.io.recording import iter_event_chunks
+
+    yield from iter_event_chunks(source, chunk_events)
+
+
+@dataclass(frozen=True)
+class Drive:
+    """One drive through a front end: its input events and its time span (device µs).
+    ``t0`` is the first event's whole second: the device's bins of this drive start there."""
+
+    t: np.ndarray
+    idx: np.ndarray
+    t_first: int
+    t_last: int
+    n_inputs: int
+    bin_us: int
+
+    @property
+    def t0(self) -> int:
+        return (self.t_first // 1_000_000) * 1_000_000
+
+    @property
+    def n_bins(self) -> int:
+        """The device's bins of this drive (the last one may be partly covered)."""
+        return (self.t_last - self.t0) // self.bin_us + 1
+
+    def bin_counts(self) -> np.ndarray:
+        """(bins, inputs) counts of the device's fixed bins, what the daemon sees."""
+        b = (self.t - self.t0) // self.bin_us
+        flat = b * self.n_inputs + self.idx
+        return np.bincount(flat, minlength=self.n_bins * self.n_inputs).reshape(self.n_bins, self.n_inputs).astype(np.float64)
+
+    def bin_places(self, bins: route.PlaceBins) -> np.ndarray:
+        """For each device bin, the place of ``bins`` its centre lies in (-1: none)."""
+        centres = self.t0 + self.bin_us * (np.arange(self.n_bins) + 0.5)
+        k = np.searchsorted(bins.edges, centres, side="right") - 1
+        return np.where((k >= 0) & (k < bins.n), k, -1)
+
+    def chip_responses(self, m: PlaceMap) -> np.ndarray:
+        """The chip's place counts per device bin, on the software Speck (event path)."""
+        return chipmod.run_events(m.chip, self.t - self.t0, self.idx, self.n_bins, self.bin_us).astype(np.float64)
+
+
+def read_drive(source, pre: Preprocessing) -> Drive:
+    """A drive's events through the front end ``pre`` describes (hot-pixel tracking as on
+    the device), in bounded memory for a file."""
+    fe = FrontEnd.from_preprocessing(pre)
+    try:
+        t, idx, first, last = route.front_end_events(chunks_of(source), fe)
+    except DataError as e:
+        raise TeachError(str(e)) from None
+    return Drive(t, idx, first, last, fe.n_inputs, pre.bin_us)
+
+
+def resolve_hot_pixels(source, pre: Preprocessing, hot_pixel_hz) -> Preprocessing:
+    """``pre`` with its hot-pixel limit: a number, None/"off", or "auto" (from the drive,
+    :func:`lensd.teach.route.auto_hot_pixel_hz`)."""
+    if hot_pixel_hz in (None, "off"):
+        return replace(pre, hot_pixel_hz=None)
+    if hot_pixel_hz == "auto":
+        return replace(pre, hot_pixel_hz=route.auto_hot_pixel_hz(chunks_of(source), tuple(pre.sensor_size)))
+    hz = float(hot_pixel_hz)
+    if not (hz > 0 and math.isfinite(hz)):
+        raise TeachError(f"hot-pixel limit must be > 0 Hz, 'auto' or 'off', got {hot_pixel_hz!r}")
+    return replace(pre, hot_pixel_hz=hz)
+
+
+def drive_places(drive: Drive, track: route.Track | None, every_s: float | None = None,
+                 every_m: float | None = None) -> route.PlaceBins:
+    """The drive's places: every ``every_m`` metres of travel (needs a track), else every
+    ``every_s`` seconds (default 1 s, the device's bin)."""
+    if every_m is not None and track is None:
+        raise TeachError("places every N metres need positions (--positions CSV)")
+    lo, hi = drive.t_first, drive.t_last + 1
+    if track is not None:  # places only where both events and positions are
+        if drive.t_last < track.t[0] or drive.t_first > track.t[-1]:
+            raise TeachError(
+                f"the positions ({track.t[0] / 1e6:.1f}..{track.t[-1] / 1e6:.1f} s) do not overlap the events "
+                f"({drive.t_first / 1e6:.1f}..{drive.t_last / 1e6:.1f} s): are both on the device's clock?")
+        lo, hi = max(lo, int(track.t[0])), min(hi, int(track.t[-1]) + 1)
+    if every_m is not None:
+        return route.distance_places(track, every_m, lo, hi)
+    return route.time_places(lo, hi, 1.0 if every_s is None else every_s, track, align_us=1_000_000)
+
+
+def _places(bins: route.PlaceBins, start: int, prefix: str) -> list[Place]:
+    pos = bins.positions
+    return [Place(start + k, f"{prefix}-{start + k:04d}", None if pos is None else (float(pos[k, 0]), float(pos[k, 1])))
+            for k in range(bins.n)]
+
+
+def _origin_note(track: route.Track | None) -> dict:
+    return {} if track is None or track.origin is None else {"positions_origin": list(track.origin)}
+
+
+def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+              every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = 10,
+              min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
+              model: str = "stdp", progress: Callable | None = None) -> tuple[PlaceMap, dict]:
+    """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
+    fit or the drive is too short) and a report dict (places, spacing, events, seconds)."""
+    pre = resolve_hot_pixels(source, pre, hot_pixel_hz)
+    drive = read_drive(source, pre)
+    bins = drive_places(drive, track, every_s, every_m)
+    need = max(2, int(sequence_length) if min_places is None else int(min_places))
+    if bins.n < need:
+        what = f"{bins.spacing:g} m" if bins.kind == "distance" else f"{bins.spacing:g} s"
+        raise TeachError(f"the drive is too short: {bins.n} places (one every {what}), need at least {need}")
+    counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, pre.bin_us)
+    if not counts.any():
+        raise TeachError("no events reach the network input (wrong sensor size, ROI, or everything muted as hot?)")
+    if model == "stdp":
+        if features == "auto":
+            try:
+                features = chipmod.max_features(drive.n_inputs, bins.n, pre)
+            except ValueError:
+                most = pipeline.max_places(drive.n_inputs, 1, pre)
+                raise TeachError(f"{bins.n} places do not fit on Speck2f with any feature layer: at most {most} places "
+                                 "fit; use a larger place spacing or a shorter drive") from None
+        cfg = replace(cfg, features=int(features))
+    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=_places(bins, 0, name),
+                          sequence_length=sequence_length, source=source_note, progress=progress, model=model)
+    fit = chipmod.check_chip_fit(m.chip, pre)
+    if not fit.fits:
+        raise TeachError(f"a {'-'.join(map(str, m.shape))} map of this drive does not fit on Speck2f: "
+                         + "; ".join(fit.problems))
+    pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
+    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(track),
+                       **_recordings([], source)})
+    return m, _report(drive, bins, m)
+
+
+def _recordings(before: list, source) -> dict:
+    """The recordings a map was made from (for an exact recalibration when extending); past
+    :data:`MAX_RECORDINGS` the list is dropped (the map's description must fit a message)."""
+    rec = list(before) + ["<array>" if isinstance(source, np.ndarray) else str(Path(source).resolve())]
+    return {"recordings": rec if len(rec) <= MAX_RECORDINGS else []}
+
+
+def earlier_recordings(m: PlaceMap) -> list[str] | None:
+    """The recordings ``m`` was made from, if every one is still on disk (else None)."""
+    rec = m.training.get("recordings")
+    if not isinstance(rec, list) or not rec or not all(isinstance(r, str) and Path(r).is_file() for r in rec):
+        return None
+    return rec
+
+
+def _report(drive: Drive, bins: route.PlaceBins, m: PlaceMap) -> dict:
+    return {"places": bins.n, "place_kind": bins.kind, "spacing": bins.spacing, "input_events": int(len(drive.t)),
+            "seconds": round((drive.t_last - drive.t_first) / 1e6, 3), "shape": list(m.shape),
+            "hot_pixel_hz": m.preprocessing.hot_pixel_hz}
+
+
+def map_origin(m: PlaceMap) -> tuple[float, float] | None:
+    o = m.training.get("positions_origin")
+    return (float(o[0]), float(o[1])) if isinstance(o, list) and len(o) == 2 else None
+
+
+def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: float | None = None,
+           every_m: float | None = None, name: str = "place", min_places: int = 1, earlier="auto",
+           progress: Callable | None = None) -> tuple[PlaceMap, dict]:
+    """``m`` with the places of a new drive added (see :func:`lensd.core.pipeline.extend_map`).
+    The place spacing defaults to the map's own (``places_from``); the drive goes through
+    the map's front end, hot-pixel limit included. ``earlier``: the drives ``m`` was made
+    from (a list of sources), ``"auto"`` (its recorded recordings, when all are still on
+    disk) or None: with them every place is recalibrated exactly on all drives; without,
+    the new places' statistics over the earlier drives are estimated."""
+    how = m.training.get("places_from") or {}
+    if every_s is None and every_m is None:
+        if how.get("kind") == "distance" and track is not None:
+            every_m = float(how["spacing"])
+        else:
+            every_s = float(how.get("spacing", 1.0)) if how.get("kind") == "time" else 1.0
+    drive = read_drive(source, m.preprocessing)
+    bins = drive_places(drive, track, every_s, every_m)
+    if bins.n < max(1, min_places):
+        raise TeachError(f"the new drive is too short: {bins.n} places, need at least {max(1, min_places)}")
+    counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us)
+    if earlier == "auto":
+        earlier = earlier_recordings(m)
+    old_drives = [read_drive(src, m.preprocessing) for src in earlier] if earlier else None
+
+    def earlier_responses(new: PlaceMap) -> dict:
+        return {"chip": np.vstack([d.chip_responses(new) for d in old_drives]),
+                "float": np.vstack([pipeline.responses(new, d.bin_counts(), "float") for d in old_drives])}
+
+    try:
+        out = pipeline.extend_map(m, counts, places=_places(bins, m.shape[2], name),
+                                  calibration=lambda new: (drive.chip_responses(new), drive.bin_places(bins)),
+                                  earlier=earlier_responses if old_drives else None, progress=progress)
+    except pipeline.ExtendError as e:
+        raise TeachError(str(e)) from None
+    prev = m.training.get("recordings") if isinstance(m.training.get("recordings"), list) else []
+    out.training.update(_recordings(prev, source))
+    rep = _report(drive, bins, out)
+    rep["recalibrated_on"] = "all drives" if old_drives else "the new drive (earlier drives estimated)"
+    return out, rep
+
+
+def query_bins(m: PlaceMap, source, track: route.Track | None = None) -> tuple[Drive, np.ndarray, np.ndarray | None]:
+    """A query drive as the daemon sees it: its input events, (bins, inputs) counts of the
+    device's 1 s bins, and each bin's position (at its centre) where a track is given."""
+    drive = read_drive(source, m.preprocessing)
+    counts = drive.bin_counts()
+    pos = None
+    if track is not None:
+        centres = drive.t0 + drive.bin_us * (np.arange(drive.n_bins) + 0.5)
+        pos = track.at(centres)
+    return drive, counts, pos
+
+
+def reference_frames(m: PlaceMap, sources: list, tracks: list[route.Track | None] | None = None) -> np.ndarray:
+    """(places, inputs) the frames ``m``'s places were trained on, rebuilt from the drives it
+    was made from (``sources``, in the map's order; ``tracks`` their positions, needed for
+    distance places): each drive through the map's front end, cut into places with the
+    map's own spacing (``places_from``), as :func:`build_map` and :func:`extend` did. A map
+    keeps no frames of its own, so this is what a SAD baseline compares queries with.
+    TeachError when the drives do not make the map's places (a count that differs)."""
+    how = m.training.get("places_from") or {"kind": "time", "spacing": 1.0}
+    tracks = list(tracks or []) + [None] * (len(sources) - len(tracks or []))
+    parts = []
+    for src, tr in zip(sources, tracks):
+        drive = read_drive(src, m.preprocessing)
+        if how.get("kind") == "distance":
+            if tr is None:
+                raise TeachError(f"the map's places are every {how['spacing']:g} m of travel: its reference drive "
+                                 f"{src} needs its positions (--reference-positions CSV)")
+            bins = drive_places(drive, tr, every_m=float(how["spacing"]))
+        else:
+            bins = drive_places(drive, tr, every_s=float(how.get("spacing", 1.0)))
+        parts.append(route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us))
+    frames = np.vstack(parts) if parts else np.zeros((0, m.shape[0]))
+    if len(frames) != m.shape[2]:
+        raise TeachError(f"the reference drive(s) make {len(frames)} places, the map has {m.shape[2]}: give the drive(s) "
+                         "the map was made from, in order (and their positions if it was trained with them)")
+    return frames
+
+
+def place_positions(m: PlaceMap) -> np.ndarray:
+    """(places, 2) positions of the map's places; TeachError if any has none."""
+    missing = sum(p.position is None for p in m.places)
+    if missing:
+        raise TeachError(f"{missing} of the map's {len(m.places)} places have no position: "
+                         "ground truth from positions needs a map trained with --positions")
+    return np.array([p.position for p in m.places], dtype=np.float64)
+
+
+def truth_from_positions(m: PlaceMap, query_xy: np.ndarray, tolerance_m: float | None = None) -> tuple[np.ndarray, float]:
+    """(queries, places) ground truth within ``tolerance_m`` (default: 3 x the map's median
+    place spacing) and the tolerance used."""
+    pxy = place_positions(m)
+    tol = route.default_tolerance_m(pxy) if tolerance_m is None else float(tolerance_m)
+    if not (tol >= 0 and math.isfinite(tol)):
+        raise TeachError(f"tolerance must be >= 0 metres, got {tolerance_m}")
+    return route.position_truth(query_xy, pxy, tol), tol
+
+
+def read_positions(path, *, origin: tuple[float, float] | None = None, recording=None, clock: str = "device",
+                   anchor: route.ClockAnchor | None = None) -> route.Track:
+    """A positions CSV file (see :func:`lensd.teach.route.parse_positions`), on the device clock
+    of ``recording`` when one is given (see :func:`device_track`)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except (OSError, UnicodeDecodeError) as e:
+        raise route.PositionsError(f"{path}: cannot read ({e})") from None
+    track = route.parse_positions(text, origin=origin, where=str(path))
+    if recording is None:
+        return track
+    return device_track(track, recording, clock, anchor=anchor, where=str(path))
+
+
+def recording_span(source) -> tuple[int, int]:
+    """First and last event time (device µs) of an event array or file, without reading
+    a ``.npy`` recording whole (it is memory-mapped)."""
+    from lensd.io.recording import open_events
+
+    a = source if isinstance(source, np.ndarray) else open_events(source)
+    if not len(a):
+        raise TeachError(f"{'the events' if isinstance(source, np.ndarray) else source}: the recording holds no events")
+    return int(a["t"][0]), int(a["t"][-1])
+
+
+def device_track(track: route.Track, recording, clock: str = "auto", *, anchor: route.ClockAnchor | None = None,
+                 where: str = "positions", span: tuple[int, int] | None = None) -> route.Track:
+    """``track`` on the device clock of ``recording`` (an event file or array).
+
+    ``clock``: ``"device"`` (the times are already device seconds), ``"wall"`` (unix
+    seconds: converted with ``anchor``, default the recording's sidecar, see
+    :func:`lensd.io.recording.read_anchor`) or ``"auto"`` (wall when the times look like unix
+    epoch seconds, see :func:`lensd.teach.route.track_clock`). PositionsError when a wall track
+    has no anchor, or when the track (after conversion) shares no time with the recording,
+    saying both spans. ``span`` (first, last event µs) spares reading it from ``recording``
+    (a recording still being written)."""
+    which = route.track_clock(track, clock)
+    if which == "wall":
+        if anchor is None:
+            if isinstance(recording, np.ndarray):
+                raise route.PositionsError(f"{where}: wall-clock positions need a clock anchor, and an event array has no sidecar")
+            from lensd.io.recording import read_anchor
+
+            anchor = read_anchor(recording)
+        track = route.to_device_clock(track, anchor)
+    lo, hi = recording_span(recording) if span is None else span
+    route.check_overlap(track, lo, hi, where=where, clock=which, anchor=anchor)
+    return track
