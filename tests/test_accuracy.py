@@ -407,18 +407,19 @@ def test_eval_brings_demo_png_frames_back_to_the_maps_units(template_route, tmp_
     """demo-data's PNG frames are event counts x 8 (8-bit) beside a map made from the counts:
     lensd eval divides them by the map's recorded frame scale, so a map that keeps the level
     sees its own units (without it the quick start's LENS fell below SAD: 0.564 vs 0.723)."""
-    from lensd.cli import main as cli
+    from lensd.cli import evaluate as cli_evaluate
+    from lensd.core.evaluate import frame_scale
     from lensd.io import synth
     from lensd.io.events import FrontEnd
 
     d, m, pair = template_route
-    assert m.training["frame_scale"] == synth.FRAME_SCALE and cli.frame_scale(m) == 8.0
+    assert m.training["frame_scale"] == synth.FRAME_SCALE and frame_scale(m) == 8.0
     synth.write_route(pair, tmp_path)
-    got = cli._input_counts(m, tmp_path / "query", tmp_path / "query.csv")
+    got = cli_evaluate._input_counts(m, tmp_path / "query", tmp_path / "query.csv")
     raw = synth.input_frames(pair.query, pair.config, FrontEnd.from_preprocessing(m.preprocessing))
     raw = raw.reshape(len(raw), -1).astype(float)
     unsaturated = raw * synth.FRAME_SCALE < 255
     np.testing.assert_allclose(got[unsaturated], raw[unsaturated])
     m2 = mapfile.load(d / "a.lensmap")
     m2.training["frame_scale"] = "x"
-    assert cli.frame_scale(m2) == 1.0  # a damaged value reads as the frames' own units
+    assert frame_scale(m2) == 1.0  # a damaged value reads as the frames' own units

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from lensd import errors
+from lensd.cli import common, run
 from lensd.cli import main as cli
 from lensd.bus import protocol as P
 from lensd.cli import watch as W
@@ -107,11 +108,11 @@ def test_a_bug_is_one_line_and_exit_70_with_the_traceback_only_on_request(capsys
         raise KeyError("oops")
 
     monkeypatch.delenv("LENSD_DEBUG", raising=False)
-    assert cli.run_command(broken, None) == errors.EX_SOFTWARE
+    assert common.run_command(broken, None) == errors.EX_SOFTWARE
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "KeyError" in err and "Traceback" not in err
     monkeypatch.setenv("LENSD_DEBUG", "1")
-    assert cli.run_command(broken, None) == errors.EX_SOFTWARE
+    assert common.run_command(broken, None) == errors.EX_SOFTWARE
     assert "Traceback" in capsys.readouterr().err
 
 
@@ -121,7 +122,7 @@ def test_every_lensd_error_exits_with_its_own_code(capsys, exc):
     def raises(_args):
         raise exc
 
-    assert cli.run_command(raises, None) == exc.exit_code
+    assert common.run_command(raises, None) == exc.exit_code
     assert capsys.readouterr().err.strip() == f"lensd: {exc}"
 
 
@@ -129,7 +130,7 @@ def test_error_lines_escape_control_characters(capsys):
     def raises(_args):
         raise errors.DataError(f"bad name {EVIL}")
 
-    cli.run_command(raises, None)
+    common.run_command(raises, None)
     err = capsys.readouterr().err
     assert "\x1b" not in err and "\x07" not in err and "\x9b" not in err and "\\x1b" in err
 
@@ -185,17 +186,17 @@ class _Tty(io.StringIO):
 def test_progress_only_on_a_terminal_and_not_under_systemd(monkeypatch):
     monkeypatch.delenv("JOURNAL_STREAM", raising=False)
     pipe = io.StringIO()
-    p = cli.Progress(stream=pipe)
+    p = common.Progress(stream=pipe)
     p(5, 10, "route"), p.stage(1, 2, "x"), p.done()
     assert pipe.getvalue() == ""
     tty = _Tty()
-    p = cli.Progress(stream=tty)
+    p = common.Progress(stream=tty)
     p(10, 10, "route")
     p.stage(2, 4, "loading")
     assert "route" in tty.getvalue() and "10/10" in tty.getvalue() and "[2/4] loading" in tty.getvalue()
     monkeypatch.setenv("JOURNAL_STREAM", "8:1234")
     journal = _Tty()
-    cli.Progress(stream=journal)(1, 2, "route")
+    common.Progress(stream=journal)(1, 2, "route")
     assert journal.getvalue() == ""
 
 
@@ -323,7 +324,7 @@ def test_run_set_overrides_reach_the_configuration(tmp_path):
 
     args = cli.build_parser().parse_args(["run", "--set", "matcher.top_k=3", "--set", "robot_id=r7", "--speed", "2",
                                           "--set", 'zenoh.listen=["tcp/127.0.0.1:7600"]'])
-    cfg = load_config(cli._config_path(args), cli._run_overrides(args))
+    cfg = load_config(run._config_path(args), run._run_overrides(args))
     assert (cfg.matcher.top_k, cfg.robot_id, cfg.device.sim.speed, cfg.zenoh.listen) == (3, "r7", 2.0, ("tcp/127.0.0.1:7600",))
 
 
@@ -334,7 +335,7 @@ def test_no_scouting_overrides_a_file_that_turns_scouting_on(tmp_path):
     f.write_text("[zenoh]\nscouting = true\n")
     for argv, want in ((["run", "--config", str(f)], True), (["run", "--config", str(f), "--no-scouting"], False)):
         args = cli.build_parser().parse_args(argv)
-        assert load_config(cli._config_path(args), cli._run_overrides(args)).zenoh.scouting is want
+        assert load_config(run._config_path(args), run._run_overrides(args)).zenoh.scouting is want
 
 
 def test_run_honours_lensd_config_and_config_wins_over_it(tmp_path, monkeypatch):
@@ -345,9 +346,9 @@ def test_run_honours_lensd_config_and_config_wins_over_it(tmp_path, monkeypatch)
     arg_file.write_text('robot_id = "fromarg"\n')
     monkeypatch.setenv("LENSD_CONFIG", str(env_file))
     args = cli.build_parser().parse_args(["run"])
-    assert load_config(cli._config_path(args), cli._run_overrides(args)).robot_id == "fromenv"
+    assert load_config(run._config_path(args), run._run_overrides(args)).robot_id == "fromenv"
     args = cli.build_parser().parse_args(["run", "--config", str(arg_file)])
-    assert load_config(cli._config_path(args), {}).robot_id == "fromarg"
+    assert load_config(run._config_path(args), {}).robot_id == "fromarg"
     monkeypatch.setenv("LENSD_CONFIG", str(tmp_path / "missing.toml"))
     assert main(["run"]) == errors.EX_CONFIG  # asked for, and not there: refused, not ignored
 
@@ -388,7 +389,7 @@ def test_run_with_a_missing_source_path_is_one_error_line_before_any_build(tmp_p
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=str(Path(cli.__file__).parents[1]))
+    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=str(Path(cli.__file__).parents[2]))
     r = subprocess.run([sys.executable, "-m", "lensd", "run", "--listen", f"tcp/127.0.0.1:{port}", "--source", "events",
                         "--source-path", str(tmp_path / "none.npz")], capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == errors.EX_DATAERR
@@ -426,7 +427,7 @@ def test_watch_on_a_terminal_restores_it_on_sigterm_and_ctrl_c(tmp_path, how):
     master, slave = pty.openpty()
     try:
         robot.liveliness_token()
-        env = dict(os.environ, PYTHONPATH=str(Path(cli.__file__).parents[1]), TERM="xterm")
+        env = dict(os.environ, PYTHONPATH=str(Path(cli.__file__).parents[2]), TERM="xterm")
         p = subprocess.Popen([sys.executable, "-m", "lensd", "watch", "--connect", ep], stdin=slave, stdout=slave,
                              stderr=slave, env=env, close_fds=True)
         os.close(slave)

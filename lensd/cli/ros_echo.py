@@ -19,6 +19,7 @@ from typing import Any, TextIO
 
 from lensd.ros import formats as ros
 from lensd.config import DEFAULT_LISTEN, ConfigError, RosConfig, ZenohConfig, endpoint_problem, load_config
+from lensd.cli.common import add_config_argument, add_connect_argument
 from lensd.errors import EX_CONFIG, LensdError
 
 EXIT_OK, EXIT_NOTHING = 0, 1
@@ -32,9 +33,8 @@ def add_arguments(subparsers: argparse._SubParsersAction) -> None:  # type: igno
         description="Subscribe to the ROS 2 pose and diagnostics keys lensd publishes (from the [ros] settings) "
                     "and print each message decoded with rosbags.",
     )
-    e.add_argument("--config", help="take the [ros] settings from this lensd configuration file")
-    e.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"zenoh endpoint to connect to, repeatable (default {DEFAULT_LISTEN})")
+    add_config_argument(e, "its [ros] settings are used")
+    add_connect_argument(e, f"zenoh endpoint to connect to, repeatable (default {DEFAULT_LISTEN})")
     e.add_argument("--flavour", choices=ros.FLAVOURS, help="rmw_zenoh or bridge keys (default: the config's ros.flavour)")
     e.add_argument("--distro", choices=ros.DISTROS, help="rmw_zenoh: the graph's ROS 2 distro (default: the config's ros.distro)")
     e.add_argument("--domain-id", type=int, help="ROS domain id (default: ROS_DOMAIN_ID, else 0)")

@@ -2,7 +2,6 @@
 ``map extend`` and the ``lensd teach`` client of a daemon's ``map/teach``."""
 from __future__ import annotations
 
-import functools
 import json
 import sys
 import time
@@ -12,26 +11,11 @@ import numpy as np
 
 from lensd.ros import positions as rospositions
 from lensd.teach import route
-from lensd.errors import EX_FAILURE, EX_USAGE, LensdError, UsageError, describe
-
-
-def _errors(fn):
-    """A LensdError ends the command with one line and its exit code."""
-
-    @functools.wraps(fn)
-    def run(a) -> int:
-        try:
-            return int(fn(a) or 0)
-        except LensdError as e:
-            print(f"lensd: {describe(e)}", file=sys.stderr)
-            return e.exit_code
-
-    return run
+from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command
+from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
 
 
 def _progress(a):
-    from lensd.cli.main import Progress
-
     return Progress(None if not getattr(a, "quiet", False) else False)
 
 
@@ -77,7 +61,6 @@ def _hot(v: str):
 
 # --- record ---------------------------------------------------------------------------------
 
-@_errors
 def cmd_record(a) -> int:
     """Stream the device's sensor events to an appendable .npy until --seconds of device
     time have passed, the source ends, or Ctrl-C; with --positions-topic, the robot's ROS 2
@@ -177,7 +160,6 @@ def _positions_recorder(a, cfg, clock, path):
 
 # --- train --events -----------------------------------------------------------------------------
 
-@_errors
 def cmd_train_events(a) -> int:
     _positions_beside(a)
     from lensd.io import mapfile
@@ -208,14 +190,13 @@ def cmd_train_events(a) -> int:
 
 # --- eval --events ----------------------------------------------------------------------------
 
-@_errors
 def cmd_eval_events(a) -> int:
     _positions_beside(a)
     from lensd.io import dataset
     from lensd.io import mapfile
     from lensd.core import pipeline
     from lensd.teach import build as teach
-    from lensd.cli.main import evaluate_all
+    from lensd.core.evaluate import evaluate_all
 
     if getattr(a, "reference", None):
         raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
@@ -280,7 +261,6 @@ def _print_evaluation(a, head, res, extra) -> None:
 
 # --- map extend ---------------------------------------------------------------------------------
 
-@_errors
 def cmd_map_extend(a) -> int:
     _positions_beside(a)
     from lensd.io import mapfile
@@ -305,7 +285,6 @@ def cmd_map_extend(a) -> int:
 
 # --- teach client -------------------------------------------------------------------------------
 
-@_errors
 def cmd_teach(a) -> int:
     """``lensd teach start|stop|status ROBOT``: a daemon's map/teach queryable."""
     from lensd.bus import protocol
@@ -409,8 +388,6 @@ def add_eval_arguments(e) -> None:
 
 
 def add_arguments(sub, map_sub) -> None:
-    from lensd.cli.main import command
-
     r = command(sub, "record", "record the device's DVS events to an appendable .npy",
                 "Stream the device's sensor events (on a Speck the raw sensor monitor; in sim the source) to an "
                 "appendable .npy that numpy.load and lensd read, in bounded memory, until --seconds of device time, "
@@ -423,7 +400,7 @@ def add_arguments(sub, map_sub) -> None:
     r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
     r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
-    r.add_argument("--config", help="TOML configuration (its [device] section is used)")
+    add_config_argument(r, "its [device] section is used")
     r.add_argument("--device", choices=("auto", "sim", "speck"), help="device backend (device.backend)")
     r.add_argument("--source", choices=("synthetic", "events"), help="sim: event source (device.sim.source)")
     r.add_argument("--source-path", help="sim: the event file (device.sim.path)")
@@ -437,9 +414,8 @@ def add_arguments(sub, map_sub) -> None:
     r.add_argument("--positions-stamp", default="header", choices=_STAMPS,
                    help="time of a position: its header.stamp (default; the robot's clock must agree with this host's) "
                         "or its arrival here")
-    r.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="with --positions-topic: the zenoh router or peer to reach the ROS graph through, repeatable "
-                        "(default: the config's zenoh.connect, else tcp/127.0.0.1:7447)")
+    add_connect_argument(r, "with --positions-topic: the zenoh router or peer to reach the ROS graph through, "
+                            "repeatable (default: the config's zenoh.connect, else tcp/127.0.0.1:7447)")
     r.set_defaults(func=cmd_record)
 
     x = command(map_sub, "extend", "add the places of a new drive to a map (old places kept bit-identical)",
@@ -480,9 +456,7 @@ def add_arguments(sub, map_sub) -> None:
     _add_clock(c)
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
     c.add_argument("--name", help="start: file name of the new map in the map directory")
-    c.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="the daemon's zenoh endpoint (default: tcp/127.0.0.1:7447)")
-    c.add_argument("--config", metavar="FILE", help="a lensd.toml whose [zenoh] section (connect, tls, auth) is used")
+    add_client_arguments(c, scout=False)
     c.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the reply")
     c.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                    help="stop: follow the build until it is done or failed, at most SECONDS")

@@ -654,23 +654,50 @@ def loads(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> PlaceMap:
     return _from_header(header, payload)
 
 
-def load(path: str | os.PathLike[str], *, max_bytes: int = DEFAULT_MAX_BYTES) -> PlaceMap:
-    """Read and check the map at ``path``; every failure is a MapError naming the path."""
+def read_bytes(path: str | os.PathLike[str], max_bytes: int = DEFAULT_MAX_BYTES) -> bytes:
+    """The bytes of a map file: a regular file (symlinks followed) of at most ``max_bytes``.
+
+    Opened non-blocking, so a FIFO named ``*.lensmap`` is refused at once instead of
+    stalling the daemon's loader; the type is checked on the open descriptor, and at most
+    ``max_bytes + 1`` bytes are ever read, so ``/dev/zero`` behind a symlink costs nothing.
+    Every failure is a MapError naming the path.
+    """
     name = os.fspath(path)
     try:
-        st = os.stat(name)
+        fd = os.open(name, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except (OSError, ValueError) as e:  # ValueError: e.g. a NUL byte in the path
+        raise MapError(f"{name}: cannot open: {getattr(e, 'strerror', None) or e}") from None
+    try:
+        st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             raise MapError(f"{name}: not a regular file")
         if st.st_size > max_bytes:
             raise MapError(f"{name}: file is {st.st_size} bytes, over the size limit of {max_bytes} bytes")
-        with open(name, "rb") as f:
-            data = f.read(max_bytes + 1)  # bounded even if the file grows after the stat
+        chunks, got = [], 0
+        while got <= max_bytes:
+            b = os.read(fd, min(1 << 20, max_bytes + 1 - got))
+            if not b:
+                break
+            chunks.append(b)
+            got += len(b)
+        if got > max_bytes:
+            raise MapError(f"{name}: grew past the size limit of {max_bytes} bytes while being read")
+        return b"".join(chunks)
+    except OSError as e:
+        raise MapError(f"{name}: cannot read: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+
+
+def load(path: str | os.PathLike[str], *, max_bytes: int = DEFAULT_MAX_BYTES) -> PlaceMap:
+    """Read and check the map at ``path``; every failure is a MapError naming the path."""
+    name = os.fspath(path)
+    data = read_bytes(name, max_bytes)
+    try:
         return loads(data, max_bytes=max_bytes)
     except MapError as e:
         msg = str(e)
         raise MapError(msg if msg.startswith(f"{name}: ") else f"{name}: {msg}") from None
-    except (OSError, ValueError) as e:  # ValueError: e.g. a NUL byte in the path
-        raise MapError(f"{name}: cannot read: {getattr(e, 'strerror', None) or e}") from None
 
 
 def summary(m: PlaceMap) -> dict[str, Any]:
