@@ -16,8 +16,6 @@ documentation in ``config/lensd.toml`` cannot drift apart without a test failing
 """
 from __future__ import annotations
 
-from lensd.errors import EX_CONFIG, LensdError
-
 import difflib
 import math
 import os
@@ -28,6 +26,8 @@ import typing
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
+
+from lensd.errors import EX_CONFIG, LensdError
 
 if sys.version_info >= (3, 11):
     import tomllib

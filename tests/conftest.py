@@ -1,16 +1,14 @@
 """Shared fixtures. Keep this small: each fixture here is reused across test modules."""
 from __future__ import annotations
 
-import random
-import socket
 from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from lensd.core.chip import ChipNetwork
-from lensd.io.mapfile import Place, PlaceMap, Preprocessing
 from lensd.core.network import LensNetwork
+from lensd.io.mapfile import Place, PlaceMap, Preprocessing
 
 
 def _make_small_map(seed: int = 0) -> PlaceMap:
@@ -92,41 +90,24 @@ def toy_places() -> tuple[np.ndarray, np.ndarray]:
 def toy_map(toy_places) -> PlaceMap:
     """A map trained, quantised and calibrated on ``toy_places`` (seed 0, input_scale 1/255).
     Shared by the session: do not mutate."""
-    from lensd.core import pipeline
     from lensd.core.network import TrainConfig
+    from lensd.maps import pipeline
 
     return pipeline.make_map(toy_places[0], TrainConfig(seed=0), input_scale=1.0 / 255.0)
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    # Registered here (appended, nothing above changed) so `-m "not slow"` works without a warning.
-    config.addinivalue_line("markers", "slow: a test that runs for many seconds on the real shared data")
+@pytest.fixture(scope="session")
+def teach_route(tmp_path_factory):
+    """``(dir, map_id, pair)``: the 12 s synthetic route of seed 4, made once per session: a
+    map of it in ``dir/a.lensmap`` (as ``helpers.start_daemon`` wants) and its query
+    events in ``dir/query.npz``."""
+    from lensd.io import mapfile, synth
+    from lensd.io.eventfiles import write_events_npz
+    from lensd.maps.demo import train_route_map
 
-
-def free_port() -> int:
-    """A loopback TCP port that was free a moment ago (a random one: tests running side by
-    side rarely pick the same)."""
-    for _ in range(100):
-        port = random.randint(20000, 60999)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
-
-
-def listening_peer(robot_id: str | None = None, attempts: int = 10):
-    """``(bus, endpoint)``: a zenoh peer listening on a free loopback port (scouting and
-    gossip off), retried on another port when the one picked was taken meanwhile."""
-    from lensd.bus.session import Bus, BusError
-    from lensd.config import ZenohConfig
-
-    for _ in range(attempts):
-        ep = f"tcp/127.0.0.1:{free_port()}"
-        try:
-            return Bus.open(ZenohConfig(mode="peer", listen=(ep,), scouting=False, gossip=False), robot_id), ep
-        except BusError:
-            continue
-    raise RuntimeError(f"no loopback port to listen on after {attempts} tries")
+    d = tmp_path_factory.mktemp("teachroute")
+    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
+    m = train_route_map(pair, sequence_length=3)
+    mapfile.save(m, d / "a.lensmap")
+    write_events_npz(d / "query.npz", pair.query.events)
+    return d, m.map_id, pair

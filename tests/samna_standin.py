@@ -353,7 +353,7 @@ class StandinSamna:
         return int((self.clock() - self._t_sw0) * 1e6) if self.sw_running else 0
 
     def sensor_window(self, t0, t1):
-        from lensd.io.events import EVENT_DTYPE
+        from lensd.core.events import EVENT_DTYPE
 
         if self.sensor is None:
             return np.zeros(0, EVENT_DTYPE)

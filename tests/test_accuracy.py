@@ -3,15 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import live, places
 
-from lensd.core import chip
-from lensd.io import mapfile
-from lensd.core import matching
-from lensd.core import metrics
-from lensd.core import models
-from lensd.core import pipeline
 from lensd.config import MatcherConfig
+from lensd.core import chip, matching, metrics, models
 from lensd.errors import DataError
+from lensd.io import mapfile
+from lensd.maps import pipeline
 
 
 def _route(n=120, d=40, seed=0):
@@ -295,8 +293,8 @@ def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
 @pytest.fixture(scope="module")
 def template_route(tmp_path_factory):
     from lensd.io import synth
-    from lensd.io.demo import train_route_map
-    from lensd.io.events import write_events_npz
+    from lensd.io.eventfiles import write_events_npz
+    from lensd.maps.demo import train_route_map
 
     d = tmp_path_factory.mktemp("troute")
     pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=40.0))
@@ -308,9 +306,7 @@ def template_route(tmp_path_factory):
 
 def test_the_daemon_localises_with_a_template_map_on_the_software_speck(template_route, tmp_path):
     from lensd.devices.sim import SimDevice, source_from_events
-    from lensd.io.events import read_events
-    from test_daemon import places
-    from test_daemon_hardening import live
+    from lensd.io.eventfiles import read_events
 
     d, m, pair = template_route
     assert m.kind == models.DEFAULT_KIND == "template" and m.matching["kind"] == "flexible"
@@ -408,9 +404,9 @@ def test_eval_brings_demo_png_frames_back_to_the_maps_units(template_route, tmp_
     lensd eval divides them by the map's recorded frame scale, so a map that keeps the level
     sees its own units (without it the quick start's LENS fell below SAD: 0.564 vs 0.723)."""
     from lensd.cli import evaluate as cli_evaluate
-    from lensd.core.evaluate import frame_scale
+    from lensd.core.frontend import FrontEnd
     from lensd.io import synth
-    from lensd.io.events import FrontEnd
+    from lensd.maps.evaluate import frame_scale
 
     d, m, pair = template_route
     assert m.training["frame_scale"] == synth.FRAME_SCALE and frame_scale(m) == 8.0

@@ -25,8 +25,8 @@ import pytest
 
 from lensd.bus import protocol as P
 from lensd.bus.session import Bus, BusError, QueryError, Received, zenoh_config
-from lensd.config import ZenohConfig
 from lensd.cli.main import build_parser
+from lensd.config import ZenohConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lensd.core import pipeline
 from lensd.core.chip import (
     INT8,
     INT16,
@@ -20,8 +19,9 @@ from lensd.core.chip import (
     run_frames,
     spread_counts,
 )
-from lensd.io.mapfile import Preprocessing
 from lensd.core.network import LensNetwork
+from lensd.io.mapfile import Preprocessing
+from lensd.maps import pipeline
 
 KI = 1024
 

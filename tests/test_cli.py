@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lensd.cli.main import main
 from lensd.errors import EX_DATAERR
 from lensd.io import mapfile
-from lensd.cli.main import main
 from lensd.io.frames import write_png_gray
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from lensd import errors
+from lensd.bus import protocol as P
 from lensd.cli import common, run
 from lensd.cli import main as cli
-from lensd.bus import protocol as P
 from lensd.cli import watch as W
 from lensd.cli.main import main
-from lensd.io.frames import write_png_gray
 from lensd.cli.text import printable
+from lensd.io.frames import write_png_gray
 
 R, Q = 16, 18
 FAST = ["--features", "8", "--epochs-feat", "4", "--epochs-out", "8", "--quiet"]

@@ -8,24 +8,17 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import Collector, collect, connect_when_up, free_port, places, start_daemon, stop
 
-from lensd.io import mapfile
 from lensd.bus import protocol
-from lensd.io import synth
 from lensd.bus.session import Bus
 from lensd.config import ZenohConfig
-from lensd.io.demo import train_route_map
-from lensd.io.events import write_events_npz
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import write_events_npz
+from lensd.maps.demo import train_route_map
 
 
 @pytest.fixture(scope="module")
@@ -39,70 +32,6 @@ def route(tmp_path_factory):
     mapfile.save(m2, d / "b.lensmap")
     write_events_npz(d / "query.npz", pair.query.events)
     return d, m.map_id, m2.map_id
-
-
-def start_daemon(route_dir: Path, tmp: Path, robot="r1", port=None, extra=(), speed=10.0):
-    port = port or free_port()
-    maps = tmp / f"maps-{robot}"
-    maps.mkdir(exist_ok=True)
-    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp / "cache"), PYTHONUNBUFFERED="1")
-    cmd = [sys.executable, "-m", "lensd", "run", "--robot-id", robot, "--listen", f"tcp/127.0.0.1:{port}",
-           "--no-scouting", "--map", str(route_dir / "a.lensmap"), "--map-dir", str(maps), "--device", "sim",
-           "--source", "events", "--source-path", str(route_dir / "query.npz"), "--speed", str(speed), "--loop", *extra]
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    return p, port, maps
-
-
-def client(port: int) -> Bus:
-    return Bus.open(ZenohConfig(mode="client", listen=(), connect=(f"tcp/127.0.0.1:{port}",), scouting=False))
-
-
-class Collector:
-    """One subscription, one list of (key, message); wait for conditions on it."""
-
-    def __init__(self, bus: Bus, key: str):
-        self.got: list = []
-        bus.subscribe(key, lambda r: self.got.append((r.key, r.decode())))
-
-    def wait(self, until, timeout: float = 30.0) -> bool:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if until(list(self.got)):
-                return True
-            time.sleep(0.05)
-        return False
-
-
-def collect(bus: Bus, key: str, until, timeout: float = 30.0):
-    c = Collector(bus, key)
-    c.wait(until, timeout)
-    return list(c.got)
-
-
-def connect_when_up(port: int, timeout: float = 30.0) -> Bus:
-    t0 = time.monotonic()
-    while True:
-        try:
-            return client(port)
-        except Exception:
-            if time.monotonic() - t0 > timeout:
-                raise
-            time.sleep(0.2)
-
-
-def stop(p: subprocess.Popen) -> tuple[int, float, str]:
-    t0 = time.monotonic()
-    p.send_signal(signal.SIGTERM)
-    try:
-        out, _ = p.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        out, _ = p.communicate()
-    return p.returncode, time.monotonic() - t0, out.decode(errors="replace")
-
-
-def places(got):
-    return [m for k, m in got if k.endswith("/place")]
 
 
 def test_places_arrive_with_increasing_seq_and_sigterm_exits_cleanly(route, tmp_path):
@@ -318,10 +247,10 @@ def test_a_vanished_device_is_reported_and_reopened(route, tmp_path):
     status, reopens the device and goes on localising; nothing crashes."""
     import threading
 
-    from lensd.daemon import service as daemon
     from lensd.config import load_config
+    from lensd.daemon import service as daemon
     from lensd.devices.sim import DeviceError, SimDevice, source_from_events
-    from lensd.io.events import read_events
+    from lensd.io.eventfiles import read_events
 
     d, map_a, _ = route
     ev = read_events(d / "query.npz")
@@ -368,7 +297,7 @@ def test_a_vanished_device_is_reported_and_reopened(route, tmp_path):
 def test_a_bad_map_at_start_is_an_error_not_the_demo(tmp_path):
     """An explicitly given map that is corrupt stops the start (exit 65, EX_DATAERR) with
     the reason, rather than the daemon quietly localising on the demo map."""
-    from lensd.io.events import EVENT_DTYPE
+    from lensd.core.events import EVENT_DTYPE
 
     bad = tmp_path / "bad.lensmap"
     bad.write_bytes(b"LENSMAP\x00" + b"\x00" * 40)
@@ -539,9 +468,9 @@ def test_ros_output_publishes_the_pose_a_track_hands_it(route, tmp_path):
     import threading
     from dataclasses import dataclass
 
+    from lensd.config import load_config
     from lensd.daemon import service as daemon
     from lensd.ros import formats as ros
-    from lensd.config import load_config
 
     @dataclass
     class StandInPose:

@@ -3,25 +3,20 @@ before the swap, a map that fails in use, odd files in the map directory, a floo
 an oversize remote payload. Nothing may stop the loop, nothing may be dropped silently."""
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import shutil
-import threading
 
 import numpy as np
 import pytest
+from helpers import live, places
 
-from lensd.io import mapfile
 from lensd.bus import protocol
-from lensd.io import synth
-from lensd.bus.session import Bus
-from lensd.config import ZenohConfig, load_config
-from lensd.daemon.service import Daemon
-from lensd.io.demo import train_route_map
+from lensd.config import load_config
 from lensd.devices.sim import SimDevice, source_from_events
-from lensd.io.events import read_events, write_events_npz
-from test_daemon import Collector, free_port, places
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import read_events, write_events_npz
+from lensd.maps.demo import train_route_map
 
 
 @pytest.fixture(scope="module")
@@ -33,43 +28,6 @@ def route(tmp_path_factory):
     mapfile.save(train_route_map(pair, seed=1, sequence_length=3), d / "b.lensmap")
     write_events_npz(d / "query.npz", pair.query.events)
     return d, m
-
-
-@contextlib.contextmanager
-def live(route, tmp_path, *, robot="h1", overrides=None, factory=None):
-    """A test bus listening first, then the daemon connecting to it: the test sees every
-    message from the daemon's very first status on."""
-    d, _ = route
-    port = free_port()
-    bus = Bus.open(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), scouting=False))
-    c = Collector(bus, f"lensd/{robot}/**")
-    maps = tmp_path / "maps"
-    maps.mkdir(exist_ok=True)
-    cfg = load_config(None, {"robot_id": robot, "zenoh.listen": [f"tcp/127.0.0.1:{free_port()}"],
-                             "zenoh.connect": [f"tcp/127.0.0.1:{port}"], "map.file": str(d / "a.lensmap"),
-                             "map.dir": str(maps), "map.poll_s": 0.1, "zenoh.status_period_s": 0.5,
-                             **(overrides or {})})
-    ev = read_events(d / "query.npz")
-    factory = factory or (lambda cfg: SimDevice(source_from_events(ev, loop=True, description="test"), speed=10.0))
-    dmn = Daemon(cfg, device_factory=factory)
-    errors: list[BaseException] = []
-
-    def run():
-        try:
-            dmn.run()
-        except BaseException as e:  # noqa: BLE001 - the test asserts there is none
-            errors.append(e)
-
-    th = threading.Thread(target=run, daemon=True)
-    th.start()
-    try:
-        yield dmn, bus, c, maps
-    finally:
-        dmn.stop_requested.set()
-        th.join(timeout=10)
-        bus.close()
-    assert not th.is_alive(), "the daemon did not stop"
-    assert not errors, errors
 
 
 def events(got, kind=None):

@@ -7,7 +7,7 @@ import numpy as np
 
 from lensd.cli import main as cli
 from lensd.io import mapfile
-from lensd.io.events import read_events
+from lensd.io.eventfiles import read_events
 
 
 def test_demo_data_writes_a_route_that_evaluates(tmp_path, capsys):

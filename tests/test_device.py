@@ -5,15 +5,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import events_for, sensor_map
 
-from lensd.core import pipeline
 from lensd.core.chip import SoftSpeck, count_spikes
 from lensd.devices.sim import (
-    ArraySource, DeviceError, PowerModel, PowerTrace, SimDevice, rate_coded_events, source_from_events,
+    ArraySource,
+    DeviceError,
+    PowerModel,
+    PowerTrace,
+    SimDevice,
+    rate_coded_events,
+    source_from_events,
 )
-from lensd.io.events import EVENT_DTYPE
-from lensd.io.mapfile import Preprocessing
-from lensd.core.network import TrainConfig
+from lensd.maps import pipeline
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -24,29 +28,6 @@ class FakeClock:
 
     def __call__(self):
         return self.t
-
-
-def sensor_map(seed=0, places=6):
-    """A 100-input map for the default Speck front end (80x80 ROI, stride 8)."""
-    rng = np.random.default_rng(seed)
-    counts = rng.poisson(20 * rng.gamma(2.0, 0.5, (places, 100))).astype(float)
-    return pipeline.make_map(counts, TrainConfig(), preprocessing=Preprocessing()), counts
-
-
-def events_for(counts_per_bin: np.ndarray, pre: Preprocessing, seed=0) -> np.ndarray:
-    """Sensor events at exactly the selected pixels, counts_per_bin[b, input] per 1 s bin."""
-    rng = np.random.default_rng(seed)
-    w, _ = pre.input_shape
-    out = []
-    for b, row in enumerate(counts_per_bin.astype(int)):
-        idx = np.repeat(np.arange(len(row)), row)
-        ev = np.zeros(len(idx), EVENT_DTYPE)
-        ev["t"] = b * 1_000_000 + rng.integers(0, 1_000_000, len(idx))
-        ev["x"] = pre.roi_origin[0] + (idx % w) * pre.stride + pre.pixel[0]
-        ev["y"] = pre.roi_origin[1] + (idx // w) * pre.stride + pre.pixel[1]
-        out.append(ev)
-    ev = np.concatenate(out)
-    return ev[np.argsort(ev["t"], kind="stable")]
 
 
 def test_sim_device_paces_in_device_time_and_matches_the_soft_speck():
@@ -70,7 +51,7 @@ def test_sim_device_paces_in_device_time_and_matches_the_soft_speck():
     allsp = np.concatenate(got)
     # the same events through a bare SoftSpeck give the same counts per bin
     ref = SoftSpeck(m.chip)
-    from lensd.io.events import FrontEnd
+    from lensd.core.frontend import FrontEnd
 
     t, idx = FrontEnd.from_preprocessing(m.preprocessing)(ev)
     want = count_spikes(ref.feed(t, idx), m.shape[2], 0, 1_000_000, len(counts))
@@ -157,7 +138,7 @@ def _windows(src, t_end, step):
 @pytest.mark.parametrize("loop", [True, False])
 def test_a_streamed_file_source_gives_what_the_in_memory_one_gives(tmp_path, loop):
     from lensd.devices.sim import StreamSource, source_from_file
-    from lensd.io.events import open_events
+    from lensd.io.eventfiles import open_events
 
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing, seed=2)
@@ -217,10 +198,10 @@ def test_frame_source_draws_each_bin_the_same_whatever_the_windows():
 
 
 def test_the_demo_cache_is_a_streamable_npy_named_by_map_kind(tmp_path):
-    from lensd.io import demo
-    from lensd.io import mapfile
     from lensd.core import models
-    from lensd.io.events import read_events, write_events_npy
+    from lensd.io import mapfile
+    from lensd.io.eventfiles import read_events, write_events_npy
+    from lensd.maps import demo
 
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing)

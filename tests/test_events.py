@@ -6,26 +6,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lensd.io.events import (
-    EVENT_DTYPE,
-    EventError,
+from lensd.core.events import EVENT_DTYPE, EventError, concatenate, iter_chunks, make_events, slice_time, validate
+from lensd.core.frontend import (
     FrontEnd,
     HotPixelTracker,
-    concatenate,
     count_frames_full,
     crop_roi,
     filter_hot_pixels,
     input_index,
-    iter_chunks,
-    make_events,
     merge_polarity,
-    read_events,
     select_stride,
-    slice_time,
-    validate,
-    write_events_csv,
-    write_events_npz,
 )
+from lensd.io.eventfiles import read_events, write_events_csv, write_events_npz
 from lensd.io.mapfile import Preprocessing
 
 
@@ -444,7 +436,7 @@ def test_npz_members_must_be_stored_or_deflate_and_fit_the_file(tmp_path):
 
 
 def test_csv_lines_are_bounded(tmp_path):
-    from lensd.io.events import MAX_CSV_LINE
+    from lensd.io.eventfiles import MAX_CSV_LINE
 
     path = tmp_path / "long.csv"
     path.write_text("t,x,y,p\n1,2,3," + "1" * (MAX_CSV_LINE + 10) + "\n")
@@ -466,7 +458,7 @@ def test_only_regular_files_are_read(tmp_path):
 
 @pytest.mark.parametrize("fmt", ["npy", "npz", "csv"])
 def test_streamed_chunks_equal_the_whole_file_sorted(tmp_path, fmt):
-    from lensd.io.events import open_events, write_events_npy
+    from lensd.io.eventfiles import open_events, write_events_npy
 
     ev = random_events(3000, seed=4)
     # a file slightly out of order (as merged USB packets are): neighbours swapped
@@ -497,7 +489,8 @@ def is_sorted_fields(ev):
 
 
 def test_a_file_far_out_of_order_cannot_stream_but_still_reads(tmp_path):
-    from lensd.io.events import EventOrderError, open_events
+    from lensd.core.events import EventOrderError
+    from lensd.io.eventfiles import open_events
 
     ev = random_events(2000, seed=2)
     np.save(tmp_path / "rev.npy", ev[::-1].copy())
@@ -507,7 +500,7 @@ def test_a_file_far_out_of_order_cannot_stream_but_still_reads(tmp_path):
 
 
 def test_a_defect_deep_in_a_file_names_the_record(tmp_path):
-    from lensd.io.events import open_events
+    from lensd.io.eventfiles import open_events
 
     ev = random_events(1000, seed=3)
     bad = ev.astype([("t", "<i8"), ("x", "<i4"), ("y", "<u2"), ("p", "u1")])

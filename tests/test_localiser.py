@@ -6,15 +6,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from lensd.io import mapfile
-from lensd.core import metrics
-from lensd.io import synth
-from lensd.core.chip import SoftSpeck
 from lensd.config import MatcherConfig
-from lensd.io.demo import train_route_map
-from lensd.io.events import FrontEnd
+from lensd.core import metrics
+from lensd.core.chip import SoftSpeck
+from lensd.core.frontend import FrontEnd
 from lensd.daemon.localiser import MAX_SEQUENCE_LENGTH, Localiser, prepare_map
+from lensd.io import mapfile, synth
 from lensd.io.mapfile import MapError, Place
+from lensd.maps.demo import train_route_map
 
 CFG = MatcherConfig()
 

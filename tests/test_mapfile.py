@@ -20,8 +20,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lensd.io import mapfile as mf
 from lensd.core.chip import ChipNetwork
+from lensd.io import mapfile as mf
 from lensd.io.mapfile import MapError, Place, PlaceMap
 
 PREAMBLE = struct.Struct("<8sHHI")

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from lensd.core import metrics
-from lensd.core import pipeline
 from lensd.core.network import LensNetwork, TrainConfig, infer, train, train_feature_layer, train_output_layer
+from lensd.maps import pipeline
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 ROOT = Path(__file__).resolve().parents[1]

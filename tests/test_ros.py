@@ -18,14 +18,14 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 import zenoh
+from helpers import listening_peer
 from zenoh.ext import Int64, UInt8, z_deserialize
 
 from lensd.bus import protocol as P
-from lensd.ros import formats as ros
 from lensd.bus.session import Bus
 from lensd.config import ConfigError, RosConfig, ZenohConfig, load_config
 from lensd.errors import missing_package
-from conftest import listening_peer
+from lensd.ros import formats as ros
 
 JAZZY_POSE_HASH = "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e"  # the reference's
 POSE_DDS = "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"

@@ -9,6 +9,7 @@ assumed from the formats in docs/protocol.md ("ROS 2"), not observed.
 from __future__ import annotations
 
 import json
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -16,18 +17,18 @@ from typing import Any, Iterator
 
 import numpy as np
 import pytest
+from helpers import Collector, connect_when_up, listening_peer, map_events, start_daemon, stop, teach
 
+from lensd.bus.session import Bus, Received
 from lensd.cli import main as cli
-from lensd.io import mapfile
+from lensd.config import RosConfig
+from lensd.core.events import EVENT_DTYPE
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import write_events_npz
+from lensd.io.recording import EventRecorder
 from lensd.ros import formats as ros
 from lensd.ros import positions as rospositions
 from lensd.teach import route
-from lensd.io import synth
-from lensd.bus.session import Bus, Received
-from lensd.config import RosConfig
-from lensd.io.events import EVENT_DTYPE, write_events_npz
-from lensd.io.recording import EventRecorder
-from conftest import listening_peer
 
 ODOM_DDS = "nav_msgs::msg::dds_::Odometry_"
 FIX_DDS = "sensor_msgs::msg::dds_::NavSatFix_"
@@ -347,15 +348,9 @@ def test_train_and_eval_events_pick_up_the_positions_beside_the_recording(tmp_pa
 # --- the daemon's teach records positions too -------------------------------------------------
 
 
-def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path):
-    from tests.test_daemon import Collector, connect_when_up, start_daemon, stop
-    from tests.test_teach_daemon import map_events, teach
-
-    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
-    from lensd.io.demo import train_route_map
-
-    mapfile.save(train_route_map(pair, sequence_length=3), tmp_path / "a.lensmap")
-    write_events_npz(tmp_path / "query.npz", pair.query.events)
+def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, teach_route):
+    shutil.copy(teach_route[0] / "a.lensmap", tmp_path / "a.lensmap")
+    shutil.copy(teach_route[0] / "query.npz", tmp_path / "query.npz")
     cfg = tmp_path / "teach.toml"
     cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n[ros]\ndomain_id = 5\n')
     p, port, maps = start_daemon(tmp_path, tmp_path, extra=("--allow-teach", "--config", str(cfg)))

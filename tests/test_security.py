@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from helpers import free_port as _free_port
 
 from lensd.bus import protocol as P
 from lensd.bus.session import READ_QUERY_KEYS, Bus, BusError, access_control
@@ -28,7 +29,6 @@ x509 = pytest.importorskip("cryptography.x509", reason="the TLS tests need the '
 from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
 from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
 from cryptography.x509.oid import NameOID  # noqa: E402
-from conftest import free_port as _free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

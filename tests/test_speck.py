@@ -9,12 +9,11 @@ import types
 
 import numpy as np
 import pytest
+from helpers import Collector, free_port, places, sensor_events, synthetic_map
 from samna_standin import StandinSamna
-from test_speck_config import sensor_events, synthetic_map
 
 from lensd.config import load_config
-from lensd.devices import DeviceLostError, DeviceMapError
-from lensd.devices import chip_check, discovery
+from lensd.devices import DeviceLostError, DeviceMapError, chip_check, discovery
 from lensd.devices.sim import SimDevice, source_from_events
 from lensd.devices.speck import SamnaStatus, SpeckDevice, import_samna, samna_status
 from lensd.errors import MissingPackageError
@@ -206,7 +205,7 @@ def test_chip_check_without_a_devkit_exits_69(tmp_path):
     import sys
 
     from lensd.io import mapfile
-    from lensd.io.events import write_events_npz
+    from lensd.io.eventfiles import write_events_npz
 
     mapfile.save(synthetic_map(), tmp_path / "m.lensmap")
     write_events_npz(tmp_path / "e.npz", sensor_events(seconds=1))
@@ -341,12 +340,10 @@ def test_daemon_on_the_standin_places_power_swap_unplug_and_return(tmp_path):
     import os
     import threading
 
-    from test_daemon import Collector, free_port, places
-
-    from lensd.io import mapfile
     from lensd.bus.session import Bus
     from lensd.config import ZenohConfig
     from lensd.daemon.service import Daemon
+    from lensd.io import mapfile
 
     a, b = synthetic_map(), synthetic_map(features=8, places=4)
     mapfile.save(a, tmp_path / "a.lensmap")

@@ -13,55 +13,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import sensor_events, synthetic_map
 
 from lensd.core.chip import ChipNetwork, SoftSpeck
+from lensd.core.frontend import FrontEnd
 from lensd.devices.sim import SimDevice, source_from_events
 from lensd.devices.speck_config import ChipConfigError, apply_to, build_config, read_back
-from lensd.io.events import EVENT_DTYPE, FrontEnd
 from lensd.io.mapfile import Place, PlaceMap, Preprocessing
-from lensd.core.network import LensNetwork
 
 # ../shared/data beside the project (a worktree one level deeper also finds it)
 SHARED = next((p / "shared" / "data" for p in Path(__file__).resolve().parents[1:4] if (p / "shared" / "data").is_dir()),
               Path(__file__).resolve().parents[2] / "shared" / "data")
 MODELS = SHARED / "lens-models"
 needs_models = pytest.mark.skipif(not MODELS.is_dir(), reason=f"LENS model files not available ({MODELS} absent)")
-
-
-def synthetic_map(features=12, places=5, stride=8, thr=(40, 30), leak=0) -> PlaceMap:
-    """A 100-input map on the default front end (80x80 ROI at (23,0), stride 8, pixel
-    (3,3)) whose weights follow a formula, so any position can be checked by hand."""
-    pre = Preprocessing()
-    gw, gh = pre.input_shape
-    f_i = np.add.outer(np.arange(features) * 7, np.arange(gw * gh) * 3)
-    w_feat = ((f_i % 11) - 5).astype(np.int8)  # w_feat[f, i] = (7f + 3i) % 11 - 5
-    p_f = np.add.outer(np.arange(places) * 5, np.arange(features) * 2)
-    w_out = ((p_f % 13) - 6).astype(np.int8) * 9  # w_out[p, f] = 9 * ((5p + 2f) % 13 - 6)
-    chip = ChipNetwork(w_feat, w_out, np.full(features, thr[0], np.int16), np.full(places, thr[1], np.int16),
-                       vmin_feat=-thr[0], vmin_out=-thr[1], leak_feat=leak, leak_out=leak)
-    net = LensNetwork(w_feat.astype(np.float32), w_out.astype(np.float32), np.ones(features, np.float32),
-                      np.ones(places, np.float32))
-    return PlaceMap(network=net, chip=chip, preprocessing=pre, places=[Place(i) for i in range(places)])
-
-
-def sensor_events(seconds=3, rate=4000, seed=0, pre=Preprocessing()) -> np.ndarray:
-    """Random events over the whole 128x128 sensor, both polarities; half of them on the
-    selected pixels of ``pre`` (so the network has input), with a per-second pattern."""
-    rng = np.random.default_rng(seed)
-    n = seconds * rate
-    ev = np.zeros(n, EVENT_DTYPE)
-    ev["t"] = np.sort(rng.integers(0, seconds * 1_000_000, n))
-    ev["x"], ev["y"] = rng.integers(0, 128, n), rng.integers(0, 128, n)
-    ev["p"] = rng.integers(0, 2, n)
-    on = rng.random(n) < 0.5
-    gw, gh = pre.input_shape
-    pattern = rng.random((seconds, gw * gh)) ** 3
-    for s in range(seconds):
-        sel = on & (ev["t"] // 1_000_000 == s)
-        i = rng.choice(gw * gh, int(sel.sum()), p=pattern[s] / pattern[s].sum())
-        ev["x"][sel] = pre.roi_origin[0] + (i % gw) * pre.stride + pre.pixel[0]
-        ev["y"][sel] = pre.roi_origin[1] + (i // gw) * pre.stride + pre.pixel[1]
-    return ev
 
 
 def test_synthetic_map_by_hand():

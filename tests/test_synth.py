@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lensd.io.events import read_events, validate
+from lensd.core.events import validate
+from lensd.io.eventfiles import read_events
 from lensd.io.frames import PngError, decode_png, encode_png_gray, read_png, write_png_gray
 from lensd.io.synth import (
     FRAME_SCALE,

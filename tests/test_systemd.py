@@ -28,9 +28,9 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from helpers import free_port as _free_port
 
 from lensd.cli import install as I
-from conftest import free_port as _free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ANALYZE = shutil.which("systemd-analyze")
@@ -267,10 +267,9 @@ def test_the_installed_unit_runs_under_a_real_systemd(installed: Path, tmp_path:
     if missing:
         pytest.skip(f"cannot start a systemd manager here: {missing} (PID 1 is {_pid1()!r}; "
                     "verify, security and the MemoryDenyWriteExecute seccomp test still ran)")
-    from lensd.io import mapfile
-    from lensd.io import synth
-    from lensd.io.demo import train_route_map
-    from lensd.io.events import write_events_npz
+    from lensd.io import mapfile, synth
+    from lensd.io.eventfiles import write_events_npz
+    from lensd.maps.demo import train_route_map
 
     data = Path(tempfile.mkdtemp(prefix="lensd-unit-", dir="/tmp"))
     rt = Path(tempfile.mkdtemp(prefix="lensd-sdtest-", dir="/run"))  # not under /tmp: PrivateTmp would hide it

@@ -7,17 +7,18 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from helpers import events_for, sensor_map
 
 from lensd.cli import main as cli
-from lensd.io import mapfile
-from lensd.core import pipeline
-from lensd.teach import route
-from lensd.io import synth
-from lensd.teach import build as teach
-from lensd.devices.sim import SimDevice, source_from_events
-from lensd.io.events import EVENT_DTYPE, EventError, read_events, slice_time
+from lensd.core.events import EVENT_DTYPE, EventError, slice_time
 from lensd.core.network import TrainConfig
+from lensd.devices.sim import SimDevice, source_from_events
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import read_events
 from lensd.io.recording import HEADER_BYTES, EventRecorder, iter_event_chunks, open_events
+from lensd.maps import pipeline
+from lensd.teach import build as teach
+from lensd.teach import route
 
 
 class FakeClock:
@@ -70,7 +71,6 @@ def test_sim_device_records_its_sensor_events_bit_exact(tmp_path):
 
 
 def test_the_tap_sees_what_the_map_runs_on_and_stops(tmp_path):
-    from tests.test_device import events_for, sensor_map
 
     m, counts = sensor_map()
     ev = events_for(counts, m.preprocessing)
@@ -176,7 +176,8 @@ def test_wall_clock_positions_move_onto_the_device_clock():
 
 
 def test_a_recordings_sidecar_anchors_its_clock(tmp_path):
-    from lensd.io.recording import read_anchor, sidecar_path, write_sidecar
+    from lensd.io.recording import sidecar_path, write_sidecar
+    from lensd.teach.route import read_anchor
 
     rec = tmp_path / "r.npy"
     with pytest.raises(route.PositionsError, match=r"r\.npy\.json: no such file: wall-clock positions need"):
@@ -418,7 +419,7 @@ def test_extend_refuses_saying_how_many_places_fit():
 
 
 def test_lensd_record_from_the_sim_device(tmp_path, capsys):
-    from lensd.io.events import write_events_npz
+    from lensd.io.eventfiles import write_events_npz
 
     ev = random_events(20_000, 2_000_000, seed=6)
     src = tmp_path / "src.npz"

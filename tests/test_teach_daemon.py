@@ -7,34 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import KEY, Collector, connect_when_up, map_events, places, start_daemon, stop, teach
 
 from lensd.cli import main as cli
-from lensd.io import mapfile
-from lensd.bus import protocol
-from lensd.io import synth
-from lensd.io.demo import train_route_map
-from lensd.io.events import write_events_npz
-from tests.test_daemon import Collector, connect_when_up, places, start_daemon, stop
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import write_events_npz
 
 
 @pytest.fixture(scope="module")
-def route(tmp_path_factory):
-    """A 12 s synthetic route: a map of it (as start_daemon wants: a.lensmap) and query events."""
-    d = tmp_path_factory.mktemp("teachroute")
-    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
-    m = train_route_map(pair, sequence_length=3)
-    mapfile.save(m, d / "a.lensmap")
-    write_events_npz(d / "query.npz", pair.query.events)
-    return d, m.map_id, None
-
-KEY = "lensd/r1/" + protocol.KEY_MAP_TEACH
-
-
-def teach(bus, action, payload=None, **params):
-    replies = bus.get(KEY, params={"action": action, **params}, payload=payload, timeout=10)
-    assert replies, f"no reply to teach {action}"
-    r = replies[0]
-    return r.decode(protocol.SCHEMA_TEACH) if r.ok else r.error_reason()
+def route(teach_route):
+    """The 12 s synthetic route (conftest): a.lensmap and query events, as start_daemon wants."""
+    d, map_id, _ = teach_route
+    return d, map_id, None
 
 
 def wall_positions(now: float) -> str:
@@ -42,10 +26,6 @@ def wall_positions(now: float) -> str:
     second: at the daemon's 10x sim speed, 1 m per device second."""
     t = now + np.arange(-60.0, 60.0, 0.5)
     return "t,x,y\n" + "".join(f"{ti:.6f},{10 * (ti - now):.3f},0\n" for ti in t)
-
-
-def map_events(got):
-    return [m for k, m in got if k.endswith("/map/event")]
 
 
 def test_teach_round_on_a_live_daemon(route, tmp_path):
@@ -138,14 +118,14 @@ def test_teach_is_off_unless_allowed(route, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def template_route(tmp_path_factory):
+def template_route(tmp_path_factory, teach_route):
     """The 12 s route with a template map serving (a.lensmap), calibrated on its events."""
-    from lensd.core import pipeline
-    from lensd.io.events import FrontEnd
+    from lensd.core.frontend import FrontEnd
     from lensd.io.mapfile import Place, Preprocessing
+    from lensd.maps import pipeline
 
     d = tmp_path_factory.mktemp("teachtemplate")
-    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=12.0))
+    pair = teach_route[2]
     pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
     front = FrontEnd.from_preprocessing(pre)
     counts = synth.input_frames(pair.reference, pair.config, front).reshape(pair.reference.n_places, -1).astype(float)
@@ -159,7 +139,7 @@ def template_route(tmp_path_factory):
 
 
 def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_path):
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     d, served = template_route
     p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach",))

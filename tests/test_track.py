@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from lensd.bus import protocol
-from lensd.core import track
 from lensd.config import Config, TrackConfig
+from lensd.core import track
 from lensd.errors import missing_package
 
 pytest.importorskip("filterpy", reason="the pose track needs filterpy (pip install 'lensd[track]')")
@@ -287,8 +287,8 @@ def test_pose_output_resets_on_a_map_swap_and_takes_new_noise_settings():
 
 
 def test_without_filterpy_the_pose_is_off_and_status_says_why():
-    from lensd.daemon.service import Daemon
     from lensd.daemon.pose import PoseOutput
+    from lensd.daemon.service import Daemon
 
     def absent():
         raise missing_package("the pose track", "filterpy", "track")
@@ -367,7 +367,7 @@ def test_eval_figures_agree_with_the_matcher_metrics_and_give_metres_with_positi
     from types import SimpleNamespace
 
     from lensd.core import metrics
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     rng = np.random.default_rng(1)
     R, Q, L = 60, 80, 4

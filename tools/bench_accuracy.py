@@ -45,10 +45,10 @@ SYNTH_SECONDS = 90.0
 
 def synthetic_route(seed: int, profile: str) -> dict:
     """(reference counts, query counts, ground truth) of one synthetic route, cached."""
-    from lensd.io import demo
+    from lensd.core.frontend import FrontEnd
     from lensd.io import synth
-    from lensd.io.events import FrontEnd
     from lensd.io.mapfile import Preprocessing
+    from lensd.maps import demo
 
     cfg = synth.RouteConfig(seed=seed, duration_s=SYNTH_SECONDS, query_profile=profile)
     key = hashlib.sha256(json.dumps(cfg.to_json(), sort_keys=True).encode()).hexdigest()[:16]
@@ -78,10 +78,10 @@ def brisbane(data_dir: Path, reverse: bool) -> dict:
 
 
 def build_map(method: str, ref: np.ndarray, brisbane_route: bool, seed: int = 0):
-    from lensd.core import pipeline
     from lensd.core.chip import max_features
-    from lensd.io.mapfile import Preprocessing
     from lensd.core.network import TrainConfig
+    from lensd.io.mapfile import Preprocessing
+    from lensd.maps import pipeline
 
     if method == "template":
         return pipeline.make_map(ref, model="template")
@@ -94,9 +94,8 @@ def build_map(method: str, ref: np.ndarray, brisbane_route: bool, seed: int = 0)
 
 def evaluate_route(route: dict, tolerance: int, lengths, brisbane_route: bool, seed: int = 0) -> dict:
     """method -> matcher -> L -> Recall@1 for one route."""
-    from lensd.core import matching
-    from lensd.core import metrics
-    from lensd.core import pipeline
+    from lensd.core import matching, metrics
+    from lensd.maps import pipeline
 
     ref, query = route["ref"].astype(np.float64), route["query"].astype(np.float64)
     truth = metrics.tolerance_truth(route["gt"], tolerance, "strict")

@@ -188,8 +188,8 @@ class Context:
 
 def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher: str):
     """Sequence-match one single-bin score matrix and evaluate it (Recall@1 only): the
-    same alignment as ``lensd eval`` (:func:`lensd.core.pipeline.evaluate_sequence`)."""
-    from lensd.core import pipeline
+    same alignment as ``lensd eval`` (:func:`lensd.maps.pipeline.evaluate_sequence`)."""
+    from lensd.maps import pipeline
 
     return pipeline.evaluate_sequence(single, truth, length, matcher, ns=(1,))[0]
 
@@ -212,7 +212,7 @@ def evaluate_single(method: str, numerics: str, matcher: str, single: np.ndarray
 
 def lens_scores(m, counts: np.ndarray, numerics: str) -> tuple[np.ndarray, float]:
     """Single-bin scores of a map on counts, and the inference seconds (responses only)."""
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     t0 = time.perf_counter()
     resp = pipeline.responses(m, counts, numerics)
@@ -222,8 +222,8 @@ def lens_scores(m, counts: np.ndarray, numerics: str) -> tuple[np.ndarray, float
 
 def train_map(data: Brisbane, seed: int = 0):
     """The 49-63-641 map on sunset2 and the seconds make_map took (train + quantise + calibrate)."""
-    from lensd.core import pipeline
     from lensd.core.network import TrainConfig
+    from lensd.maps import pipeline
 
     t0 = time.perf_counter()
     m = pipeline.make_map(data.reference, TrainConfig(features=63, seed=seed), input_scale=1.0 / 255.0, model="stdp")
@@ -262,7 +262,7 @@ def original_rows(ctx: Context, times: dict, extra: dict) -> list[Row]:
     except ImportError as e:  # lensd.pth may still be in progress
         extra["original"] = f"skipped: lensd.pth not importable ({e})"
         return []
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     m = import_lens_pth(path)
     rows = []
@@ -314,7 +314,7 @@ def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
     times["softspeck_input_events"] = int(len(tr) + len(tq))
     m.calibration = {"place_mean": out_r.mean(axis=0).astype(np.float32),
                      "place_std": np.maximum(out_r.std(axis=0), 1e-3).astype(np.float32)}
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     single = pipeline.scores(m, out_q, "chip")
     return [evaluate_single("LENS software Speck, events", "chip", "online", single, ctx)]
@@ -323,7 +323,7 @@ def softspeck_rows(ctx: Context, times: dict) -> list[Row]:
 def evaluate_made(method: str, numerics: str, label: str, single: np.ndarray, ctx: Context, make, activity) -> Row:
     """As :func:`evaluate_single` for a matcher object per length (``make(L)``), fed the
     per-bin ``activity`` (the flexible matcher's gate)."""
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     recall: dict[str, dict[int, float]] = {}
     auc: dict[str, float] = {}
@@ -344,11 +344,9 @@ def template_rows(ctx: Context, times: dict) -> list[Row]:
     rate code, the chain quantised for that input rate and calibrated on the reference
     traverse's events through the same software Speck, query events run with state carried
     across bins)."""
-    from lensd.core import chip
-    from lensd.core import matching
-    from lensd.core import models
-    from lensd.core import pipeline
+    from lensd.core import chip, matching, models
     from lensd.devices.sim import rate_coded_events
+    from lensd.maps import pipeline
 
     t0 = time.perf_counter()
     m = pipeline.make_map(ctx.data.reference, model="template")

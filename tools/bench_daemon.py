@@ -27,12 +27,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lensd.io import mapfile
-from lensd.io import synth  # noqa: E402
 from lensd.bus.session import Bus  # noqa: E402
 from lensd.config import ZenohConfig  # noqa: E402
-from lensd.io.demo import train_route_map  # noqa: E402
-from lensd.io.events import write_events_npz  # noqa: E402
+from lensd.io import (
+    mapfile,
+    synth,  # noqa: E402
+)
+from lensd.io.eventfiles import write_events_npz  # noqa: E402
+from lensd.maps.demo import train_route_map  # noqa: E402
 
 
 def free_port() -> int:

@@ -28,7 +28,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
-from lensd.io.events import EVENT_DTYPE, FrontEnd  # noqa: E402
+from lensd.core.events import EVENT_DTYPE  # noqa: E402
+from lensd.core.frontend import FrontEnd
 from lensd.io.mapfile import Preprocessing  # noqa: E402
 
 INPUT_EVENTS_PER_S = 500_000  # input-layer event rate the chip benchmark feeds
@@ -71,13 +72,11 @@ def route_localisation(pair, tolerance: int = 2, lengths=(1, 4, 10)) -> dict:
     """Recall@1 on a synthetic route: LENS on the software Speck (the daemon's path:
     query events -> front end -> chip -> counts per bin -> online matcher) and SAD on the
     same bins' 10x10 event-count frames, tolerance +/- ``tolerance`` places."""
-    from lensd.core import chip
-    from lensd.core import matching
-    from lensd.core import metrics
-    from lensd.core import pipeline
+    from lensd.core import chip, matching, metrics
     from lensd.io import synth
-    from lensd.io.demo import train_route_map
     from lensd.io.mapfile import Preprocessing
+    from lensd.maps import pipeline
+    from lensd.maps.demo import train_route_map
 
     m = train_route_map(pair)
     fe = FrontEnd.from_preprocessing(Preprocessing())

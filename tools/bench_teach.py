@@ -8,7 +8,7 @@ For each route, per seed:
 
 * **full**: a map trained on the whole reference traverse (the full retrain);
 * **part**: a map trained on its first ``--split`` (default 0.5) of places only;
-* **extended**: ``part`` extended with the rest (:func:`lensd.core.pipeline.extend_map`: the
+* **extended**: ``part`` extended with the rest (:func:`lensd.maps.pipeline.extend_map`: the
   feature layer and the old places stay bit-identical, only the new places' output neurons
   are trained, then recalibrated), twice: recalibrated on both drives (the earlier drive
   at hand, as a robot that keeps its teach recordings has it; timed) and on the new drive
@@ -44,14 +44,13 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from lensd.core import matching
-from lensd.core import metrics
-from lensd.core import pipeline
-from lensd.io import synth
-from lensd.teach import build as teach  # noqa: E402
-from lensd.io.events import slice_time  # noqa: E402
-from lensd.io.mapfile import Place, Preprocessing  # noqa: E402
+from lensd.core import matching, metrics
+from lensd.core.events import slice_time  # noqa: E402
 from lensd.core.network import TrainConfig  # noqa: E402
+from lensd.io import synth
+from lensd.io.mapfile import Place, Preprocessing  # noqa: E402
+from lensd.maps import pipeline
+from lensd.teach import build as teach  # noqa: E402
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 

@@ -4,7 +4,7 @@
     python tools/bench_track.py [--data DIR] [--seconds 180] [--seed 0] [--json]
 
 Two routes, each at L = 1, 4, 10, 30 (online matcher, chip numerics, tolerance ±3 places),
-exactly what ``lensd eval --track`` computes (lensd.core.pipeline.evaluate_track):
+exactly what ``lensd eval --track`` computes (lensd.maps.pipeline.evaluate_track):
 
 - Brisbane Event VPR sunset2 -> sunset1 (needs ``../shared/data``, or ``--data``): the
   49-63-641 map of tools/bench_brisbane.py (seed 0). The map has no positions: places only.
@@ -34,9 +34,9 @@ DATA_CANDIDATES = (ROOT.parent / "shared" / "data", ROOT.parents[1] / "shared" /
 
 
 def brisbane(data: Path, model: str = "stdp"):
-    from lensd.io import dataset
-    from lensd.core import pipeline
     from lensd.core.network import TrainConfig
+    from lensd.io import dataset
+    from lensd.maps import pipeline
 
     d = data / "brisbane-event-vpr"
     r = dataset.load_frames(d / "sunset2", d / "sunset2.csv")
@@ -48,11 +48,9 @@ def brisbane(data: Path, model: str = "stdp"):
 
 
 def synthetic(seconds: float, seed: int, tmp: Path):
-    from lensd.io import demo
-    from lensd.io import mapfile
-    from lensd.io import synth
-
-    from lensd.io.events import FrontEnd
+    from lensd.core.frontend import FrontEnd
+    from lensd.io import mapfile, synth
+    from lensd.maps import demo
 
     pair = synth.generate_route(demo.route_config(seconds, seed))
     synth.write_route(pair, tmp)
@@ -69,7 +67,7 @@ def figures(m, q_counts, gt) -> dict[int, dict]:
     """At each L, the map's own online matcher (diagonal for STDP maps, flexible for
     template maps, as the daemon and ``lensd eval`` choose) feeding the track."""
     from lensd.core import matching
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     resp = pipeline.responses(m, q_counts, "chip")
     single = pipeline.scores(m, resp, "chip")

@@ -4,7 +4,7 @@
     python tools/fit_track_noise.py [--seeds 1 2] [--seconds 180] [--lengths 1 2 4 8 16 30]
 
 For each seed: a synthetic route pair (lensd.synth, the demo route's generator), a map trained
-on its mapping traverse exactly as the demo map is (lensd.io.demo.train_route_map), the query
+on its mapping traverse exactly as the demo map is (lensd.maps.demo.train_route_map), the query
 traverse's frames through the chip numerics, and the online matcher at each sequence length.
 Every estimate (warm-up included, as the daemon sees them) gives one sample: its quality
 features as the tracker computes them (lensd.core.track.QualityNormaliser: margin and output
@@ -37,8 +37,8 @@ if str(ROOT) not in sys.path:
 
 def samples(single: np.ndarray, spikes: np.ndarray, truth_place: np.ndarray, lengths, min_spikes: int = 1):
     """Rows (log margin ratio, log spike ratio, log bins, |error| places) for every estimate."""
-    from lensd.core import pipeline
     from lensd.core import track
+    from lensd.maps import pipeline
 
     rows = []
     for L in lengths:
@@ -70,9 +70,8 @@ def logistic_fit(X: np.ndarray, y: np.ndarray, ridge: float = 1e-3, iters: int =
 
 def route_data(seed: int, seconds: float):
     """(map, single-bin scores, output spikes per bin, ground truth) of one synthetic route."""
-    from lensd.io import demo
-    from lensd.core import pipeline
     from lensd.io import synth
+    from lensd.maps import demo, pipeline
 
     pair = synth.generate_route(demo.route_config(seconds, seed))
     m = demo.train_route_map(pair)
@@ -92,8 +91,8 @@ def sweep(routes, model, values, overlaps, lengths=(1, 4, 10, 30)) -> dict[tuple
     within 2 sigma) over the routes and lengths, tolerance 3."""
     from dataclasses import replace
 
-    from lensd.core import pipeline
     from lensd.core import track
+    from lensd.maps import pipeline
 
     out = {}
     for q in values:

@@ -240,9 +240,9 @@ class Target:
 
 
 def _small_maps() -> list[bytes]:
-    from lensd.core import pipeline
-    from lensd.io.mapfile import Place, Preprocessing, dumps
     from lensd.core.network import TrainConfig
+    from lensd.io.mapfile import Place, Preprocessing, dumps
+    from lensd.maps import pipeline
 
     out = []
     for seed, (inputs, places, pre) in enumerate([
@@ -357,9 +357,9 @@ def _swap_hook(localiser: types.ModuleType) -> Callable[[Any, bytes], None] | No
     (or, since the split, be rolled back after failing in use)."""
     from lensd.bus import protocol
     from lensd.config import MatcherConfig
+    from lensd.core.events import EVENT_DTYPE
     from lensd.devices.base import DeviceMapError
     from lensd.devices.sim import SimDevice, source_from_events
-    from lensd.io.events import EVENT_DTYPE
 
     rng = np.random.default_rng(0)
     n = 40_000
@@ -591,7 +591,7 @@ class EventsTarget(Target):
 
     def __init__(self, work: Path) -> None:
         super().__init__(work)
-        from lensd.io.events import EVENT_DTYPE, EventError
+        from lensd.core.events import EVENT_DTYPE, EventError
 
         self.expected = EventError
         rng = np.random.default_rng(0)
@@ -653,7 +653,7 @@ class EventsTarget(Target):
         return Case(mut.text(text).encode("utf-8", "surrogatepass"), ".csv", "csv text")
 
     def run(self, case: Case) -> None:
-        from lensd.io import events
+        from lensd.io import eventfiles as events
 
         p = self.file(case)
         events.read_events(p)

@@ -173,8 +173,8 @@ status_period_s = 1.0
 
 def make_maps(work: Path) -> tuple[Path, Path]:
     """The demo map the daemon starts with, and a second one (other sequence length)."""
-    from lensd.io import demo
     from lensd.io import mapfile
+    from lensd.maps import demo
 
     mp, _ = demo.demo_assets()
     a = mapfile.load(mp)

@@ -17,13 +17,14 @@ both sides: that is how schemas grow without a version bump (see docs/protocol.m
 """
 from __future__ import annotations
 
-from lensd.errors import DataError
-
+import dataclasses
 import math
 import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import msgpack
+
+from lensd.errors import DataError
 
 # --- names -----------------------------------------------------------------------------
 
@@ -274,26 +275,60 @@ TEACH_FIELDS: Fields = {
     "positions": (_opt(_uint), O),  # rows recorded from the ROS 2 positions topic (start positions_topic=)
 }
 
+def _field(spec: Spec, required: bool = True, default: Any = dataclasses.MISSING) -> Any:
+    """A message field: its check and whether a body must carry it (``metadata``)."""
+    return dataclasses.field(default=default, metadata={"spec": spec, "required": required})
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaceMessage:
+    """The ``lensd.place/1`` body: one bin's place estimate (docs/protocol.md names every
+    field). The one definition of the message: :data:`BODIES` checks against its fields,
+    :func:`place_body` builds from it, and the daemon's estimate is one of it.
+
+    Optional fields (``required=False``) are left out of the body while None.
+    """
+
+    bin: int = _field(_uint)
+    bin_start_us: int = _field(_int)
+    bin_end_us: int = _field(_int)
+    status: str = _field(_one_of(PLACE_STATUS))
+    place: int | None = _field(_opt(_uint), default=None)
+    name: str | None = _field(_opt(_str), default=None)
+    position: Sequence[float] | None = _field(_opt(_xy), default=None)
+    score: float | None = _field(_opt(_float), default=None)
+    margin: float | None = _field(_opt(_float), default=None)
+    top_k: Sequence[Sequence[float]] = _field(_list_of(_top_entry), default=())  # [(index, score)], best first
+    warmup: bool = _field(_bool, default=False)
+    bins_seen: int = _field(_uint, default=0)
+    sequence_length: int = _field(_uint, default=1)
+    spikes: int = _field(_uint, default=0)
+    map_id: str | None = _field(_opt(_str), default=None)
+    input_events: int | None = _field(_uint, required=False, default=None)
+    latency_ms: float | None = _field(_float, required=False, default=None)
+
+    def body(self, **extra: Any) -> dict[str, Any]:
+        """The checked body, with ``extra`` fields set (a field given twice: ``extra`` wins)."""
+        values = {f.name: getattr(self, f.name) for f in _message_fields(type(self))}
+        values.update(extra)
+        body = {k: v for k, v in values.items() if v is not None or PLACE_FIELDS.get(k, (None, True))[1]}
+        if body.get("position") is not None:
+            body["position"] = [float(body["position"][0]), float(body["position"][1])]
+        body["top_k"] = [[int(i), float(s)] for i, s in body.get("top_k", ())]
+        _check_body(SCHEMA_PLACE, body)
+        return body
+
+
+def _message_fields(cls: type) -> list[dataclasses.Field]:
+    """The dataclass fields of ``cls`` that are message fields (a subclass may add others)."""
+    return [f for f in dataclasses.fields(cls) if "spec" in f.metadata]
+
+
+PLACE_FIELDS: Fields = {f.name: (f.metadata["spec"], f.metadata["required"]) for f in _message_fields(PlaceMessage)}
+
+
 BODIES: dict[str, Fields] = {
-    SCHEMA_PLACE: {
-        "bin": (_uint, R),
-        "bin_start_us": (_int, R),
-        "bin_end_us": (_int, R),
-        "status": (_one_of(PLACE_STATUS), R),
-        "place": (_opt(_uint), R),
-        "name": (_opt(_str), R),
-        "position": (_opt(_xy), R),
-        "score": (_opt(_float), R),
-        "margin": (_opt(_float), R),
-        "top_k": (_list_of(_top_entry), R),
-        "warmup": (_bool, R),
-        "bins_seen": (_uint, R),
-        "sequence_length": (_uint, R),
-        "spikes": (_uint, R),
-        "map_id": (_opt(_str), R),
-        "input_events": (_uint, O),
-        "latency_ms": (_float, O),
-    },
+    SCHEMA_PLACE: PLACE_FIELDS,
     SCHEMA_POSE: {
         "status": (_one_of(POSE_STATUS), R),
         "position": (_opt(_xy), R),
@@ -475,46 +510,12 @@ def error_body(error: str, reason: str, key_expr: str) -> dict[str, Any]:
 # so that a call reads like the message it builds.
 
 
-def place_body(
-    *,
-    bin: int,
-    bin_start_us: int,
-    bin_end_us: int,
-    status: str,
-    place: int | None = None,
-    name: str | None = None,
-    position: Sequence[float] | None = None,
-    score: float | None = None,
-    margin: float | None = None,
-    top_k: Sequence[Sequence[float]] = (),
-    warmup: bool = False,
-    bins_seen: int = 0,
-    sequence_length: int = 1,
-    spikes: int = 0,
-    map_id: str | None = None,
-    **extra: Any,
-) -> dict[str, Any]:
-    """A ``lensd.place/1`` body. ``top_k`` is ``[(index, score), ...]``, best first."""
-    body = {
-        "bin": bin,
-        "bin_start_us": bin_start_us,
-        "bin_end_us": bin_end_us,
-        "status": status,
-        "place": place,
-        "name": name,
-        "position": None if position is None else [float(position[0]), float(position[1])],
-        "score": score,
-        "margin": margin,
-        "top_k": [[int(i), float(s)] for i, s in top_k],
-        "warmup": warmup,
-        "bins_seen": bins_seen,
-        "sequence_length": sequence_length,
-        "spikes": spikes,
-        "map_id": map_id,
-        **extra,
-    }
-    _check_body(SCHEMA_PLACE, body)
-    return body
+def place_body(**fields: Any) -> dict[str, Any]:
+    """A ``lensd.place/1`` body from its fields by name (:class:`PlaceMessage`); fields it
+    does not declare are carried as they are and checked with the rest."""
+    names = {f.name for f in dataclasses.fields(PlaceMessage)}
+    extra = {k: fields.pop(k) for k in list(fields) if k not in names}
+    return PlaceMessage(**fields).body(**extra)
 
 
 def pose_body(

@@ -53,8 +53,6 @@ third-party client in any other zenoh binding could not use it.
 """
 from __future__ import annotations
 
-from lensd.errors import UnavailableError
-
 import atexit
 import collections
 import json
@@ -69,6 +67,7 @@ import zenoh
 
 from lensd.bus import protocol
 from lensd.config import ZenohConfig
+from lensd.errors import UnavailableError
 
 _log = structlog.get_logger("lensd.bus")
 
@@ -167,6 +166,12 @@ class _Worker(Generic[T]):
 
     ``push`` is what runs on zenoh's thread: it never blocks for longer than a lock.
     ``fn`` runs on the worker thread inside a guard that logs and counts exceptions.
+
+    Why not zenoh's own ``handlers.RingChannel`` (which ``lensd ros-echo`` uses, where a
+    drop costs nothing): a ring channel drops silently. Here every drop is counted in the
+    bus statistics (status ``bus.dropped``, a subscriber that falls behind is visible), and
+    a dropped *query* is answered (``on_drop``: "busy") instead of leaving its client to
+    time out. RingChannel has no hook for either.
     """
 
     def __init__(

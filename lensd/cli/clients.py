@@ -4,20 +4,16 @@ from __future__ import annotations
 import signal
 import sys
 
-
 from lensd.cli.common import add_client_arguments, command, int_at_least, number_at_least
-from lensd.errors import EX_USAGE
 from lensd.cli.text import printable
-
-
+from lensd.errors import EX_USAGE
 
 # --- watch and status ---------------------------------------------------------------------
 
 def _open_client(args, command: str, err):
     from lensd.bus.session import Bus, BusError
-    from lensd.config import DEFAULT_LISTEN, ConfigError
+    from lensd.config import DEFAULT_LISTEN, ConfigError, client_zenoh_from_file
     from lensd.daemon.log import configure_logging
-    from lensd.config import client_zenoh_from_file
 
     # stdout carries the table or the JSON stream: our own logs go to stderr.
     configure_logging("warning", "auto", stream=sys.stderr)

@@ -13,9 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lensd.errors import EX_INTERRUPTED, EX_SOFTWARE, EX_USAGE, EXIT_CODES, LensdError, OutputError, describe
 from lensd.cli.text import printable
-
+from lensd.errors import EX_INTERRUPTED, EX_SOFTWARE, EX_USAGE, EXIT_CODES, LensdError, OutputError, describe
 
 
 def _progress_wanted(stream) -> bool:

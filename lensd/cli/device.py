@@ -3,18 +3,15 @@ from __future__ import annotations
 
 import json
 
-
 from lensd.cli.common import add_config_argument, command, fail
 from lensd.errors import LensdError
-
-
 
 # --- the Speck2f devkit: chip-config, devices, chip-check -------------------------------------
 
 def cmd_chip_config(a) -> int:
     """``lensd map chip-config MAP [--json]``: the Speck2f configuration a map becomes."""
-    from lensd.io import mapfile
     from lensd.devices import speck_config
+    from lensd.io import mapfile
 
     m = mapfile.load(a.map)
     try:
@@ -46,10 +43,10 @@ def cmd_devices(a) -> int:
 
 def cmd_chip_check(a) -> int:
     """``lensd chip-check --map MAP --events FILE``: the chip against the software Speck."""
-    from lensd.io import mapfile
     from lensd.config import load_config
     from lensd.devices import chip_check
-    from lensd.io.events import read_events
+    from lensd.io import mapfile
+    from lensd.io.eventfiles import read_events
 
     cfg = load_config(a.config) if a.config else load_config(None)
     m = mapfile.load(a.map)

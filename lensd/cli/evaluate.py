@@ -9,11 +9,9 @@ import numpy as np
 
 from lensd.cli import teach
 from lensd.cli.common import Progress, command, int_at_least, out_dir, out_prefix, save_output
-from lensd.core.evaluate import evaluate_all, frame_scale, matcher_kind
-from lensd.errors import OutputError, UsageError
 from lensd.cli.text import printable
-
-
+from lensd.errors import OutputError, UsageError
+from lensd.maps.evaluate import evaluate_all, frame_scale, matcher_kind
 
 # --- eval -------------------------------------------------------------------------------
 
@@ -27,8 +25,7 @@ def _input_counts(m, directory, csv_path):
 
 
 def cmd_eval(a) -> int:
-    from lensd.io import dataset
-    from lensd.io import mapfile
+    from lensd.io import dataset, mapfile
 
     if a.events:  # a query recording, ground truth from positions (lensd/teach_cli.py)
         if a.track:
@@ -90,9 +87,8 @@ def _eval_track(a, m, q_counts, gt, L, table=sys.stdout) -> dict:
     """``lensd eval --track``: the pose track over the query sequence, fed by the map's own
     online matcher as the daemon runs it (an offline ``--matcher`` is not causal: the
     diagonal one then), beside that matcher's raw answers; prints a table, returns the figures."""
-    from lensd.core import matching
-    from lensd.core import pipeline
-    from lensd.core import track
+    from lensd.core import matching, track
+    from lensd.maps import pipeline
 
     track.filterpy_factory()  # MissingPackageError (exit 69) with the install line, before the work
     resp = pipeline.responses(m, q_counts, a.numerics)

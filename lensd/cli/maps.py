@@ -6,22 +6,27 @@ import json
 import sys
 from pathlib import Path
 
-
 from lensd.cli import teach
-from lensd.cli.common import Progress, command, feature_count, int_at_least, number_at_least, out_dir, out_file, save_output
+from lensd.cli.common import (
+    Progress,
+    command,
+    feature_count,
+    int_at_least,
+    number_at_least,
+    out_dir,
+    out_file,
+    save_output,
+)
 from lensd.cli.evaluate import _input_counts
-from lensd.errors import EX_USAGE, OutputError, UsageError
 from lensd.cli.text import printable
-
-
+from lensd.errors import EX_USAGE, OutputError, UsageError
 
 # --- train ------------------------------------------------------------------------------
 
 def cmd_train(a) -> int:
-    from lensd.io import dataset
-    from lensd.io import mapfile
-    from lensd.core import pipeline
     from lensd.core.network import TrainConfig
+    from lensd.io import dataset, mapfile
+    from lensd.maps import pipeline
 
     if a.events:  # teach and repeat: a map from an event recording (lensd/teach_cli.py)
         if a.loop:
@@ -103,7 +108,7 @@ def cmd_map(a) -> int:
         out_file(out)
         m = import_lens_pth(a.map, sequence_length=a.sequence_length)
         if a.reference:  # calibrate on the mapping traverse, as lensd's own maps are
-            from lensd.core import pipeline
+            from lensd.maps import pipeline
 
             pipeline.calibrate(m, _input_counts(m, a.reference, a.csv))
         save_output("the map", out, lambda: mapfile.save(m, out))
@@ -119,9 +124,8 @@ def cmd_map(a) -> int:
 # --- demo-data ----------------------------------------------------------------------------
 
 def cmd_demo_data(a) -> int:
-    from lensd.io import demo
-    from lensd.io import mapfile
-    from lensd.io import synth
+    from lensd.io import mapfile, synth
+    from lensd.maps import demo
 
     out = Path(a.outdir)
     progress = Progress()
@@ -188,7 +192,7 @@ def add_arguments(sub) -> argparse._SubParsersAction:
     x.add_argument("--csv", metavar="FILE", help="frame order of --reference")
     mp.set_defaults(func=cmd_map, _parser=mp)
 
-    from lensd.io.demo import DEMO_SECONDS, DEMO_SEED, MIN_SECONDS
+    from lensd.maps.demo import DEMO_SECONDS, DEMO_SEED, MIN_SECONDS
 
     d = command(sub, "demo-data", "write a synthetic route pair, its ground truth and a trained map",
                 "Generate the synthetic demo route (a mapping and a localisation drive of one street, rendered "

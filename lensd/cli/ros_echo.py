@@ -17,10 +17,10 @@ import sys
 import time
 from typing import Any, TextIO
 
-from lensd.ros import formats as ros
-from lensd.config import DEFAULT_LISTEN, ConfigError, RosConfig, ZenohConfig, endpoint_problem, load_config
 from lensd.cli.common import add_config_argument, add_connect_argument
+from lensd.config import DEFAULT_LISTEN, ConfigError, RosConfig, ZenohConfig, endpoint_problem, load_config
 from lensd.errors import EX_CONFIG, LensdError
+from lensd.ros import formats as ros
 
 EXIT_OK, EXIT_NOTHING = 0, 1
 LEVELS = {ros.LEVEL_OK: "OK", ros.LEVEL_WARN: "WARN", ros.LEVEL_ERROR: "ERROR", ros.LEVEL_STALE: "STALE"}

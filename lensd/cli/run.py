@@ -6,12 +6,17 @@ import signal
 import time
 from pathlib import Path
 
-
-from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command, fail, number_at_least
-from lensd.errors import UsageError
+from lensd.cli.common import (
+    Progress,
+    add_client_arguments,
+    add_config_argument,
+    add_connect_argument,
+    command,
+    fail,
+    number_at_least,
+)
 from lensd.cli.text import printable
-
-
+from lensd.errors import UsageError
 
 # --- run and map push (the daemon and its admin client) ---------------------------------------
 
@@ -72,7 +77,7 @@ def _demo_factory(progress: Progress):
     def build(cfg) -> None:
         import structlog
 
-        from lensd.io import demo
+        from lensd.maps import demo
 
         if demo.is_cached(seed=cfg.device.sim.seed):
             return
@@ -90,7 +95,7 @@ def _demo_factory(progress: Progress):
                 and not (d.is_dir() and any(p.suffix == ".lensmap" for p in d.iterdir())))
 
     def factory(cfg):
-        from lensd.io import demo
+        from lensd.maps import demo
 
         sim = choose_backend(cfg)[0] == "sim"
         if sim and not demo.is_cached(seed=cfg.device.sim.seed):
@@ -106,8 +111,8 @@ def _demo_factory(progress: Progress):
 
 def cmd_run(a) -> int:
     from lensd.config import load_config
-    from lensd.daemon.service import Daemon
     from lensd.daemon.log import configure_logging
+    from lensd.daemon.service import Daemon
 
     overrides = _run_overrides(a)
     path = _config_path(a)
@@ -122,10 +127,10 @@ def cmd_run(a) -> int:
 
 def cmd_push(a) -> int:
     """``lensd map push MAP ROBOT_ID``: send a map to a daemon's map/load queryable."""
-    from lensd.io import mapfile as mf
     from lensd.bus import protocol
     from lensd.bus.session import Bus
     from lensd.errors import EX_FAILURE, EX_UNAVAILABLE
+    from lensd.io import mapfile as mf
 
     try:
         data = Path(a.file).read_bytes()

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lensd.ros import positions as rospositions
-from lensd.teach import route
 from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command
 from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
+from lensd.ros import positions as rospositions
+from lensd.teach import route
 
 
 def _progress(a):
@@ -65,9 +65,9 @@ def cmd_record(a) -> int:
     """Stream the device's sensor events to an appendable .npy until --seconds of device
     time have passed, the source ends, or Ctrl-C; with --positions-topic, the robot's ROS 2
     positions beside it on the device clock (lensd/rospositions.py)."""
-    from lensd.io import mapfile
     from lensd.config import load_config
     from lensd.devices import open_device
+    from lensd.io import mapfile
     from lensd.io.recording import EventRecorder, write_sidecar
 
     overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
@@ -137,9 +137,9 @@ def cmd_record(a) -> int:
 
 def _positions_recorder(a, cfg, clock, path):
     """The bus and the positions recorder of ``record --positions-topic``."""
-    from lensd.ros import formats as ros
     from lensd.bus.session import Bus
     from lensd.config import client_zenoh_from_file
+    from lensd.ros import formats as ros
 
     kind = None if a.positions_type == "auto" else a.positions_type
     try:
@@ -162,10 +162,10 @@ def _positions_recorder(a, cfg, clock, path):
 
 def cmd_train_events(a) -> int:
     _positions_beside(a)
-    from lensd.io import mapfile
-    from lensd.teach import build as teach
     from lensd.core.chip import check_network_fit
     from lensd.core.network import TrainConfig
+    from lensd.io import mapfile
+    from lensd.teach import build as teach
 
     if a.features != "auto":
         try:
@@ -192,11 +192,10 @@ def cmd_train_events(a) -> int:
 
 def cmd_eval_events(a) -> int:
     _positions_beside(a)
-    from lensd.io import dataset
-    from lensd.io import mapfile
-    from lensd.core import pipeline
+    from lensd.io import dataset, mapfile
+    from lensd.maps import pipeline
+    from lensd.maps.evaluate import evaluate_all
     from lensd.teach import build as teach
-    from lensd.core.evaluate import evaluate_all
 
     if getattr(a, "reference", None):
         raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
@@ -274,7 +273,7 @@ def cmd_map_extend(a) -> int:
     dt = time.perf_counter() - t0
     mapfile.save(out, a.out)
     n_old = m.shape[2]
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     same = pipeline.old_rows_unchanged(m, out)
     print(f"extended map {m.map_id} ({n_old} places) with {rep['places']} new places -> {out.map_id} "

@@ -22,14 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from lensd.io import mapfile
-from lensd.core import pipeline
 from lensd.bus import protocol
-from lensd.core.chip import count_spikes
 from lensd.config import MatcherConfig
-from lensd.errors import describe
-from lensd.io.mapfile import MapError, PlaceMap
+from lensd.core.chip import count_spikes
 from lensd.core.matching import OnlineMatcher, matcher_for_map
+from lensd.errors import describe
+from lensd.io import mapfile
+from lensd.io.mapfile import MapError, PlaceMap
+from lensd.maps import pipeline
 
 #: Longest matching sequence a map or the configuration may ask for: 10 minutes of 1 s
 #: bins. The online matcher keeps L x places floats and costs O(L x places) per bin, so
@@ -71,37 +71,13 @@ class LoadedMap:
 
 
 @dataclass(frozen=True)
-class Estimate:
-    """One bin's answer, in the fields of ``lensd.place/1`` (see docs/protocol.md)."""
+class Estimate(protocol.PlaceMessage):
+    """One bin's answer: the ``lensd.place/1`` message (:class:`lensd.bus.protocol.PlaceMessage`)
+    and what the daemon's outputs want beside it."""
 
-    bin: int
-    bin_start_us: int
-    bin_end_us: int
-    status: str  # "ok" | "warming_up" | "no_estimate"
-    place: int | None
-    name: str | None
-    position: tuple[float, float] | None
-    score: float | None
-    margin: float | None
-    top_k: tuple[tuple[int, float], ...]
-    warmup: bool
-    bins_seen: int
-    sequence_length: int
-    spikes: int
-    map_id: str
-    input_events: int = 0
     #: the best place and its score even while warming up (for a pose track that wants
     #: to start early); not published in the place message
     candidate: int | None = None
-
-    def body(self, **extra: Any) -> dict[str, Any]:
-        """The ``lensd.place/1`` body."""
-        return protocol.place_body(
-            bin=self.bin, bin_start_us=self.bin_start_us, bin_end_us=self.bin_end_us, status=self.status,
-            place=self.place, name=self.name, position=self.position, score=self.score, margin=self.margin,
-            top_k=self.top_k, warmup=self.warmup, bins_seen=self.bins_seen, sequence_length=self.sequence_length,
-            spikes=self.spikes, map_id=self.map_id, input_events=self.input_events, **extra,
-        )
 
 
 # --- validation -----------------------------------------------------------------------------

@@ -13,9 +13,9 @@ from typing import Any, Callable
 import structlog
 
 from lensd.bus import protocol
-from lensd.core import track
 from lensd.config import Config
-from lensd.daemon.service import Output
+from lensd.core import track
+from lensd.daemon.output import Output
 from lensd.errors import MissingPackageError, describe
 
 log = structlog.get_logger("lensd.pose")

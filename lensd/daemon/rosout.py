@@ -1,4 +1,4 @@
-"""The daemon's ROS 2 hook: one :class:`lensd.daemon.service.Output` that feeds :mod:`lensd.ros.formats`.
+"""The daemon's ROS 2 hook: one :class:`lensd.daemon.output.Output` that feeds :mod:`lensd.ros.formats`.
 
 The daemon adds it when ``[ros] enabled`` (after the pose track's output, whose pose it reads):
 
@@ -23,9 +23,9 @@ from typing import Any, Callable, Mapping, Sequence
 
 import structlog
 
-from lensd.ros import formats as ros
 from lensd.config import Config, RosConfig
-from lensd.daemon.service import Output
+from lensd.daemon.output import Output
+from lensd.ros import formats as ros
 
 log = structlog.get_logger("lensd.ros")
 

@@ -16,9 +16,11 @@ Three kinds of thread, each with one job:
 """
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -27,13 +29,13 @@ import structlog
 
 from lensd import __version__
 from lensd.bus import protocol
-from lensd.daemon import sdnotify
 from lensd.config import Config, ConfigError, load_config
-from lensd.devices import Device, DeviceError, open_device
-from lensd.errors import DataError, LensdError, describe
+from lensd.daemon import sdnotify
 from lensd.daemon.localiser import LoadedMap, Localiser, with_matcher_settings
 from lensd.daemon.maps import MapCandidate, MapLoader, MapWatcher, Outcome
 from lensd.daemon.output import Output
+from lensd.devices import Device, DeviceError, open_device
+from lensd.errors import DataError, LensdError, describe
 
 log = structlog.get_logger("lensd.daemon")
 
@@ -62,6 +64,41 @@ def needs_restart(old: Config, new: Config) -> list[str]:
 
     return [k for k in RESTART_SETTINGS if get(old, k) != get(new, k)]
 
+#: what :meth:`Daemon._read_device` returns when the loop is to stop
+_STOP = object()
+
+
+@dataclass
+class _Bins:
+    """The loop's place in device time: where the open bin starts, the spikes read for it
+    so far, and the bin after which the loop stops (None: not stopping)."""
+
+    bin_us: int
+    start: int = 0
+    buf: list = field(default_factory=list)
+    stopping_at: int | None = None
+
+    def restart(self) -> None:
+        """A reopened device starts its clock again."""
+        self.start, self.buf = 0, []
+
+
+@dataclass
+class _Duties:
+    """When the power reading and systemd's watchdog were last done (monotonic seconds)."""
+
+    watchdog_s: float | None
+    t_power: float = field(default_factory=time.monotonic)
+    t_watchdog: float = field(default_factory=time.monotonic)
+
+
+def _quietly(what: str, close: Callable[[], object]) -> None:
+    try:
+        close()
+    except Exception as e:  # noqa: BLE001 - shutting down: say it, and go on with the rest
+        log.debug("close failed", what=what, error=describe(e, 200))
+
+
 class Daemon:
     def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None,
                  device_factory: Callable[[Config], Device] = open_device,
@@ -89,6 +126,8 @@ class Daemon:
         self.device: Device | None = None
         self.device_state = "none"  # "ok" | "lost" once a device was opened
         self.bus = None
+        self.pub_place = self.pub_power = self.pub_status = self.pub_map_event = None  # _open_bus
+        self.token = None  # the bus liveliness token, while on the bus
         self.loader = MapLoader(lambda: self.cfg, MapWatcher(Path(cfg.map.dir)))
         self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
         self.bin_index = 0
@@ -341,7 +380,7 @@ class Daemon:
         if cands:
             raise NoMapError(f"no usable map: {len(cands)} tried ({self.last_error})")
         if self.cfg.map.demo_if_empty and self.device.backend == "sim":
-            from lensd.io import demo
+            from lensd.maps import demo
 
             mp, _ = demo.demo_assets(seed=self.cfg.device.sim.seed)
             if self._apply(self.loader.prepare(MapCandidate("demo", path=mp))):
@@ -450,92 +489,116 @@ class Daemon:
             self.close()
 
     def _loop(self) -> None:
-        cfg = self.cfg
-        bin_us = int(round(cfg.matcher.bin_s * 1e6))
-        bin_start = 0
-        buf: list[np.ndarray] = []
+        """Read the device, close every bin its watermark has passed, swap maps between
+        bins, and keep the periodic duties; until asked to stop (after the current bin) or
+        the event source ends."""
+        bins = _Bins(bin_us=int(round(self.cfg.matcher.bin_s * 1e6)))
+        duties = _Duties(watchdog_s=sdnotify.watchdog_interval_s())
         self._set_state("running")
         sdnotify.ready("localising")
-        wd = sdnotify.watchdog_interval_s()
-        t_wd = t_power = time.monotonic()
-        stopping_at: int | None = None
         while True:
-            c0 = time.thread_time()  # this thread only: the device runs in it
-            try:
-                spikes, wm = self.device.read(0.05)
-            except DeviceError as e:
-                if not self._recover_device(e):
-                    return  # asked to stop while the device was gone
-                bin_start, buf = 0, []  # a reopened device starts its clock again
-                continue
-            self.cpu_device_s += time.thread_time() - c0
-            if len(spikes):
-                buf.append(spikes)
-            while wm >= bin_start + bin_us:  # close every bin the watermark has passed
-                allsp = np.concatenate(buf) if buf else spikes[:0]
-                end = bin_start + bin_us
-                self._bin(allsp[allsp["t"] < end], bin_start, bin_us)
-                rest = allsp[allsp["t"] >= end]
-                buf = [rest] if len(rest) else []
-                bin_start = end
-                if stopping_at is not None:
-                    return
-                try:
-                    out = self.loader.ready.get_nowait()  # swap between two bins
-                except queue.Empty:
-                    pass
-                else:
-                    if self._apply(out):
-                        buf = []  # spikes of the old network past the bin: not the new map's
-            if stopping_at is not None and bin_start > stopping_at:
+            read = self._read_device(bins)
+            if read is _STOP:
+                return  # asked to stop while the device was gone
+            if read is None:
+                continue  # the device was reopened: its clock starts again
+            spikes, wm = read
+            if self._close_bins(bins, spikes, wm) or self._stop_now(bins):
                 return
-            if self.stop_requested.is_set() and stopping_at is None:
-                self._set_state("stopping")
-                sdnotify.stopping("finishing the current bin")
-                stopping_at = bin_start
-                if self.device.finished:
-                    return
-            now = time.monotonic()
-            if self.reload_requested.is_set():
-                self.reload_requested.clear()
-                self._reload()
-            if now - t_power >= self.cfg.power.period_s:
-                t_power = now
-                try:
-                    pw = self.device.power()
-                except DeviceError as e:
-                    self._error(f"power reading failed: {describe(e, 200)}")
-                    pw = None
-                if pw is not None:
-                    self._safe_put(self.pub_power, protocol.power_body(
-                        tracks=pw.tracks, source=pw.source, period_s=self.cfg.power.period_s))
-            if self._status_dirty or now - self._t_status >= self.cfg.zenoh.status_period_s:
-                self._publish_status()
-            if wd and now - t_wd >= wd:
-                t_wd = now
-                sdnotify.watchdog()
-            if self.device.finished and self.loader.ready.empty() and stopping_at is None:
-                if wm < bin_start + bin_us:
-                    # a finished recording: close the last partial bin and stop
-                    log.info("the event source has ended (no --loop): stopping", bins=self.counters["bins"])
-                    self.stop_requested.set()
-                    stopping_at = bin_start - 1
+            self._periodic(duties)
+            self._watch_source_end(bins, wm)
+
+    def _read_device(self, bins: _Bins):
+        """``(spikes, watermark)`` of one device read; None when the device was lost and
+        reopened (the bins start again); :data:`_STOP` when asked to stop meanwhile."""
+        c0 = time.thread_time()  # this thread only: the device runs in it
+        try:
+            spikes, wm = self.device.read(0.05)
+        except DeviceError as e:
+            if not self._recover_device(e):
+                return _STOP
+            bins.restart()
+            return None
+        self.cpu_device_s += time.thread_time() - c0
+        if len(spikes):
+            bins.buf.append(spikes)
+        return spikes, wm
+
+    def _close_bins(self, bins: _Bins, spikes: np.ndarray, wm: int) -> bool:
+        """Close every bin the watermark ``wm`` has passed, swapping in a prepared map
+        between two bins; True when the bin the loop was to stop after is closed."""
+        while wm >= bins.start + bins.bin_us:
+            allsp = np.concatenate(bins.buf) if bins.buf else spikes[:0]
+            end = bins.start + bins.bin_us
+            self._bin(allsp[allsp["t"] < end], bins.start, bins.bin_us)
+            rest = allsp[allsp["t"] >= end]
+            bins.buf = [rest] if len(rest) else []
+            bins.start = end
+            if bins.stopping_at is not None:
+                return True
+            try:
+                out = self.loader.ready.get_nowait()
+            except queue.Empty:
+                continue
+            if self._apply(out):
+                bins.buf = []  # spikes of the old network past the bin: not the new map's
+        return False
+
+    def _stop_now(self, bins: _Bins) -> bool:
+        """A stop request finishes the current bin first (SIGTERM, Ctrl-C); True when the
+        loop is to end now."""
+        if bins.stopping_at is not None and bins.start > bins.stopping_at:
+            return True
+        if self.stop_requested.is_set() and bins.stopping_at is None:
+            self._set_state("stopping")
+            sdnotify.stopping("finishing the current bin")
+            bins.stopping_at = bins.start
+            return self.device.finished
+        return False
+
+    def _periodic(self, duties: _Duties) -> None:
+        """What runs on its own clock between reads: a reload (SIGHUP), the power reading,
+        the status message and systemd's watchdog."""
+        now = time.monotonic()
+        if self.reload_requested.is_set():
+            self.reload_requested.clear()
+            self._reload()
+        if now - duties.t_power >= self.cfg.power.period_s:
+            duties.t_power = now
+            self._publish_power()
+        if self._status_dirty or now - self._t_status >= self.cfg.zenoh.status_period_s:
+            self._publish_status()
+        if duties.watchdog_s and now - duties.t_watchdog >= duties.watchdog_s:
+            duties.t_watchdog = now
+            sdnotify.watchdog()
+
+    def _publish_power(self) -> None:
+        try:
+            pw = self.device.power()
+        except DeviceError as e:
+            self._error(f"power reading failed: {describe(e, 200)}")
+            return
+        if pw is not None:
+            self._safe_put(self.pub_power, protocol.power_body(
+                tracks=pw.tracks, source=pw.source, period_s=self.cfg.power.period_s))
+
+    def _watch_source_end(self, bins: _Bins, wm: int) -> None:
+        """A finished recording (no ``--loop``): close the last partial bin, then stop."""
+        if self.device.finished and self.loader.ready.empty() and bins.stopping_at is None:
+            if wm < bins.start + bins.bin_us:
+                log.info("the event source has ended (no --loop): stopping", bins=self.counters["bins"])
+                self.stop_requested.set()
+                bins.stopping_at = bins.start - 1
 
     def close(self) -> None:
-        self.loader.stop()
-        for out in self.outputs:
-            try:
-                out.close()
-            except Exception:  # noqa: BLE001
-                pass
-        if self.bus is not None:
-            try:
-                self.bus.close()
-            except Exception:  # noqa: BLE001
-                pass
-            self.bus = None
-        if self.device is not None:
-            try:
-                self.device.close()
-            except Exception:  # noqa: BLE001
-                pass
+        """Stop the loader, close the outputs, the bus and the device (in that order), each
+        even if another failed: a close that fails is a debug line, never an exception."""
+        with contextlib.ExitStack() as stack:  # callbacks run last pushed first
+            if self.device is not None:
+                stack.callback(_quietly, "device", self.device.close)
+            if self.bus is not None:
+                stack.callback(_quietly, "bus", self.bus.close)
+                self.bus = None
+            for out in reversed(self.outputs):
+                stack.callback(_quietly, f"output {out.name}", out.close)
+            stack.callback(_quietly, "map loader", self.loader.stop)

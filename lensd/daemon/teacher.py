@@ -2,7 +2,7 @@
 
 One small adapter around :mod:`lensd.teach.build` (the numerical core) and
 :class:`lensd.io.recording.EventRecorder`, plugged into the daemon as an
-:class:`~lensd.daemon.service.Output` (its per-bin hook runs on the loop thread, which owns the
+:class:`~lensd.daemon.output.Output` (its per-bin hook runs on the loop thread, which owns the
 device) plus one queryable:
 
 - ``start``: from the next bin on, the device hands its sensor events to a recorder
@@ -328,8 +328,8 @@ class Teacher:
     def _stop_and_build(self, params, payload) -> dict:
         track = None
         if payload:  # checked before the recording stops: a bad payload can be sent again
-            from lensd.teach import route
             from lensd.teach import build as teach
+            from lensd.teach import route
 
             origin = self._origin()
             clock = params.get("positions_clock", "auto")
@@ -369,8 +369,8 @@ class Teacher:
         """The positions recorded from ROS 2 beside the recording, as a track; None (and a
         log line) when there are too few or they do not make one (the map is then built
         without positions, or refused if distance places were asked for)."""
-        from lensd.teach import route
         from lensd.ros.positions import beside_path
+        from lensd.teach import route
 
         path = beside_path(self._recorder.path)
         try:
@@ -390,11 +390,11 @@ class Teacher:
             self._event("teach_progress")
 
     def _build(self, path: Path, track, params: dict[str, str], serving, cfg) -> None:
-        from lensd.io import mapfile
-        from lensd.teach import build as teach
-        from lensd.io.fileio import atomic_write
         from lensd.daemon.localiser import prepare_map, sequence_length
+        from lensd.io import mapfile
+        from lensd.io.fileio import atomic_write
         from lensd.io.mapfile import Preprocessing
+        from lensd.teach import build as teach
 
         try:  # build at a lower priority than the loop (Linux: per thread)
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)

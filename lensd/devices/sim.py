@@ -10,8 +10,9 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from lensd.core.chip import SPIKE_DTYPE, SoftSpeck, check_chip_fit
+from lensd.core.events import EVENT_DTYPE, EventError
+from lensd.core.frontend import FrontEnd, HotPixelTracker
 from lensd.devices.base import SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading
-from lensd.io.events import EVENT_DTYPE, EventError, FrontEnd, HotPixelTracker
 
 if TYPE_CHECKING:
     from lensd.config import Config
@@ -188,7 +189,8 @@ def source_from_file(path: str | Path, *, loop: bool = True, description: str = 
     A file out of time order by more than a few chunks cannot be streamed: a small one is
     sorted in memory instead, a large one refused with the reason.
     """
-    from lensd.io.events import CHUNK_EVENTS, EventOrderError, open_events
+    from lensd.core.events import EventOrderError
+    from lensd.io.eventfiles import CHUNK_EVENTS, open_events
 
     f = open_events(path, chunk_events=chunk_events or CHUNK_EVENTS)
     try:
@@ -344,7 +346,7 @@ class SimDevice(Device):
         """The software Speck on the configured source (``device.sim``)."""
         sim = cfg.device.sim
         if sim.source == "synthetic":
-            from lensd.io import demo
+            from lensd.maps import demo
 
             _, qpath = demo.demo_assets(seed=sim.seed)
             src = source_from_file(qpath, loop=True, description="synthetic demo route")

@@ -24,7 +24,12 @@ import numpy as np
 from lensd.core.chip import SPIKE_DTYPE
 from lensd.devices import speck_config
 from lensd.devices.base import (
-    SPECK2F_POWER_TRACKS, Device, DeviceError, DeviceLostError, DeviceMapError, PowerReading,
+    SPECK2F_POWER_TRACKS,
+    Device,
+    DeviceError,
+    DeviceLostError,
+    DeviceMapError,
+    PowerReading,
 )
 from lensd.errors import MissingPackageError, describe
 
@@ -435,7 +440,7 @@ def spikes_from_samna(evs: list, core: int) -> np.ndarray:
 
 def dvs_to_events(evs: list) -> np.ndarray:
     """``DvsEvent`` (x, y, p, timestamp) -> ``lensd.io.events.EVENT_DTYPE``."""
-    from lensd.io.events import EVENT_DTYPE
+    from lensd.core.events import EVENT_DTYPE
 
     out = np.zeros(len(evs), EVENT_DTYPE)
     if evs:

@@ -7,13 +7,12 @@ they are.
 """
 from __future__ import annotations
 
-from lensd.errors import DataError
-
 import csv
 from pathlib import Path
 
 import numpy as np
 
+from lensd.errors import DataError
 from lensd.io.frames import read_png
 
 

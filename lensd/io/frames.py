@@ -6,14 +6,14 @@ those tools produce, so the daemon carries no imaging dependency at run time.
 """
 from __future__ import annotations
 
-from lensd.errors import DataError
-
 import os
 import struct
 import zlib
 from pathlib import Path
 
 import numpy as np
+
+from lensd.errors import DataError
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # colour type -> channels; the only ones handled (8-bit gray, gray+alpha, RGB, RGBA)

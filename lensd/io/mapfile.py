@@ -1,8 +1,6 @@
 """The place map file (``.lensmap``): the unit the daemon loads and hot-swaps."""
 from __future__ import annotations
 
-from lensd.errors import DataError
-
 import hashlib
 import json
 import math
@@ -17,8 +15,10 @@ from typing import Any
 import numpy as np
 
 from lensd.core.chip import ChipLayer, ChipNetwork
+from lensd.core.frontend import Preprocessing
 from lensd.core.models import ChainNetwork, FloatLayer
 from lensd.core.network import LensNetwork
+from lensd.errors import DataError
 
 
 @dataclass(frozen=True)
@@ -28,35 +28,6 @@ class Place:
     index: int
     name: str | None = None
     position: tuple[float, float] | None = None  # (x, y) metres in the map frame, if known
-
-
-@dataclass(frozen=True)
-class Preprocessing:
-    """How sensor events become network inputs.
-
-    Sensor (width, height); the region of interest as the chip takes it (origin and
-    inclusive cut, both (x, y)); the stride-k centre-pixel selection with the one non-zero
-    weight at ``pixel`` (x, y) inside each k x k block; the bin length. For data already at
-    input size (the 7x7 Brisbane frames) the sensor is the input and stride is 1.
-    """
-
-    sensor_size: tuple[int, int] = (128, 128)
-    roi_origin: tuple[int, int] = (23, 0)
-    roi_cut: tuple[int, int] = (102, 79)
-    stride: int = 8
-    pixel: tuple[int, int] = (3, 3)
-    bin_us: int = 1_000_000
-    hot_pixel_hz: float | None = None  # mute a pixel above this event rate; None = off
-
-    @property
-    def roi_size(self) -> tuple[int, int]:
-        return (self.roi_cut[0] - self.roi_origin[0] + 1, self.roi_cut[1] - self.roi_origin[1] + 1)
-
-    @property
-    def input_shape(self) -> tuple[int, int]:
-        """(width, height) of the selected input grid."""
-        w, h = self.roi_size
-        return (w // self.stride, h // self.stride)
 
 
 # --------------------------------------------------------------------------------------

@@ -11,8 +11,6 @@ anything could be resolved or called.
 """
 from __future__ import annotations
 
-from lensd.errors import DataError
-
 import math
 import os
 import pickletools
@@ -23,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from lensd.io.mapfile import Place, PlaceMap, Preprocessing
 from lensd.core.network import LensNetwork
+from lensd.errors import DataError
+from lensd.io.mapfile import Place, PlaceMap, Preprocessing
 
 DEFAULT_MAX_BYTES = 256 * 2**20  # all tensor storages together, and the zip file itself
 MAX_PICKLE_BYTES = 16 * 2**20

@@ -17,7 +17,7 @@ Readers that must not hold a whole recording (training an hour-long route) use
 Beside a recording ``FILE.npy``, its sidecar ``FILE.npy.json`` (:func:`write_sidecar`) says
 what it is and anchors the device clock to the wall clock: ``wall_time_s`` (unix seconds) is
 device time ``device_t_us_at_wall_time``, and ``device_rate`` device seconds pass per wall
-second (1 on a Speck; the sim's ``speed``). :func:`read_anchor` turns it into a
+second (1 on a Speck; the sim's ``speed``). :func:`lensd.teach.route.read_anchor` turns it into a
 :class:`lensd.teach.route.ClockAnchor`, which puts positions logged on the wall clock onto the
 events' clock.
 """
@@ -25,14 +25,14 @@ from __future__ import annotations
 
 import ast
 import json
-import math
 import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from lensd.io.events import EVENT_DTYPE, EventError, read_events
+from lensd.core.events import EVENT_DTYPE, EventError
+from lensd.io.eventfiles import read_events
 
 HEADER_BYTES = 256
 _MAGIC = b"\x93NUMPY\x01\x00"
@@ -191,7 +191,7 @@ def iter_event_chunks(path: str | os.PathLike[str], chunk_events: int = 1 << 20)
 # --- the sidecar --------------------------------------------------------------------------------
 
 SIDECAR_FORMAT = "lensd appendable .npy events (t µs device time, x, y, p)"
-_ANCHOR_FIELDS = ("wall_time_s", "device_t_us_at_wall_time")
+ANCHOR_FIELDS = ("wall_time_s", "device_t_us_at_wall_time")
 
 
 def sidecar_path(path: str | os.PathLike[str]) -> Path:
@@ -211,31 +211,3 @@ def write_sidecar(path: str | os.PathLike[str], *, events: int, wall_time_s: flo
     p = sidecar_path(path)
     p.write_text(json.dumps(meta, indent=2) + "\n")
     return p
-
-
-def read_anchor(path: str | os.PathLike[str]):
-    """The recording's :class:`lensd.teach.route.ClockAnchor` from its sidecar; a PositionsError
-    naming the file and what is missing when there is none."""
-    from lensd.teach.route import ClockAnchor, PositionsError
-
-    p = sidecar_path(path)
-    why = "wall-clock positions need the recording's clock anchor"
-    try:
-        meta = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PositionsError(f"{p}: no such file: {why} (the sidecar `lensd record` and teach write beside "
-                             f"{Path(path).name}); give positions on the device clock (--positions-clock device)") from None
-    except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise PositionsError(f"{p}: unreadable sidecar ({e}): {why}") from None
-    if not isinstance(meta, dict):
-        raise PositionsError(f"{p}: the sidecar is not a JSON object: {why}")
-    missing = [k for k in _ANCHOR_FIELDS if k not in meta]
-    if missing:
-        raise PositionsError(f"{p}: the sidecar has no {' and no '.join(missing)}: {why} (the recording saw no bin?)")
-    try:
-        wall, dev, rate = float(meta["wall_time_s"]), int(meta["device_t_us_at_wall_time"]), float(meta.get("device_rate", 1.0))
-    except (TypeError, ValueError) as e:
-        raise PositionsError(f"{p}: bad clock anchor ({e}): {why}") from None
-    if not (math.isfinite(wall) and wall > 0):
-        raise PositionsError(f"{p}: wall_time_s {meta['wall_time_s']!r} is not a unix time: {why}")
-    return ClockAnchor(wall, dev, rate)

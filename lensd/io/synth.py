@@ -50,7 +50,9 @@ from typing import Callable
 
 import numpy as np
 
-from lensd.io.events import EVENT_DTYPE, FrontEnd, empty_events, write_events_npz
+from lensd.core.events import EVENT_DTYPE, empty_events
+from lensd.core.frontend import FrontEnd
+from lensd.io.eventfiles import write_events_npz
 from lensd.io.frames import write_png_gray
 from lensd.io.mapfile import Preprocessing
 

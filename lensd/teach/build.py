@@ -5,7 +5,7 @@ and the daemon's ``map/teach``: events in (an array, or a recording read in boun
 chunks), maps and arrays out; no bus, no device. Every drive goes through the map's own
 front end exactly as the software Speck does (:func:`lensd.teach.route.front_end_events`), places
 are time or distance bins (:mod:`lensd.teach.route`), maps are made by
-:func:`lensd.core.pipeline.make_map` / extended by :func:`lensd.core.pipeline.extend_map`, calibrated
+:func:`lensd.maps.pipeline.make_map` / extended by :func:`lensd.maps.pipeline.extend_map`, calibrated
 on the drive's own 1 s bins through the chip's event path, and fit-checked for Speck2f.
 """
 from __future__ import annotations
@@ -18,12 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from lensd.core import chip as chipmod
-from lensd.core import pipeline
-from lensd.teach import route
-from lensd.errors import DataError
-from lensd.io.events import EVENT_DTYPE, FrontEnd
-from lensd.io.mapfile import Place, PlaceMap, Preprocessing
+from lensd.core.events import EVENT_DTYPE
+from lensd.core.frontend import FrontEnd
 from lensd.core.network import TrainConfig
+from lensd.errors import DataError
+from lensd.io.mapfile import Place, PlaceMap, Preprocessing
+from lensd.maps import pipeline
+from lensd.teach import route
 
 CHUNK_EVENTS = 1 << 20
 MAX_RECORDINGS = 32
@@ -203,7 +204,7 @@ def map_origin(m: PlaceMap) -> tuple[float, float] | None:
 def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: float | None = None,
            every_m: float | None = None, name: str = "place", min_places: int = 1, earlier="auto",
            progress: Callable | None = None) -> tuple[PlaceMap, dict]:
-    """``m`` with the places of a new drive added (see :func:`lensd.core.pipeline.extend_map`).
+    """``m`` with the places of a new drive added (see :func:`lensd.maps.pipeline.extend_map`).
     The place spacing defaults to the map's own (``places_from``); the drive goes through
     the map's front end, hot-pixel limit included. ``earlier``: the drives ``m`` was made
     from (a list of sources), ``"auto"`` (its recorded recordings, when all are still on
@@ -331,7 +332,7 @@ def device_track(track: route.Track, recording, clock: str = "auto", *, anchor: 
 
     ``clock``: ``"device"`` (the times are already device seconds), ``"wall"`` (unix
     seconds: converted with ``anchor``, default the recording's sidecar, see
-    :func:`lensd.io.recording.read_anchor`) or ``"auto"`` (wall when the times look like unix
+    :func:`lensd.teach.route.read_anchor`) or ``"auto"`` (wall when the times look like unix
     epoch seconds, see :func:`lensd.teach.route.track_clock`). PositionsError when a wall track
     has no anchor, or when the track (after conversion) shares no time with the recording,
     saying both spans. ``span`` (first, last event µs) spares reading it from ``recording``
@@ -341,9 +342,7 @@ def device_track(track: route.Track, recording, clock: str = "auto", *, anchor: 
         if anchor is None:
             if isinstance(recording, np.ndarray):
                 raise route.PositionsError(f"{where}: wall-clock positions need a clock anchor, and an event array has no sidecar")
-            from lensd.io.recording import read_anchor
-
-            anchor = read_anchor(recording)
+            anchor = route.read_anchor(recording)
         track = route.to_device_clock(track, anchor)
     lo, hi = recording_span(recording) if span is None else span
     route.check_overlap(track, lo, hi, where=where, clock=which, anchor=anchor)

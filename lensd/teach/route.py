@@ -22,14 +22,18 @@ Pure functions on arrays (the CSV parser takes text), used by ``lensd train --ev
 from __future__ import annotations
 
 import csv
+import json
 import math
+import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from lensd.core.frontend import FrontEnd, HotPixelTracker
 from lensd.errors import DataError
-from lensd.io.events import FrontEnd, HotPixelTracker
+from lensd.io.recording import ANCHOR_FIELDS, sidecar_path
 
 EARTH_RADIUS_M = 6_371_008.8
 _T_NAMES = ("t", "time", "timestamp", "ts", "t_s")
@@ -192,6 +196,32 @@ class ClockAnchor:
         """Device µs at wall times ``wall_us`` (µs since the unix epoch), rounded."""
         dt = np.asarray(wall_us, dtype=np.int64) - int(round(self.wall_s * 1e6))  # exact in int64
         return int(self.device_us) + np.rint(dt * self.rate).astype(np.int64)
+
+
+def read_anchor(path: str | os.PathLike[str]):
+    """The recording's :class:`ClockAnchor` from its sidecar; a PositionsError
+    naming the file and what is missing when there is none."""
+    p = sidecar_path(path)
+    why = "wall-clock positions need the recording's clock anchor"
+    try:
+        meta = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PositionsError(f"{p}: no such file: {why} (the sidecar `lensd record` and teach write beside "
+                             f"{Path(path).name}); give positions on the device clock (--positions-clock device)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise PositionsError(f"{p}: unreadable sidecar ({e}): {why}") from None
+    if not isinstance(meta, dict):
+        raise PositionsError(f"{p}: the sidecar is not a JSON object: {why}")
+    missing = [k for k in ANCHOR_FIELDS if k not in meta]
+    if missing:
+        raise PositionsError(f"{p}: the sidecar has no {' and no '.join(missing)}: {why} (the recording saw no bin?)")
+    try:
+        wall, dev, rate = float(meta["wall_time_s"]), int(meta["device_t_us_at_wall_time"]), float(meta.get("device_rate", 1.0))
+    except (TypeError, ValueError) as e:
+        raise PositionsError(f"{p}: bad clock anchor ({e}): {why}") from None
+    if not (math.isfinite(wall) and wall > 0):
+        raise PositionsError(f"{p}: wall_time_s {meta['wall_time_s']!r} is not a unix time: {why}")
+    return ClockAnchor(wall, dev, rate)
 
 
 def track_clock(track: Track, clock: str = "auto") -> str:

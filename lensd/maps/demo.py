@@ -13,13 +13,14 @@ from typing import Callable
 
 import numpy as np
 
-from lensd.io import mapfile
 from lensd.core import models
-from lensd.core import pipeline
-from lensd.io import synth
-from lensd.io.events import EventError, FrontEnd, open_events, write_events_npy
-from lensd.io.mapfile import Place, Preprocessing
+from lensd.core.events import EventError
+from lensd.core.frontend import FrontEnd
 from lensd.core.network import TrainConfig
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import open_events, write_events_npy
+from lensd.io.mapfile import Place, Preprocessing
+from lensd.maps import pipeline
 
 DEMO_SECONDS = 90.0
 DEMO_SEED = 0

@@ -10,12 +10,10 @@ import time
 import numpy as np
 
 from lensd.core import chip as chipmod
-from lensd.core import matching
-from lensd.core import models
-from lensd.core import network
+from lensd.core import matching, models, network
+from lensd.core.network import TrainConfig, infer, train
 from lensd.errors import DataError
 from lensd.io.mapfile import Place, PlaceMap, Preprocessing
-from lensd.core.network import TrainConfig, infer, train
 
 NUMERICS = ("float", "chip")
 

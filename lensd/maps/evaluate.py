@@ -23,9 +23,8 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
     """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices.
     ``responses`` (Q, P) stands in for the map's responses to ``q_counts`` (e.g. the
     software Speck's counts on a query's events)."""
-    from lensd.core import matching
-    from lensd.core import metrics
-    from lensd.core import pipeline
+    from lensd.core import matching, metrics
+    from lensd.maps import pipeline
 
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
     out = {}
