@@ -406,23 +406,15 @@ def test_pose_track_on_the_bus_reset_by_a_swap_and_retuned_by_sighup(route, tmp_
     assert first_b["status"] == "initialising" and first_b["position"] is None
 
 
-# --- ROS 2 output (lensd.ros, lensd.rosout) ----------------------------------------------------
+# --- ROS 2 output (lensd.ros.formats, lensd.daemon.rosout) ----------------------------------------------------
 
-class _RawCollector:
+class _RawCollector(Collector):
     """(key, payload, attachment) of every sample on a key expression, from the client's session."""
 
     def __init__(self, bus: Bus, keyexpr: str):
         self.got: list = []
         self._sub = bus.session.declare_subscriber(keyexpr, lambda s: self.got.append(
             (str(s.key_expr), s.payload.to_bytes(), None if s.attachment is None else s.attachment.to_bytes())))
-
-    def wait(self, until, timeout: float = 30.0) -> bool:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if until(list(self.got)):
-                return True
-            time.sleep(0.05)
-        return False
 
 
 def test_ros_output_of_a_running_daemon_is_decoded_by_rosbags(route, tmp_path):
