@@ -315,3 +315,36 @@ def test_unknown_query_profile_is_refused():
 
     with pytest.raises(ValueError, match="query_profile"):
         synth.generate_route(RouteConfig(duration_s=2.0, query_profile="zigzag"))
+
+
+@pytest.mark.parametrize("profile", ["steady-hard", "legged"])
+def test_the_hard_steady_and_legged_profiles(profile):
+    """steady-hard: both drives at one speed (the ground truth is the diagonal), the query
+    seen further off the line, in lower contrast and with more noise; legged: the pace
+    oscillates with the gait and wanders, no stops; the other profiles' configs unchanged."""
+    from lensd.io import synth
+
+    cfg = RouteConfig(seed=1, duration_s=4.0, sensor_size=(32, 32), query_profile=profile)
+    pair = synth.generate_route(cfg)
+    vq, vr = pair.query.speed_mps, pair.reference.speed_mps
+    if profile == "steady-hard":
+        assert np.ptp(vq) == 0 and np.ptp(vr) == 0 and vq[0] == vr[0]
+        calm = synth.generate_route(replace(cfg, query_profile="steady"))
+        assert np.array_equal(calm.reference.events, pair.reference.events)  # the same teach drive
+        assert not np.array_equal(calm.query.events, pair.query.events)
+    else:
+        assert vq.min() > 0 and np.ptp(vq) > 0.3 * vq.mean() and np.ptp(vr) > 0.3 * vr.mean()
+    keys = cfg.to_json()
+    assert keys["query_profile"] == profile
+    assert any(k.startswith("hard_" if profile == "steady-hard" else "gait_") for k in keys)
+    assert not any(k.startswith(("gait_", "hard_")) for k in RouteConfig().to_json())
+
+
+def test_legged_pace_oscillates_with_the_gait():
+    from lensd.io import synth
+
+    cfg = RouteConfig(query_profile="legged")
+    v, f = synth.legged_speed(np.random.default_rng(0), 3000, cfg)
+    assert 0.8 * cfg.gait_hz <= f <= 1.2 * cfg.gait_hz
+    v0 = float(np.mean(cfg.speed_range_mps))
+    assert abs(v.mean() / v0 - 1) < 0.15 and v.std() / v0 > 0.15 and v.min() >= 0.1 * v0

@@ -44,7 +44,7 @@ import json
 import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -58,7 +58,7 @@ from lensd.io.mapfile import Preprocessing
 # 8 puts the default route's 99th percentile (~29 events) near 232, like the Brisbane
 # frames' (~237); under 1% of pixels saturate.
 FRAME_SCALE = 8
-QUERY_PROFILES = ("random", "steady", "stop-and-go", "speed-change")
+QUERY_PROFILES = ("random", "steady", "stop-and-go", "speed-change", "steady-hard", "legged")
 
 
 @dataclass(frozen=True)
@@ -80,10 +80,25 @@ class RouteConfig:
     # "random" (speed targets in speed_range_mps, query_stops stops), "steady" (both drives at
     # one constant speed, no stops), "stop-and-go" (the random profile with a stop every
     # ~stop_every_s), "speed-change" (alternating half and double the reference's mean speed
-    # every speed_change_s, no stops).
+    # every speed_change_s, no stops), "steady-hard" (steady, the query seen from further off
+    # the reference's line, turned further, in lower scene contrast and with more sensor noise:
+    # the teach pace repeated with low single-bin confidence), "legged" (both drives at the
+    # same mean pace, which oscillates with a gait of ``gait_hz`` and wanders with a random
+    # jitter, the camera pitching with each stride; no stops).
     query_profile: str = "random"
     stop_every_s: float = 15.0
     speed_change_s: float = 12.0
+    # "steady-hard": the query's lateral offset, heading offset, scene contrast and noise rate
+    hard_lateral_offset_m: float = 0.8
+    hard_heading_offset_deg: float = 3.0
+    hard_scene_contrast: float = 0.45
+    hard_noise_hz: float = 5.0
+    # "legged": stride frequency (per drive within +-20 %), the pace's oscillation with it
+    # (fraction of the mean), the pace's slow random jitter (fraction, ~2 s correlation), pitch
+    gait_hz: float = 1.7
+    gait_pace_amp: float = 0.3
+    gait_jitter: float = 0.25
+    gait_pitch_deg: float = 1.5
     lateral_offset_m: float = 0.4  # query relative to reference, towards the facades
     lateral_wobble_m: float = 0.1
     heading_offset_deg: float = 1.5  # query relative to reference
@@ -108,7 +123,13 @@ class RouteConfig:
     gt_tolerance_m: float = 0.0
 
     def to_json(self) -> dict:
-        return asdict(self)
+        """Every field, but a profile's own settings only for that profile (so the configs,
+        and the cache keys hashed from them, of the other profiles stay as they were)."""
+        d = asdict(self)
+        for prefix, profile in (("hard_", "steady-hard"), ("gait_", "legged")):
+            if self.query_profile != profile:
+                d = {k: v for k, v in d.items() if not k.startswith(prefix)}
+        return d
 
 
 @dataclass
@@ -572,6 +593,19 @@ def speed_profile(
     return np.clip(v, 0.0, None)
 
 
+def legged_speed(rng: np.random.Generator, n_steps: int, config: RouteConfig) -> tuple[np.ndarray, float]:
+    """A legged robot's along-track speed per step and its stride frequency: the mean pace
+    ``mean(speed_range_mps)`` oscillating with the gait (``gait_pace_amp``) times a slow
+    random jitter (``gait_jitter``, correlation ~2 s); never below 10 % of the mean."""
+    dt = config.step_us * 1e-6
+    v0 = float(np.mean(config.speed_range_mps))
+    f = config.gait_hz * rng.uniform(0.8, 1.2)
+    t = np.arange(n_steps) * dt
+    gait = 1.0 + config.gait_pace_amp * np.sin(2 * np.pi * f * t + rng.uniform(0, 2 * np.pi))
+    jitter = 1.0 + config.gait_jitter * _noise(rng, n_steps, 2.0 / dt) if n_steps else np.ones(0)
+    return np.clip(v0 * gait * jitter, 0.1 * v0, None), f
+
+
 def _motion(rng: np.random.Generator, speed: np.ndarray, config: RouteConfig, query: bool) -> Motion:
     dt = config.step_us * 1e-6
     n = speed.size
@@ -640,6 +674,12 @@ def simulate(
         if on_block is not None:
             on_block(a // block_steps + 1, -(-n // block_steps))
     return np.concatenate(chunks) if chunks else empty_events()
+
+
+def _gait_pitch(motion: Motion, f_hz: float, config: RouteConfig, rng: np.random.Generator) -> None:
+    """Add the stride's pitch to a legged drive's camera (in place)."""
+    t = np.arange(motion.s.size) * (config.step_us * 1e-6)
+    motion.pitch = motion.pitch + math.radians(config.gait_pitch_deg) * np.sin(2 * np.pi * f_hz * t + rng.uniform(0, 2 * np.pi))
 
 
 def _centreline(config: RouteConfig, rng: np.random.Generator, length_m: float):
@@ -718,11 +758,15 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
     n_ref_bins = max(1, int(round(config.duration_s * 1e6 / config.bin_us)))
     n_ref = n_ref_bins * steps_per_bin
     profile = config.query_profile
-    if profile == "steady":
+    if profile in ("steady", "steady-hard"):
         v_ref = np.full(n_ref, float(np.mean(config.speed_range_mps)))
+    elif profile == "legged":
+        v_ref, f_ref = legged_speed(r_ref, n_ref, config)
     else:
         v_ref = speed_profile(r_ref, n_ref, config, config.reference_stops)
     m_ref = _motion(r_ref, v_ref, config, query=False)
+    if profile == "legged":
+        _gait_pitch(m_ref, f_ref, config, r_ref)
     length = float(m_ref.s[-1] + v_ref[-1] * dt)
 
     # The query drives the same length at its own pace (in whole bins).
@@ -733,9 +777,19 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
     if profile == "speed-change":
         lo = max(0.5 * float(np.mean(v_ref)), 0.5)
         n_stops = 0
+    if profile == "legged":
+        lo = max(0.1 * float(np.mean(v_ref)), 0.5)
+        n_stops = 0
+    q_config = config
+    if profile == "steady-hard":
+        q_config = replace(config, lateral_offset_m=config.hard_lateral_offset_m,
+                           heading_offset_deg=config.hard_heading_offset_deg,
+                           scene_contrast=config.hard_scene_contrast, noise_hz=config.hard_noise_hz)
     n_max = int((length / lo + n_stops * (config.stop_s + 3.0) + 2) / dt) + steps_per_bin
-    if profile == "steady":
+    if profile in ("steady", "steady-hard"):
         v_q = np.full(n_max, float(v_ref[0]))
+    elif profile == "legged":
+        v_q, f_q = legged_speed(r_query, n_max, config)
     elif profile == "speed-change":
         seg = max(1, int(config.speed_change_s / dt))
         factor = np.where((np.arange(n_max) // seg) % 2 == 0, 0.5, 2.0)
@@ -746,14 +800,16 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
     steps = int(np.searchsorted(s_q, length)) + 1  # steps until the route's end is reached
     n_q_bins = min(max(1, -(-steps // steps_per_bin)), n_max // steps_per_bin)
     n_q = n_q_bins * steps_per_bin
-    m_q = _motion(r_query, v_q[:n_q], config, query=True)
+    m_q = _motion(r_query, v_q[:n_q], q_config, query=True)
+    if profile == "legged":
+        _gait_pitch(m_q, f_q, config, r_query)
 
     world = make_world(max(length, float(m_q.s[-1])) + 10.0, config, r_world)
     line = _centreline(config, r_line, max(length, float(m_q.s[-1])) + 20.0)
     # One camera, two drives: the same fixed pattern, fresh noise.
-    jobs = [(m_ref, s_noise_ref), (m_q, s_noise_q)]
+    jobs = [(m_ref, s_noise_ref, config), (m_q, s_noise_q, q_config)]
     block = 100
-    total = sum(-(-m.s.size // block) for m, _ in jobs)
+    total = sum(-(-m.s.size // block) for m, _, _ in jobs)
     done = [0]
     lock = threading.Lock()
 
@@ -763,9 +819,9 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
             progress(done[0], total, "route")
 
     def run(job) -> np.ndarray:
-        motion, noise_seed = job
+        motion, noise_seed, cfg = job
         rng, cam_rng = np.random.default_rng(noise_seed), np.random.default_rng(s_camera)
-        return simulate(world, motion, config, rng, camera_rng=cam_rng, block_steps=block,
+        return simulate(world, motion, cfg, rng, camera_rng=cam_rng, block_steps=block,
                         on_block=tick if progress is not None else None)
 
     if workers > 1:
