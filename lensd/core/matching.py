@@ -411,7 +411,150 @@ class FlexibleMatcher:
         return np.stack([self.push_scores(row, a) for row, a in zip(np.asarray(scores), act)])
 
 
-MATCHER_KINDS = ("diagonal", "flexible")
+class PaceFilter:
+    """Forward filter of an HMM over places (Hansen & Browning, IROS 2014): the belief of
+    where the robot is, and how well a pace model predicted each new bin.
+
+    Hidden state: the place. Transition: advance ``k`` places per bin with probability
+    ``p[k]`` (the diagonal hypothesis: ``p = [0, 1]``) or, with probability ``eps``, to
+    anywhere on the map (relocalisation: without it one stop the gate missed would misalign
+    the diagonal hypothesis for good). Emission, in the units of the z-scored single-bin
+    scores: a true match scores ``mu`` on average, every other place 0, both of unit
+    spread, so the log likelihood ratio of place ``r`` against "no place" is
+    ``mu * s[r] - mu**2 / 2``. :meth:`update` returns the log predictive likelihood of the
+    bin under the model, ``log sum_r prior(r) exp(mu s[r] - mu^2/2)``: the evidence for
+    this pace. O(R x len(p)) per bin.
+    """
+
+    def __init__(self, n_places: int, eps: float):
+        self.n_places = int(n_places)
+        self.eps = float(eps)
+        self.reset()
+
+    def reset(self) -> None:
+        self.belief = np.full(self.n_places, 1.0 / self.n_places)
+
+    def update(self, scores: np.ndarray, p: np.ndarray, mu: float) -> float:
+        b = self.belief
+        pred = np.zeros(self.n_places)
+        for k, pk in enumerate(p):
+            if pk > 0 and k < self.n_places:
+                pred[k:] += pk * (b if k == 0 else b[:-k])  # past the map's end: gone
+        tot = pred.sum()
+        pred = (1.0 - self.eps) * (pred / tot if tot > 0 else np.full(self.n_places, 1.0 / self.n_places)) \
+            + self.eps / self.n_places
+        ll = mu * np.asarray(scores, dtype=np.float64)
+        top = float(ll.max())
+        post = pred * np.exp(ll - top)
+        z = float(post.sum())
+        self.belief = post / z
+        return top - 0.5 * mu * mu + float(np.log(z))
+
+
+class PacedMatcher:
+    """The teach pace unless the query earns a change: an evidence-weighted choice between
+    two hypotheses — the *diagonal* one (one map place per driving bin, the pace the map was
+    taught at) and the *flexible* one (:class:`FlexibleMatcher`: 0..``max_step`` places per
+    bin, its step costs learnt online by the speed prior).
+
+    Both share the activity gate of the map traverse (:func:`activity_gate`): a held bin
+    (a stop) is pushed to neither and the previous answer stands; map bins not ``usable``
+    are skipped by both, so the diagonal hypothesis is "one usable place per driving bin".
+    Each hypothesis runs a :class:`PaceFilter` over the usable places — the diagonal one
+    with ``p = [0, 1]``, the flexible one with its speed prior's step probabilities — which
+    scores every bin by how well that hypothesis predicted it (log predictive likelihood).
+    The posterior probability ``w`` of the flexible hypothesis follows Bayes' rule with a
+    fixed-share switch (Herbster & Warmuth 1998: either hypothesis may take over at a rate
+    ``switch`` per bin), and the answer is the more probable hypothesis's sequence scores,
+    the diagonal's on a tie. The diagonal predicts a drive at the teach pace more sharply
+    than any spread of steps can, so there it keeps the answer; a speed change or a stop the
+    gate missed makes its predictions fail and hands over to the flexible one.
+
+    Where the quantities come from: the step probabilities and ``mu`` (a true match's mean
+    z-score, the emission model's) are the flexible matcher's speed prior's, learnt online
+    from the query's confident answers; the switch rate is the speed prior's forgetting
+    rate (``1 - DECAY``: the pace is taken to change on the timescale the speed prior
+    remembers, ~50 bins); the relocalisation probability ``eps`` is one place's worth per
+    bin (1 / the map's usable places); gate and usable bins are the map traverse's. Even
+    prior odds at the start. Same interface as :class:`OnlineMatcher`; a bin costs the
+    flexible matcher's DP plus O(L x R) for the diagonal and O(R x steps) for the filters.
+    """
+
+    kind = "paced"
+
+    def __init__(self, n_places: int, length: int, top_k: int = 5, exclusion: int = 2, *,
+                 max_step: int = MAX_STEP, gate: float = 0.0, usable: np.ndarray | None = None,
+                 switch: float = 1.0 - DECAY):
+        self.flexible = FlexibleMatcher(n_places, length, top_k=top_k, exclusion=exclusion, max_step=max_step,
+                                        gate=gate, usable=usable)
+        self._cols = self.flexible._cols
+        self.diagonal = OnlineMatcher(len(self._cols), length, top_k=top_k, exclusion=exclusion)
+        self.n_places, self.length = self.flexible.n_places, self.flexible.length
+        self.top_k, self.exclusion, self.gate = self.flexible.top_k, self.flexible.exclusion, self.flexible.gate
+        if not 0.0 < switch < 1.0:
+            raise ValueError(f"switch must be in (0, 1), got {switch}")
+        self.switch = float(switch)
+        eps = 1.0 / len(self._cols)
+        self._f_diag, self._f_flex = PaceFilter(len(self._cols), eps), PaceFilter(len(self._cols), eps)
+        self.reset()
+
+    def reset(self) -> None:
+        self.flexible.reset()
+        self.diagonal.reset()
+        self._f_diag.reset()
+        self._f_flex.reset()
+        self.w_flexible = 0.5
+        self.chose_flexible = 0  # bins answered by the flexible hypothesis (status, benchmarks)
+        self._last: np.ndarray | None = None
+
+    @property
+    def bins_seen(self) -> int:
+        return self.flexible.bins_seen
+
+    @property
+    def held(self) -> int:
+        return self.flexible.held
+
+    @property
+    def _seen(self) -> int:  # decide()'s warming_up
+        return self.flexible._seen
+
+    def push_scores(self, scores: np.ndarray, activity: float | None = None) -> np.ndarray:
+        s = np.asarray(scores, dtype=np.float64)
+        speed = self.flexible.speed
+        mu, p_flex = speed.mu, speed.probabilities()  # the flexible hypothesis before this bin
+        held_before = self.flexible.held
+        seq_f = self.flexible.push_scores(s, activity)
+        if self.flexible.held > held_before:  # a stop: the answer stands
+            return self._last if self._last is not None else np.zeros(self.n_places)
+        sc = s[self._cols]
+        d = self.diagonal.push_scores(sc)
+        ll_d = self._f_diag.update(sc, np.array([0.0, 1.0]), mu)
+        ll_f = self._f_flex.update(sc, p_flex, mu)
+        w = (1.0 - self.switch) * self.w_flexible + self.switch * 0.5  # fixed share
+        lo = np.log(w) - np.log1p(-w) + (ll_f - ll_d)  # Bayes' rule on the log odds
+        self.w_flexible = float(1.0 / (1.0 + np.exp(-np.clip(lo, -50.0, 50.0))))
+        if self.w_flexible > 0.5:
+            self.chose_flexible += 1
+            out = seq_f
+        else:
+            out = np.full(self.n_places, float(d.min()) - 1.0)
+            out[self._cols] = d
+        self._last = out
+        return out
+
+    def push(self, scores: np.ndarray, activity: float | None = None) -> Match:
+        return self.decide(self.push_scores(scores, activity))
+
+    decide = OnlineMatcher.decide
+
+    def score_matrix(self, scores: np.ndarray, activity: np.ndarray | None = None) -> np.ndarray:
+        self.reset()
+        act = [None] * len(scores) if activity is None else activity
+        return np.stack([self.push_scores(row, a) for row, a in zip(np.asarray(scores), act)])
+
+
+MATCHER_KINDS = ("diagonal", "flexible", "paced")
 
 
 def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, numerics: str = "chip",
@@ -434,4 +577,6 @@ def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, n
         return OnlineMatcher(places, length, top_k=top_k)
     prefix = "" if numerics == "chip" else "float_"
     gate, usable = activity_gate(m.calibration.get(prefix + "place_activity"))
+    if kind == "paced":
+        return PacedMatcher(places, length, top_k=top_k, gate=gate, usable=usable)
     return FlexibleMatcher(places, length, top_k=top_k, gate=gate, usable=usable, step_cost=step_cost)
