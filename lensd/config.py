@@ -303,8 +303,8 @@ class MatcherConfig:
     min_spikes: int = field(default=1, metadata=_c(_int_range(0)))
     top_k: int = field(default=5, metadata=_c(_int_range(1, 50)))
     bin_s: float = field(default=1.0, metadata=_c(_positive))
-    # "auto": the map's own choice (template maps: flexible; the paper's STDP maps: diagonal)
-    kind: str = field(default="auto", metadata=_c(_choice("auto", "diagonal", "flexible")))
+    # "auto": the map's own choice (template maps: paced; the paper's STDP maps: diagonal)
+    kind: str = field(default="auto", metadata=_c(_choice("auto", "diagonal", "flexible", "paced")))
 
 
 @dataclass(frozen=True)

@@ -279,7 +279,8 @@ def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
     from lensd.daemon import localiser
 
     _, m = _template_map()
-    assert isinstance(localiser.new_matcher(m, MatcherConfig()), matching.FlexibleMatcher)
+    assert isinstance(localiser.new_matcher(m, MatcherConfig()), matching.PacedMatcher)
+    assert isinstance(localiser.new_matcher(m, MatcherConfig(kind="flexible")), matching.FlexibleMatcher)
     assert isinstance(localiser.new_matcher(m, MatcherConfig(kind="diagonal")), matching.OnlineMatcher)
     mt = localiser.new_matcher(m, MatcherConfig())
     gate, _ = matching.activity_gate(m.calibration["place_activity"])
@@ -313,13 +314,13 @@ def test_the_daemon_localises_with_a_template_map_on_the_software_speck(template
     from test_daemon_hardening import live
 
     d, m, pair = template_route
-    assert m.kind == models.DEFAULT_KIND == "template" and m.matching["kind"] == "flexible"
+    assert m.kind == models.DEFAULT_KIND == "template" and m.matching["kind"] == "paced"
     n_q, n_r = pair.ground_truth.shape
     ev = read_events(d / "query.npz")
     factory = lambda cfg: SimDevice(source_from_events(ev, loop=False, description="template"), speed=20.0)  # noqa: E731
     with live((d, m), tmp_path, robot="t1", factory=factory) as (dmn, bus, c, maps):
         assert c.wait(lambda g: len(places(g)) >= n_q - 2, timeout=60)
-        assert isinstance(dmn.localiser.loaded.matcher, matching.FlexibleMatcher)
+        assert isinstance(dmn.localiser.loaded.matcher, matching.PacedMatcher)
     got = [p for p in places(c.got) if p["bin"] < n_q]
     assert {p["map_id"] for p in got} == {m.map_id}
     truth = metrics.tolerance_truth(pair.ground_truth, 2)

@@ -46,11 +46,11 @@ def trained(frames, tmp_path_factory) -> Path:
     return out
 
 
-def test_train_default_is_a_template_map_with_the_flexible_matcher(frames, tmp_path):
+def test_train_default_is_a_template_map_with_the_paced_matcher(frames, tmp_path):
     out = tmp_path / "t.lensmap"
     assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), "--quiet"]) == 0
     m = mapfile.load(out)
-    assert m.kind == "template" and m.matching["kind"] == "flexible"
+    assert m.kind == "template" and m.matching["kind"] == "paced"
     assert [l.name for l in m.chip.layers] == ["knee", "compress", "place"] and m.shape[2] == R
 
 
@@ -221,7 +221,7 @@ def test_brisbane_train_and_eval_reach_the_papers_recall(tmp_path, capsys):
 
 @pytest.mark.skipif(not BRISBANE.is_dir(), reason=f"Brisbane data not available ({BRISBANE} absent)")
 def test_brisbane_default_template_map_beats_sad_with_the_maps_own_matcher(tmp_path, capsys):
-    """The default map kind on sunset2 -> sunset1, L=10, chip numerics, matcher auto (flexible)."""
+    """The default map kind on sunset2 -> sunset1, L=10, chip numerics, matcher auto (paced)."""
     out = tmp_path / "t.lensmap"
     assert main(["train", "--reference", str(BRISBANE / "sunset2"), "--csv", str(BRISBANE / "sunset2.csv"),
                  "--out", str(out), "--quiet"]) == 0

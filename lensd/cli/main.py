@@ -279,9 +279,10 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
         if name == "lens":  # the map's own matcher, gated on place-layer spike totals
             mt = matching.matcher_for_map(m, kind=kind, length=length, numerics=numerics)
             act = resp.sum(axis=1)
-        elif kind == "flexible":  # SAD, same matcher, gated on the frames' event totals
+        elif kind in ("flexible", "paced"):  # SAD, same matcher, gated on the frames' event totals
             gate, usable = matching.activity_gate(np.asarray(r_counts, float).reshape(len(r_counts), -1).sum(axis=1))
-            mt = matching.FlexibleMatcher(single.shape[1], length, gate=gate, usable=usable)
+            cls = matching.FlexibleMatcher if kind == "flexible" else matching.PacedMatcher
+            mt = cls(single.shape[1], length, gate=gate, usable=usable)
             act = np.asarray(q_counts, float).reshape(len(q_counts), -1).sum(axis=1)
         else:
             mt, act = matching.OnlineMatcher(single.shape[1], length), None
@@ -290,7 +291,7 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
 
 
 def matcher_kind(m, matcher: str) -> str:
-    """``--matcher``: auto (the map's own), diagonal (= online), flexible, offline."""
+    """``--matcher``: auto (the map's own), diagonal (= online), flexible, paced, offline."""
     if matcher == "online":
         return "diagonal"
     if matcher == "auto":
@@ -1079,9 +1080,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "LENS code's 2-D dilation (also a neighbouring query's)")
     e.add_argument("--sequence-length", type=_int_at_least(0), default=0, metavar="PLACES",
                    help="matcher sequence length in places (bins); 0 (default): the map's")
-    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "online", "offline"), default="auto",
-                   help="auto: the map's own (flexible for template maps, diagonal for STDP), the causal matcher "
-                        "the daemon runs; online = diagonal; offline: the paper's convolution")
+    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "paced", "online", "offline"), default="auto",
+                   help="auto: the map's own (paced for template maps, diagonal for STDP), the causal matcher "
+                        "the daemon runs; paced: the teach pace unless the query earns the flexible one; "
+                        "online = diagonal; offline: the paper's convolution")
     e.add_argument("--numerics", choices=("float", "chip"), default="chip",
                    help="chip: Speck2f integer inference; float: the trained float network")
     e.add_argument("--json", action="store_true", help="print the figures as one JSON object on stdout (table to stderr)")

@@ -131,7 +131,7 @@ def make_map(
         preprocessing=preprocessing,
         places=places if places is not None else [Place(i) for i in range(n)],
         matching={"sequence_length": int(sequence_length), "min_spikes": 1,
-                  **({"kind": "flexible"} if model == "template" else {})},
+                  **({"kind": "paced"} if model == "template" else {})},
         training=training,
         source=source,
     )

@@ -1,0 +1,124 @@
+"""The default online matcher starts from the teach pace and loosens only on evidence
+(:class:`lensd.core.matching.PacedMatcher`): on a steady repeat at the map's pace with low
+single-bin confidence it is the diagonal matcher; at half or double the pace and through
+stops it follows the drive as the flexible matcher does."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lensd.core import matching
+from lensd.core import pipeline
+
+from test_accuracy import _query, _recall, _route, _scores, _truth
+
+
+_MAPS: dict = {}
+
+
+def _default_map(n):
+    """A template map (the default kind) of n places; only its matcher (kind, gate) is used."""
+    if n not in _MAPS:
+        rng = np.random.default_rng(0)
+        _MAPS[n] = pipeline.make_map(np.rint(rng.gamma(0.5, 20.0, size=(n, 49))).clip(0, 255), model="template")
+    return _MAPS[n]
+
+
+@pytest.fixture(scope="module")
+def default_map():
+    return _default_map(100)
+
+
+def _default_matcher(m, length):
+    return matching.matcher_for_map(m, length=length)  # kind "auto": the map's own
+
+
+_SHORT = pytest.mark.xfail(strict=True, reason=(
+    "known shortfall: 0.016-0.02 below the diagonal at one L on this seed (the flexible "
+    "hypothesis wins a noisy stretch; the flexible matcher alone: 0.07 below; docs/accuracy.md)"))
+
+
+@pytest.mark.parametrize("seed,noise", [(0, 4.0), (1, 4.0), pytest.param(2, 4.0, marks=_SHORT),
+                                        pytest.param(3, 4.0, marks=_SHORT), (4, 4.0)])
+def test_steady_repeat_with_low_confidence_is_the_diagonal(seed, noise):
+    """The repeat at the teach pace, single-bin Recall@1 0.47-0.55 (200 places, so one query
+    is 0.005): the default matcher is within 0.01 of the diagonal at every L. On the code
+    before it (the flexible matcher with its speed prior) every seed fails, by 0.022-0.07:
+    with no right confident answers to learn from, its speed prior stays broad (or learns
+    the wrong answers' steps) and wrong paths win. The paced matcher: within 0.005 on
+    seeds 0, 1 and 4; 0.02 / 0.016 short on seeds 2 / 3 (marked)."""
+    n = 200
+    rng = np.random.default_rng(seed)
+    ref = _route(n=n, seed=seed + 10)
+    pos = np.arange(0, n, 1.0)
+    single = _scores(_query(ref, pos, rng, noise=noise), ref)
+    truth = _truth(pos, len(ref))
+    assert 0.4 <= _recall(single, truth, 1) <= 0.7
+    m = _default_map(n)
+    for L in (1, 2, 4, 8, 15, 30):
+        diag = _recall(matching.OnlineMatcher(len(ref), L).score_matrix(single), truth, L)
+        ours = _recall(_default_matcher(m, L).score_matrix(single), truth, L)
+        assert ours >= diag - 0.01, (L, ours, diag)
+
+
+@pytest.mark.parametrize("profile", ["half", "double", "stops"])
+def test_half_and_double_pace_and_stops_are_followed_where_the_diagonal_fails(default_map, profile):
+    rng = np.random.default_rng(1)
+    ref = _route(n=100)
+    still: list[int] = []
+    if profile == "half":
+        pos = np.arange(0, 96, 0.5)
+    elif profile == "double":
+        pos = np.arange(0, 98, 2.0)
+    else:  # at the map's pace, standing still 8 bins four times (bins of sensor noise only)
+        pos = []
+        for k in range(96):
+            pos.append(k)
+            if k in (15, 35, 55, 75):
+                for _ in range(8):
+                    pos.append(k)
+                    still.append(len(pos) - 1)
+        pos = np.array(pos, float)
+    q = _query(ref, pos, rng, still=still)
+    single = _scores(q, ref)
+    # the place layer's spike total: a moving bin as busy as the map traverse's median bin,
+    # a stop below the map's gate (its quietest 1 %)
+    busy = float(np.median(default_map.calibration["place_activity"]))
+    activity = np.where(np.isin(np.arange(len(q)), still), 0.0, busy)
+    truth = _truth(pos, len(ref))
+    L = 10
+    diag = _recall(matching.OnlineMatcher(len(ref), L).score_matrix(single), truth, L)
+    ours = _recall(_default_matcher(default_map, L).score_matrix(single, activity), truth, L)
+    assert ours >= 0.85, (ours, diag)
+    assert ours >= diag + (0.1 if profile == "stops" else 0.3), (ours, diag)
+
+
+def test_the_default_kind_of_a_template_map_is_paced_and_stdp_keeps_the_diagonal(default_map):
+    assert default_map.matching["kind"] == "paced"
+    assert isinstance(_default_matcher(default_map, 4), matching.PacedMatcher)
+
+
+def test_paced_filter_prefers_the_pace_that_predicts_the_bins():
+    """The forward filter's evidence: on bins that advance one place each, the diagonal
+    transition predicts better than a broad one; on bins that advance two, worse."""
+    n = 60
+    for step, diagonal_wins in ((1, True), (2, False)):
+        d, f = matching.PaceFilter(n, 1.0 / n), matching.PaceFilter(n, 1.0 / n)
+        ev_d = ev_f = 0.0
+        for t in range(25):
+            s = np.zeros(n)
+            s[min(n - 1, step * t)] = 3.0
+            s = matching.standardise_rows(s)
+            ev_d += d.update(s, np.array([0.0, 1.0]), 2.0)
+            ev_f += f.update(s, np.full(5, 0.2), 2.0)
+        assert (ev_d > ev_f) == diagonal_wins, (step, ev_d, ev_f)
+
+
+def test_paced_matcher_equals_the_diagonal_at_length_one_and_resets():
+    rng = np.random.default_rng(3)
+    s = rng.normal(size=(30, 40))
+    mt = matching.PacedMatcher(40, 1)
+    np.testing.assert_allclose(mt.score_matrix(s), s)
+    mt.push(s[0])
+    mt.reset()
+    assert mt.bins_seen == 0
