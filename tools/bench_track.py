@@ -66,7 +66,7 @@ def synthetic(seconds: float, seed: int, tmp: Path):
 
 
 def figures(m, q_counts, gt) -> dict[int, dict]:
-    """At each L, the map's own online matcher (diagonal for STDP maps, flexible for
+    """At each L, the map's own online matcher (diagonal for STDP maps, paced for
     template maps, as the daemon and ``lensd eval`` choose) feeding the track."""
     from lensd.core import matching
     from lensd.core import pipeline
@@ -103,14 +103,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=180.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--template", action="store_true", help="also Brisbane with a template map (flexible matcher)")
+    ap.add_argument("--template", action="store_true", help="also Brisbane with a template map (its own matcher)")
     a = ap.parse_args(argv)
     out: dict[str, dict] = {}
     data = a.data or next((d for d in DATA_CANDIDATES if (d / "brisbane-event-vpr").is_dir()), None)
     if data is not None and (data / "brisbane-event-vpr").is_dir():
         out["Brisbane, stdp map, diagonal matcher"] = figures(*brisbane(data))
         if a.template:
-            out["Brisbane, template map, flexible matcher"] = figures(*brisbane(data, "template"))
+            tm = brisbane(data, "template")
+            out[f"Brisbane, template map, {tm[0].matching.get('kind', 'diagonal')} matcher"] = figures(*tm)
     else:
         print("(Brisbane skipped: no brisbane-event-vpr under ../shared/data; give --data)", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
