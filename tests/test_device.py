@@ -225,7 +225,7 @@ def test_the_demo_cache_is_a_streamable_npy_named_by_map_kind(tmp_path):
     m, counts = sensor_map(places=3)
     ev = events_for(counts, m.preprocessing)
     d = demo.asset_dir(directory=tmp_path)
-    assert d.name == f"demo-v4-{models.DEFAULT_KIND}-0-90s"  # a cache of another kind has another name
+    assert d.name == f"demo-v5-{models.DEFAULT_KIND}-0-90s"  # a cache of another kind has another name
     d.mkdir()
     mapfile.save(m, d / "demo.lensmap")
     write_events_npy(d / "query_events.npy", ev)

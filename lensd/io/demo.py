@@ -124,7 +124,8 @@ def _give_memory_back() -> None:
 
 def asset_dir(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> Path:
     """The directory :func:`demo_assets` caches this route's assets in."""
-    return (directory or cache_dir()) / f"demo-v4-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
+    # v5: template maps store the paced matcher; a v4 demo map (flexible) is rebuilt once
+    return (directory or cache_dir()) / f"demo-v5-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
 
 
 def is_cached(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> bool:
