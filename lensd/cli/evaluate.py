@@ -244,9 +244,10 @@ def add_arguments(sub) -> None:
                         "LENS code's 2-D dilation (also a neighbouring query's)")
     e.add_argument("--sequence-length", type=int_at_least(0), default=0, metavar="PLACES",
                    help="matcher sequence length in places (bins); 0 (default): the map's")
-    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "online", "offline"), default="auto",
-                   help="auto: the map's own (flexible for template maps, diagonal for STDP), the causal matcher "
-                        "the daemon runs; online = diagonal; offline: the paper's convolution")
+    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "paced", "online", "offline"), default="auto",
+                   help="auto: the map's own (paced for template maps, diagonal for STDP), the causal matcher "
+                        "the daemon runs; paced: the teach pace unless the query earns the flexible one; "
+                        "online = diagonal; offline: the paper's convolution")
     e.add_argument("--numerics", choices=("float", "chip"), default="chip",
                    help="chip: Speck2f integer inference; float: the trained float network")
     e.add_argument("--json", action="store_true", help="print the figures as one JSON object on stdout (table to stderr)")
