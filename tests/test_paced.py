@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from test_accuracy import _query, _recall, _route, _scores, _truth
 
-from lensd.core import matching, pipeline
+from lensd.core import matching
+from lensd.maps import pipeline
 
 _MAPS: dict = {}
 

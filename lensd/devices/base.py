@@ -98,7 +98,7 @@ class Device(abc.ABC):
         return {"input_events": 0, "output_spikes": 0}
 
     def set_event_tap(self, tap: Callable[[np.ndarray], None] | None) -> None:
-        """Hand every DVS sensor event the device sees (``lensd.io.events.EVENT_DTYPE``, device
+        """Hand every DVS sensor event the device sees (``lensd.core.events.EVENT_DTYPE``, device
         time, before the front end) to ``tap`` as it arrives, from the loop thread; ``None``
         stops. This is what recording a route (teach) uses. Backends that cannot see raw
         events keep this default."""

@@ -439,7 +439,7 @@ def spikes_from_samna(evs: list, core: int) -> np.ndarray:
 
 
 def dvs_to_events(evs: list) -> np.ndarray:
-    """``DvsEvent`` (x, y, p, timestamp) -> ``lensd.io.events.EVENT_DTYPE``."""
+    """``DvsEvent`` (x, y, p, timestamp) -> ``lensd.core.events.EVENT_DTYPE``."""
     from lensd.core.events import EVENT_DTYPE
 
     out = np.zeros(len(evs), EVENT_DTYPE)

@@ -13,7 +13,7 @@ How a LENS network becomes chip layers (the same numbers the software Speck uses
   both polarities merged into one channel;
 - a stride > 1 adds the *selection* core: a k x k convolution with stride k on one channel
   whose only non-zero weight (1) sits at the map's ``pixel``, threshold 1, so every event
-  on a selected pixel is one spike on the input grid (what :class:`lensd.io.events.FrontEnd`
+  on a selected pixel is one spike on the input grid (what :class:`lensd.core.frontend.FrontEnd`
   does in software);
 - each dense layer of ``m.chip.layers``: the first, on a k x k input grid, is a k x k
   convolution on one channel (output 1 x 1 x features); every later one, on a 1-D input,
@@ -125,7 +125,7 @@ def behaviour_notes(m: "PlaceMap") -> list[str]:
 
 def kernel_from_dense(w: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """Dense weights (out, W*H) on a (W, H) grid, input index y*W + x (as
-    :class:`lensd.io.events.FrontEnd` numbers inputs) -> a kernel (out, 1, kx, ky) in
+    :class:`lensd.core.frontend.FrontEnd` numbers inputs) -> a kernel (out, 1, kx, ky) in
     :data:`KERNEL_ORDER`."""
     gw, gh = grid
     k = np.asarray(w).reshape(len(w), gh, gw)  # [out][y][x]

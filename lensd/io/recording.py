@@ -1,10 +1,10 @@
 """Event recordings on disk: an appendable ``.npy`` written chunk by chunk, read in chunks.
 
-The layout is a plain NumPy ``.npy`` file (format 1.0) of :data:`lensd.io.events.EVENT_DTYPE`
+The layout is a plain NumPy ``.npy`` file (format 1.0) of :data:`lensd.core.events.EVENT_DTYPE`
 records whose header is written with room to spare (:data:`HEADER_BYTES`, a multiple of 64)
 so that its ``shape`` can be rewritten in place after every appended chunk. So:
 
-* ``numpy.load(path)`` (or ``mmap_mode="r"``) and ``lensd.io.events.read_events`` read it as is;
+* ``numpy.load(path)`` (or ``mmap_mode="r"``) and ``lensd.io.eventfiles.read_events`` read it as is;
 * appending costs one ``write`` of the new records and one 256-byte header rewrite, and the
   writer holds no events: memory stays bounded however long the recording runs;
 * a crash leaves a valid file holding every chunk whose header update finished (records
@@ -158,7 +158,7 @@ class EventRecorder:
 def open_events(path: str | os.PathLike[str]) -> np.ndarray:
     """An event file as an EVENT_DTYPE array without reading it all: ``.npy`` files of
     lensd events are memory-mapped (read-only), anything else is read with
-    :func:`lensd.io.events.read_events`."""
+    :func:`lensd.io.eventfiles.read_events`."""
     p = Path(path)
     if p.suffix.lower() == ".npy" and p.is_file():
         try:
