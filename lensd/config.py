@@ -432,6 +432,10 @@ def _ros_topic(v: str) -> str | None:
     return topic_problem(v)
 
 
+def _ros_topic_or_off(v: str) -> str | None:
+    return None if v == "" else _ros_topic(v)
+
+
 def _ros_node(v: str) -> str | None:
     from lensd.ros.formats import node_problem
 
@@ -456,6 +460,9 @@ class RosConfig:
     topic: str = field(default="lensd/pose", metadata=_c(_ros_topic))
     diagnostics_topic: str = field(default="/diagnostics", metadata=_c(_ros_topic))
     frame_id: str = field(default="map", metadata=_c(_ros_frame))
+    place_topic: str = field(default="lensd/place", metadata=_c(_ros_topic_or_off))
+    initialpose_topic: str = field(default="initialpose", metadata=_c(_ros_topic_or_off))
+    initialpose_max_m: float = field(default=10.0, metadata=_c(_positive))
 
 
 @dataclass(frozen=True)

@@ -347,7 +347,8 @@ def test_live_rmw_zenoh_samples_carry_attachments_and_decode(pair, codecs):
     (diag,) = [g for g in got if g[0] == pub.plan.diagnostics.key]
     assert ros.parse_attachment(diag[2])[0] == 1
     assert codecs["jazzy"].decode(diag[1], ros.DIAGNOSTICS_TYPE).status[0].level == ros.LEVEL_OK
-    assert pub.counters == {"pose": 3, "pose_skipped": 1, "diagnostics": 1, "errors": 0}
+    assert {k: pub.counters[k] for k in ("pose", "pose_skipped", "diagnostics", "errors")} == \
+        {"pose": 3, "pose_skipped": 1, "diagnostics": 1, "errors": 0}
     # closing the bus withdraws the tokens
     pub.undeclare()
     assert _wait(lambda: not [r for r in other.session.liveliness().get("@ros2_lv/4/**", timeout=1.0) if r.ok])

@@ -385,3 +385,65 @@ def test_eval_figures_agree_with_the_matcher_metrics_and_give_metres_with_positi
     assert r["raw"]["error_m"]["mean"] == pytest.approx(r["raw"]["error_places"]["mean"] * spacing, rel=1e-3)
     assert r["track"]["units"] == "m" and "error_m" in r["track"]
     assert r["track"]["recall_at_1"] >= r["raw"]["recall_at_1"]
+
+
+# --- re-seeding from an outside pose (/initialpose) -----------------------------------------
+
+
+def l_route():
+    """Places every 2 m east along y = 0 for 20 m, then north along x = 20 for 20 m."""
+    pos = [(x, 0.0) for x in range(0, 21, 2)] + [(20.0, y) for y in range(2, 21, 2)]
+    return track.Route.from_places(pos)
+
+
+def test_nearest_point_of_the_route_and_its_heading():
+    r = l_route()
+    s, d, h = r.nearest(7.0, 1.5)
+    assert (s, d, h) == pytest.approx((7.0, 1.5, 0.0))
+    s, d, h = r.nearest(21.0, 10.0)  # beside the northward leg
+    assert (s, d, h) == pytest.approx((30.0, 1.0, math.pi / 2))
+    s, d, _ = r.nearest(-3.0, -4.0)  # before the start: the start, 5 m away
+    assert (s, d) == pytest.approx((0.0, 5.0))
+    with pytest.raises(ValueError):
+        track.Route.from_places([None] * 5).nearest(0, 0)
+
+
+def test_seed_projects_the_covariance_on_the_route_and_refuses_far_poses():
+    r = l_route()
+    seed = track.seed_from_pose(r, 21.0, 10.0, (0.1, 0.0, 0.0, 0.9), max_distance_m=3.0)
+    assert seed.s == pytest.approx(30.0) and seed.var_s == pytest.approx(0.9)  # along the leg: y's variance
+    assert seed.place == pytest.approx(15.0) and seed.distance_m == pytest.approx(1.0)
+    east = track.seed_from_pose(r, 7.0, 0.0, (0.1, 0.0, 0.0, 0.9), max_distance_m=3.0)
+    assert east.var_s == pytest.approx(0.1)
+    zero = track.seed_from_pose(r, 7.0, 0.0, (0.0, 0.0, 0.0, 0.0), max_distance_m=3.0)
+    assert zero.var_s > 0
+    with pytest.raises(track.SeedRefused, match="from the route"):
+        track.seed_from_pose(r, 10.0, 8.0, (0.1, 0, 0, 0.1), max_distance_m=3.0)
+    with pytest.raises(track.SeedRefused, match="no positions"):
+        track.seed_from_pose(track.Route.from_places([None] * 5), 0.0, 0.0, (0.1, 0, 0, 0.1), 3.0)
+
+
+def test_a_requested_seed_starts_the_track_there_on_the_next_bin():
+    r = l_route()
+    tr = track.Tracker(r)
+    feed(tr, [2, 3, 4])  # tracking near place 3 (6 m)
+    assert tr.status == "tracking"
+    tr.request_seed(track.seed_from_pose(r, 20.5, 14.0, (0.04, 0, 0, 0.04), 3.0))
+    assert tr.status == "tracking" and abs(tr.kf.x[0, 0] - 34.0) > 10  # not yet applied
+    pose = tr.update(5.0, None)
+    assert pose.reason == "seeded" and pose.status == "tracking" and tr.seeds == 1
+    assert pose.s == pytest.approx(34.0) and pose.cov_sv[0] == pytest.approx(0.04)
+    assert pose.xy == pytest.approx((20.0, 14.0)) and pose.v == 0.0
+    # the old estimates near place 4 are now gated against the seed; estimates near it are used
+    assert tr.update(6.0, 4, score=1.0, margin=1.0, spikes=100, bins=4).reason == "gated"
+    assert tr.update(7.0, 17, score=1.0, margin=1.0, spikes=100, bins=4).reason == "accepted"
+    # from lost or initialising too
+    tr2 = track.Tracker(r)
+    tr2.request_seed(track.seed_from_pose(r, 7.0, 0.0, (0.04, 0, 0, 0.04), 3.0))
+    pose = tr2.update(1.0, 3, score=1.0, margin=1.0, spikes=100, bins=4)
+    assert pose.status == "tracking" and pose.reason == "accepted"
+    # a reset (map swap) drops a seed not yet applied
+    tr3 = track.Tracker(r)
+    tr3.request_seed(track.seed_from_pose(r, 7.0, 0.0, (0.04, 0, 0, 0.04), 3.0))
+    tr3.reset()
+    assert tr3.update(1.0, None).status == "initialising"

@@ -29,7 +29,7 @@ def add_arguments(subparsers: argparse._SubParsersAction) -> None:  # type: igno
     e = subparsers.add_parser(
         "ros-echo",
         help="receive lensd's ROS 2 messages over zenoh and decode them (no ROS needed)",
-        description="Subscribe to the ROS 2 pose and diagnostics keys lensd publishes (from the [ros] settings) "
+        description="Subscribe to the ROS 2 pose, place and diagnostics keys lensd publishes (from the [ros] settings) "
                     "and print each message decoded with rosbags.",
     )
     e.add_argument("--config", help="take the [ros] settings from this lensd configuration file")
@@ -40,7 +40,7 @@ def add_arguments(subparsers: argparse._SubParsersAction) -> None:  # type: igno
     e.add_argument("--domain-id", type=int, help="ROS domain id (default: ROS_DOMAIN_ID, else 0)")
     e.add_argument("--namespace", help="the ROS namespace of the topics (default: the config's ros.namespace)")
     e.add_argument("--topic", help="the pose topic (default lensd/pose)")
-    e.add_argument("--only", choices=("pose", "diagnostics"), help="one of the two topics only")
+    e.add_argument("--only", choices=("pose", "diagnostics", "place"), help="one of the topics only")
     e.add_argument("--json", action="store_true", help="one JSON object a message")
     e.add_argument("--count", type=int, metavar="N", help="stop after N messages")
     e.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -65,6 +65,12 @@ def pose_line(topic: str, seq: int | None, msg: Any) -> str:
     return (f"pose {topic} seq {seq if seq is not None else '-'} stamp {st.sec}.{st.nanosec:09d} "
             f"frame {msg.header.frame_id} x {p.position.x:.3f} y {p.position.y:.3f} yaw {yaw:.3f} "
             f"var x {c[0]:.4g} y {c[7]:.4g} yaw {c[35]:.4g}")
+
+
+def place_line(topic: str, seq: int | None, msg: Any) -> str:
+    st = msg.header.stamp
+    hyps = ", ".join(f"{h.class_id} {h.score:.4g}" for h in msg.results) or "no estimate"
+    return f"place {topic} seq {seq if seq is not None else '-'} stamp {st.sec}.{st.nanosec:09d}: {hyps}"
 
 
 def diagnostics_line(topic: str, seq: int | None, msg: Any) -> str:
@@ -113,10 +119,11 @@ def echo_main(a: argparse.Namespace, out: TextIO | None = None, err: TextIO | No
         except ros.RosError as exc:
             print(f"lensd ros-echo: {exc}", file=err)
             return EX_CONFIG
-        eps = [ep for name, ep in (("pose", plan.pose), ("diagnostics", plan.diagnostics)) if a.only in (None, name)]
+        eps = [ep for name, ep in (("pose", plan.pose), ("diagnostics", plan.diagnostics), ("place", plan.place))
+               if ep is not None and a.only in (None, name)]
         for ep in eps:
             # rmw_zenoh: any type hash, so a distribution mismatch is reported instead of silent
-            sel = ep.key.rsplit("/", 1)[0] + "/*" if plan.flavour == "rmw_zenoh" else ep.key
+            sel = plan.subscription_key(ep)
             subs.append((ep, bus.session.declare_subscriber(sel, zenoh.handlers.RingChannel(256))))
         if not a.json:
             for ep in eps:
@@ -178,6 +185,8 @@ def _loop(a: argparse.Namespace, plan: ros.Plan, codec: ros.Codec, subs: list, o
                                   "message": ros.message_to_dict(msg)}), file=out)
             elif ep.msgtype == ros.POSE_TYPE:
                 print(pose_line(ep.topic, seq, msg), file=out)
+            elif ep.msgtype == ros.PLACE_TYPE:
+                print(place_line(ep.topic, seq, msg), file=out)
             else:
                 print(diagnostics_line(ep.topic, seq, msg), file=out)
             out.flush()

@@ -42,6 +42,16 @@ Gating and states
     estimates at all — gives ``lost``: no position is reported, and the filter starts again
     from the next consistent run, as after a reset.
 
+Re-seeding
+    An initial pose from outside (ROS's ``/initialpose``: RViz's "2D Pose Estimate") is
+    put on the route by :func:`seed_from_pose` — the nearest point of the polyline through
+    the places, the pose's (x, y) covariance projected on the route's direction there —
+    and refused when it lies further than a given distance from the route or the map has
+    no positions. :meth:`Tracker.request_seed` hands it over from any thread; the next
+    :meth:`Tracker.update` starts the filter there (velocity 0, as uncertain as at a
+    start) before it gates and uses that bin's estimate as any other (``seeded`` is that
+    bin's reason when it has no estimate).
+
 Loops
     A map whose ``matching["loop"]`` is true is a closed route: the end joins the start, so
     positions are taken modulo the route length and innovations wrap.
@@ -64,7 +74,7 @@ from lensd.errors import missing_package
 
 STATES = ("initialising", "tracking", "lost")
 #: why a bin's measurement was or was not used (``Pose.reason``)
-REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised")
+REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised", "seeded")
 
 
 # --- the measurement noise model --------------------------------------------------------
@@ -176,6 +186,30 @@ class Route:
         when ``matching["loop"]`` is ``true`` (anything else, e.g. the string "yes", is not)."""
         return cls.from_places([p.position for p in m.places], loop=m.matching.get("loop") is True)
 
+    def nearest(self, x: float, y: float) -> tuple[float, float, float]:
+        """(s, distance, heading) of the point of the route nearest to (x, y): the foot of
+        the perpendicular on the polyline through the places (its closing segment on a
+        loop), ``heading`` the segment's direction. ValueError without positions."""
+        if self.xy is None:
+            raise ValueError("the map's places have no positions")
+        xy = np.vstack([self.xy, self.xy[:1]]) if self.loop else self.xy
+        sp = np.append(self.s, self.length) if self.loop else self.s
+        if len(xy) == 1:
+            return 0.0, float(math.hypot(x - xy[0, 0], y - xy[0, 1])), 0.0
+        a, b = xy[:-1], xy[1:]
+        d = b - a
+        seg2 = np.einsum("ij,ij->i", d, d)
+        p = np.array([x, y], dtype=np.float64)
+        f = np.where(seg2 > 1e-18, np.einsum("ij,ij->i", p - a, d) / np.maximum(seg2, 1e-18), 0.0)
+        f = np.clip(f, 0.0, 1.0)
+        foot = a + f[:, None] * d
+        dist = np.hypot(*(foot - p).T)
+        i = int(np.argmin(dist))  # the first of equals: the earliest pass of the route
+        seg = math.sqrt(float(seg2[i]))
+        s = float(sp[i] + f[i] * seg)
+        heading = float(math.atan2(d[i, 1], d[i, 0])) if seg > 1e-9 else 0.0
+        return self.normalise(s), float(dist[i]), heading
+
     def local_spacing(self, place: int) -> float:
         """Distance per place around ``place`` (metres; 1 in places), over +-2 neighbours so
         that a stop while mapping (places on top of each other) does not make it zero."""
@@ -249,6 +283,44 @@ class Route:
         p = xy[i] + f * (xy[j] - xy[i])
         d = xy[j] - xy[i]
         return float(p[0]), float(p[1]), float(math.atan2(d[1], d[0])) if seg > 1e-9 else 0.0
+
+
+# --- re-seeding from an outside pose (/initialpose) -----------------------------------------
+
+
+class SeedRefused(ValueError):
+    """An outside pose that cannot seed the track (says why)."""
+
+
+@dataclass(frozen=True)
+class Seed:
+    """Where an outside pose puts the track: ``s`` along the route (metres) with variance
+    ``var_s`` (m²); ``distance_m`` from the pose to the route; ``place`` the fractional place."""
+
+    s: float
+    var_s: float
+    distance_m: float
+    place: float
+
+
+def seed_from_pose(route: Route, x: float, y: float, cov_xy: Sequence[float], max_distance_m: float) -> Seed:
+    """The :class:`Seed` of a pose (x, y, its 2x2 covariance row-major) on ``route``.
+    The along-route variance is ``u' C u`` with ``u`` the route's direction at the nearest
+    point (at least (0.01 of a place spacing)², so that a zero covariance does not pin the
+    filter). SeedRefused when the map has no positions or the pose is further than
+    ``max_distance_m`` from the route."""
+    if route.xy is None:
+        raise SeedRefused("the map's places have no positions, so a pose in metres cannot be put on the route")
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise SeedRefused("the pose is not finite")
+    s, dist, heading = route.nearest(float(x), float(y))
+    if dist > max_distance_m:
+        raise SeedRefused(f"the pose ({x:.2f}, {y:.2f}) is {dist:.1f} m from the route (more than {max_distance_m:g} m)")
+    c = [float(v) for v in cov_xy]
+    u = np.array([math.cos(heading), math.sin(heading)])
+    C = np.array([[c[0], c[1]], [c[2], c[3]]])
+    var_s = max(float(u @ C @ u), (0.01 * route.spacing) ** 2)
+    return Seed(s, var_s, dist, route.place_at(s))
 
 
 # --- settings and the output --------------------------------------------------------------
@@ -366,6 +438,27 @@ class Tracker:
         self._t_fix: float | None = None  # last accepted measurement
         self._run: list[_Candidate] = []
         self.quality.reset()
+        self._pending_seed: Seed | None = None  # a seed for the route before a reset is dropped
+        self.seeds = getattr(self, "seeds", 0)
+
+    def request_seed(self, seed: Seed) -> None:
+        """Start the track at ``seed`` on the next :meth:`update` (any thread may call it;
+        a later request replaces one not yet applied)."""
+        self._pending_seed = seed
+
+    def seed(self, t: float, seed: Seed) -> None:
+        """Start tracking at ``seed`` now (time ``t`` s): position ``seed.s`` with its
+        variance, velocity 0 with the start's uncertainty (``max_speed``)."""
+        kf = self._factory(2, 1)
+        kf.x = np.array([[self.route.normalise(float(seed.s))], [0.0]])
+        kf.P = np.diag([float(seed.var_s), (self.settings.max_speed * self.route.spacing) ** 2])
+        kf.H = np.array([[1.0, 0.0]])
+        kf.R = np.array([[float(seed.var_s)]])
+        self.kf = kf
+        self._t = self._t_fix = float(t)
+        self._run.clear()
+        self.status = "tracking"
+        self.seeds += 1
 
     def configure(self, settings: TrackSettings) -> None:
         """New noise settings (SIGHUP); the track goes on, the next step uses them."""
@@ -435,6 +528,10 @@ class Tracker:
         """One bin ending at ``t`` seconds: its place estimate (``place`` None: none) and
         the match quality (margin, the bin's output spikes, the bins in the sequence)."""
         st = self.settings
+        seeded = self._pending_seed
+        if seeded is not None:
+            self._pending_seed = None
+            self.seed(t, seeded)
         meas = None
         if place is not None and margin is not None and 0 <= int(place) < self.route.n_places:
             mr, sr = self.quality.ratios(float(margin), float(spikes))
@@ -443,7 +540,7 @@ class Tracker:
         if self.status == "tracking":
             self._predict(t)
             if meas is None:
-                return self._finish(t, None, "no_estimate")
+                return self._finish(t, None, "seeded" if seeded is not None else "no_estimate")
             p, pi = meas
             cands = [p] + [int(c[0]) for c in top_k if int(c[0]) != p and 0 <= int(c[0]) < self.route.n_places]
             best = None  # the gate asks "is this where a right estimate would be?": the inlier sigma

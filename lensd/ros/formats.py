@@ -55,6 +55,18 @@ FLAVOURS = ("rmw_zenoh", "bridge")
 DISTROS = ("humble", "jazzy", "kilted")
 POSE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+PLACE_TYPE = "vision_msgs/msg/Classification"
+"""The place estimate: top-k places as hypotheses (see :func:`place_hypotheses`)."""
+INITIALPOSE_TYPE = POSE_TYPE
+"""What RViz's "2D Pose Estimate" and AMCL's ``/initialpose`` carry; lensd subscribes to it."""
+
+VISION_MSGS_DEFINITIONS = {
+    # vision_msgs 4.x (Humble, Jazzy, Kilted; ros-perception/vision_msgs ros2 branch), fields
+    # as in the .msg files (comments dropped: they do not enter the RIHS01 hash). Registered
+    # with rosbags here because its type stores hold only the core interfaces.
+    "vision_msgs/msg/ObjectHypothesis": "string class_id\nfloat64 score\n",
+    "vision_msgs/msg/Classification": "std_msgs/Header header\nvision_msgs/ObjectHypothesis[] results\n",
+}
 HUMBLE_TYPE_HASH = "TypeHashNotSupported"
 """What rmw_zenoh on Humble writes where later distros write the RIHS01 type hash."""
 
@@ -247,6 +259,15 @@ def publisher_token(domain_id: int, zid: str, nid: int, eid: int, namespace: str
                   (mangle(topic), mangle(dds_type_name(msgtype)), mangle(type_hash_chunk), qos or qos_field()))
 
 
+def subscriber_token(domain_id: int, zid: str, nid: int, eid: int, namespace: str, node: str, topic: str,
+                     msgtype: str, type_hash_chunk: str, qos: str | None = None, enclave: str = "/") -> str:
+    """A subscription's liveliness token (``ros2 topic info``): as :func:`publisher_token`, ``MS``."""
+    if not topic.startswith("/"):
+        raise RosError(f"topic {topic!r} must be fully qualified (see resolve_topic)")
+    return _token(domain_id, zid, nid, eid, "MS", enclave, namespace, node,
+                  (mangle(topic), mangle(dds_type_name(msgtype)), mangle(type_hash_chunk), qos or qos_field()))
+
+
 def _token(domain_id: int, zid: str, nid: int, eid: int, kind: str, enclave: str, namespace: str, node: str,
            topic_fields: Sequence[str] = ()) -> str:
     if not re.fullmatch(r"[0-9a-f]{1,32}", zid):
@@ -408,6 +429,83 @@ def _flat(values: Any) -> list[float]:
     return out
 
 
+# --- the place estimate: vision_msgs/msg/Classification ----------------------------------------
+#
+# Why Classification: it is the standard ROS 2 message for "scores over a set of classes
+# with no pose", which is exactly a VPR answer (the places are the classes). A
+# Detection2D/ObjectHypothesisWithPose would add an image box or a pose per hypothesis
+# that a place estimate does not have (the pose is the pose topic's); std_msgs arrays
+# would carry numbers without saying what they are. The map id rides in each class_id
+# (``<map_id>/<place index>``), so an answer can never be read against the wrong map after
+# a swap; header.stamp is the bin's end (wall clock), header.frame_id ros.frame_id.
+# vision_msgs is not in ros-core; it is one apt package (ros-<distro>-vision-msgs), and
+# a subscriber without it still sees the topic and its type name.
+
+
+def place_class_id(map_id: str | None, place: int) -> str:
+    """``<map_id>/<place index>`` (``none/<index>`` without a map id)."""
+    return f"{map_id or 'none'}/{int(place)}"
+
+
+def parse_class_id(class_id: str) -> tuple[str, int]:
+    """(map id, place index) of a :func:`place_class_id`; RosError for anything else."""
+    head, sep, tail = str(class_id).rpartition("/")
+    if not sep or not head or not tail.isdigit():
+        raise RosError(f"class_id {class_id!r} is not <map_id>/<place index>")
+    return head, int(tail)
+
+
+def place_hypotheses(body: Mapping[str, Any]) -> list[tuple[str, float]]:
+    """The hypotheses of a ``lensd.place/1`` body, best first: its ``top_k`` places with their
+    matcher scores (higher is better; the matcher's own units, not probabilities), or the
+    one ``place``/``score`` when it has no top-k; empty while warming up or without an
+    estimate (the message is still sent: the bin happened)."""
+    if body.get("status") != "ok" or body.get("place") is None:
+        return []
+    map_id = body.get("map_id")
+    top = [(int(i), float(sc)) for i, sc in (body.get("top_k") or ())]
+    if not top:
+        top = [(int(body["place"]), float(body.get("score") or 0.0))]
+    return [(place_class_id(map_id, i), sc) for i, sc in top]
+
+
+# --- /initialpose: what RViz's "2D Pose Estimate" sends -------------------------------------------
+
+
+@dataclass(frozen=True)
+class InitialPose:
+    """A PoseWithCovarianceStamped reduced to the plane: ``x``, ``y`` (m, ``frame_id``),
+    ``yaw`` (rad), ``cov_xy`` (2x2 row-major, m²), ``yaw_var`` (rad²), ``stamp_ns`` (ROS time)."""
+
+    stamp_ns: int
+    frame_id: str
+    x: float
+    y: float
+    yaw: float
+    cov_xy: tuple[float, float, float, float]
+    yaw_var: float
+
+
+def initial_pose(msg: Any) -> InitialPose:
+    """From a decoded PoseWithCovarianceStamped; RosError when a value is not finite or the
+    covariance's (x, y) block is not a covariance (negative variance)."""
+    st = msg.header.stamp
+    p = msg.pose.pose.position
+    q = msg.pose.pose.orientation
+    c = [float(v) for v in msg.pose.covariance]
+    if len(c) != 36:
+        raise RosError(f"covariance has {len(c)} entries, not 36")
+    vals = [float(p.x), float(p.y), float(q.x), float(q.y), float(q.z), float(q.w), c[0], c[1], c[6], c[7], c[35]]
+    if not all(math.isfinite(v) for v in vals):
+        raise RosError("initial pose: a position, orientation or covariance value is not finite")
+    if c[0] < 0 or c[7] < 0 or c[35] < 0:
+        raise RosError("initial pose: negative variance in the covariance")
+    yaw = math.atan2(2.0 * (float(q.w) * float(q.z) + float(q.x) * float(q.y)),
+                     1.0 - 2.0 * (float(q.y) ** 2 + float(q.z) ** 2))
+    return InitialPose(int(st.sec) * 1_000_000_000 + int(st.nanosec), str(msg.header.frame_id), float(p.x), float(p.y),
+                       yaw, (c[0], c[1], c[6], c[7]), c[35])
+
+
 # --- diagnostics from the status body ----------------------------------------------------------
 
 LEVEL_OK, LEVEL_WARN, LEVEL_ERROR, LEVEL_STALE = 0, 1, 2, 3
@@ -480,7 +578,21 @@ def load_typestore(distro: str) -> Any:
     if store is None:  # an older rosbags without this distro's store
         raise missing_package(f"the ROS 2 output for {distro}", "rosbags>=0.10", "ros",
                               hint="this rosbags has no store for it")
-    return get_typestore(store)
+    ts = get_typestore(store)
+    register_vision_msgs(ts)
+    return ts
+
+
+def register_vision_msgs(ts: Any) -> None:
+    """Add the two vision_msgs types of the place topic to a rosbags type store (idempotent)."""
+    if PLACE_TYPE in ts.types:
+        return
+    from rosbags.typesys import get_types_from_msg
+
+    types: dict[str, Any] = {}
+    for name, text in VISION_MSGS_DEFINITIONS.items():
+        types.update(get_types_from_msg(text, name))
+    ts.register(types)
 
 
 class Codec:
@@ -500,6 +612,9 @@ class Codec:
         self._KeyValue = t["diagnostic_msgs/msg/KeyValue"]
         self._DiagnosticStatus = t["diagnostic_msgs/msg/DiagnosticStatus"]
         self._DiagnosticArray = t[DIAGNOSTICS_TYPE]
+        register_vision_msgs(typestore)
+        self._Hypothesis = t["vision_msgs/msg/ObjectHypothesis"]
+        self._Classification = t[PLACE_TYPE]
 
     def rihs01(self, msgtype: str) -> str:
         return str(self.ts.hash_rihs01(msgtype))
@@ -534,6 +649,12 @@ class Codec:
                                     values=[self._KeyValue(key=k, value=v) for k, v in values])
         msg = self._DiagnosticArray(header=self._header(stamp, frame_id), status=[st])
         return bytes(self.ts.serialize_cdr(msg, DIAGNOSTICS_TYPE, little_endian=True))
+
+    def place_cdr(self, stamp: tuple[int, int], frame_id: str, hypotheses: Sequence[tuple[str, float]]) -> bytes:
+        """CDR of a vision_msgs/Classification: one ObjectHypothesis per (class_id, score)."""
+        msg = self._Classification(header=self._header(stamp, frame_id),
+                                   results=[self._Hypothesis(class_id=c, score=float(sc)) for c, sc in hypotheses])
+        return bytes(self.ts.serialize_cdr(msg, PLACE_TYPE, little_endian=True))
 
     def decode(self, data: bytes, msgtype: str) -> Any:
         """The rosbags message object in ``data`` (CDR with header); RosError if it is not one."""
@@ -572,7 +693,9 @@ class Endpoint:
 
 @dataclass(frozen=True)
 class Plan:
-    """Everything a ROS configuration means on the wire, computed without a network."""
+    """Everything a ROS configuration means on the wire, computed without a network.
+    ``place`` (a publication) and ``initialpose`` (a subscription) are None when their
+    topic is configured empty."""
 
     flavour: str
     distro: str
@@ -582,33 +705,58 @@ class Plan:
     pose: Endpoint
     diagnostics: Endpoint
     node_token: str | None
+    place: Endpoint | None = None
+    initialpose: Endpoint | None = None
+
+    def subscription_key(self, ep: Endpoint) -> str:
+        """The key expression to subscribe to ``ep`` with: rmw_zenoh under any type hash (so
+        a publisher of another distro is heard and can be reported), the bridge's key as is."""
+        return ep.key.rsplit("/", 1)[0] + "/*" if self.flavour == "rmw_zenoh" else ep.key
+
+
+PUBLICATIONS = (("topic", POSE_TYPE, "lensd/pose"), ("diagnostics_topic", DIAGNOSTICS_TYPE, "/diagnostics"),
+                ("place_topic", PLACE_TYPE, "lensd/place"))
+"""(config field, type, default topic) of each publication; entity ids 1, 2, 3 in this order."""
+SUBSCRIPTION = ("initialpose_topic", INITIALPOSE_TYPE, "initialpose")
+"""The one subscription (entity id 4)."""
 
 
 def plan(cfg: Any, codec: Codec, zid: str, env: Mapping[str, str] | None = None) -> Plan:
     """The keys and tokens for a :class:`lensd.config.RosConfig` and a zenoh session id.
 
     rmw_zenoh: the topic resolves under ``cfg.namespace``; node id 0, publisher entity ids
-    1 (pose) and 2 (diagnostics). bridge: ``cfg.namespace`` is the bridge's namespace and
-    prefixes every key; topics resolve from the root.
+    1 (pose), 2 (diagnostics), 3 (place), subscription 4 (initialpose). bridge:
+    ``cfg.namespace`` is the bridge's namespace and prefixes every key; topics resolve from
+    the root.
     """
     if cfg.flavour not in FLAVOURS:
         raise RosError(f"flavour {cfg.flavour!r}: must be one of {', '.join(FLAVOURS)}")
     ns = normalise_namespace(cfg.namespace)
     node = cfg.node_name
+    wanted = [(eid, getattr(cfg, f, default), t) for eid, (f, t, default) in enumerate((*PUBLICATIONS, SUBSCRIPTION), start=1)]
+    eps: list[Endpoint | None] = []
     if cfg.flavour == "bridge":
-        eps = []
-        for topic, msgtype in ((cfg.topic, POSE_TYPE), (cfg.diagnostics_topic, DIAGNOSTICS_TYPE)):
+        for _eid, topic, msgtype in wanted:
+            if not topic:
+                eps.append(None)
+                continue
             full = resolve_topic(topic, "/", node)
             eps.append(Endpoint(full, msgtype, bridge_key(full, ns), None, None))
-        return Plan("bridge", codec.distro, None, ns, node, eps[0], eps[1], None)
+        return Plan("bridge", codec.distro, None, ns, node, eps[0], eps[1], None, eps[2], eps[3])  # type: ignore[arg-type]
     domain = resolve_domain_id(cfg.domain_id, env)
-    eps = []
-    for eid, (topic, msgtype) in enumerate(((cfg.topic, POSE_TYPE), (cfg.diagnostics_topic, DIAGNOSTICS_TYPE)), start=1):
+    for eid, topic, msgtype in wanted:
+        if not topic:
+            eps.append(None)
+            continue
         full = resolve_topic(topic, ns, node)
         th = codec.type_hash(msgtype)
-        tok = publisher_token(domain, zid, 0, eid, ns, node, full, msgtype, th)
+        make = subscriber_token if eid == 4 else publisher_token
+        tok = make(domain, zid, 0, eid, ns, node, full, msgtype, th)
         eps.append(Endpoint(full, msgtype, rmw_zenoh_key(domain, full, msgtype, th), tok, gid_for(tok)))
-    return Plan("rmw_zenoh", codec.distro, domain, ns, node, eps[0], eps[1], node_token(domain, zid, 0, ns, node))
+    if eps[0] is None or eps[1] is None:
+        raise RosError("the pose and diagnostics topics must be set")
+    return Plan("rmw_zenoh", codec.distro, domain, ns, node, eps[0], eps[1], node_token(domain, zid, 0, ns, node),
+                eps[2], eps[3])
 
 
 # --- the publisher -------------------------------------------------------------------------------
@@ -636,18 +784,26 @@ class RosPublisher:
         self.plan = plan(cfg, self.codec, self.zid, env)
         self._clock_ns = clock_ns
         self._lock = threading.Lock()
-        self._seq = {"pose": 0, "diagnostics": 0}
-        self.counters = {"pose": 0, "pose_skipped": 0, "diagnostics": 0, "errors": 0}
+        self._seq = {"pose": 0, "diagnostics": 0, "place": 0}
+        self.counters = {"pose": 0, "pose_skipped": 0, "diagnostics": 0, "place": 0, "errors": 0,
+                         "initialpose": 0, "initialpose_bad": 0}
         self._prev_errors: int | None = None
         self._entities: list[Any] = []
+        self._pub_place = None
         try:
             for ep in (self.plan.pose, self.plan.diagnostics):
                 self._entities.append(session.declare_publisher(
                     ep.key, congestion_control=zenoh.CongestionControl.DROP))
             self._pub_pose, self._pub_diag = self._entities
+            if self.plan.place is not None:
+                self._pub_place = session.declare_publisher(self.plan.place.key,
+                                                            congestion_control=zenoh.CongestionControl.DROP)
+                self._entities.append(self._pub_place)
             if self.plan.node_token is not None:
-                for key in (self.plan.node_token, self.plan.pose.token, self.plan.diagnostics.token):
-                    self._entities.append(session.liveliness().declare_token(key))
+                for key in (self.plan.node_token, self.plan.pose.token, self.plan.diagnostics.token,
+                            self.plan.place.token if self.plan.place is not None else None):
+                    if key is not None:
+                        self._entities.append(session.liveliness().declare_token(key))
         except BaseException:
             self.undeclare()
             raise
@@ -662,7 +818,10 @@ class RosPublisher:
         p = self.plan
         return {"enabled": True, "flavour": p.flavour, "distro": p.distro, "domain_id": p.domain_id,
                 "pose_topic": p.pose.topic, "pose_key": p.pose.key, "diagnostics_topic": p.diagnostics.topic,
-                "diagnostics_key": p.diagnostics.key, "reason": None, **self.counters}
+                "diagnostics_key": p.diagnostics.key,
+                "place_topic": p.place.topic if p.place else None, "place_key": p.place.key if p.place else None,
+                "initialpose_topic": p.initialpose.topic if p.initialpose else None,
+                "reason": None, **self.counters}
 
     # -- publishing ----------------------------------------------------------------------------
 
@@ -691,6 +850,42 @@ class RosPublisher:
             self.counters["pose_skipped"] += 1
             return False
         return self._put("pose", self._pub_pose, self.plan.pose, self.codec.pose_cdr(fields, self.cfg.frame_id))
+
+    def publish_place(self, body: Mapping[str, Any], stamp_ns: int) -> bool:
+        """Publish one vision_msgs/Classification for a ``lensd.place/1`` body (its top-k as
+        hypotheses, :func:`place_hypotheses`), stamped ``stamp_ns``; False without a place topic."""
+        if self._pub_place is None or self.plan.place is None:
+            return False
+        data = self.codec.place_cdr(ros_time(stamp_ns), self.cfg.frame_id, place_hypotheses(body))
+        return self._put("place", self._pub_place, self.plan.place, data)
+
+    def subscribe_initialpose(self, on_pose: Callable[[InitialPose], None],
+                              on_bad: Callable[[str, str], None] | None = None) -> bool:
+        """Listen on the initial-pose topic (rmw_zenoh: under any type hash, with a
+        subscription liveliness token). ``on_pose(InitialPose)`` is called on zenoh's thread
+        for each decodable message; ``on_bad(key, reason)`` for the others (counted). False
+        when no initial-pose topic is configured."""
+        ep = self.plan.initialpose
+        if ep is None:
+            return False
+
+        def handler(sample: Any) -> None:
+            key = str(sample.key_expr)
+            try:
+                msg = self.codec.decode(sample.payload.to_bytes(), ep.msgtype)
+                pose = initial_pose(msg)
+            except (RosError, AttributeError, TypeError, ValueError) as exc:
+                self.counters["initialpose_bad"] += 1
+                if on_bad is not None:
+                    on_bad(key, str(exc))
+                return
+            self.counters["initialpose"] += 1
+            on_pose(pose)
+
+        self._entities.append(self._session.declare_subscriber(self.plan.subscription_key(ep), handler))
+        if ep.token is not None:
+            self._entities.append(self._session.liveliness().declare_token(ep.token))
+        return True
 
     def publish_diagnostics(self, status: Mapping[str, Any], stamp_ns: int | None = None) -> bool:
         """Publish the DiagnosticArray for a ``lensd.status/1`` body (stamped now by default)."""
@@ -725,8 +920,12 @@ def status_text(entry: Mapping[str, Any]) -> str:
     where = f"domain {entry.get('domain_id')}, " if entry.get("domain_id") is not None else ""
     pose = (f"{entry.get('pose_topic')} {entry.get('pose', 0)} sent, {entry.get('pose_skipped', 0)} skipped (lost)"
             if entry.get("pose_source", True) else f"{entry.get('pose_topic')} none (no pose track)")
+    place = f"; place {entry['place_topic']} {entry.get('place', 0)} sent" if entry.get("place_topic") else ""
+    init = (f"; {entry['initialpose_topic']} {entry.get('initialpose', 0)} received"
+            + (f", {entry['initialpose_refused']} refused" if entry.get("initialpose_refused") else "")
+            if entry.get("initialpose_topic") else "")
     return (f"{entry.get('flavour')} {entry.get('distro')}, {where}pose {pose}; "
-            f"{entry.get('diagnostics_topic')} {entry.get('diagnostics', 0)} sent; errors {entry.get('errors', 0)}")
+            f"{entry.get('diagnostics_topic')} {entry.get('diagnostics', 0)} sent{place}{init}; errors {entry.get('errors', 0)}")
 
 
 def disabled_status(reason: str | None) -> dict[str, Any]:
