@@ -314,6 +314,20 @@ def read_positions(path, *, origin: tuple[float, float] | None = None, recording
     return device_track(track, recording, clock, anchor=anchor, where=str(path))
 
 
+def read_positions_bag(path, topic: str, *, origin: tuple[float, float] | None = None, recording=None,
+                       stamp: str = "header", anchor: route.ClockAnchor | None = None) -> tuple[route.Track, dict]:
+    """Positions from a rosbag2 bag's ``topic`` (:func:`lensd.ros.bag.read_bag_positions`),
+    on the wall clock, then on the device clock of ``recording`` when one is given, with its
+    anchor (``anchor`` or the recording's sidecar) like a wall-clock CSV. Returns (track,
+    the bag summary)."""
+    from lensd.ros.bag import read_bag_positions
+
+    track, summary = read_bag_positions(path, topic, stamp=stamp, origin=origin)
+    if recording is None:
+        return track, summary
+    return device_track(track, recording, "wall", anchor=anchor, where=f"{path} {summary['topic']}"), summary
+
+
 def recording_span(source) -> tuple[int, int]:
     """First and last event time (device µs) of an event array or file, without reading
     a ``.npy`` recording whole (it is memory-mapped)."""
