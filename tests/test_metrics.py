@@ -1,8 +1,12 @@
 """Place recognition metrics on small hand-made matrices with known answers."""
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
+from lensd.core import metrics
 
 from lensd.core.metrics import (
     evaluate,
@@ -251,3 +255,43 @@ def test_non_finite_scores_are_an_error(fn, bad):
     s[1, 2] = bad
     with pytest.raises(ValueError, match="NaN"):
         fn(s, np.eye(3))
+
+
+# --- the original LENS code's convention (--gt-mode paper) ------------------------------------
+
+FIGURE3 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lens-figure3"
+
+
+def test_paper_scores_hide_the_soft_band_and_score_against_the_hard_place():
+    s = np.array([[0.2, 0.9, 0.15, 0.1],   # near miss (place 1) is best: it is hidden, the hard place 0 wins
+                  [0.8, 0.3, 0.7, 0.0],   # place 0 (soft) hidden; 2 (soft) hidden; 1 ranks first
+                  [0.0, 0.1, 0.2, 0.9]])  # place 3 (soft) hidden, 2 ranks first
+    hard = np.eye(3, 4, dtype=bool)
+    soft = metrics.tolerance_truth(hard, 1)
+    p = metrics.paper_scores(s, hard, soft)
+    assert p[0, 1] == 0.0 and p[1, 0] == 0.0 and p[1, 2] == 0.0 and p[2, 3] == 0.0 and p[0, 0] == 0.2
+    assert metrics.evaluate(s, soft, ns=(1,), hard=hard).recall == {1: 1.0}
+    assert metrics.evaluate(s, soft, ns=(1,)).recall == {1: 1.0}
+    # lensd's reading counts a near miss; the paper's does not when it beats the hard place only via the band
+    s2 = np.array([[0.1, 0.9, 0.0, 0.5]])
+    h2 = np.array([[True, False, False, False]])
+    assert metrics.evaluate(s2, metrics.tolerance_truth(h2, 1), ns=(1,)).recall == {1: 1.0}
+    assert metrics.evaluate(s2, metrics.tolerance_truth(h2, 1), ns=(1, 2), hard=h2).recall == {1: 0.0, 2: 1.0}
+
+
+@pytest.mark.skipif(not (FIGURE3 / "indoor" / "similarity_matrix.npy").is_file(),
+                    reason="../shared/data/lens-figure3 (the paper's Speck2f output) is not here")
+def test_paper_mode_reproduces_the_papers_indoor_table_exactly():
+    d = FIGURE3 / "indoor"
+    s = np.load(d / "similarity_matrix.npy")
+    removed = json.loads((d / "removed_indexes.txt").read_text())
+    s = np.delete(s, removed, axis=0)
+    hard = np.eye(*s.shape, dtype=bool)  # after the drop, query q is place q
+    soft = metrics.tolerance_truth(hard, 2)
+    table = [row.split(",") for row in (d / "SADvLENS_indoor.csv").read_text().split()[1:]]
+    ns = tuple(int(r[0]) for r in table)
+    got = metrics.evaluate(s, soft, ns=ns, hard=hard).recall
+    assert {n: round(v, 2) for n, v in got.items()} == {int(r[0]): float(r[2]) for r in table}
+    assert got[1] == pytest.approx(0.36) and got[5] == pytest.approx(41 / 75)
+    # lensd's own reading gives more on the same matrix
+    assert all(v > got[n] for n, v in metrics.evaluate(s, soft, ns=ns).recall.items())

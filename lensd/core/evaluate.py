@@ -19,15 +19,20 @@ def frame_scale(m) -> float:
 
 
 def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matcher="online",
-                 numerics="chip", tolerance_mode="strict", progress=None, responses=None):
+                 numerics="chip", tolerance_mode="strict", progress=None, responses=None, gt_mode="tolerance"):
     """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices.
+    ``gt_mode`` ``"paper"``: ``gt`` is the hard ground truth and the tolerance band the soft
+    one, scored by the original LENS convention (:func:`lensd.core.metrics.paper_scores`).
     ``responses`` (Q, P) stands in for the map's responses to ``q_counts`` (e.g. the
     software Speck's counts on a query's events)."""
     from lensd.core import matching
     from lensd.core import metrics
     from lensd.core import pipeline
 
+    if gt_mode not in metrics.GT_MODES:
+        raise ValueError(f"gt mode must be one of {', '.join(metrics.GT_MODES)}, got {gt_mode!r}")
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
+    hard = (np.asarray(gt) > 0) if gt_mode == "paper" else None
     out = {}
     if progress:
         progress.stage(3, 4, f"LENS responses of {len(q_counts)} queries ({numerics} numerics)")
@@ -40,7 +45,7 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
         if progress:
             progress.stage(4, 4, f"{name.upper()} sequence matching (L={length}, {kind} matcher)")
         if kind == "offline":
-            out[name] = pipeline.evaluate_sequence(single, truth, length, "offline")
+            out[name] = pipeline.evaluate_sequence(single, truth, length, "offline", hard=hard)
             continue
         if name == "lens":  # the map's own matcher, gated on place-layer spike totals
             mt = matching.matcher_for_map(m, kind=kind, length=length, numerics=numerics)
@@ -51,7 +56,7 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
             act = np.asarray(q_counts, float).reshape(len(q_counts), -1).sum(axis=1)
         else:
             mt, act = matching.OnlineMatcher(single.shape[1], length), None
-        out[name] = pipeline.evaluate_sequence(single, truth, length, mt, activity=act)
+        out[name] = pipeline.evaluate_sequence(single, truth, length, mt, activity=act, hard=hard)
     return out
 
 

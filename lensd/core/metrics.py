@@ -13,6 +13,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 RECALL_NS = (1, 5, 10, 15, 20, 25)
+GT_MODES = ("tolerance", "paper")
+"""How ground truth and tolerance are scored (``--gt-mode``): ``tolerance``, lensd's reading
+(any place within the tolerance is a hit); ``paper``, the original LENS code's convention
+(:func:`paper_scores`: a hit is a hard ground-truth place, the rest of the tolerance band
+is set to the matrix minimum first)."""
 
 
 def tolerance_truth(gt: np.ndarray, k: int, mode: str = "strict") -> np.ndarray:
@@ -41,6 +46,21 @@ def tolerance_truth(gt: np.ndarray, k: int, mode: str = "strict") -> np.ndarray:
             wide[:-d, :] |= out[d:, :]
         out = wide
     return out
+
+
+def paper_scores(scores: np.ndarray, hard: np.ndarray, soft: np.ndarray) -> np.ndarray:
+    """The original LENS code's (and Schubert et al.'s *VPR tutorial*, 2023) hard/soft ground
+    truth: every score that is in the soft ground truth but not in the hard one is set to the
+    matrix minimum before ranking, so a near miss neither counts nor takes a rank from the
+    hard place. Score with the returned matrix against ``hard``."""
+    s = np.array(scores, dtype=np.float64, copy=True)
+    h = np.asarray(hard) > 0
+    sf = np.asarray(soft) > 0
+    if s.shape != h.shape or s.shape != sf.shape:
+        raise ValueError(f"scores {s.shape}, hard {h.shape} and soft {sf.shape} ground truth must be equal shapes")
+    if s.size:
+        s[sf & ~h] = s.min()
+    return s
 
 
 def _check(scores: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -133,8 +153,12 @@ class Evaluation:
         }
 
 
-def evaluate(scores: np.ndarray, truth: np.ndarray, ns=RECALL_NS) -> Evaluation:
-    """Recall@N, PR curve, PR AUC and recall at 100 % precision in one go."""
+def evaluate(scores: np.ndarray, truth: np.ndarray, ns=RECALL_NS, hard: np.ndarray | None = None) -> Evaluation:
+    """Recall@N, PR curve, PR AUC and recall at 100 % precision in one go. With ``hard``
+    (the ``paper`` convention), ``truth`` is the soft ground truth: the scores go through
+    :func:`paper_scores` and are scored against ``hard``."""
+    if hard is not None:
+        scores, truth = paper_scores(scores, hard, truth), np.asarray(hard) > 0
     s, t = _check(scores, truth)
     p, r, _ = pr_curve(s, t)
     return Evaluation(

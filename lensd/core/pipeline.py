@@ -161,21 +161,24 @@ def sequence_scores(single: np.ndarray, length: int, matcher="online", activity=
 
 
 def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher="online",
-                      ns=None, activity=None):
+                      ns=None, activity=None, hard: np.ndarray | None = None):
     """Sequence-match a (Q, R) single-bin score matrix and evaluate it against ``truth``.
 
     Online (diagonal, flexible or a matcher object): the warm-up rows (the first L-1 queries) are left out, every reference kept.
-    Offline: the valid region, queries and references from L-1 on. Returns
-    ``(evaluation, sequence scores, the truth rows/columns they stand for)``.
+    Offline: the valid region, queries and references from L-1 on. ``hard``: the paper's
+    convention (``truth`` is then the soft ground truth, see :func:`lensd.core.metrics.paper_scores`).
+    Returns ``(evaluation, sequence scores, the truth rows/columns they stand for)``.
     """
     from lensd.core import metrics
 
     seq = sequence_scores(single, length, matcher, activity)
+    cut = (slice(length - 1, None),) if matcher != "offline" else (slice(length - 1, None), slice(length - 1, None))
     if matcher != "offline":
-        seq, aligned = seq[length - 1 :], truth[length - 1 :]
-    else:
-        aligned = truth[length - 1 :, length - 1 :]
-    ev = metrics.evaluate(seq, aligned) if ns is None else metrics.evaluate(seq, aligned, ns=ns)
+        seq = seq[length - 1 :]
+    aligned = truth[cut]
+    h = None if hard is None else np.asarray(hard)[cut]
+    kw = {} if ns is None else {"ns": ns}
+    ev = metrics.evaluate(seq, aligned, hard=h, **kw)
     return ev, seq, aligned
 
 
