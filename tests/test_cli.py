@@ -276,3 +276,30 @@ def test_train_loop_marks_a_closed_route_for_the_pose_track(frames, tmp_path):
     assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), "--loop", *FAST]) == 0
     m = mapfile.load(out)
     assert m.matching["loop"] is True and track.Route.from_map(m).loop
+
+
+def test_eval_matches_csv_and_paper_gt_mode(frames, trained, tmp_path, capsys):
+    import csv as _csv
+
+    out = tmp_path / "matches.csv"
+    assert main(_eval_args(frames, trained, "--json", "--sequence-length", "2", "--matches", str(out))) == 0
+    obj = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = list(_csv.DictReader(out.open()))
+    assert list(rows[0]) == ["query", "method", "best_place", "score", "margin", "correct", "ground_truth"]
+    gt = np.load(frames["gt"])
+    lens = [r for r in rows if r["method"] == "lens"]
+    assert {r["method"] for r in rows} == {"lens", "sad"} and len(lens) == len(gt) - 1  # warm-up row cut
+    assert [int(r["query"]) for r in lens] == list(range(1, len(gt)))
+    for r in lens:
+        assert r["ground_truth"] == ";".join(str(j) for j in np.flatnonzero(gt[int(r["query"])]))
+        assert float(r["margin"]) >= 0
+    # Recall@1 from the rows is the table's
+    assert np.mean([r["correct"] == "1" for r in lens]) == pytest.approx(obj["lens"]["recall"]["1"], abs=1e-4)
+    # the paper's convention: never above lensd's reading, and its rows agree with its own R@1
+    assert main(_eval_args(frames, trained, "--json", "--sequence-length", "2", "--gt-mode", "paper",
+                           "--matches", str(out))) == 0
+    paper = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert paper["gt_mode"] == "paper"
+    assert paper["lens"]["recall"]["1"] <= obj["lens"]["recall"]["1"]
+    lens = [r for r in _csv.DictReader(out.open()) if r["method"] == "lens"]
+    assert np.mean([r["correct"] == "1" for r in lens]) == pytest.approx(paper["lens"]["recall"]["1"], abs=1e-4)

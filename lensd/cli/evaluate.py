@@ -52,12 +52,15 @@ def cmd_eval(a) -> int:
     if a.matcher == "offline" and L > m.shape[2]:
         raise UsageError(f"{whose} {L} is longer than the {m.shape[2]} reference places (offline matcher)")
     res = evaluate_all(m, q, gt, r_counts=r, tolerance=a.tolerance, length=L, matcher=a.matcher,
-                       numerics=a.numerics, tolerance_mode=a.tolerance_mode, progress=progress)
+                       numerics=a.numerics, tolerance_mode=a.tolerance_mode, progress=progress, gt_mode=a.gt_mode)
     progress.done()
+    if a.matches:
+        save_matches(a, m, res, gt, a.tolerance, L)
     ns = (1, 5, 10, 15, 20, 25)
     table = sys.stderr if a.json else sys.stdout  # with --json, stdout is the JSON alone
     print(printable(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
-                    f"L={L}, tolerance ±{a.tolerance} places ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics"),
+                    f"L={L}, tolerance ±{a.tolerance} places ({a.tolerance_mode}"
+                    + (", paper ground truth" if a.gt_mode == "paper" else "") + f"), {a.matcher} matcher, {a.numerics} numerics"),
           file=table)
     print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}", file=table)
     for name, (ev, _, _) in res.items():
@@ -77,13 +80,27 @@ def cmd_eval(a) -> int:
     trk = _eval_track(a, m, q, gt, L, table) if a.track else None
     if a.json:
         obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
-        obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
+        obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, gt_mode=a.gt_mode,
+                   matcher=a.matcher,
                    numerics=a.numerics, queries=len(q), references=m.shape[2])
         if trk is not None:
             obj["lens"].update({k: v for k, v in trk["raw"].items() if k.startswith("error")})
             obj["track"] = trk["track"]
         print(json.dumps(obj))
     return 0
+
+
+def save_matches(a, m, res, gt, tolerance: int, L: int) -> None:
+    """``--matches FILE.csv``: one row per query and method (see lensd.core.evaluate.match_rows)."""
+    from lensd.core import metrics
+    from lensd.core.evaluate import match_rows, write_matches
+
+    truth = metrics.tolerance_truth(gt, tolerance, a.tolerance_mode)
+    offline = matcher_kind(m, a.matcher) == "offline"
+    rows = [r for name, (_ev, seq, _al) in res.items()
+            for r in match_rows(name, seq, gt, truth, L, offline=offline, gt_mode=a.gt_mode)]
+    save_output("the matches", a.matches, lambda: write_matches(a.matches, rows))
+    print(printable(f"matches: {len(rows)} rows -> {a.matches}"), file=sys.stderr)
 
 
 def _eval_track(a, m, q_counts, gt, L, table=sys.stdout) -> dict:
@@ -246,6 +263,13 @@ def add_arguments(sub) -> None:
     e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict",
                    help="strict: within the tolerance of the query's own true places; square: the original "
                         "LENS code's 2-D dilation (also a neighbouring query's)")
+    e.add_argument("--gt-mode", choices=("tolerance", "paper"), default="tolerance",
+                   help="tolerance: a best match within the tolerance is correct (lensd's reading); paper: the "
+                        "original LENS code's convention, to reproduce the paper's tables (the ground truth as given "
+                        "is the hard truth, the tolerance band the soft one, set to the matrix minimum before ranking)")
+    e.add_argument("--matches", metavar="FILE.csv", type=out_prefix,
+                   help="write one row per query and method: query, method, best_place, score, margin, correct, "
+                        "ground_truth (the query's own places, ';'-separated)")
     e.add_argument("--sequence-length", type=int_at_least(0), default=0, metavar="PLACES",
                    help="matcher sequence length in places (bins); 0 (default): the map's")
     e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "online", "offline"), default="auto",

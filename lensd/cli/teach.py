@@ -223,7 +223,11 @@ def cmd_eval_events(a) -> int:
     resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
     L = a.sequence_length or int(m.matching.get("sequence_length", 10))
     res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
-                       tolerance_mode=a.tolerance_mode, responses=resp)
+                       tolerance_mode=a.tolerance_mode, responses=resp, gt_mode=getattr(a, "gt_mode", "tolerance"))
+    if getattr(a, "matches", None):
+        from lensd.cli.evaluate import save_matches
+
+        save_matches(a, m, res, gt, tol, L)
     head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "
             + (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note else
                f"tolerance ±{a.tolerance} ({a.tolerance_mode})") + f", {a.matcher} matcher, {a.numerics} numerics"

@@ -67,3 +67,51 @@ def matcher_kind(m, matcher: str) -> str:
     if matcher == "auto":
         return str(m.matching.get("kind", "diagonal"))
     return matcher
+
+
+MATCH_COLUMNS = ("query", "method", "best_place", "score", "margin", "correct", "ground_truth")
+"""``lensd eval --matches FILE.csv``: one row per query and method (lens, sad)."""
+
+
+def match_rows(method: str, seq, gt, truth, length: int, offline: bool = False, gt_mode: str = "tolerance"):
+    """The rows of ``--matches`` for one method: ``seq`` the sequence scores (what
+    :func:`lensd.core.pipeline.evaluate_sequence` returns, warm-up rows already cut), ``gt``
+    the full (queries x places) ground truth as given, ``truth`` the tolerance-widened one.
+    ``query`` and ``best_place`` are indices of the whole traverse and map; ``score`` the best
+    place's sequence score and ``margin`` its lead over the second; ``correct`` per
+    ``gt_mode`` (tolerance: the best place is within the tolerance; paper: it is a hard
+    ground-truth place after the soft band was set to the minimum, and the best place and
+    score are then those of that ranking); ``ground_truth`` the query's own places
+    (``;``-separated, without the tolerance)."""
+    from lensd.core import metrics
+
+    off = length - 1
+    cut = (slice(off, None), slice(off, None)) if offline else (slice(off, None),)
+    g = np.asarray(gt)[cut] > 0
+    t = np.asarray(truth)[cut] > 0
+    s = np.asarray(seq, dtype=np.float64)
+    if gt_mode == "paper":
+        s, t = metrics.paper_scores(s, g, t), g
+    col = off if offline else 0
+    order = metrics.ranking(s)
+    rows = []
+    for i in range(len(s)):
+        best = int(order[i, 0])
+        second = float(s[i, order[i, 1]]) if s.shape[1] > 1 else float("nan")
+        rows.append({"query": i + off, "method": method, "best_place": best + col, "score": float(s[i, best]),
+                     "margin": float(s[i, best]) - second, "correct": bool(t[i, best]),
+                     "ground_truth": ";".join(str(int(j) + col) for j in np.flatnonzero(g[i]))})
+    return rows
+
+
+def write_matches(path, rows) -> None:
+    """``--matches`` as CSV (header :data:`MATCH_COLUMNS`; floats to 6 significant digits,
+    ``correct`` 1/0)."""
+    import csv
+
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(MATCH_COLUMNS)
+        for r in rows:
+            w.writerow([r["query"], r["method"], r["best_place"], f"{r['score']:.6g}", f"{r['margin']:.6g}",
+                        int(r["correct"]), r["ground_truth"]])
