@@ -418,6 +418,8 @@ class LogConfig:
 @dataclass(frozen=True)
 class PowerConfig:
     period_s: float = field(default=1.0, metadata=_c(_positive))
+    host: str = field(default="auto", metadata=_c(_choice("auto", "off")))
+    host_root: str = field(default="/sys")
 
 
 def _ros_namespace(v: str) -> str | None:
