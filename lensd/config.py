@@ -468,6 +468,14 @@ class RosConfig:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """Event recordings (``lensd record`` and the daemon's teach)."""
+
+    min_free_mb: float = field(default=500.0, metadata=_c(_non_negative))
+    progress_period_s: float = field(default=1.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration. ``Config()`` alone is a valid one, save for robot_id."""
 
@@ -480,6 +488,7 @@ class Config:
     log: LogConfig = field(default_factory=LogConfig)
     power: PowerConfig = field(default_factory=PowerConfig)
     ros: RosConfig = field(default_factory=RosConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists), e.g. for ``lensd config --dump``."""

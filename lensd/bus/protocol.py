@@ -272,6 +272,11 @@ TEACH_FIELDS: Fields = {
     "reason": (_opt(_str), O),
     "build_s": (_opt(_float), O),
     "positions": (_opt(_uint), O),  # rows recorded from the ROS 2 positions topic (start positions_topic=)
+    "bytes": (_opt(_uint), O),  # recording: bytes written so far
+    "bytes_per_s": (_opt(_float), O),
+    "free_bytes": (_opt(_int), O),  # free space on the recording's disk (-1: unknown)
+    "minutes_left": (_opt(_float), O),  # at this rate, before recording.min_free_mb
+    "stopped": (_opt(_str), O),  # why the recording ended before a stop (the free-space floor)
 }
 
 BODIES: dict[str, Fields] = {
@@ -348,6 +353,7 @@ BODIES: dict[str, Fields] = {
         "version": (_str, R),
         "bus": (_dict_of(_uint), O),
         "track": (_map({"enabled": (_bool, R), "status": (_opt(_str), R), "reason": (_opt(_str), R)}), O),
+        "teach": (_map(TEACH_FIELDS), O),
     },
     SCHEMA_MAP: {
         "event": (_one_of(MAP_EVENT), R),

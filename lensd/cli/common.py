@@ -62,6 +62,11 @@ class Progress:
         if self.enabled:
             self._write(f"[{index}/{total}] {what}", False)
 
+    def status(self, text: str) -> None:
+        """One status line of a step that runs until stopped (``lensd record``)."""
+        if self.enabled:
+            self._write(text, False)
+
     def done(self) -> None:
         """Erase an unfinished line (before the step's own output)."""
         if self.enabled and self._open:

@@ -68,7 +68,8 @@ def cmd_record(a) -> int:
     from lensd.io import mapfile
     from lensd.config import load_config
     from lensd.devices import open_device
-    from lensd.io.recording import EventRecorder, write_sidecar
+    from lensd.cli.common import Progress
+    from lensd.io.recording import EventRecorder, RecordingMonitor, write_sidecar
 
     overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
                                    ("device.sim.path", a.source_path), ("device.sim.speed", a.speed)) if v is not None}
@@ -82,6 +83,7 @@ def cmd_record(a) -> int:
     pos = None
     bus = None
     summary = None
+    stopped = None
     try:
         clock = rospositions.LiveClock(dev.clock_rate)
         rospositions.observe_device(clock, dev)
@@ -92,6 +94,9 @@ def cmd_record(a) -> int:
         rec = EventRecorder(a.out, append=a.append)
         n0 = rec.count
         info = dev.info()
+        floor_mb = cfg.recording.min_free_mb if a.min_free_mb is None else a.min_free_mb
+        monitor = RecordingMonitor(rec, int(floor_mb * 1e6), every_s=cfg.recording.progress_period_s)
+        progress = Progress()
         try:
             dev.set_event_tap(rec)
             start = None
@@ -105,11 +110,18 @@ def cmd_record(a) -> int:
                 if start is None:
                     start = mark
                     end = None if a.seconds is None else start + int(a.seconds * 1e6)
+                snap = monitor.check()
+                if snap is not None:
+                    progress.status(snap.text())
+                    if snap.stop:
+                        stopped = snap.stop
+                        break
                 if (end is not None and mark >= end) or dev.finished:
                     break
         finally:
             dev.set_event_tap(None)
             rec.close()
+            progress.done()
     finally:
         try:
             if pos is not None:
@@ -122,11 +134,15 @@ def cmd_record(a) -> int:
     # rate; none when no pair was read (the sidecar then has none rather than a made-up one)
     anchor = clock.anchor()
     extra = {"device": info} if summary is None else {"device": info, "positions": summary}
+    if stopped:
+        extra["stopped"] = stopped
     write_sidecar(a.out, events=rec.count, wall_time_s=None if anchor is None else anchor.wall_s,
                   device_t_us=None if anchor is None else anchor.device_us, rate=clock.rate, **extra)
     span = (rec.t_last or 0) / 1e6
-    print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
+    print(f"recorded {rec.count - n0} events (to {span:.1f} s device time, {rec.bytes / 1e6:.1f} MB) -> {a.out} "
           f"(appendable .npy; numpy.load and lensd read it)")
+    if stopped:
+        print(f"lensd: {stopped}", file=sys.stderr)
     if summary is not None:
         print(rospositions.summary_text(summary))
         if not summary["rows"]:
@@ -404,6 +420,10 @@ def add_arguments(sub, map_sub) -> None:
     r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
     r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
+    r.add_argument("--min-free-mb", type=float, metavar="MB",
+                   help="end the recording cleanly when the disk's free space falls below this (default: "
+                        "recording.min_free_mb, 500); progress (events/s, bytes, free space, minutes left) is shown "
+                        "on a terminal")
     add_config_argument(r, "its [device] section is used")
     r.add_argument("--device", choices=("auto", "sim", "speck"), help="device backend (device.backend)")
     r.add_argument("--source", choices=("synthetic", "events"), help="sim: event source (device.sim.source)")

@@ -347,11 +347,34 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     if isinstance(trk, Mapping):  # only with track.enabled
         lines.append(f"pose track {trk.get('reason') or trk.get('status') or 'no bins yet'}")
     lines.append(f"last error {msg.get('last_error') or '-'}")
+    tch = msg.get("teach")
+    if isinstance(tch, Mapping):  # map.allow_teach, a teach under way
+        lines.append("teach      " + teach_text(tch))
     if isinstance(msg.get("ros"), Mapping):  # the ROS 2 output (lensd.ros)
         from lensd.ros.formats import status_text
 
         lines.append(f"ros 2      {status_text(msg['ros'])}")
     return [printable(line) for line in lines]
+
+
+def _mb(n: Any) -> str:
+    return f"{n / 1e6:.1f} MB" if protocol.is_finite_number(n) and n >= 0 else "?"
+
+
+def teach_text(t: Mapping[str, Any]) -> str:
+    """A teach's state in one line: a recording's seconds, events, bytes, free space, minutes left."""
+    parts = [f"{t.get('state', '?')}{' (extend)' if t.get('extend') else ''}",
+             f"{_num(t.get('seconds'), '.0f')} s", f"{t.get('events', '?')} events"]
+    if "bytes" in t:
+        parts.append(f"{_mb(t.get('bytes'))} written")
+    if "free_bytes" in t:
+        parts.append(f"{_mb(t.get('free_bytes'))} free")
+    if protocol.is_finite_number(t.get("minutes_left")):
+        parts.append(f"~{t['minutes_left']:.0f} min left")
+    for k in ("stage", "stopped", "reason"):
+        if t.get(k):
+            parts.append(f"{k} {t[k]}")
+    return ", ".join(parts)
 
 
 # --- the client's plumbing (driven by lensd.cli) ------------------------------------------

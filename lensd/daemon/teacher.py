@@ -103,6 +103,7 @@ class Teacher:
         self._t_progress = 0.0
         self._positions = None  # a rospositions.PositionsRecorder while recording with positions_topic
         self._pos_summary: dict[str, Any] | None = None
+        self._monitor = None  # recording.RecordingMonitor: progress and the free-space floor
 
     # -- what it says ------------------------------------------------------------------
 
@@ -149,6 +150,10 @@ class Teacher:
     def on_status(self, status) -> None:
         pass
 
+    def status(self) -> dict[str, Any] | None:
+        """The status message's ``teach`` field while a teach is under way (not idle)."""
+        return None if self.state == "idle" else self.body()
+
     def on_config(self, cfg) -> None:
         pass
 
@@ -164,8 +169,16 @@ class Teacher:
             self.seconds = max(0.0, (est.bin_end_us - self._t_start_us) / 1e6)
             if self._positions is not None:
                 self._set(positions=self._positions.counters["written"])
+            snap = self._monitor.check() if self._monitor is not None else None
+            if snap is not None:
+                self._set(**snap.fields())
             if self._tap_error is not None:
                 self._abort(f"recording failed: {self._tap_error}")
+            elif snap is not None and snap.stop:
+                log.warning("teach recording ended: free-space floor", reason=snap.stop, bytes=snap.bytes)
+                self._stop_and_build({}, None)
+                self._set(stopped=snap.stop, **snap.fields())
+                self._event("teach_progress", snap.stop)
             elif self.d.device is not self._device:
                 self._abort("the device was lost and reopened during the recording; teach again")
             elif self.seconds >= self.d.cfg.map.teach_max_s:
@@ -247,6 +260,10 @@ class Teacher:
             os.unlink(rec.path)
             raise ValueError(f"positions_topic: {describe(e, 300)}") from None
         self._pos_summary = None
+        from lensd.io.recording import RecordingMonitor
+
+        rc = self.d.cfg.recording
+        self._monitor = RecordingMonitor(rec, int(rc.min_free_mb * 1e6), every_s=rc.progress_period_s)
         self._recorder, self._device = rec, self.d.device
         self._params, self._tap_error, self._t_start_us, self._clock = params, None, None, clock
         self.state, self.extend, self.events, self.seconds = "recording", extend, 0, 0.0
@@ -350,7 +367,7 @@ class Teacher:
         if track is None and self._pos_summary is not None:
             track = self._recorded_track()
         self.state = "building"
-        self.detail = {"file": str(self._recorder.path), "stage": "recorded",
+        self.detail = {"file": str(self._recorder.path), "stage": "recorded", "bytes": self._recorder.bytes,
                        "positions": None if self._pos_summary is None else self._pos_summary["rows"]}
         serving = self.d.loaded
         args = (self._recorder.path, track, dict(self._params, **params), serving, self.d.cfg)

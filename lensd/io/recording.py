@@ -27,7 +27,11 @@ import ast
 import json
 import math
 import os
-from collections.abc import Iterator
+import shutil
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -137,6 +141,11 @@ class EventRecorder:
 
     __call__ = append  # a recorder is a device event tap
 
+    @property
+    def bytes(self) -> int:
+        """The file's size as the header counts it (header + records)."""
+        return HEADER_BYTES + self.count * _ITEM
+
     def flush(self) -> None:
         if not self.closed:
             self._f.flush()
@@ -153,6 +162,90 @@ class EventRecorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# --- progress and the free-space floor -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecordingProgress:
+    """Where a recording is: events and bytes written, their rates over the last few seconds
+    (wall clock), the free space on its disk, the minutes left at this rate before the
+    floor, and ``stop`` (the reason) once the free space fell below the floor."""
+
+    events: int
+    bytes: int
+    events_per_s: float
+    bytes_per_s: float
+    free_bytes: int
+    floor_bytes: int
+    minutes_left: float | None
+    stop: str | None = None
+
+    def text(self) -> str:
+        left = "" if self.minutes_left is None else f", ~{self.minutes_left:.0f} min left"
+        return (f"recording: {self.events_per_s / 1e3:.1f} kev/s, {_size(self.bytes)} written "
+                f"({_size(self.bytes_per_s)}/s), {_size(self.free_bytes)} free{left}")
+
+    def fields(self) -> dict:
+        """For the bus (``lensd.teach/1``) and the sidecar."""
+        return {"bytes": int(self.bytes), "bytes_per_s": round(float(self.bytes_per_s), 1),
+                "free_bytes": int(self.free_bytes),
+                "minutes_left": None if self.minutes_left is None else round(float(self.minutes_left), 1)}
+
+
+def _size(n: float) -> str:
+    for unit, div in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if abs(n) >= div:
+            return f"{n / div:.1f} {unit}"
+    return f"{n:.0f} B"
+
+
+class RecordingMonitor:
+    """Watches a recording's growth and its disk: :meth:`check` (at most every
+    ``every_s``, else None) gives a :class:`RecordingProgress`, with ``stop`` set once the
+    disk's free space is below ``floor_bytes`` — the caller then ends the recording (closing
+    it leaves a valid file: the header counts every chunk written). ``disk_usage`` and
+    ``clock`` are handed in by tests."""
+
+    def __init__(self, recorder: EventRecorder, floor_bytes: int, *, every_s: float = 1.0, window_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic,
+                 disk_usage: Callable[[str], object] = shutil.disk_usage) -> None:
+        self.rec = recorder
+        self.floor = int(floor_bytes)
+        self.every = float(every_s)
+        self.window = float(window_s)
+        self._clock = clock
+        self._du = disk_usage
+        self._hist: deque[tuple[float, int, int]] = deque()
+        self._last: float | None = None
+        self.last: RecordingProgress | None = None
+
+    def check(self, force: bool = False) -> RecordingProgress | None:
+        now = self._clock()
+        if not force and self._last is not None and now - self._last < self.every:
+            return None
+        self._last = now
+        n, b = self.rec.count, self.rec.bytes
+        self._hist.append((now, n, b))
+        while len(self._hist) > 2 and now - self._hist[0][0] > self.window:
+            self._hist.popleft()
+        t0, n0, b0 = self._hist[0]
+        dt = now - t0
+        eps = (n - n0) / dt if dt > 0 else 0.0
+        bps = (b - b0) / dt if dt > 0 else 0.0
+        try:
+            free = int(self._du(str(self.rec.path.parent)).free)
+        except OSError:
+            free = -1
+        left = (free - self.floor) / bps / 60.0 if bps > 0 and free >= 0 else None
+        stop = None
+        if 0 <= free < self.floor:
+            stop = (f"free space on {self.rec.path.parent} is {_size(free)}, below the floor of {_size(self.floor)} "
+                    "(recording.min_free_mb): recording ended")
+            left = 0.0
+        self.last = RecordingProgress(n, b, eps, bps, free, self.floor, None if left is None else max(left, 0.0), stop)
+        return self.last
 
 
 def open_events(path: str | os.PathLike[str]) -> np.ndarray:
