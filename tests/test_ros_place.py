@@ -241,3 +241,65 @@ def test_live_initialpose_on_the_rmw_zenoh_key(pair, codecs):
         pub.undeclare()
     assert (got[0].x, got[0].y) == (5.0, 1.0)
     assert bad[0][0] == key and pub.counters["initialpose"] == 1 and pub.counters["initialpose_bad"] == 1
+
+
+# --- a running daemon: place topic, /initialpose, host power -----------------------------------
+
+
+def test_daemon_publishes_places_takes_initialpose_and_host_power(tmp_path):
+    pytest.importorskip("filterpy")
+    from lensd.io import mapfile, synth
+    from lensd.io.demo import train_route_map
+    from lensd.io.events import write_events_npz
+    from tests.test_daemon import Collector, _RawCollector, connect_when_up, start_daemon, stop
+    from tests.test_hostpower import nano_tree
+
+    d = tmp_path / "route"
+    d.mkdir()
+    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=8.0))
+    m = train_route_map(pair, sequence_length=3)
+    mapfile.save(m, d / "a.lensmap")
+    write_events_npz(d / "query.npz", pair.query.events)
+    sysfs = tmp_path / "sys"
+    nano_tree(sysfs)
+    cfg = tmp_path / "ros.toml"
+    cfg.write_text('[ros]\nenabled = true\ndistro = "jazzy"\ndomain_id = 0\ninitialpose_max_m = 5.0\n'
+                   f'[track]\nenabled = true\n[power]\nhost_root = "{sysfs}"\n[zenoh]\nstatus_period_s = 0.5\n')
+    p, port, _ = start_daemon(d, tmp_path, robot="rosbot", extra=("--config", str(cfg)))
+    codec = ros.Codec(ros.load_typestore("jazzy"), "jazzy")
+    place_key = f"0/lensd/place/vision_msgs::msg::dds_::Classification_/{codec.rihs01(ros.PLACE_TYPE)}"
+    diag_key = f"0/diagnostics/diagnostic_msgs::msg::dds_::DiagnosticArray_/{codec.rihs01(ros.DIAGNOSTICS_TYPE)}"
+    init_key = f"0/initialpose/geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/{POSE_HASH}"
+    try:
+        with connect_when_up(port) as bus:
+            raw = _RawCollector(bus, "0/**")
+            power = Collector(bus, "lensd/rosbot/power/host")
+            assert raw.wait(lambda g: len([x for x in g if x[0] == place_key]) >= 3), [x[0] for x in raw.got]
+            places = [codec.decode(x[1], ros.PLACE_TYPE) for x in raw.got if x[0] == place_key]
+            assert all(x[2] is not None and len(x[2]) == 33 for x in raw.got if x[0] == place_key)
+            ids = {ros.parse_class_id(h.class_id)[0] for msg in places for h in msg.results}
+            assert ids <= {m.map_id} and any(msg.results for msg in places)
+            # power of the (fake) Jetson beside the chip's
+            assert power.wait(lambda g: len(g) >= 1)
+            assert power.got[0][1]["source"] == "host" and power.got[0][1]["tracks"]["POM_5V_IN"] == pytest.approx(4.612)
+            # an initial pose on the route, then one 1 km away
+            zpub = bus.session.declare_publisher(init_key)
+            gid = bytes(range(16))
+            x, y = m.places[5].position
+            zpub.put(initialpose_cdr(codec, x + 0.5, y, 0.0), attachment=ros.attachment(1, time.time_ns(), gid))
+
+            def ros_status():
+                return bus.get("lensd/rosbot/status", timeout=3)[0].decode()["ros"]
+
+            assert _wait(lambda: (ros_status().get("initialpose_last") or "").startswith("seeded"), 10)
+            zpub.put(initialpose_cdr(codec, 1000.0, 1000.0, 0.0), attachment=ros.attachment(2, time.time_ns(), gid))
+            assert raw.wait(lambda g: any(k == diag_key and "initial pose refused" in
+                                          codec.decode(pl, ros.DIAGNOSTICS_TYPE).status[0].message for k, pl, _a in g))
+            st = ros_status()
+            assert st["initialpose"] == 2 and st["initialpose_refused"] == 1 and st["place"] >= 3
+            assert "from the route" in st["initialpose_last"]
+            zpub.undeclare()
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out
+    assert "initial pose: track re-seeded" in out and "initial pose refused" in out and "host power" in out

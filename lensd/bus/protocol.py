@@ -43,6 +43,7 @@ OCTET_STREAM = "application/octet-stream"
 KEY_PLACE = "place"
 KEY_POSE = "pose"
 KEY_POWER = "power"
+KEY_POWER_HOST = "power/host"
 KEY_STATUS = "status"
 KEY_MAP = "map"
 KEY_MAP_EVENT = "map/event"
@@ -211,8 +212,8 @@ def _dict_of(valspec: Spec) -> Spec:
 
 def _power_source(value: Any, path: str) -> None:
     _str(value, path)
-    if value not in ("speck", "model") and not (value.startswith("replay:") and len(value) > 7):
-        raise ProtocolError(BAD_VALUE, f"expected speck, model or replay:<file>; got {value!r}", path)
+    if value not in ("speck", "model", "host") and not (value.startswith("replay:") and len(value) > 7):
+        raise ProtocolError(BAD_VALUE, f"expected speck, model, host or replay:<file>; got {value!r}", path)
 
 
 Fields = Mapping[str, "tuple[Spec, bool]"]  # name -> (spec, required)

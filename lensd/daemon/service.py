@@ -89,6 +89,8 @@ class Daemon:
         self.device: Device | None = None
         self.device_state = "none"  # "ok" | "lost" once a device was opened
         self.bus = None
+        self.host_power = None  # set when the bus opens (power.host)
+        self.pub_power_host = None
         self.loader = MapLoader(lambda: self.cfg, MapWatcher(Path(cfg.map.dir)))
         self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
         self.bin_index = 0
@@ -114,6 +116,16 @@ class Daemon:
         self.counters["errors"] += 1
         self.last_error = message
         log.error(message, **kw)
+
+    def _put_host_power(self) -> None:
+        """The host's rails on power/host: a failure is counted, never stops localisation."""
+        try:
+            hp = self.host_power.read()
+            if hp is not None:
+                self._safe_put(self.pub_power_host, protocol.power_body(
+                    tracks=hp.tracks, source=hp.source, period_s=self.cfg.power.period_s))
+        except Exception as e:  # noqa: BLE001 - telemetry must never stop localisation
+            self._error(f"host power reading failed: {describe(e, 200)}")
 
     def _safe_put(self, pub, body) -> None:
         if pub is None:
@@ -228,6 +240,17 @@ class Daemon:
         # express: a place message goes out at once, not batched with what follows
         self.pub_place = b.publisher(protocol.KEY_PLACE, protocol.SCHEMA_PLACE, express=True)
         self.pub_power = b.publisher(protocol.KEY_POWER, protocol.SCHEMA_POWER)
+        self.host_power = None  # the host's own rails (a Jetson's INA3221), power.host
+        self.pub_power_host = None
+        if self.cfg.power.host != "off":
+            from lensd.devices.hostpower import open_host_power
+
+            self.host_power, what = open_host_power(self.cfg.power.host_root)
+            if self.host_power is None:
+                log.info("no host power", reason=what)
+            else:
+                log.info("host power", rails=what)
+                self.pub_power_host = b.publisher(protocol.KEY_POWER_HOST, protocol.SCHEMA_POWER)
         self.pub_status = b.publisher(protocol.KEY_STATUS, protocol.SCHEMA_STATUS, serve_latest=False)
         self.pub_map_event = b.publisher(protocol.KEY_MAP_EVENT, protocol.SCHEMA_MAP)
         self._each_output("on_bus", b)  # outputs declare their own publishers (the pose track)
@@ -509,6 +532,8 @@ class Daemon:
                 if pw is not None:
                     self._safe_put(self.pub_power, protocol.power_body(
                         tracks=pw.tracks, source=pw.source, period_s=self.cfg.power.period_s))
+                if self.host_power is not None:
+                    self._put_host_power()
             if self._status_dirty or now - self._t_status >= self.cfg.zenoh.status_period_s:
                 self._publish_status()
             if wd and now - t_wd >= wd:

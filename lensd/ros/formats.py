@@ -887,10 +887,14 @@ class RosPublisher:
             self._entities.append(self._session.liveliness().declare_token(ep.token))
         return True
 
-    def publish_diagnostics(self, status: Mapping[str, Any], stamp_ns: int | None = None) -> bool:
-        """Publish the DiagnosticArray for a ``lensd.status/1`` body (stamped now by default)."""
-        level, message = diagnostic_level(status, self._prev_errors)
-        self._prev_errors = int((status.get("counters") or {}).get("errors", 0))
+    def publish_diagnostics(self, status: Mapping[str, Any], stamp_ns: int | None = None,
+                            note: tuple[int, str] | None = None) -> bool:
+        """Publish the DiagnosticArray for a ``lensd.status/1`` body (stamped now by default).
+        ``note`` (level, message) replaces the level and message the status gives (an
+        initial pose refused, sent at once rather than at the next status period)."""
+        level, message = diagnostic_level(status, self._prev_errors) if note is None else note
+        if note is None:
+            self._prev_errors = int((status.get("counters") or {}).get("errors", 0))
         dev = status.get("device") or {}
         hardware_id = f"{self.robot_id}/{dev.get('backend', 'none')}:{dev.get('name', '')}"
         data = self.codec.diagnostics_cdr(
