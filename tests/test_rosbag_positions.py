@@ -141,3 +141,59 @@ def test_unstamped_messages_take_the_bag_time(tmp_path, codec):
     track, summary = rosbag.read_bag_positions(bag, "/odom")
     assert summary["unstamped"] == 20
     np.testing.assert_array_equal(track.t, (np.asarray(stamps) + 3_000_000) // 1000)
+
+
+# --- the command line: train / eval / map extend --events with --positions-bag ------------------
+
+
+def test_train_eval_extend_with_a_bag_give_what_the_device_csv_gives(tmp_path, codec, capsys):
+    import json
+
+    from lensd.cli import main as cli
+    from lensd.io import mapfile, synth
+
+    pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=12.0))
+    wall0 = 1_750_000_000.0
+    paths = {}
+    for name, trav in (("ref", pair.reference), ("qry", pair.query)):
+        rec = tmp_path / f"{name}.npy"
+        with EventRecorder(rec) as r:
+            r.append(trav.events)
+        write_sidecar(rec, events=len(trav.events), wall_time_s=wall0, device_t_us=0, rate=1.0)
+        track = route.parse_positions(synth.positions_csv(trav))
+        (tmp_path / f"{name}.csv").write_text(track.to_csv())
+        bag = tmp_path / f"{name}_bag"
+        with Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+            conn = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=codec.ts)
+            for t_us, (x, y) in zip(track.t, track.xy):
+                st = int(round(wall0 * 1e6 + t_us)) * 1000
+                w.write(conn, st, odometry_cdr(codec, st, float(x), float(y)))
+        paths[name] = (rec, tmp_path / f"{name}.csv", bag)
+    (ref, ref_csv, ref_bag), (qry, qry_csv, qry_bag) = paths["ref"], paths["qry"]
+    common = ["--place-every-m", "4", "--sequence-length", "3", "--quiet"]
+    assert cli.main(["train", "--events", str(ref), "--positions", str(ref_csv), *common,
+                     "--out", str(tmp_path / "csv.lensmap")]) == 0
+    assert cli.main(["train", "--events", str(ref), "--positions-bag", str(ref_bag), "--positions-topic", "/odom",
+                     *common, "--out", str(tmp_path / "bag.lensmap")]) == 0
+    assert "positions: " in capsys.readouterr().err
+    a, b = mapfile.load(tmp_path / "csv.lensmap"), mapfile.load(tmp_path / "bag.lensmap")
+    assert a.shape == b.shape
+    np.testing.assert_allclose([p.position for p in a.places], [p.position for p in b.places], atol=1e-3)
+    out = {}
+    for how, extra in (("csv", ["--positions", str(qry_csv)]),
+                       ("bag", ["--positions-bag", str(qry_bag), "--positions-topic", "odom"])):
+        assert cli.main(["eval", "--map", str(tmp_path / "csv.lensmap"), "--events", str(qry), *extra,
+                         "--tolerance-m", "8", "--json"]) == 0
+        out[how] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["csv"]["lens"] == out["bag"]["lens"]
+    assert cli.main(["map", "extend", str(tmp_path / "csv.lensmap"), "--events", str(qry), "--positions-bag",
+                     str(qry_bag), "--positions-topic", "/odom", "--place-every-m", "4", "--no-earlier", "--quiet",
+                     "--out", str(tmp_path / "ext.lensmap")]) == 0
+    capsys.readouterr()
+    # usage errors
+    assert cli.main(["train", "--events", str(ref), "--positions-bag", str(ref_bag), *common,
+                     "--out", str(tmp_path / "x.lensmap")]) == 2
+    assert "--positions-topic" in capsys.readouterr().err
+    assert cli.main(["train", "--events", str(ref), "--positions-bag", str(ref_bag), "--positions", str(ref_csv),
+                     "--positions-topic", "/odom", *common, "--out", str(tmp_path / "x.lensmap")]) == 2
+    assert "not both" in capsys.readouterr().err

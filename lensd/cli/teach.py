@@ -23,6 +23,21 @@ def _track(a, events, origin=None):
     """``--positions`` on the device clock of the recording ``events`` (``--positions-clock``)."""
     from lensd.teach.build import read_positions
 
+    bag = getattr(a, "positions_bag", None)
+    if bag:
+        from lensd.ros.bag import summary_text
+        from lensd.teach.build import read_positions_bag
+
+        if a.positions:
+            raise UsageError("give --positions CSV or --positions-bag BAG, not both")
+        if not getattr(a, "positions_topic", None):
+            raise UsageError("--positions-bag needs --positions-topic TOPIC (e.g. /odom)")
+        track, summary = read_positions_bag(bag, a.positions_topic, origin=origin, recording=events,
+                                            stamp=a.positions_stamp)
+        print(summary_text(summary) + " (wall clock, converted with the recording's anchor)", file=sys.stderr)
+        return track
+    if getattr(a, "positions_topic", None):
+        raise UsageError("--positions-topic goes with --positions-bag BAG")
     if not a.positions:
         return None
     return read_positions(a.positions, origin=origin, recording=events, clock=a.positions_clock)
@@ -33,7 +48,8 @@ def _positions_beside(a) -> None:
     (``lensd record --positions-topic`` writes it, on the device clock), and say so."""
     from lensd.ros.positions import beside_path
 
-    if getattr(a, "positions", None) or not getattr(a, "events", None) or getattr(a, "ground_truth", None):
+    if (getattr(a, "positions", None) or getattr(a, "positions_bag", None) or not getattr(a, "events", None)
+            or getattr(a, "ground_truth", None)):
         return
     p = beside_path(a.events)
     if p.is_file():
@@ -383,11 +399,24 @@ def _add_clock(p) -> None:
     p.add_argument("--positions-clock", choices=route.CLOCKS, default="auto", help=_CLOCK_HELP)
 
 
+def _add_bag(p) -> None:
+    """``--positions-bag BAG --positions-topic TOPIC``: positions from a rosbag2 bag (lensd/ros/bag.py)."""
+    p.add_argument("--positions-bag", metavar="BAG",
+                   help="positions from a rosbag2 bag (directory or file; sqlite3 or mcap; needs lensd[ros]) instead "
+                        "of --positions: Odometry, PoseStamped, PoseWithCovarianceStamped or NavSatFix on "
+                        "--positions-topic, on the wall clock, converted with the recording's anchor")
+    p.add_argument("--positions-topic", metavar="TOPIC", help="with --positions-bag: the topic (e.g. /odom)")
+    p.add_argument("--positions-stamp", choices=("header", "bag"), default="header",
+                   help="with --positions-bag: each message's header.stamp (default) or the bag's receive time "
+                        "(for a bag recorded on sim time)")
+
+
 def add_train_arguments(t) -> None:
     """``train --events`` options (the train parser is lensd.cli's)."""
     t.add_argument("--events", metavar="FILE", help="train from an event recording instead of frames")
     t.add_argument("--positions", metavar="CSV", help="t,x,y (or t,lat,lon) of the recording; places carry positions")
     _add_clock(t)
+    _add_bag(t)
     t.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default 1 s)")
     t.add_argument("--place-every-m", type=float, metavar="METRES", help="one place every METRES of travel (needs --positions)")
     t.add_argument("--hot-pixel-hz", default="auto", metavar="HZ|auto|off",
@@ -398,6 +427,7 @@ def add_eval_arguments(e) -> None:
     e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
     e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
     _add_clock(e)
+    _add_bag(e)
     e.add_argument("--reference-events", action="append", metavar="FILE",
                    help="the drive(s) the map was made from, in order: their places' frames (the map's front end and "
                         "spacing) are the SAD baseline's references (a map keeps no frames of its own)")
@@ -450,6 +480,7 @@ def add_arguments(sub, map_sub) -> None:
     x.add_argument("--events", required=True, metavar="NEW", help="the new drive's event recording")
     x.add_argument("--positions", metavar="CSV", help="the new drive's positions (t,x,y or t,lat,lon)")
     _add_clock(x)
+    _add_bag(x)
     x.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default: the map's spacing)")
     x.add_argument("--place-every-m", type=float, metavar="METRES", help="distance places (needs --positions)")
     x.add_argument("--out", required=True, metavar="MAP2", help="the extended map to write")
