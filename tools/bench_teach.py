@@ -94,9 +94,9 @@ def synthetic(seeds, split, seconds, model="stdp"):
                                   model=model, **({"features": full.shape[1]} if model == "stdp" else {}))
         rest = np.array(slice_time(ref.events, cut, 1 << 62))
         t0 = time.perf_counter()
-        ext, _ = teach.extend(part, rest, earlier=[np.array(slice_time(ref.events, 0, cut))])
+        ext, _ = teach.extend(part, rest, earlier=[np.array(slice_time(ref.events, 0, cut))], experiences="off")
         t_ext = time.perf_counter() - t0
-        est, _ = teach.extend(part, rest, earlier=None)
+        est, _ = teach.extend(part, rest, earlier=None, experiences="off")
         old_rows_intact(part, ext)
         maps = (("full", full), ("part", part), ("ext", ext), ("est", est))
         r = {name: q_drive.chip_responses(m) for name, m in maps}

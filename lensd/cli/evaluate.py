@@ -10,6 +10,7 @@ import numpy as np
 from lensd.cli import teach
 from lensd.cli.common import Progress, command, int_at_least, out_dir, out_prefix, save_output
 from lensd.core.evaluate import evaluate_all, frame_scale, matcher_kind
+from lensd.core.experiences import n_places
 from lensd.errors import OutputError, UsageError
 from lensd.cli.text import printable
 
@@ -44,7 +45,7 @@ def cmd_eval(a) -> int:
     progress.stage(2, 4, f"loading query frames from {a.query}" + (f" and reference frames from {a.reference}" if a.reference else ""))
     q = _input_counts(m, a.query, a.csv)
     r = _input_counts(m, a.reference, a.reference_csv) if a.reference else None
-    gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
+    gt = dataset.load_ground_truth(a.ground_truth, len(q), n_places(m))
     L = a.sequence_length or int(m.matching.get("sequence_length", 10))
     whose = "--sequence-length" if a.sequence_length else "the map's sequence length"
     if L > len(q):
@@ -82,7 +83,7 @@ def cmd_eval(a) -> int:
         obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
         obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, gt_mode=a.gt_mode,
                    matcher=a.matcher,
-                   numerics=a.numerics, queries=len(q), references=m.shape[2])
+                   numerics=a.numerics, queries=len(q), references=n_places(m))
         if trk is not None:
             obj["lens"].update({k: v for k, v in trk["raw"].items() if k.startswith("error")})
             obj["track"] = trk["track"]

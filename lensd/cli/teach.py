@@ -12,6 +12,7 @@ import numpy as np
 from lensd.ros import positions as rospositions
 from lensd.teach import route
 from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command
+from lensd.core.experiences import n_places
 from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
 
 
@@ -236,7 +237,7 @@ def cmd_eval_events(a) -> int:
     track = _track(a, a.events, origin=teach.map_origin(m))
     drive, q, qpos = teach.query_bins(m, a.events, track)
     if a.ground_truth:
-        gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
+        gt = dataset.load_ground_truth(a.ground_truth, len(q), n_places(m))
         tol, tol_note = a.tolerance, {"tolerance": a.tolerance}
     elif qpos is not None:
         gt, tol_m = teach.truth_from_positions(m, qpos, a.tolerance_m)
@@ -265,7 +266,7 @@ def cmd_eval_events(a) -> int:
                f"tolerance ±{a.tolerance} ({a.tolerance_mode})") + f", {a.matcher} matcher, {a.numerics} numerics"
             + (" (software Speck on the events)" if a.numerics == "chip" else ""))
     extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
-             "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
+             "numerics": a.numerics, "queries": len(q), "references": n_places(m)}
     if refs is None:
         known = teach.earlier_recordings(m)
         extra["sad_absent"] = ("a map keeps no reference frames: SAD needs the drive(s) the map was made from, "
@@ -306,16 +307,20 @@ def cmd_map_extend(a) -> int:
     track = _track(a, a.events, origin=teach.map_origin(m))
     t0 = time.perf_counter()
     earlier = a.earlier_events or ("auto" if not a.no_earlier else None)
-    out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a), **_spacing(a))
+    out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a),
+                            experiences=a.experiences, revisit_m=a.revisit_m, **_spacing(a))
     dt = time.perf_counter() - t0
     mapfile.save(out, a.out)
-    n_old = m.shape[2]
-    from lensd.core import pipeline
+    from lensd.core import experiences, pipeline
 
     same = pipeline.old_rows_unchanged(m, out)
-    print(f"extended map {m.map_id} ({n_old} places) with {rep['places']} new places -> {out.map_id} "
-          f"({out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old places' weights "
+    print(f"extended map {m.map_id} ({n_places(m)} places, {m.shape[2]} neurons) with {rep['bins'] if 'bins' in rep else rep['places']} "
+          f"bins of the new drive: {rep['experiences']} experiences of mapped places (by {rep['experiences_by']}), "
+          f"{rep['new_places']} new places -> {out.map_id} ({experiences.n_places(out)} places, "
+          f"{out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old neurons' weights "
           f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}; fits on Speck2f -> {a.out}")
+    if rep.get("experiences_note"):
+        print(f"lensd: warning: {rep['experiences_note']}", file=sys.stderr)
     return 0 if same else EX_FAILURE
 
 
@@ -488,6 +493,13 @@ def add_arguments(sub, map_sub) -> None:
                    help="the drive(s) MAP was made from, for an exact recalibration (default: the recordings "
                         "the map names, if they are all still there)")
     x.add_argument("--no-earlier", action="store_true", help="estimate instead of reading earlier drives")
+    x.add_argument("--experiences", choices=("auto", "off"), default="auto",
+                   help="auto (default): bins that revisit mapped places (by position, else by localising with the "
+                        "map's own matcher) become further experiences of those places, ids unchanged; bins beyond "
+                        "the route new places. off: every bin a new place")
+    x.add_argument("--revisit-m", type=float, metavar="METRES",
+                   help="with positions: a bin within this distance of a mapped place revisits it "
+                        "(default: the map's median place spacing)")
     x.add_argument("--quiet", action="store_true", help="no progress bar")
     x.set_defaults(func=cmd_map_extend)
 

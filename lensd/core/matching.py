@@ -429,9 +429,14 @@ def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, n
     if kind not in MATCHER_KINDS:
         raise ValueError(f"matcher kind must be one of {MATCHER_KINDS} or 'auto', got {kind!r}")
     length = int(length) or int(m.matching.get("sequence_length", 4))
-    places = m.shape[2]
+    from lensd.core import experiences
+
+    places = experiences.n_places(m)
     if kind == "diagonal":
         return OnlineMatcher(places, length, top_k=top_k)
     prefix = "" if numerics == "chip" else "float_"
-    gate, usable = activity_gate(m.calibration.get(prefix + "place_activity"))
+    act = m.calibration.get(prefix + "place_activity")
+    if act is not None and experiences.experience_of(m) is not None and len(act) == len(m.places):
+        act = experiences.merge(m, np.asarray(act, dtype=np.float64))  # a place is as usable as its best experience
+    gate, usable = activity_gate(act)
     return FlexibleMatcher(places, length, top_k=top_k, gate=gate, usable=usable, step_cost=step_cost)

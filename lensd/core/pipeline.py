@@ -9,6 +9,8 @@ import time
 
 import numpy as np
 
+from lensd.core import experiences
+
 from lensd.core import chip as chipmod
 from lensd.core import matching
 from lensd.core import models
@@ -74,12 +76,15 @@ def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, b
 
 
 def scores(m: PlaceMap, resp: np.ndarray, numerics: str = "chip") -> np.ndarray:
-    """Single-bin match scores from responses, with the map's calibration if present."""
+    """Single-bin match scores per place (Q, places) from responses per output neuron (Q,
+    neurons), with the map's calibration if present; a place with several experiences
+    scores its best one (:mod:`lensd.core.experiences`)."""
     prefix = "" if numerics == "chip" else "float_"
     off = m.calibration.get("place_offset")  # template maps with a level part: one offset per place
     if off is not None:
         resp = np.asarray(resp, dtype=np.float64) - np.asarray(off, dtype=np.float64)
-    return matching.place_scores(resp, m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std"))
+    single = matching.place_scores(resp, m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std"))
+    return experiences.merge(m, single)  # per place: the best of its experiences (a map without: as is)
 
 
 def make_map(

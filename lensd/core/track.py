@@ -184,7 +184,9 @@ class Route:
     def from_map(cls, m) -> "Route":
         """The route of a :class:`lensd.io.mapfile.PlaceMap`: its places' positions, and a loop
         when ``matching["loop"]`` is ``true`` (anything else, e.g. the string "yes", is not)."""
-        return cls.from_places([p.position for p in m.places], loop=m.matching.get("loop") is True)
+        from lensd.core.experiences import place_list
+
+        return cls.from_places([p.position for p in place_list(m)], loop=m.matching.get("loop") is True)
 
     def nearest(self, x: float, y: float) -> tuple[float, float, float]:
         """(s, distance, heading) of the point of the route nearest to (x, y): the foot of

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from lensd.io import mapfile
-from lensd.core import pipeline
+from lensd.core import experiences, pipeline
 from lensd.bus import protocol
 from lensd.core.chip import count_spikes
 from lensd.config import MatcherConfig
@@ -67,6 +67,12 @@ class LoadedMap:
 
     @property
     def places(self) -> int:
+        """Places (a place with several experiences counts once)."""
+        return experiences.n_places(self.map)
+
+    @property
+    def neurons(self) -> int:
+        """Output neurons: what the chip counts spikes of."""
         return self.map.shape[2]
 
 
@@ -133,6 +139,10 @@ def check_usable(m: PlaceMap) -> None:
     The file format already guarantees shapes and types; this adds the ranges the
     front end, the software chip and the messages rely on.
     """
+    try:
+        experiences.experience_of(m)
+    except experiences.ExperienceError as e:
+        raise MapError(str(e)) from None
     inputs, features, places = m.shape
     if places > MAX_PLACES:
         raise MapError(f"{places} places: at most {MAX_PLACES}")
@@ -186,7 +196,7 @@ def prepare_map(data: bytes, origin: str, cfg: MatcherConfig, *, max_bytes: int 
     check_usable(m)
     matcher = new_matcher(m, cfg)
     map_id = m.map_id  # computed from the serialisation: once per map, not per bin
-    summary = protocol.map_summary(map_id=map_id, places=m.shape[2], shape=m.shape, source=origin,
+    summary = protocol.map_summary(map_id=map_id, places=experiences.n_places(m), shape=m.shape, source=origin,
                                    bytes=len(data), sequence_length=matcher.length)
     info = dict(summary, **map_details(m))
     _check_fits_message(protocol.SCHEMA_MAPINFO, info, "its description (map query reply)")
@@ -272,7 +282,7 @@ class Localiser:
             raise RuntimeError("no map loaded")
         m = lm.map
         n = lm.places
-        counts = count_spikes(spikes, n, t0, bin_us, 1)[0]
+        counts = count_spikes(spikes, lm.neurons, t0, bin_us, 1)[0]
         total = int(counts.sum())
         estimate = total >= self.cfg.min_spikes
         if estimate:
@@ -285,7 +295,7 @@ class Localiser:
         else:
             status = "warming_up" if match.warming_up else "ok"
         ok = status == "ok"
-        p = m.places[match.place] if ok else None
+        p = experiences.place_list(m)[match.place] if ok else None
         return Estimate(
             bin=bin_index, bin_start_us=int(t0), bin_end_us=int(t0 + bin_us), status=status,
             place=match.place if ok else None, name=p.name if p else None,

@@ -200,15 +200,106 @@ def map_origin(m: PlaceMap) -> tuple[float, float] | None:
     return (float(o[0]), float(o[1])) if isinstance(o, list) and len(o) == 2 else None
 
 
+EXPERIENCE_MODES = ("auto", "off")
+#: a bin whose matcher margin reaches this fraction of the map's own median margin (its
+#: earlier drives through its own matcher) is taken as a revisit when there are no positions
+REVISIT_MARGIN_FRACTION = 0.5
+#: ... and when at least this fraction of the place bin's device bins agree on the place (±1)
+REVISIT_AGREEMENT = 0.5
+
+
+def revisits_by_position(m: PlaceMap, bins: route.PlaceBins, radius_m: float | None = None) -> tuple[np.ndarray, float] | None:
+    """For each new place bin, the mapped place within ``radius_m`` of its position (the
+    nearest; -1: none), and the radius used (default: the map's median place spacing). None
+    when the bins or the map's places have no positions."""
+    from lensd.core import experiences
+
+    places = experiences.place_list(m)
+    if bins.positions is None or any(p.position is None for p in places) or not places:
+        return None
+    pxy = np.array([p.position for p in places], dtype=np.float64)
+    if radius_m is None:
+        gaps = np.hypot(*np.diff(pxy, axis=0).T) if len(pxy) > 1 else np.array([1.0])
+        radius_m = float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 1.0
+    d = np.hypot(bins.positions[:, None, 0] - pxy[None, :, 0], bins.positions[:, None, 1] - pxy[None, :, 1])
+    near = d.argmin(axis=1)
+    return np.where(d[np.arange(len(near)), near] <= radius_m, near, -1), float(radius_m)
+
+
+def _drive_matches(m: PlaceMap, drive: Drive) -> list:
+    from lensd.core import matching
+
+    resp = drive.chip_responses(m)
+    single = pipeline.scores(m, resp, "chip")
+    mt = matching.matcher_for_map(m)
+    return pipeline.online_matches(single, mt.length, matcher=mt, activity=resp.sum(axis=1))
+
+
+def revisit_margin(m: PlaceMap, old_drives: list[Drive]) -> float | None:
+    """The margin a revisit must reach: :data:`REVISIT_MARGIN_FRACTION` of the median margin
+    of the map's own matcher on the drives it was made from (its own statistics); None
+    without them."""
+    if not old_drives:
+        return None
+    margins = [mt.margin for d in old_drives for mt in _drive_matches(m, d) if mt is not None and not mt.warming_up]
+    margins = [x for x in margins if x is not None and np.isfinite(x)]
+    return REVISIT_MARGIN_FRACTION * float(np.median(margins)) if margins else None
+
+
+def revisits_by_localisation(m: PlaceMap, drive: Drive, bins: route.PlaceBins, threshold: float) -> np.ndarray:
+    """For each new place bin, the mapped place the map's own matcher localises it at (-1:
+    none): at least :data:`REVISIT_AGREEMENT` of its device bins estimate that place (±1)
+    with a margin of at least ``threshold``, and a neighbouring place bin revisits a place
+    within 3 of it (an isolated one is taken for an alias)."""
+    matches = _drive_matches(m, drive)
+    where = drive.bin_places(bins)
+    out = np.full(bins.n, -1, dtype=np.int64)
+    for k in range(bins.n):
+        est = [mt for mt, b in zip(matches, where) if b == k]
+        good = [int(mt.place) for mt in est if mt is not None and not mt.warming_up and mt.margin is not None
+                and mt.margin >= threshold]
+        if not est or not good:
+            continue
+        vals, cnt = np.unique(good, return_counts=True)
+        p = int(vals[cnt.argmax()])
+        agree = sum(abs(g - p) <= 1 for g in good)
+        if agree >= REVISIT_AGREEMENT * len(est):
+            out[k] = p
+    # a revisit is part of a run: one whose neighbouring place bins are no revisit of a place
+    # near it is an alias (a look-alike elsewhere on the route), not a revisit
+    keep = out.copy()
+    for k in range(bins.n):
+        if out[k] < 0:
+            continue
+        near = [out[j] for j in (k - 1, k + 1) if 0 <= j < bins.n and out[j] >= 0 and abs(out[j] - out[k]) <= 3]
+        if not near:
+            keep[k] = -1
+    return keep
+
+
 def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: float | None = None,
            every_m: float | None = None, name: str = "place", min_places: int = 1, earlier="auto",
-           progress: Callable | None = None) -> tuple[PlaceMap, dict]:
-    """``m`` with the places of a new drive added (see :func:`lensd.core.pipeline.extend_map`).
+           progress: Callable | None = None, experiences: str = "auto",
+           revisit_m: float | None = None) -> tuple[PlaceMap, dict]:
+    """``m`` with a new drive added (see :func:`lensd.core.pipeline.extend_map`): bins that
+    revisit mapped places become further *experiences* of those places (new output neurons
+    standing for existing place ids, :mod:`lensd.core.experiences`), bins beyond the mapped
+    route new places. A revisit is decided by position where the drive and the map have
+    positions (within ``revisit_m``, default the map's place spacing), else by localising the
+    drive with the map's own matcher, its margin measured against the map's own margins on
+    the drives it was made from (:func:`revisit_margin`); with neither, every bin is a new
+    place and the report says so (``experiences_note``). ``experiences="off"``: every bin a
+    new place, as before.
+
     The place spacing defaults to the map's own (``places_from``); the drive goes through
     the map's front end, hot-pixel limit included. ``earlier``: the drives ``m`` was made
     from (a list of sources), ``"auto"`` (its recorded recordings, when all are still on
     disk) or None: with them every place is recalibrated exactly on all drives; without,
     the new places' statistics over the earlier drives are estimated."""
+    from lensd.core import experiences as exps
+
+    if experiences not in EXPERIENCE_MODES:
+        raise TeachError(f"experiences must be one of {', '.join(EXPERIENCE_MODES)}, got {experiences!r}")
     how = m.training.get("places_from") or {}
     if every_s is None and every_m is None:
         if how.get("kind") == "distance" and track is not None:
@@ -224,20 +315,66 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
         earlier = earlier_recordings(m)
     old_drives = [read_drive(src, m.preprocessing) for src in earlier] if earlier else None
 
+    rev = np.full(bins.n, -1, dtype=np.int64)
+    decided, note = "off", None
+    if experiences == "auto":
+        by_pos = revisits_by_position(m, bins, revisit_m)
+        if by_pos is not None:
+            rev, radius = by_pos
+            decided = f"positions (within {radius:.2f} m of a mapped place)"
+        else:
+            thr = revisit_margin(m, old_drives or [])
+            if thr is not None:
+                rev = revisits_by_localisation(m, drive, bins, thr)
+                decided = f"localisation (margin >= {thr:.3g}, half the map's own median)"
+            else:
+                decided = "none"
+                note = ("no positions and no earlier drives to set a localisation threshold: every bin is a new "
+                        "place; if this drive repeats the mapped route, give its positions (or the map's drives) "
+                        "so that it adds experiences instead of doubling the map")
+
+    n_old_neurons = m.shape[2]
+    n_old_places = exps.n_places(m)
+    old_of = exps.experience_of(m)
+    old_of = np.arange(n_old_neurons) if old_of is None else old_of
+    pos = bins.positions
+    roots = exps.place_list(m)
+    places: list[Place] = []
+    of = list(int(v) for v in old_of)
+    nxt = n_old_places
+    for k in range(bins.n):
+        xy = None if pos is None else (float(pos[k, 0]), float(pos[k, 1]))
+        if rev[k] >= 0:
+            pid = int(rev[k])
+            places.append(Place(n_old_neurons + k, roots[pid].name, xy if xy is not None else roots[pid].position))
+        else:
+            pid = nxt
+            nxt += 1
+            places.append(Place(n_old_neurons + k, f"{name}-{pid:04d}", xy))
+        of.append(pid)
+
     def earlier_responses(new: PlaceMap) -> dict:
         return {"chip": np.vstack([d.chip_responses(new) for d in old_drives]),
                 "float": np.vstack([pipeline.responses(new, d.bin_counts(), "float") for d in old_drives])}
 
     try:
-        out = pipeline.extend_map(m, counts, places=_places(bins, m.shape[2], name),
+        out = pipeline.extend_map(m, counts, places=places,
                                   calibration=lambda new: (drive.chip_responses(new), drive.bin_places(bins)),
                                   earlier=earlier_responses if old_drives else None, progress=progress)
     except pipeline.ExtendError as e:
         raise TeachError(str(e)) from None
+    n_exp = int((rev >= 0).sum())
+    if any(of[i] != i for i in range(len(of))):
+        out.matching[exps.KEY] = of
+    else:
+        out.matching.pop(exps.KEY, None)
+    out.training["experiences_added"] = {"experiences": n_exp, "new_places": int(bins.n - n_exp), "by": decided}
     prev = m.training.get("recordings") if isinstance(m.training.get("recordings"), list) else []
     out.training.update(_recordings(prev, source))
     rep = _report(drive, bins, out)
     rep["recalibrated_on"] = "all drives" if old_drives else "the new drive (earlier drives estimated)"
+    rep.update(experiences=n_exp, new_places=int(bins.n - n_exp), experiences_by=decided,
+               experiences_note=note, **{"map_" + k: v for k, v in exps.summary(out).items()})
     return out, rep
 
 
@@ -282,11 +419,14 @@ def reference_frames(m: PlaceMap, sources: list, tracks: list[route.Track | None
 
 def place_positions(m: PlaceMap) -> np.ndarray:
     """(places, 2) positions of the map's places; TeachError if any has none."""
-    missing = sum(p.position is None for p in m.places)
+    from lensd.core.experiences import place_list
+
+    places = place_list(m)
+    missing = sum(p.position is None for p in places)
     if missing:
-        raise TeachError(f"{missing} of the map's {len(m.places)} places have no position: "
+        raise TeachError(f"{missing} of the map's {len(places)} places have no position: "
                          "ground truth from positions needs a map trained with --positions")
-    return np.array([p.position for p in m.places], dtype=np.float64)
+    return np.array([p.position for p in places], dtype=np.float64)
 
 
 def truth_from_positions(m: PlaceMap, query_xy: np.ndarray, tolerance_m: float | None = None) -> tuple[np.ndarray, float]:
