@@ -11,7 +11,6 @@ import pytest
 
 from lensd.cli import main as cli
 from lensd.core import experiences, matching, pipeline
-from lensd.core.chip import count_spikes  # noqa: F401 (the localiser's path)
 from lensd.io import mapfile, synth
 from lensd.io.events import slice_time
 from lensd.io.mapfile import MapError, Place

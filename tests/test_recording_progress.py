@@ -80,7 +80,7 @@ def test_status_shows_a_teach_recordings_bytes():
 
 def test_daemon_teach_stops_at_the_floor_with_the_reason_on_the_bus(tmp_path):
     from tests.test_daemon import Collector, connect_when_up, places, start_daemon, stop
-    from tests.test_teach_daemon import KEY, map_events, route, teach  # noqa: F401 (route: the fixture)
+    from tests.test_teach_daemon import map_events, teach
     from lensd.io import mapfile, synth
     from lensd.io.demo import train_route_map
 

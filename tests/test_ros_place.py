@@ -17,7 +17,6 @@ from typing import Iterator
 
 import numpy as np
 import pytest
-import zenoh
 
 from lensd.bus import protocol as P
 from lensd.bus.session import Bus
