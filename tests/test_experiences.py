@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from lensd.cli import main as cli
-from lensd.core import experiences, matching, pipeline
+from lensd.core import experiences, matching
+from lensd.maps import pipeline
 from lensd.io import mapfile, synth
-from lensd.io.events import slice_time
+from lensd.core.events import slice_time
 from lensd.io.mapfile import MapError, Place
 from lensd.io.recording import EventRecorder
 from lensd.teach import build as teach

@@ -10,7 +10,8 @@ import pytest
 
 from lensd.cli import main as cli
 from lensd.cli.watch import render_status, teach_text
-from lensd.io.events import EVENT_DTYPE, write_events_npz
+from lensd.core.events import EVENT_DTYPE
+from lensd.io.eventfiles import write_events_npz
 from lensd.io.recording import HEADER_BYTES, EventRecorder, RecordingMonitor
 
 
@@ -79,10 +80,9 @@ def test_status_shows_a_teach_recordings_bytes():
 
 
 def test_daemon_teach_stops_at_the_floor_with_the_reason_on_the_bus(tmp_path):
-    from tests.test_daemon import Collector, connect_when_up, places, start_daemon, stop
-    from tests.test_teach_daemon import map_events, teach
+    from helpers import Collector, connect_when_up, map_events, places, start_daemon, stop, teach
     from lensd.io import mapfile, synth
-    from lensd.io.demo import train_route_map
+    from lensd.maps.demo import train_route_map
 
     d = tmp_path / "route"
     d.mkdir()

@@ -22,7 +22,7 @@ from lensd.bus import protocol as P
 from lensd.bus.session import Bus
 from lensd.config import ConfigError, RosConfig, ZenohConfig, load_config
 from lensd.ros import formats as ros
-from conftest import listening_peer
+from helpers import listening_peer
 
 POSE_HASH = "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e"
 
@@ -248,10 +248,11 @@ def test_live_initialpose_on_the_rmw_zenoh_key(pair, codecs):
 def test_daemon_publishes_places_takes_initialpose_and_host_power(tmp_path):
     pytest.importorskip("filterpy")
     from lensd.io import mapfile, synth
-    from lensd.io.demo import train_route_map
-    from lensd.io.events import write_events_npz
-    from tests.test_daemon import Collector, _RawCollector, connect_when_up, start_daemon, stop
-    from tests.test_hostpower import nano_tree
+    from lensd.maps.demo import train_route_map
+    from lensd.io.eventfiles import write_events_npz
+    from helpers import Collector, connect_when_up, start_daemon, stop
+    from test_daemon import _RawCollector
+    from test_hostpower import nano_tree
 
     d = tmp_path / "route"
     d.mkdir()

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("rosbags")
 from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
 
-from lensd.io.events import EVENT_DTYPE  # noqa: E402
+from lensd.core.events import EVENT_DTYPE  # noqa: E402
 from lensd.io.recording import EventRecorder, write_sidecar  # noqa: E402
 from lensd.ros import bag as rosbag  # noqa: E402
 from lensd.ros import formats as ros  # noqa: E402
@@ -95,7 +95,7 @@ def test_onto_the_recordings_device_clock_like_a_wall_csv(tmp_path, codec):
     bag = tmp_path / "bag"
     stamps = write_bag(bag, codec, "mcap", "nav_msgs/msg/Odometry")
     rec = recording(tmp_path)
-    track, _ = build.read_positions_bag(bag, "odom", recording=rec)  # the leading / is optional
+    track, _ = rosbag.read_positions_bag(bag, "odom", recording=rec)  # the leading / is optional
     expected = 1_000_000 + np.rint((np.asarray(stamps) // 1000 - int((WALL0 + 1.0) * 1e6)) * 2.0).astype(np.int64)
     np.testing.assert_array_equal(track.t, expected)
     # the same numbers as the CSV path with the same positions on the wall clock
@@ -105,7 +105,7 @@ def test_onto_the_recordings_device_clock_like_a_wall_csv(tmp_path, codec):
     from_csv = build.read_positions(csv, recording=rec, clock="wall")
     np.testing.assert_array_equal(from_csv.t, track.t)
     # bag receive times instead of header stamps: 3 ms later on the wall, 6 ms on the device
-    later, summary = build.read_positions_bag(bag, "/odom", recording=rec, stamp="bag")
+    later, summary = rosbag.read_positions_bag(bag, "/odom", recording=rec, stamp="bag")
     np.testing.assert_array_equal(later.t - track.t, 6000)
     assert "bag stamps" in rosbag.summary_text(summary)
 
@@ -132,7 +132,7 @@ def test_refusals_name_the_bag_and_what_is_wrong(tmp_path, codec):
     # a recording the positions do not overlap (made a day later)
     rec = recording(tmp_path, seconds=1, wall0=WALL0 + 86400)
     with pytest.raises(route.PositionsError, match="do not overlap"):
-        build.read_positions_bag(bag, "/odom", recording=rec)
+        rosbag.read_positions_bag(bag, "/odom", recording=rec)
 
 
 def test_unstamped_messages_take_the_bag_time(tmp_path, codec):

@@ -38,7 +38,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from lensd.core import experiences, matching, pipeline  # noqa: E402
+from lensd.core import experiences, matching  # noqa: E402
+from lensd.maps import pipeline  # noqa: E402
 from lensd.io import synth  # noqa: E402
 from lensd.io.mapfile import Preprocessing  # noqa: E402
 from lensd.teach import build as teach  # noqa: E402

@@ -9,12 +9,10 @@ import numpy as np
 
 from lensd.cli import teach
 from lensd.cli.common import Progress, command, int_at_least, out_dir, out_prefix, save_output
-from lensd.core.evaluate import evaluate_all, frame_scale, matcher_kind
 from lensd.core.experiences import n_places
-from lensd.errors import OutputError, UsageError
 from lensd.cli.text import printable
-
-
+from lensd.errors import OutputError, UsageError
+from lensd.maps.evaluate import evaluate_all, frame_scale, matcher_kind
 
 # --- eval -------------------------------------------------------------------------------
 
@@ -28,8 +26,7 @@ def _input_counts(m, directory, csv_path):
 
 
 def cmd_eval(a) -> int:
-    from lensd.io import dataset
-    from lensd.io import mapfile
+    from lensd.io import dataset, mapfile
 
     if a.events:  # a query recording, ground truth from positions (lensd/teach_cli.py)
         if a.track:
@@ -56,7 +53,7 @@ def cmd_eval(a) -> int:
                        numerics=a.numerics, tolerance_mode=a.tolerance_mode, progress=progress, gt_mode=a.gt_mode)
     progress.done()
     if a.matches:
-        save_matches(a, m, res, gt, a.tolerance, L)
+        teach.save_matches(a, m, res, gt, a.tolerance, L)
     ns = (1, 5, 10, 15, 20, 25)
     table = sys.stderr if a.json else sys.stdout  # with --json, stdout is the JSON alone
     print(printable(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
@@ -91,26 +88,12 @@ def cmd_eval(a) -> int:
     return 0
 
 
-def save_matches(a, m, res, gt, tolerance: int, L: int) -> None:
-    """``--matches FILE.csv``: one row per query and method (see lensd.core.evaluate.match_rows)."""
-    from lensd.core import metrics
-    from lensd.core.evaluate import match_rows, write_matches
-
-    truth = metrics.tolerance_truth(gt, tolerance, a.tolerance_mode)
-    offline = matcher_kind(m, a.matcher) == "offline"
-    rows = [r for name, (_ev, seq, _al) in res.items()
-            for r in match_rows(name, seq, gt, truth, L, offline=offline, gt_mode=a.gt_mode)]
-    save_output("the matches", a.matches, lambda: write_matches(a.matches, rows))
-    print(printable(f"matches: {len(rows)} rows -> {a.matches}"), file=sys.stderr)
-
-
 def _eval_track(a, m, q_counts, gt, L, table=sys.stdout) -> dict:
     """``lensd eval --track``: the pose track over the query sequence, fed by the map's own
     online matcher as the daemon runs it (an offline ``--matcher`` is not causal: the
     diagonal one then), beside that matcher's raw answers; prints a table, returns the figures."""
-    from lensd.core import matching
-    from lensd.core import pipeline
-    from lensd.core import track
+    from lensd.core import matching, track
+    from lensd.maps import pipeline
 
     track.filterpy_factory()  # MissingPackageError (exit 69) with the install line, before the work
     resp = pipeline.responses(m, q_counts, a.numerics)

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lensd.ros import positions as rospositions
-from lensd.teach import route
 from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command
 from lensd.core.experiences import n_places
 from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
+from lensd.ros import positions as rospositions
+from lensd.teach import route
 
 
 def _progress(a):
@@ -26,8 +26,7 @@ def _track(a, events, origin=None):
 
     bag = getattr(a, "positions_bag", None)
     if bag:
-        from lensd.ros.bag import summary_text
-        from lensd.teach.build import read_positions_bag
+        from lensd.ros.bag import read_positions_bag, summary_text
 
         if a.positions:
             raise UsageError("give --positions CSV or --positions-bag BAG, not both")
@@ -82,10 +81,10 @@ def cmd_record(a) -> int:
     """Stream the device's sensor events to an appendable .npy until --seconds of device
     time have passed, the source ends, or Ctrl-C; with --positions-topic, the robot's ROS 2
     positions beside it on the device clock (lensd/rospositions.py)."""
-    from lensd.io import mapfile
     from lensd.config import load_config
     from lensd.devices import open_device
     from lensd.cli.common import Progress
+    from lensd.io import mapfile
     from lensd.io.recording import EventRecorder, RecordingMonitor, write_sidecar
 
     overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
@@ -170,9 +169,9 @@ def cmd_record(a) -> int:
 
 def _positions_recorder(a, cfg, clock, path):
     """The bus and the positions recorder of ``record --positions-topic``."""
-    from lensd.ros import formats as ros
     from lensd.bus.session import Bus
     from lensd.config import client_zenoh_from_file
+    from lensd.ros import formats as ros
 
     kind = None if a.positions_type == "auto" else a.positions_type
     try:
@@ -191,14 +190,30 @@ def _positions_recorder(a, cfg, clock, path):
     return bus, pos
 
 
+def save_matches(a, m, res, gt, tolerance: int, L: int) -> None:
+    """``--matches FILE.csv``: one row per query and method (see lensd.maps.evaluate.match_rows)."""
+    from lensd.cli.common import save_output
+    from lensd.cli.text import printable
+    from lensd.core import metrics
+    from lensd.maps.evaluate import match_rows, matcher_kind, write_matches
+
+    truth = metrics.tolerance_truth(gt, tolerance, a.tolerance_mode)
+    offline = matcher_kind(m, a.matcher) == "offline"
+    rows = [r for name, (_ev, seq, _al) in res.items()
+            for r in match_rows(name, seq, gt, truth, L, offline=offline, gt_mode=a.gt_mode)]
+    save_output("the matches", a.matches, lambda: write_matches(a.matches, rows))
+    print(printable(f"matches: {len(rows)} rows -> {a.matches}"), file=sys.stderr)
+
+
+
 # --- train --events -----------------------------------------------------------------------------
 
 def cmd_train_events(a) -> int:
     _positions_beside(a)
-    from lensd.io import mapfile
-    from lensd.teach import build as teach
     from lensd.core.chip import check_network_fit
     from lensd.core.network import TrainConfig
+    from lensd.io import mapfile
+    from lensd.teach import build as teach
 
     if a.features != "auto":
         try:
@@ -225,11 +240,10 @@ def cmd_train_events(a) -> int:
 
 def cmd_eval_events(a) -> int:
     _positions_beside(a)
-    from lensd.io import dataset
-    from lensd.io import mapfile
-    from lensd.core import pipeline
+    from lensd.io import dataset, mapfile
+    from lensd.maps import pipeline
+    from lensd.maps.evaluate import evaluate_all
     from lensd.teach import build as teach
-    from lensd.core.evaluate import evaluate_all
 
     if getattr(a, "reference", None):
         raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
@@ -258,8 +272,6 @@ def cmd_eval_events(a) -> int:
     res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
                        tolerance_mode=a.tolerance_mode, responses=resp, gt_mode=getattr(a, "gt_mode", "tolerance"))
     if getattr(a, "matches", None):
-        from lensd.cli.evaluate import save_matches
-
         save_matches(a, m, res, gt, tol, L)
     head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "
             + (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note else
@@ -311,7 +323,8 @@ def cmd_map_extend(a) -> int:
                             experiences=a.experiences, revisit_m=a.revisit_m, **_spacing(a))
     dt = time.perf_counter() - t0
     mapfile.save(out, a.out)
-    from lensd.core import experiences, pipeline
+    from lensd.core import experiences
+    from lensd.maps import pipeline
 
     same = pipeline.old_rows_unchanged(m, out)
     print(f"extended map {m.map_id} ({n_places(m)} places, {m.shape[2]} neurons) with {rep['bins'] if 'bins' in rep else rep['places']} "

@@ -70,11 +70,11 @@ def roots(m: Any) -> np.ndarray:
 
 def place_list(m: Any) -> list:
     """The map's places (``Place`` with ``index`` = place id), from their roots."""
-    from lensd.io.mapfile import Place
+    from dataclasses import replace
 
     if experience_of(m) is None:
         return list(m.places)
-    return [Place(i, m.places[r].name, m.places[r].position) for i, r in enumerate(roots(m))]
+    return [replace(m.places[r], index=i) for i, r in enumerate(roots(m))]
 
 
 def counts(m: Any) -> np.ndarray:

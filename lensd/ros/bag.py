@@ -130,6 +130,20 @@ def read_bag_positions(path: str | os.PathLike[str], topic: str, *, stamp: str =
     return track, summary
 
 
+def read_positions_bag(path, topic: str, *, origin: tuple[float, float] | None = None, recording=None,
+                       stamp: str = "header", anchor: route.ClockAnchor | None = None) -> tuple[route.Track, dict]:
+    """Positions from a bag's ``topic`` (:func:`read_bag_positions`), on the wall clock, then
+    on the device clock of ``recording`` when one is given, with its anchor (``anchor`` or
+    the recording's sidecar) like a wall-clock CSV (:func:`lensd.teach.build.device_track`).
+    Returns (track, the bag summary)."""
+    from lensd.teach.build import device_track
+
+    track, summary = read_bag_positions(path, topic, stamp=stamp, origin=origin)
+    if recording is None:
+        return track, summary
+    return device_track(track, recording, "wall", anchor=anchor, where=f"{path} {summary['topic']}"), summary
+
+
 def summary_text(s: dict[str, Any]) -> str:
     skipped = [f"{s[k]} {k.replace('_', ' ')}" for k in ("no_fix", "undecodable") if s.get(k)]
     return (f"positions: {s['positions']} from {s['topic']} ({s['type']}, {s['stamp']} stamps) in {s['bag']}"

@@ -25,9 +25,8 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
     one, scored by the original LENS convention (:func:`lensd.core.metrics.paper_scores`).
     ``responses`` (Q, P) stands in for the map's responses to ``q_counts`` (e.g. the
     software Speck's counts on a query's events)."""
-    from lensd.core import matching
-    from lensd.core import metrics
-    from lensd.core import pipeline
+    from lensd.core import matching, metrics
+    from lensd.maps import pipeline
 
     if gt_mode not in metrics.GT_MODES:
         raise ValueError(f"gt mode must be one of {', '.join(metrics.GT_MODES)}, got {gt_mode!r}")
@@ -75,7 +74,7 @@ MATCH_COLUMNS = ("query", "method", "best_place", "score", "margin", "correct", 
 
 def match_rows(method: str, seq, gt, truth, length: int, offline: bool = False, gt_mode: str = "tolerance"):
     """The rows of ``--matches`` for one method: ``seq`` the sequence scores (what
-    :func:`lensd.core.pipeline.evaluate_sequence` returns, warm-up rows already cut), ``gt``
+    :func:`lensd.maps.pipeline.evaluate_sequence` returns, warm-up rows already cut), ``gt``
     the full (queries x places) ground truth as given, ``truth`` the tolerance-widened one.
     ``query`` and ``best_place`` are indices of the whole traverse and map; ``score`` the best
     place's sequence score and ``margin`` its lead over the second; ``correct`` per
