@@ -386,9 +386,10 @@ def cmd_teach(a) -> int:
     if a.json:
         print(json.dumps(msg))
     else:
-        print(f"{a.robot_id}: teach {msg.get('state')}" + "".join(
-            f", {k} {msg[k]}" for k in ("seconds", "events", "positions", "places", "stage", "map_id", "file", "reason")
-            if msg.get(k) not in (None, "")))
+        from lensd.cli.watch import teach_text
+
+        print(f"{a.robot_id}: teach {teach_text(msg)}" + "".join(
+            f", {k} {msg[k]}" for k in ("positions", "places", "map_id", "file") if msg.get(k) not in (None, "")))
     return EX_FAILURE if msg.get("state") == "failed" else 0
 
 
