@@ -44,6 +44,7 @@ OCTET_STREAM = "application/octet-stream"
 KEY_PLACE = "place"
 KEY_POSE = "pose"
 KEY_POWER = "power"
+KEY_POWER_HOST = "power/host"
 KEY_STATUS = "status"
 KEY_MAP = "map"
 KEY_MAP_EVENT = "map/event"
@@ -61,7 +62,7 @@ PLACE_STATUS = ("ok", "no_estimate", "warming_up")
 POSE_STATUS = ("tracking", "lost", "initialising")
 POSE_UNITS = ("m", "places")
 #: what became of the bin's place estimate in the pose track (``measurement.reason``)
-POSE_REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised")
+POSE_REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised", "seeded")
 DAEMON_STATE = ("starting", "running", "reloading", "stopping")
 MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed")
 TEACH_STATE = ("idle", "recording", "building", "done", "failed")
@@ -212,8 +213,8 @@ def _dict_of(valspec: Spec) -> Spec:
 
 def _power_source(value: Any, path: str) -> None:
     _str(value, path)
-    if value not in ("speck", "model") and not (value.startswith("replay:") and len(value) > 7):
-        raise ProtocolError(BAD_VALUE, f"expected speck, model or replay:<file>; got {value!r}", path)
+    if value not in ("speck", "model", "host") and not (value.startswith("replay:") and len(value) > 7):
+        raise ProtocolError(BAD_VALUE, f"expected speck, model, host or replay:<file>; got {value!r}", path)
 
 
 Fields = Mapping[str, "tuple[Spec, bool]"]  # name -> (spec, required)
@@ -273,6 +274,11 @@ TEACH_FIELDS: Fields = {
     "reason": (_opt(_str), O),
     "build_s": (_opt(_float), O),
     "positions": (_opt(_uint), O),  # rows recorded from the ROS 2 positions topic (start positions_topic=)
+    "bytes": (_opt(_uint), O),  # recording: bytes written so far
+    "bytes_per_s": (_opt(_float), O),
+    "free_bytes": (_opt(_int), O),  # free space on the recording's disk (-1: unknown)
+    "minutes_left": (_opt(_float), O),  # at this rate, before recording.min_free_mb
+    "stopped": (_opt(_str), O),  # why the recording ended before a stop (the free-space floor)
 }
 
 def _field(spec: Spec, required: bool = True, default: Any = dataclasses.MISSING) -> Any:
@@ -383,6 +389,7 @@ BODIES: dict[str, Fields] = {
         "version": (_str, R),
         "bus": (_dict_of(_uint), O),
         "track": (_map({"enabled": (_bool, R), "status": (_opt(_str), R), "reason": (_opt(_str), R)}), O),
+        "teach": (_map(TEACH_FIELDS), O),
     },
     SCHEMA_MAP: {
         "event": (_one_of(MAP_EVENT), R),
