@@ -418,7 +418,8 @@ def test_100_200_641_does_not_fit_and_names_the_output_kernel_memory():
 
 def test_65_features_tip_the_output_layer_over_64ki():
     assert check_network_fit(49, 64, 641).fits  # 64 x 2^10 = 65536: exactly the largest core
-    rep = check_network_fit(49, 65, 641)
+    assert check_network_fit(49, 65, 641).split  # split over two cores instead
+    rep = check_network_fit(49, 65, 641, split=False)
     assert not rep.fits
     out = [l for l in rep.layers if l.name == "output"][0]
     assert out.kernel_memory == 65 * 2**10 > 64 * KI
@@ -451,7 +452,7 @@ def test_layers_that_fit_alone_but_not_together():
     big = LayerSpec("big", c=64, kx=1, ky=1, f=1024)  # 64Ki kernel words: only cores 5 and 6
     assert big.kernel_memory == 64 * KI
     assert check_fit([big, LayerSpec("big2", 64, 1, 1, 1024)]).fits
-    rep = check_fit([LayerSpec(f"big{i}", 64, 1, 1, 1024) for i in range(3)])
+    rep = check_fit([LayerSpec(f"big{i}", 64, 1, 1, 1024) for i in range(3)], split=False)
     assert not rep.fits
     assert any("not all at once" in p for p in rep.problems)
 

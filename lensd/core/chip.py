@@ -1,7 +1,7 @@
 """Speck2f numerics: quantisation, integer inference, fits-on-chip, the software Speck."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -79,6 +79,74 @@ class ChipLayer:
     vmin: int
     leak: int
     scale: float
+
+
+@dataclass(frozen=True)
+class GraphNode:
+    """One core of a :class:`ChipGraph`: its layer, the node it reads (-1: the input), and
+    where its spikes land among the places (``offset``; None: not a place core)."""
+
+    layer: ChipLayer
+    source: int
+    offset: int | None = None
+
+
+@dataclass(frozen=True)
+class ChipGraph:
+    """A network as the chip's cores and routes: nodes in order (each reads an earlier one
+    or, the first, the input), some of them place cores. What a split configuration reads
+    back as (:func:`lensd.devices.speck_config.read_graph`); :class:`SoftSpeck` runs it.
+    :func:`split_graph` makes one from a chain and a fit report."""
+
+    nodes: tuple[GraphNode, ...]
+
+    @property
+    def layers(self) -> tuple[ChipLayer, ...]:
+        return tuple(n.layer for n in self.nodes)
+
+    @property
+    def places(self) -> int:
+        return sum(int(n.layer.w.shape[0]) for n in self.nodes if n.offset is not None)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        outs = [n for n in self.nodes if n.offset is not None]
+        return (int(self.nodes[0].layer.w.shape[1]), int(outs[0].layer.w.shape[1]), self.places)
+
+
+def relay_layer(channels: int, name: str = "relay") -> ChipLayer:
+    """An identity core: weight 1 per channel, threshold 1, so every spike in is one out."""
+    return ChipLayer(name, np.eye(channels, dtype=np.int8), np.ones(channels, np.int16), -1, 0, 1.0)
+
+
+def split_graph(chip: ChipNetwork, fit: "FitReport") -> ChipGraph:
+    """The chain ``chip`` as the cores ``fit`` puts it on (its place layer in parts, with
+    relays), as a :class:`ChipGraph` (an unsplit fit gives the chain itself)."""
+    layers = list(chip.layers)
+    nodes = [GraphNode(l, j - 1) for j, l in enumerate(layers[:-1])]
+    last = layers[-1]
+    if not fit.split:
+        return ChipGraph(tuple(nodes) + (GraphNode(last, len(nodes) - 1, 0),))
+    src = len(nodes) - 1
+    c = int(last.w.shape[1])
+    by_core = {p.core: p for p in fit.parts}
+    relay_of = {rc: j for j, rc in enumerate(fit.relays)}
+    core_of_src = fit.cores[layers[-2].name]
+    node_of_core = {core_of_src: src}
+    todo = [core_of_src]
+    while todo:
+        here = todo.pop(0)
+        for dst in fit.routes.get(here, []):
+            if dst in by_core:
+                p = by_core[dst]
+                part = ChipLayer(f"{last.name}#{fit.parts.index(p)}" if p is not fit.parts[0] else last.name,
+                                 last.w[p.start:p.stop], last.thr[p.start:p.stop], last.vmin, last.leak, last.scale)
+                nodes.append(GraphNode(part, node_of_core[here], p.start))
+            else:
+                nodes.append(GraphNode(relay_layer(c, f"relay#{relay_of[dst]}"), node_of_core[here]))
+                node_of_core[dst] = len(nodes) - 1
+                todo.append(dst)
+    return ChipGraph(tuple(nodes))
 
 
 INT8 = (-128, 127)
@@ -211,6 +279,7 @@ class SoftSpeck:
         self.step_us = int(step_us)
         self.tick_us = int(tick_us)
         layers = chip.layers
+        self._graph = chip.nodes if isinstance(chip, ChipGraph) else None
         self._wf = [l.w.astype(np.float32).T.copy() for l in layers]  # (in, out) per layer
         self._tf = [l.thr.astype(np.float32) for l in layers]
         self._vmin = [float(l.vmin) for l in layers]
@@ -273,6 +342,8 @@ def _step_layers(sp: "SoftSpeck", drive: np.ndarray, step_index: np.ndarray) -> 
     :class:`SoftSpeck` (events) and :func:`run_frames` (event counts), so the frame path and
     the event path are one implementation of the chip's numerics, for any number of layers.
     """
+    if getattr(sp, "_graph", None) is not None:
+        return _step_graph(sp, drive, step_index)
     vs, ws, ts, vmins, leaks = sp._v, sp._wf, sp._tf, sp._vmin, sp._leaks
     leaky = any(leaks)
     last = len(vs) - 1
@@ -305,6 +376,35 @@ def _step_layers(sp: "SoftSpeck", drive: np.ndarray, step_index: np.ndarray) -> 
             np.multiply(n, ts[j], out=tmps[j])
             v -= tmps[j]
             x = n
+    return fired
+
+
+def _step_graph(sp: "SoftSpeck", drive: np.ndarray, step_index: np.ndarray) -> np.ndarray:
+    """:func:`_step_layers` for a :class:`ChipGraph`: every core, in node order, driven by
+    the spikes of the node it reads in the same step; place cores write their share."""
+    nodes = sp._graph
+    vs, ws, ts, vmins, leaks = sp._v, sp._wf, sp._tf, sp._vmin, sp._leaks
+    leaky = any(leaks)
+    fired = np.zeros((len(drive), sp.chip.places), np.float32)
+    for k in range(len(drive)):
+        if leaky:
+            s = int(step_index[k])
+            if sp._last_step is not None:
+                for v, lk in zip(vs, leaks):
+                    sp._leak(v, lk, s - sp._last_step)
+            sp._last_step = s
+        out: list[np.ndarray | None] = [None] * len(nodes)
+        for j, node in enumerate(nodes):
+            x = drive[k] if node.source < 0 else out[node.source]
+            v = vs[j]
+            v += x if node.source < 0 else x @ ws[j]
+            np.maximum(v, vmins[j], out=v)
+            np.minimum(v, 32767.0, out=v)
+            n = np.maximum(np.floor_divide(v, ts[j]), 0.0)
+            v -= n * ts[j]
+            out[j] = n
+            if node.offset is not None:
+                fired[k, node.offset:node.offset + n.size] = n
     return fired
 
 
@@ -377,17 +477,60 @@ def lens_layers(inputs: int, features: int, places: int, input_shape=None, selec
     return layers
 
 
+@dataclass(frozen=True)
+class PlacePart:
+    """One core's share of a split place layer: places ``start`` .. ``stop - 1`` on ``core``."""
+
+    core: int
+    start: int
+    stop: int
+
+
 @dataclass
 class FitReport:
+    """Where a network goes on the chip, or why it does not.
+
+    ``cores`` names a core for every layer. A place layer too big for one core is *split*
+    (:func:`check_fit`): ``parts`` then lists its cores and place ranges (``cores`` names
+    the first part's core for the layer), ``relays`` the cores that only copy the layer
+    before it to more destinations (a core sends to two [DOC speck2f-samna-ros2.md 1b,
+    ``destinations[j], j = 0,1``]), and ``routes`` every destination list from the layer
+    before the place layer on: {core: [destination cores]}. Unsplit: all three empty.
+    """
+
     fits: bool
     cores: dict[str, int]  # layer name -> core index, when it fits
     problems: list[str]
     layers: list[LayerSpec]
+    parts: tuple[PlacePart, ...] = ()
+    relays: tuple[int, ...] = ()
+    routes: dict[int, list[int]] = field(default_factory=dict)
+
+    @property
+    def split(self) -> bool:
+        return len(self.parts) > 1
+
+    def core_table(self) -> dict[str, int]:
+        """Every core the network uses, by name: the layers, then ``NAME#j`` for the place
+        layer's parts after the first and ``relay#j`` for the relays (what a map records)."""
+        out = dict(self.cores)
+        if self.split:
+            name = self.layers[-1].name
+            for j, p in enumerate(self.parts[1:], 1):
+                out[f"{name}#{j}"] = p.core
+            for j, c in enumerate(self.relays):
+                out[f"relay#{j}"] = c
+        return out
 
     def describe(self) -> str:
         lines = []
         for l in self.layers:
             core = self.cores.get(l.name)
+            if self.split and l is self.layers[-1]:
+                where = ", ".join(f"core {p.core} places {p.start}..{p.stop - 1}" for p in self.parts)
+                lines.append(f"{l.name:9s} c={l.c} f={l.f} split over {len(self.parts)} cores: {where}"
+                             + (f"; relays on core(s) {', '.join(map(str, self.relays))}" if self.relays else ""))
+                continue
             lines.append(
                 f"{l.name:9s} c={l.c} k={l.kx}x{l.ky} f={l.f} out={l.fx}x{l.fy}: "
                 f"kernel {l.kernel_memory} words, neurons {l.neuron_memory} words"
@@ -398,8 +541,146 @@ class FitReport:
         return "\n".join(lines)
 
 
-def check_fit(layers: list[LayerSpec], cores=SPECK2F_CORES) -> FitReport:
+def _match(layers: list[LayerSpec], cores, free) -> dict[int, int] | None:
+    """Each layer (by index) on its own core from ``free``, or None (backtracking)."""
+    options = [[i for i in free if l.kernel_memory <= cores[i][0] and l.neuron_memory <= cores[i][1]] for l in layers]
+    order = sorted(range(len(layers)), key=lambda i: len(options[i]))
+    got: dict[int, int] = {}
+    used: set[int] = set()
+
+    def place(k: int) -> bool:
+        if k == len(order):
+            return True
+        i = order[k]
+        for core in options[i]:
+            if core not in used:
+                used.add(core)
+                got[i] = core
+                if place(k + 1):
+                    return True
+                used.discard(core)
+                del got[i]
+        return False
+
+    return dict(got) if place(0) else None
+
+
+def place_capacity(channels: int, core: tuple[int, int], max_features: int = 1024) -> int:
+    """The most place neurons reading ``channels`` inputs one core holds (kernel memory
+    c x 2^ceil(log2 n) <= the core's, neuron memory n <= the core's, n <= 1024 features)."""
+    km, nm = core
+    if channels > km:
+        return 0
+    n = 1 << int(np.floor(np.log2(km // channels)))
+    return int(min(n, nm, max_features))
+
+
+#: the most cores a split place layer may take
+MAX_SPLIT = 9
+
+
+def _relay_spec(channels: int, j: int) -> LayerSpec:
+    return LayerSpec(f"relay#{j}", channels, 1, 1, channels)
+
+
+def _split_plans(pre: list[LayerSpec], channels: int, cores, places: int | None):
+    """Feasible splits, fewest parts first, the largest capacity first within a count:
+    (part cores, relay cores, pre assignment {index: core}, capacity). ``places`` None:
+    every feasible split (to find the most places); else only the fewest parts that hold them."""
+    from itertools import combinations
+
+    n = len(cores)
+    caps = [place_capacity(channels, c) for c in cores]
+    for k in range(2, min(MAX_SPLIT, n - len(pre)) + 1):
+        relays = [_relay_spec(channels, j) for j in range(k - 2)]
+        if len(pre) + len(relays) + k > n:
+            break
+        found = []
+        for parts in combinations(range(n), k):
+            cap = sum(caps[i] for i in parts)
+            if any(caps[i] == 0 for i in parts) or (places is not None and cap < places):
+                continue
+            free = [i for i in range(n) if i not in parts]
+            got = _match(pre + relays, cores, free)
+            if got is None:
+                continue
+            found.append((parts, [got[len(pre) + j] for j in range(len(relays))],
+                          {i: got[i] for i in range(len(pre))}, cap))
+        found.sort(key=lambda f: -f[3])
+        yield from found
+        if found and places is not None:
+            return
+
+
+def _share(places: int, caps: list[int]) -> list[int]:
+    """Places per part in proportion to the parts' capacities (each within its own)."""
+    total = sum(caps)
+    share = [min(c, places * c // total) for c in caps]
+    j = 0
+    while sum(share) < places:
+        if share[j % len(caps)] < caps[j % len(caps)]:
+            share[j % len(caps)] += 1
+        j += 1
+    return share
+
+
+def split_fit(layers: list[LayerSpec], cores=SPECK2F_CORES) -> FitReport | None:
+    """The place layer (the last) split over as few cores as hold it, or None.
+
+    The layer before it sends to two destinations; each further part costs one *relay*
+    core (an identity 1 x 1 convolution, threshold 1, that re-sends the spikes it gets to
+    two more destinations), so k parts take k - 2 relays: a comb, source -> (part 0, relay
+    0) -> (part 1, relay 1) ... -> (part k-2, part k-1). The software Speck runs exactly
+    that graph (:class:`ChipGraph`) and gives the unsplit layer's spikes (tested).
+    """
+    if len(layers) < 2:
+        return None  # the DVS layer would have to fan out: not modelled
+    pre, last = list(layers[:-1]), layers[-1]
+    plan = next(_split_plans(pre, last.c, cores, last.f), None)
+    if plan is None:
+        return None
+    parts_c, relays, pre_got, _ = plan
+    caps = [place_capacity(last.c, cores[i]) for i in parts_c]
+    share = _share(last.f, caps)
+    parts, start = [], 0
+    for core, n in zip(parts_c, share):
+        parts.append(PlacePart(int(core), start, start + n))
+        start += n
+    source = pre_got[len(pre) - 1]
+    routes: dict[int, list[int]] = {}
+    hop = source
+    for j, rc in enumerate(relays):
+        routes[int(hop)] = [parts[j].core, int(rc)]
+        hop = rc
+    routes[int(hop)] = [p.core for p in parts[len(relays):]]
+    assignment = {layers[i].name: int(c) for i, c in pre_got.items()}
+    assignment[last.name] = parts[0].core
+    return FitReport(True, assignment, [], list(layers), parts=tuple(parts), relays=tuple(int(c) for c in relays),
+                     routes=routes)
+
+
+def most_places(pre: list[LayerSpec], channels: int, cores=SPECK2F_CORES) -> tuple[int, int]:
+    """The most places one chip holds after the layers ``pre`` (each on its own core) for
+    a place layer reading ``channels`` inputs, split if need be: (places, place cores)."""
+    best, used = 0, 0
+    got = _match(pre, cores, list(range(len(cores))))
+    if got is not None:
+        rest = [i for i in range(len(cores)) if i not in got.values()]
+        one = max((place_capacity(channels, cores[i]) for i in rest), default=0)
+        if one:
+            best, used = one, 1
+    if pre:
+        for parts, _, _, cap in _split_plans(pre, channels, cores, None):
+            if cap > best:
+                best, used = cap, len(parts)
+    return best, used
+
+
+def check_fit(layers: list[LayerSpec], cores=SPECK2F_CORES, split: bool = True) -> FitReport:
     """Assign each layer to its own core (a matching, by backtracking) or say why not.
+
+    When the layers do not fit one core each and ``split``, the place layer (the last) is
+    split over several cores (:func:`split_fit`); an unsplit fit is always preferred.
 
     A layer that fits no core at all is named with the memory that is over and the limit;
     if every layer fits somewhere but they cannot all be placed at once, that is said too.
@@ -448,6 +729,15 @@ def check_fit(layers: list[LayerSpec], cores=SPECK2F_CORES) -> FitReport:
 
         if not place(0):
             problems.append("every layer fits some core, but not all at once (too few suitable cores)")
+    if problems and split and 2 <= len(layers) <= len(cores) and not any(
+            p.startswith(f"layer '{l.name}'") for l in layers[:-1] for p in problems):
+        rep = split_fit(layers, cores)
+        if rep is not None:
+            return rep
+        last = layers[-1]
+        most, n = most_places(list(layers[:-1]), last.c, cores)
+        problems.append(f"split over cores, the place layer '{last.name}' holds at most {most} places "
+                        f"({n} cores, with relays), not {last.f}")
     return FitReport(fits=not problems, cores=dict(assignment) if not problems else {}, problems=problems, layers=layers)
 
 
@@ -478,9 +768,9 @@ def check_chip_fit(chip: ChipNetwork, preprocessing=None) -> FitReport:
     return check_fit(chain_layer_specs(chip, preprocessing))
 
 
-def check_network_fit(inputs: int, features: int, places: int, preprocessing=None) -> FitReport:
+def check_network_fit(inputs: int, features: int, places: int, preprocessing=None, split: bool = True) -> FitReport:
     """Fits-on-chip check for a LENS network with the map's preprocessing."""
-    return check_fit(lens_layers(inputs, features, places, *_grid_and_selection(preprocessing)))
+    return check_fit(lens_layers(inputs, features, places, *_grid_and_selection(preprocessing)), split=split)
 
 
 def _grid_and_selection(preprocessing) -> tuple[tuple[int, int] | None, tuple[int, int, int] | None]:
@@ -522,9 +812,14 @@ def max_features(inputs: int, places: int, preprocessing=None, cap: int = 200) -
     The cap keeps training time and chip spike traffic modest.
     """
     best = 0
-    for f in range(1, cap + 1):
-        if check_network_fit(inputs, f, places, preprocessing).fits:
-            best = f
+    # one place core where that can be, as before splits: a split buys places, not features
+    # (keeps the maps train makes as they were); split only when one core cannot hold them
+    for split in (False, True):
+        for f in range(1, cap + 1):
+            if check_network_fit(inputs, f, places, preprocessing, split=split).fits:
+                best = f
+        if best:
+            break
     if best == 0:
         raise ValueError(f"no feature count fits Speck2f for {inputs} inputs and {places} places")
     return best

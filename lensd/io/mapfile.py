@@ -701,7 +701,8 @@ def summary(m: PlaceMap) -> dict[str, Any]:
 # Same container as version 1 (preamble, JSON header, aligned payload, sha256). The header
 # differs in three keys: "kind" (the map kind), "architecture.layers" (the chain, input side
 # first, place layer last: name, inputs, outputs, and the chip layer's vmin, leak, scale) and
-# "cores" (layer name -> Speck2f core from the fit check, {} when it does not fit). Arrays are
+# "cores" (layer name -> Speck2f core from the fit check, {} when it does not fit; a split place
+# layer adds NAME#j for its further parts and relay#j for its relays). Arrays are
 # "network/<layer>/w" f4 (out, in), "network/<layer>/thr" f4 (out,), "chip/<layer>/w" i1,
 # "chip/<layer>/thr" i2, and the calibration arrays as in version 1.
 
@@ -795,7 +796,7 @@ def _canonical_chain(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]
         "architecture": {"inputs": inputs, "places": places, "neuron": NEURON, "layers": layers_h},
         "network": {"input_scale": _float_scalar("network.input_scale", net.input_scale, positive=True),
                     "params": _json_value("network.params", net.params)},
-        "cores": dict(sorted(fit.cores.items())) if fit.fits else {},
+        "cores": dict(sorted(fit.core_table().items())) if fit.fits else {},
         "preprocessing": _pre_json(pre),
         "places": [_place_json(p) for p in place_list],
         "matching": _json_value("matching", m.matching),
