@@ -58,3 +58,48 @@ def test_software_speck_on_the_split_graph_equals_the_unsplit_layer(parts):
     b = SoftSpeck(graph, step_us=10_000).feed(t, idx)
     assert len(a) > 100
     np.testing.assert_array_equal(a, b)
+
+
+def test_split_configuration_read_back_runs_spike_for_spike_the_unsplit_map():
+    import itertools
+
+    from tests.test_speck_config import sensor_events, synthetic_map
+
+    from lensd.devices.sim import SimDevice, source_from_events
+    from lensd.devices.speck import spikes_from_samna
+    from lensd.devices.speck_config import build_config, read_graph, summary
+
+    m = synthetic_map(places=2500)  # 12 features: 1024 places per core at most, so 3 parts and a relay
+    d = build_config(m)
+    parts = d["lensd"]["output_parts"]
+    assert [(p["start"], p["stop"]) for p in parts][-1][1] == 2500 and len(parts) == 3
+    names = [c["name"] for c in d["cnn_layers"]]
+    assert names == ["selection", "feature", "output", "output#1", "output#2", "relay#0"]
+    fan = {c["core"]: [x["layer"] for x in c["destinations"] if x["enable"]] for c in d["cnn_layers"]}
+    assert all(len(v) <= 2 for v in fan.values())
+    assert len(fan[d["lensd"]["layers"]["feature"]]) == 2  # the layer before the places sends to two
+    assert sum(c["monitor_enable"] for c in d["cnn_layers"]) == 3
+    assert "relay#0" in summary(d)
+
+    ev = sensor_events()
+    src = source_from_events(ev, loop=False)
+    ticks = itertools.count(0.0, src.duration_us / 1e6)
+    sim = SimDevice(src, clock=lambda: next(ticks), max_read_us=src.duration_us)
+    sim.load_map(m)
+    a, _ = sim.read(0.0)
+    lut, graph = read_graph(d)
+    assert graph.places == 2500 and len(graph.nodes) == 5
+    idx = lut.ravel()[ev["y"].astype(np.int64) * lut.shape[1] + ev["x"]]
+    keep = idx >= 0
+    t0 = (int(ev["t"][0]) // 1_000_000) * 1_000_000
+    b = SoftSpeck(graph).feed(ev["t"][keep] - t0, idx[keep])
+    assert len(a) > 50 and (b["place"] >= 1024).any()
+    np.testing.assert_array_equal(a, b)
+
+    class Spike:  # what the chip's monitor gives: the core and the feature within it
+        def __init__(self, t, layer, feature):
+            self.timestamp, self.layer, self.feature = t, layer, feature
+
+    core_of = [next(p for p in parts if p["start"] <= x < p["stop"]) for x in b["place"]]
+    evs = [Spike(int(t), p["core"], int(x) - p["start"]) for t, x, p in zip(b["t"], b["place"], core_of)]
+    np.testing.assert_array_equal(spikes_from_samna(evs, parts)["place"], b["place"])

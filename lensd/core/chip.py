@@ -541,9 +541,14 @@ class FitReport:
         return "\n".join(lines)
 
 
+#: output channels per core [DOC speck2f-samna-ros2.md 1b, hardware limits: up to 1024 features]
+CORE_FEATURES = 1024
+
+
 def _match(layers: list[LayerSpec], cores, free) -> dict[int, int] | None:
     """Each layer (by index) on its own core from ``free``, or None (backtracking)."""
-    options = [[i for i in free if l.kernel_memory <= cores[i][0] and l.neuron_memory <= cores[i][1]] for l in layers]
+    options = [[i for i in free if l.kernel_memory <= cores[i][0] and l.neuron_memory <= cores[i][1]
+                and l.f <= CORE_FEATURES] for l in layers]
     order = sorted(range(len(layers)), key=lambda i: len(options[i]))
     got: dict[int, int] = {}
     used: set[int] = set()
@@ -565,7 +570,7 @@ def _match(layers: list[LayerSpec], cores, free) -> dict[int, int] | None:
     return dict(got) if place(0) else None
 
 
-def place_capacity(channels: int, core: tuple[int, int], max_features: int = 1024) -> int:
+def place_capacity(channels: int, core: tuple[int, int], max_features: int = CORE_FEATURES) -> int:
     """The most place neurons reading ``channels`` inputs one core holds (kernel memory
     c x 2^ceil(log2 n) <= the core's, neuron memory n <= the core's, n <= 1024 features)."""
     km, nm = core
@@ -690,12 +695,15 @@ def check_fit(layers: list[LayerSpec], cores=SPECK2F_CORES, split: bool = True) 
         problems.append(f"{len(layers)} layers but only {len(cores)} cores")
     options = []
     for l in layers:
-        ok = [i for i, (km, nm) in enumerate(cores) if l.kernel_memory <= km and l.neuron_memory <= nm]
+        ok = [i for i, (km, nm) in enumerate(cores)
+              if l.kernel_memory <= km and l.neuron_memory <= nm and l.f <= CORE_FEATURES]
         options.append(ok)
         if not ok:
             kmax = max(km for km, _ in cores)
             nmax = max(nm for _, nm in cores)
             why = []
+            if l.f > CORE_FEATURES:
+                why.append(f"{l.f} output channels exceed a core's {CORE_FEATURES}")
             if l.kernel_memory > kmax:
                 why.append(
                     f"kernel memory {l.kernel_memory} = {l.c} x 2^({_clog2(l.kx * l.ky)}+{_clog2(l.f)}) "

@@ -339,7 +339,7 @@ class SpeckDevice(Device):
         if self._desc is None:
             raise DeviceError("no map loaded")
         self._check_presence()
-        core = self._desc["lensd"]["output_core"]
+        core = self._desc["lensd"].get("output_parts") or self._desc["lensd"]["output_core"]
         deadline = self._clock() + max(timeout_s, 0.0)
         evs: list = []
         while True:
@@ -422,9 +422,12 @@ class SpeckDevice(Device):
 
 # --- samna events -> lensd arrays (pure) -----------------------------------------------------
 
-def spikes_from_samna(evs: list, core: int) -> np.ndarray:
-    """``Spike`` events of ``core`` -> ``SPIKE_DTYPE`` (t = timestamp µs, place = feature)."""
-    sel = [(int(e.timestamp), int(e.feature)) for e in evs if getattr(e, "layer", None) == core]
+def spikes_from_samna(evs: list, core) -> np.ndarray:
+    """``Spike`` events of the place core(s) -> ``SPIKE_DTYPE`` (t = timestamp µs, place =
+    feature, plus the part's first place when the place layer is split: ``core`` is one
+    core or the configuration's ``output_parts``, [{core, start, stop}])."""
+    start = {int(core): 0} if isinstance(core, int) else {int(p["core"]): int(p["start"]) for p in core}
+    sel = [(int(e.timestamp), int(e.feature) + start[e.layer]) for e in evs if getattr(e, "layer", None) in start]
     out = np.zeros(len(sel), SPIKE_DTYPE)
     if sel:
         a = np.asarray(sel, dtype=np.int64)

@@ -152,11 +152,13 @@ def _shape(x: int, y: int, f: int) -> dict[str, Any]:
     return {"size": _xy(x, y), "feature_count": int(f)}
 
 
-def _destinations(target: int | None) -> list[dict[str, Any]]:
-    """Two destinations per core [SRC dynapcnn.py]: the next core, or none."""
-    first = {"layer": int(target), "enable": True, "pooling": 1} if target is not None else {
-        "layer": 0, "enable": False, "pooling": 1}
-    return [first, {"layer": 0, "enable": False, "pooling": 1}]
+def _destinations(*targets: int | None) -> list[dict[str, Any]]:
+    """Two destinations per core [SRC dynapcnn.py; DOC speck2f-samna-ros2.md 1b: fan-out 2]:
+    up to two next cores, or none."""
+    out = [{"layer": int(t), "enable": True, "pooling": 1} for t in targets if t is not None]
+    while len(out) < 2:
+        out.append({"layer": 0, "enable": False, "pooling": 1})
+    return out
 
 
 def _uniform_threshold(layer: ChipLayer) -> int:
@@ -210,7 +212,7 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
     for i, layer in enumerate(layers):
         w = np.asarray(layer.w)
         out_f, in_n = w.shape
-        if out_f > MAX_FEATURES:
+        if out_f > MAX_FEATURES and not (fit.split and i == len(layers) - 1):
             raise ChipConfigError(f"layer '{layer.name}' has {out_f} neurons; a core has at most {MAX_FEATURES} features")
         if i == 0:
             if gw * gh != in_n:
@@ -225,8 +227,22 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
         chain.append(dict(name=layer.name, inp=inp, out=(1, 1, out_f), kernel=kern, stride=1,
                           thr=_uniform_threshold(layer), vmin=int(layer.vmin), leak=int(layer.leak)))
 
+    parts = list(fit.parts) if fit.split else []
+    if parts:  # the place layer on several cores, with relays between (chip.split_fit)
+        place = chain.pop()
+        w = np.asarray(layers[-1].w)
+        for j, p in enumerate(parts):
+            chain.append(dict(place, name=place["name"] if j == 0 else f"{place['name']}#{j}", out=(1, 1, p.stop - p.start),
+                              kernel=place["kernel"][p.start:p.stop], core=p.core, part=(p.start, p.stop)))
+        relay_kernel = np.eye(w.shape[1], dtype=np.int64)[:, :, None, None]
+        for j, rc in enumerate(fit.relays):
+            chain.append(dict(name=f"relay#{j}", inp=(1, 1, w.shape[1]), out=(1, 1, w.shape[1]), kernel=relay_kernel,
+                              stride=1, thr=1, vmin=-1, leak=0, core=rc, relay=True))
     cores = []
     for c in chain:
+        if "core" in c:
+            cores.append(int(c["core"]))
+            continue
         if c["name"] not in fit.cores:
             raise ChipConfigError(f"the fit check has no core for layer '{c['name']}' (it names {sorted(fit.cores)})")
         s = specs[c["name"]]  # the fit check and this builder must describe the same layer
@@ -238,10 +254,15 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
     notes += behaviour_notes(m)
     slow = slow_clock_hz(m)
     cnn_layers = []
+    n_pre = len(chain) - (len(parts) + len(fit.relays) if parts else 1)  # cores before the place layer
     for j, c in enumerate(chain):
         f = c["out"][2]
         biases, leak_enable = leak_biases(c["leak"], f)
-        is_place = j == len(chain) - 1
+        is_place = j >= n_pre and not c.get("relay")
+        if parts and cores[j] in fit.routes:
+            dests = _destinations(*fit.routes[cores[j]])
+        else:
+            dests = _destinations(None if is_place else cores[j + 1])
         cnn_layers.append({
             "core": cores[j],
             "name": c["name"],
@@ -259,7 +280,7 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
             "threshold_low": threshold_low(c["vmin"]),
             "return_to_zero": False,  # subtract the threshold, as the software Speck [DOC tips_for_training.md]
             "neurons_initial_value": [[[0] * c["out"][1] for _ in range(c["out"][0])] for _ in range(f)],  # [f][x][y]
-            "destinations": _destinations(None if is_place else cores[j + 1]),
+            "destinations": dests,
             "monitor_enable": is_place,
         })
 
@@ -288,7 +309,10 @@ def build_config(m: "PlaceMap", *, pass_sensor_events: bool = True, raw_monitor:
         "cnn_layers": cnn_layers,
         "lensd": {
             "chip": "Speck2f",
-            "output_core": cores[-1],
+            "output_core": cores[n_pre],
+            # where each place's spike comes from: Spike.layer = core, Spike.feature = place - start
+            "output_parts": ([{"core": p.core, "start": p.start, "stop": p.stop} for p in parts] if parts else
+                             [{"core": cores[-1], "start": 0, "stop": int(np.asarray(layers[-1].w).shape[0])}]),
             "layers": {c["name"]: cores[j] for j, c in enumerate(chain)},
             "slow_clock_hz": slow,
             "sensor_size": list(pre.sensor_size),
@@ -382,7 +406,7 @@ def _conv_dense(layer: dict[str, Any]) -> np.ndarray:
     return dense
 
 
-def read_back(desc: dict[str, Any]) -> tuple[np.ndarray, list[ChipLayer]]:
+def read_back(desc: dict[str, Any], follow: bool = True) -> tuple[np.ndarray, list[ChipLayer]]:
     """What a configuration computes, read with nothing but convolution arithmetic.
 
     Returns the sensor lookup table ((height, width) int32 of the first dense layer's input
@@ -410,7 +434,11 @@ def read_back(desc: dict[str, Any]) -> tuple[np.ndarray, list[ChipLayer]]:
         w = _conv_dense(c)
         thr, vmin = int(c["threshold_high"]), int(c["threshold_low"])
         leak = -int(c["biases"][0]) if c["leak_enable"] else 0
-        relay = relaying and thr == 1 and leak == 0 and set(np.unique(w)) <= {0, 1} and (w.sum(axis=0) <= 1).all()
+        fan = [x["layer"] for x in c["destinations"] if x["enable"]]
+        relay = (relaying and thr == 1 and leak == 0 and set(np.unique(w)) <= {0, 1} and (w.sum(axis=0) <= 1).all()
+                 and len(fan) == 1)
+        if not relay and not follow:
+            break
         if relay:
             col_to_row = np.full(w.shape[1] + 1, -1, np.int64)
             rows, cols = np.nonzero(w)
@@ -425,3 +453,52 @@ def read_back(desc: dict[str, Any]) -> tuple[np.ndarray, list[ChipLayer]]:
             break
         core = nxt[0]
     return lut.astype(np.int32), layers
+
+
+def read_graph(desc: dict[str, Any]):
+    """What a configuration computes as a :class:`~lensd.core.chip.ChipGraph`: every core
+    the DVS layer reaches, following both destinations, read with convolution arithmetic
+    alone (the leading relaying cores folded into the lookup table, as :func:`read_back`);
+    place cores (monitored) get their places from ``lensd.output_parts``. Returns (lut, graph).
+    A split place layer reads back as its parts and relays, so the software Speck on the
+    result runs the split configuration itself."""
+    from lensd.core.chip import ChipGraph, GraphNode
+
+    lut, _ = read_back(desc, follow=False)
+    by_core = {c["core"]: c for c in desc["cnn_layers"]}
+    offsets = {p["core"]: int(p["start"]) for p in desc["lensd"].get("output_parts", [])}
+    core = _first_compute_core(desc)
+    nodes: list = []
+    todo = [(core, -1)]
+    seen = set()
+    while todo:
+        core, src = todo.pop(0)
+        if core in seen:
+            raise ChipConfigError(f"core {core} is reached twice: not a tree")
+        seen.add(core)
+        c = by_core[core]
+        w = _conv_dense(c)
+        n = c["dimensions"]["output_shape"]["feature_count"]
+        leak = -int(c["biases"][0]) if c["leak_enable"] else 0
+        layer = ChipLayer(c["name"], w.astype(np.int8), np.full(n, int(c["threshold_high"]), np.int16),
+                          int(c["threshold_low"]), leak, 1.0)
+        nodes.append(GraphNode(layer, src, offsets.get(core, 0) if c["monitor_enable"] else None))
+        here = len(nodes) - 1
+        todo += [(x["layer"], here) for x in c["destinations"] if x["enable"]]
+    return lut, ChipGraph(tuple(nodes))
+
+
+def _first_compute_core(desc: dict[str, Any]) -> int:
+    """The first core after the leading relaying ones (what read_back folds into its table)."""
+    by_core = {c["core"]: c for c in desc["cnn_layers"]}
+    core = desc["dvs_layer"]["destinations"][0]["layer"]
+    while True:
+        c = by_core[core]
+        w = _conv_dense(c)
+        leak = c["leak_enable"]
+        nxt = [x["layer"] for x in c["destinations"] if x["enable"]]
+        relay = (int(c["threshold_high"]) == 1 and not leak and set(np.unique(w)) <= {0, 1}
+                 and (w.sum(axis=0) <= 1).all() and len(nxt) == 1)
+        if not relay:
+            return core
+        core = nxt[0]
