@@ -1,0 +1,83 @@
+"""Atlases: segment planning, the file (round trip; refusals name the segment and why),
+the seam pilot (forward, a robot turning back across a seam)."""
+import numpy as np
+import pytest
+
+from lensd.core import atlas as core_atlas
+from lensd.core import pipeline
+from lensd.core.network import TrainConfig
+from lensd.io import atlas as atlasfile
+from lensd.io import mapfile
+
+
+def counts(n=60, inputs=49, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.poisson(rng.gamma(2.0, 3.0, (n, inputs))).astype(np.float64)
+
+
+def make(c, places):
+    return pipeline.make_map(c, TrainConfig(seed=0), places=places, sequence_length=4, model="template")
+
+
+@pytest.fixture(scope="module")
+def small_atlas():
+    return core_atlas.build_atlas(counts(), make, segment_places=24, overlap=10)
+
+
+def test_plan_covers_the_route_with_overlaps():
+    plan = core_atlas.plan_segments(100, 30, 10)
+    assert plan[0][0] == 0 and plan[-1][1] == 100
+    assert all(b - a <= 30 for a, b in plan)
+    assert all(p[1] - q[0] >= 10 for p, q in zip(plan, plan[1:]))
+    assert core_atlas.plan_segments(20, 30, 10) == [(0, 20)]
+
+
+def test_atlas_round_trip(small_atlas, tmp_path):
+    path = tmp_path / "route.lensatlas"
+    atlasfile.save(small_atlas, path)
+    back = atlasfile.load(path)
+    assert back.atlas_id == small_atlas.atlas_id and back.places == 60
+    assert [s.first for s in back.segments] == [s.first for s in small_atlas.segments]
+    assert back.segments[1].map.places[0].name == f"place {back.segments[1].first}"
+
+
+def _rebuild(a, **kw):
+    return atlasfile.Atlas([atlasfile.Segment(s.first, s.map, s.data, s.map_id) for s in a.segments],
+                           kw.get("overlap", a.overlap))
+
+
+def test_refusals_name_the_segment_and_why(small_atlas):
+    data = bytearray(atlasfile.dumps(small_atlas))
+    with pytest.raises(atlasfile.AtlasError, match="hash mismatch"):
+        atlasfile.loads(bytes(data[:-1]) + bytes([data[-1] ^ 1]))
+    bad = _rebuild(small_atlas)
+    bad.segments[2].first += 6  # now overlaps segment 1 by fewer places than the atlas needs
+    with pytest.raises(atlasfile.AtlasError, match=r"segment 2 .*overlaps segment 1 by 4 places, the atlas needs 10"):
+        atlasfile.dumps(bad)
+    with pytest.raises(atlasfile.AtlasError, match=r"segment 0 .*less than two of its sequence windows"):
+        atlasfile.dumps(_rebuild(small_atlas, overlap=6))
+    # a corrupted segment inside a well-formed container: named, with the map's own reason
+    good = atlasfile.dumps(small_atlas)
+    hlen = atlasfile._PREAMBLE.unpack_from(good)[3]
+    off = atlasfile._PREAMBLE.size + hlen + small_atlas.segments[0].data.__len__() + 40
+    body = bytearray(good[:-32])
+    body[off] ^= 0xFF
+    import hashlib
+    with pytest.raises(atlasfile.AtlasError, match=r"segment 1 \(atlas places 14\.\.37\): "):
+        atlasfile.loads(bytes(body) + hashlib.sha256(bytes(body)).digest())
+
+
+def test_seam_pilot_forward_and_turning_back(small_atlas):
+    pilot = core_atlas.SeamPilot(small_atlas, hysteresis=1.0)
+    s0 = pilot.seams[0]
+    seg0, seg1 = small_atlas.segments[:2]
+    assert seg1.first < s0 < seg0.stop  # the seam lies inside the overlap
+    assert s0 - seg1.first >= 4 and seg0.stop - s0 >= 4  # a full window (L = 4) each side
+    k, seen = 0, []
+    for p in list(np.arange(0, s0 + 3, 0.5)) + list(np.arange(s0 + 3, s0 - 4, -0.5)):
+        k = pilot.target(k, p)
+        seen.append(k)
+    assert seen[-1] == 0 and 1 in seen
+    flips = sum(a != b for a, b in zip(seen, seen[1:]))
+    assert flips == 2  # over once, back once: no chatter on the seam
+    assert pilot.ahead(0, s0 - 2) == 1 and pilot.ahead(1, s0 + 2) == 0
