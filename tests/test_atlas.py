@@ -81,3 +81,38 @@ def test_seam_pilot_forward_and_turning_back(small_atlas):
     flips = sum(a != b for a, b in zip(seen, seen[1:]))
     assert flips == 2  # over once, back once: no chatter on the seam
     assert pilot.ahead(0, s0 - 2) == 1 and pilot.ahead(1, s0 + 2) == 0
+
+
+def _frames(root, n=70, side=7, seed=1):
+    from lensd.io.frames import write_png_gray
+
+    rng = np.random.default_rng(seed)
+    (root / "ref").mkdir()
+    base = rng.gamma(2.0, 20.0, (n, side, side))
+    for i in range(n):
+        write_png_gray(root / "ref" / f"images_{i:05d}.png", np.clip(base[i], 0, 255).astype(np.uint8))
+    return root / "ref"
+
+
+def test_cli_train_segment_places_writes_an_atlas_check_and_info_show_it(tmp_path, capsys):
+    from lensd.cli.main import main
+
+    ref = _frames(tmp_path)
+    out = tmp_path / "route.lensmap"
+    assert main(["train", "--reference", str(ref), "--input-size", "7", "--sequence-length", "4",
+                 "--segment-places", "30", "--out", str(out), "--quiet"]) == 0
+    at = atlasfile.load(tmp_path / "route.lensatlas")
+    assert at.places == 70 and len(at.segments) >= 3 and at.overlap == 10
+    capsys.readouterr()
+    assert main(["map", "check", str(tmp_path / "route.lensatlas")]) == 0
+    text = capsys.readouterr().out
+    assert "segment 2" in text and "fits" in text
+    assert main(["map", "info", str(tmp_path / "route.lensatlas")]) == 0
+    import json
+    info = json.loads(capsys.readouterr().out)
+    assert info["atlas_id"] == at.atlas_id and info["segments"][1]["first"] == at.segments[1].first
+    assert main(["map", "check", "--inputs", "49"]) == 0
+    text = capsys.readouterr().out
+    import re
+    most = [int(re.search(r"(\d+) places", line).group(1)) for line in text.splitlines()[1:]]
+    assert len(most) == 2 and min(most) >= 2048  # template and stdp, 49 inputs

@@ -57,14 +57,23 @@ def cmd_train(a) -> int:
         features = int(a.features)
     cfg = TrainConfig(features=features, seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
     progress.done()
+    source = f"lensd train {Path(a.reference).name}"
+    if a.segment_places:  # an atlas on request
+        return _train_atlas(a, counts, cfg, pre, scale, source, a.segment_places)
     m = pipeline.make_map(
         counts, cfg, preprocessing=pre, input_scale=scale, sequence_length=a.sequence_length,
-        source=f"lensd train {Path(a.reference).name}", progress=progress,
+        source=source, progress=progress,
         model=a.model,
     )
     if a.loop:  # a closed route: the pose track wraps from the last place to the first
         m.matching["loop"] = True
     fit = _fit(m)
+    if not fit.fits:  # the route does not fit one chip: an atlas of segments that do
+        most = pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(m, p).fits)
+        if most > default_overlap(a.sequence_length):
+            print(f"{m.shape[2]} places do not fit on one Speck2f (at most {most} for this map kind): "
+                  "writing an atlas of segments", file=sys.stderr)
+            return _train_atlas(a, counts, cfg, pre, scale, source, most)
     save_output("the map", a.out, lambda: mapfile.save(m, a.out))
     if not a.quiet:
         print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} in {m.training['train_seconds']:.2f} s; "
@@ -72,6 +81,59 @@ def cmd_train(a) -> int:
         if not fit.fits:
             print(fit.describe())
     return 0
+
+
+def atlas_path(out: str) -> str:
+    """Where an atlas goes when --out names a map: the same name with .lensatlas."""
+    from lensd.io.atlas import SUFFIX
+
+    p = Path(out)
+    return str(p if p.suffix == SUFFIX else p.with_suffix(SUFFIX))
+
+
+def _train_atlas(a, counts, cfg, pre, scale, source: str, segment_places: int) -> int:
+    """``lensd train`` of a route as an atlas of segments of at most ``segment_places``."""
+    from dataclasses import replace as dc_replace
+
+    from lensd.core import atlas as core_atlas
+    from lensd.core import pipeline
+    from lensd.io import atlas as atlasfile
+
+    overlap = a.overlap or default_overlap(a.sequence_length)
+    if segment_places <= overlap:
+        raise UsageError(f"--segment-places {segment_places} must be more than the overlap {overlap} "
+                         "(two sequence windows and a margin; --overlap)")
+    progress = Progress(False if a.quiet else None)
+
+    def make(c, places):
+        seg_cfg = cfg
+        if a.features == "auto" and a.model == "stdp":
+            from lensd.core.chip import max_features
+
+            seg_cfg = dc_replace(cfg, features=max_features(c.shape[1], len(c), pre))
+        m = pipeline.make_map(c, seg_cfg, preprocessing=pre, places=places, input_scale=scale,
+                              sequence_length=a.sequence_length, source=source, model=a.model)
+        fit = _fit(m)
+        if not fit.fits:
+            raise UsageError(f"a segment of {len(c)} places does not fit on Speck2f: " + "; ".join(fit.problems)
+                             + " (a smaller --segment-places)")
+        return m
+
+    at = core_atlas.build_atlas(counts, make, segment_places=segment_places, overlap=overlap, source=source,
+                                progress=lambda i, n: progress(i, n, "segments"))
+    progress.done()
+    out = atlas_path(a.out)
+    save_output("the atlas", out, lambda: atlasfile.save(at, out))
+    if not a.quiet:
+        print(f"atlas {at.atlas_id}: {at.places} places in {len(at.segments)} segments of at most {segment_places} "
+              f"(overlap {overlap}) -> {out}")
+    return 0
+
+
+def default_overlap(sequence_length: int) -> int:
+    from lensd.core.atlas import default_overlap as d
+
+    return d(sequence_length)
 
 
 def _fit(m):
@@ -83,18 +145,77 @@ def _fit(m):
 
 # --- map ----------------------------------------------------------------------------------
 
+def _is_atlas_file(path: str) -> bool:
+    from lensd.io import atlas as atlasfile
+
+    try:
+        with open(path, "rb") as f:
+            return atlasfile.is_atlas(f.read(8))
+    except OSError:
+        return False
+
+
+def most_places_text(inputs: int, stdp_features: int = 63) -> str:
+    """The most places one Speck2f holds per map kind for ``inputs`` inputs (the place
+    layer split over cores as the fit check allows), with the cores it takes."""
+    from lensd.core.chip import LayerSpec, most_places
+
+    side = int(round(inputs ** 0.5))
+    kx, ky = (side, side) if side * side == inputs else (inputs, 1)
+    kinds = {
+        "template": ([LayerSpec("knee", 1, kx, ky, 4 * inputs), LayerSpec("compress", 4 * inputs, 1, 1, inputs)], inputs),
+        f"stdp ({stdp_features} features)": ([LayerSpec("feature", 1, kx, ky, stdp_features)], stdp_features),
+    }
+    lines = [f"most places on one Speck2f for {inputs} inputs:"]
+    for name, (pre, c) in kinds.items():
+        got = most_places(pre, c)
+        lines.append(f"  {name:22s} {got[0]:6d} places on {got[1]} place core(s)"
+                     + (f" + {max(got[1] - 2, 0)} relay(s)" if got[1] > 2 else "")
+                     + f", after {len(pre)} core(s) of features")
+    return "\n".join(lines)
+
+
 def cmd_map(a) -> int:
     from lensd.io import mapfile
 
+    from lensd.io import atlas as atlasfile
+
     if a.map_cmd == "info":
+        if _is_atlas_file(a.map):
+            at = atlasfile.load(a.map)
+            body = dict(at.summary(), source=at.source, created=at.created,
+                        segments=[dict(mapfile.summary(s.map), segment=k, first=s.first)
+                                  for k, s in enumerate(at.segments)])
+            print(json.dumps(body, indent=2, default=str))
+            return 0
         m = mapfile.load(a.map)
         print(json.dumps(mapfile.summary(m), indent=2, default=str))  # ASCII JSON: control characters escaped
         return 0
     if a.map_cmd == "check":
+        if a.map is None:
+            if not a.inputs:
+                raise UsageError("map check needs MAP or --inputs N (the most places per map kind)")
+            print(most_places_text(a.inputs, a.features_stdp))
+            return 0
+        if _is_atlas_file(a.map):
+            at = atlasfile.load(a.map)
+            print(printable(f"atlas {at.atlas_id}: {at.places} places, {len(at.segments)} segments, overlap {at.overlap}"))
+            ok = True
+            for k, sg in enumerate(at.segments):
+                rep = _fit(sg.map)
+                ok &= rep.fits
+                print(printable(f"segment {k} (atlas places {sg.first}..{sg.stop - 1}), map {sg.map_id}: "
+                                + ("fits" if rep.fits else "does NOT fit: " + "; ".join(rep.problems))))
+            return 0 if ok else 1
         m = mapfile.load(a.map)
         rep = _fit(m)
         print(printable(f"map {m.map_id}: {m.shape[0]}-{m.shape[1]}-{m.shape[2]}"))
         print(printable(rep.describe(), keep_newlines=True))
+        from lensd.core import pipeline
+
+        most = pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(m, p).fits)
+        print(printable(f"most places on one Speck2f with this map's layers: {most}"
+                        + (f" (inputs {m.shape[0]}); longer routes: an atlas (lensd train --segment-places)")))
         return 0 if rep.fits else 1
     if a.map_cmd == "import":
         from lensd.io.pth import import_lens_pth
@@ -163,6 +284,11 @@ def add_arguments(sub) -> argparse._SubParsersAction:
     t.add_argument("--out", required=True, metavar="MAP", type=out_file,
                    help="the .lensmap to write (its directory must exist)")
     t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
+    t.add_argument("--segment-places", type=int_at_least(2), default=None, metavar="N",
+                   help="write an atlas of segment maps of at most N places (FILE.lensatlas); without it, an atlas "
+                        "only when the route does not fit one chip (segments as large as fit)")
+    t.add_argument("--overlap", type=int_at_least(1), default=None, metavar="PLACES",
+                   help="places consecutive atlas segments share (default: 2 x sequence length + 2)")
     t.add_argument("--loop", action="store_true",
                    help="the route is closed (its end joins its start): stored in the map for the pose track")
     teach.add_train_arguments(t)
@@ -172,12 +298,18 @@ def add_arguments(sub) -> argparse._SubParsersAction:
                  "Place maps (.lensmap files): show their metadata, check that they fit on Speck2f, import an "
                  "original LENS .pth model, send one to a running daemon.")
     ms = mp.add_subparsers(dest="map_cmd", metavar="MAP_COMMAND", title="map commands")
-    x = command(ms, "info", "show a map's metadata as JSON")
-    x.add_argument("map", metavar="MAP", help="a .lensmap file")
+    x = command(ms, "info", "show a map's (or an atlas's, with its segments) metadata as JSON")
+    x.add_argument("map", metavar="MAP", help="a .lensmap or .lensatlas file")
     x = command(ms, "check", "check that a map fits on Speck2f (exit 1 if not)",
-                "Report per-core memory use of a map's layers and the core each goes to, or why it does not fit; "
-                "exit 1 when it does not fit.")
-    x.add_argument("map", metavar="MAP", help="a .lensmap file")
+                "Report per-core memory use of a map's layers and the core each goes to (a place layer too big "
+                "for one core split over several), or why it does not fit, and the most places one chip holds "
+                "with the map's layers; exit 1 when it does not fit. An atlas: every segment. Without MAP, "
+                "--inputs N: the most places one Speck2f holds per map kind for N inputs.")
+    x.add_argument("map", metavar="MAP", nargs="?", help="a .lensmap or .lensatlas file")
+    x.add_argument("--inputs", type=int_at_least(1), metavar="N",
+                   help="without MAP: the network's input size (e.g. 49 for 7x7)")
+    x.add_argument("--features-stdp", type=int_at_least(1), default=63, metavar="N",
+                   help="the STDP kind's feature layer for --inputs (default 63, the paper's)")
     x = command(ms, "import", "import an original LENS .pth model",
                 "Convert an original LENS model (.pth, a torch zip) to a .lensmap without torch: no pickle code runs.")
     x.add_argument("map", metavar="PTH", help="the .pth model file")
