@@ -62,7 +62,7 @@ POSE_UNITS = ("m", "places")
 #: what became of the bin's place estimate in the pose track (``measurement.reason``)
 POSE_REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised")
 DAEMON_STATE = ("starting", "running", "reloading", "stopping")
-MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed")
+MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed", "segment")
 TEACH_STATE = ("idle", "recording", "building", "done", "failed")
 SPECK_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
 
@@ -254,6 +254,12 @@ MAP_SUMMARY: Fields = {
     "bytes": (_uint, O),
     "loaded_stamp": (_float, O),
     "sequence_length": (_uint, O),
+    # an atlas's segment (docs/protocol.md, "Atlases")
+    "atlas_id": (_str, O),
+    "segment": (_uint, O),
+    "segments": (_uint, O),
+    "segment_first": (_uint, O),
+    "atlas_places": (_uint, O),
 }
 
 # What a teach reports: its state, and whatever is known so far.
@@ -293,6 +299,9 @@ BODIES: dict[str, Fields] = {
         "map_id": (_opt(_str), R),
         "input_events": (_uint, O),
         "latency_ms": (_float, O),
+        "segment": (_uint, O),
+        "atlas_place": (_opt(_uint), O),
+        "atlas_id": (_str, O),
     },
     SCHEMA_POSE: {
         "status": (_one_of(POSE_STATUS), R),
@@ -316,6 +325,7 @@ BODIES: dict[str, Fields] = {
         "map_id": (_opt(_str), R),
         "since_fix_s": (_opt(_float), O),
         "bin": (_uint, O),
+        "segment": (_uint, O),
     },
     SCHEMA_POWER: {
         "tracks": (_dict_of(_float), R),
@@ -357,6 +367,7 @@ BODIES: dict[str, Fields] = {
         "swap_ms": (_opt(_float), R),
         "map": (_opt(_map(MAP_SUMMARY)), O),
         "teach": (_map(TEACH_FIELDS), O),
+        "previous_segment": (_opt(_uint), O),
     },
     SCHEMA_TEACH: dict(TEACH_FIELDS),
     SCHEMA_MAPINFO: dict(MAP_SUMMARY),

@@ -64,6 +64,14 @@ class LoadedMap:
     info: dict[str, Any]
     matcher: OnlineMatcher
     loaded_stamp: float = field(default_factory=time.time)
+    #: an atlas's segment: the parsed atlas (every segment validated) and which one this is
+    atlas: Any = None
+    segment: int | None = None
+
+    @property
+    def first(self) -> int:
+        """The atlas place of this map's place 0 (0 for a plain map)."""
+        return 0 if self.atlas is None else self.atlas.segments[self.segment].first
 
     @property
     def places(self) -> int:
@@ -93,6 +101,15 @@ class Estimate:
     #: the best place and its score even while warming up (for a pose track that wants
     #: to start early); not published in the place message
     candidate: int | None = None
+    #: on an atlas: the segment in use, its first atlas place and the atlas's id
+    segment: int | None = None
+    first: int = 0
+    atlas_id: str | None = None
+
+    @property
+    def atlas_place(self) -> int | None:
+        """The place in the atlas-wide frame (the place itself on a plain map)."""
+        return None if self.place is None else self.place + self.first
 
     def body(self, **extra: Any) -> dict[str, Any]:
         """The ``lensd.place/1`` body."""
@@ -100,7 +117,9 @@ class Estimate:
             bin=self.bin, bin_start_us=self.bin_start_us, bin_end_us=self.bin_end_us, status=self.status,
             place=self.place, name=self.name, position=self.position, score=self.score, margin=self.margin,
             top_k=self.top_k, warmup=self.warmup, bins_seen=self.bins_seen, sequence_length=self.sequence_length,
-            spikes=self.spikes, map_id=self.map_id, input_events=self.input_events, **extra,
+            spikes=self.spikes, map_id=self.map_id, input_events=self.input_events,
+            **({} if self.segment is None else {"segment": self.segment, "atlas_place": self.atlas_place,
+                                                 "atlas_id": self.atlas_id}), **extra,
         )
 
 
@@ -203,6 +222,18 @@ def prepare_map(data: bytes, origin: str, cfg: MatcherConfig, *, max_bytes: int 
     return LoadedMap(map=m, data=bytes(data), map_id=map_id, origin=origin, summary=summary, info=info, matcher=matcher)
 
 
+def prepare_segment(atlas, k: int, origin: str, cfg: MatcherConfig, *,
+                    max_bytes: int = mapfile.DEFAULT_MAX_BYTES) -> LoadedMap:
+    """Segment ``k`` of a parsed (validated) atlas, ready to swap in: a map with the atlas's
+    fields in its summary (``atlas_id``, ``segment``, ``segments``, ``segment_first``,
+    ``atlas_places``)."""
+    seg = atlas.segments[k]
+    lm = prepare_map(seg.data, origin, cfg, max_bytes=max_bytes)
+    extra = {"atlas_id": atlas.atlas_id, "segment": int(k), "segments": len(atlas.segments),
+             "segment_first": int(seg.first), "atlas_places": int(atlas.places)}
+    return replace(lm, atlas=atlas, segment=int(k), summary=dict(lm.summary, **extra), info=dict(lm.info, **extra))
+
+
 def map_details(m: PlaceMap) -> dict[str, Any]:
     """The documented extra fields of ``lensd.mapinfo/1`` (docs/protocol.md)."""
     s = mapfile.summary(m)
@@ -294,4 +325,5 @@ class Localiser:
             top_k=tuple(match.top_k) if ok else (), warmup=match.warming_up, bins_seen=match.bins,
             sequence_length=lm.matcher.length, spikes=total, map_id=lm.map_id, input_events=int(input_events),
             candidate=match.place if estimate else None,
+            segment=lm.segment, first=lm.first, atlas_id=None if lm.atlas is None else lm.atlas.atlas_id,
         )

@@ -16,14 +16,17 @@ from typing import Callable
 import structlog
 
 from lensd.config import Config
-from lensd.daemon.localiser import LoadedMap, prepare_map
+from lensd.daemon.localiser import LoadedMap, prepare_map, prepare_segment
 from lensd.errors import LensdError, describe
+from lensd.io import atlas as atlasfile
 from lensd.io import mapfile
 
 log = structlog.get_logger("lensd.daemon")
 
 #: remote map loads that may wait at once; more are refused as busy
 MAX_PENDING_REMOTE = 4
+#: what the map directory offers: maps and atlases
+MAP_SUFFIXES = (".lensmap", atlasfile.SUFFIX)
 
 
 @dataclass
@@ -32,6 +35,7 @@ class MapCandidate:
     data: bytes | None = None
     path: Path | None = None
     reply: "queue.Queue | None" = None  # where map/load waits for the outcome
+    segment: int = 0  # an atlas: the segment to start on
 
 
 @dataclass
@@ -44,7 +48,8 @@ class Outcome:
 
 
 class MapWatcher:
-    """Polls the map directory for new or changed ``*.lensmap`` entries (no inotify needed).
+    """Polls the map directory for new or changed ``*.lensmap`` and ``*.lensatlas`` entries
+    (no inotify needed).
 
     An entry is offered once per (size, mtime); files are written by rename, so a file seen
     under its final name is complete. Hidden files (``.name.tmp``) are ignored. Entries
@@ -68,7 +73,7 @@ class MapWatcher:
         except OSError:
             return out
         for p in entries:
-            if p.suffix != ".lensmap" or p.name.startswith("."):
+            if p.suffix not in MAP_SUFFIXES or p.name.startswith("."):
                 continue
             try:
                 st = p.stat()
@@ -101,6 +106,7 @@ class MapLoader:
         self.inbox: queue.Queue[MapCandidate | tuple[str, Path]] = queue.Queue()
         self.ready: queue.Queue[Outcome] = queue.Queue(maxsize=2)
         self._remote = 0
+        self._segments: dict[tuple[str, int], LoadedMap | str | None] = {}  # atlas segments prepared ahead
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="lensd-map-loader", daemon=True)
@@ -141,6 +147,39 @@ class MapLoader:
         else:
             reply.put({"event": "written", "reason": None})
 
+    def offer_segment(self, atlas, k: int, origin: str) -> bool:
+        """Prepare segment ``k`` of ``atlas`` ahead of its seam (once; False if already asked)."""
+        key = (atlas.atlas_id, int(k))
+        with self._lock:
+            if key in self._segments:
+                return False
+            self._segments[key] = None  # asked, not ready
+        self.inbox.put(("segment", atlas, int(k), origin))
+        return True
+
+    def take_segment(self, atlas_id: str, k: int) -> LoadedMap | None:
+        """The prepared segment, if it is ready (it stays for a later swap back)."""
+        with self._lock:
+            got = self._segments.get((atlas_id, int(k)))
+        return got if isinstance(got, LoadedMap) else None
+
+    def forget_segments(self, keep: str | None) -> None:
+        """Drop prepared segments of atlases other than ``keep`` (a new map came)."""
+        with self._lock:
+            for key in [k for k in self._segments if k[0] != keep]:
+                del self._segments[key]
+
+    def _prepare_segment(self, atlas, k: int, origin: str) -> None:
+        cfg = self._config()
+        try:
+            lm: LoadedMap | str = prepare_segment(atlas, k, origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
+        except Exception as e:  # noqa: BLE001 - validated with the atlas: should not happen, say so
+            log.exception("atlas segment preparation failed", segment=k)
+            lm = f"{type(e).__name__}: {describe(e, 200)}"
+        with self._lock:
+            if (atlas.atlas_id, k) in self._segments:
+                self._segments[(atlas.atlas_id, k)] = lm
+
     def rescan(self, directory: Path) -> None:
         """SIGHUP: watch ``directory`` (perhaps new) and offer its newest map again."""
         self.inbox.put(("rescan", directory))
@@ -150,7 +189,11 @@ class MapLoader:
         cfg = self._config()
         try:
             data = cand.data if cand.data is not None else mapfile.read_bytes(cand.path, cfg.map.max_bytes)
-            loaded = prepare_map(data, cand.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
+            if atlasfile.is_atlas(data):  # every segment validated now; the first one goes on the chip
+                atlas = atlasfile.loads(data, max_bytes=cfg.map.max_bytes)
+                loaded = prepare_segment(atlas, cand.segment, cand.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
+            else:
+                loaded = prepare_map(data, cand.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
         except LensdError as e:
             return Outcome(cand, reason=describe(e))
         except Exception as e:  # noqa: BLE001 - a bug in validation must not kill the loader
@@ -168,6 +211,8 @@ class MapLoader:
                 item = None
             if isinstance(item, tuple) and item[0] == "install":  # a taught map (teacher.py)
                 self._install(*item[1:])
+            elif isinstance(item, tuple) and item[0] == "segment":  # the next atlas segment, ahead of its seam
+                self._prepare_segment(*item[1:])
             elif isinstance(item, tuple):  # ("rescan", directory)
                 self.watcher = MapWatcher(item[1])
                 for p in self.watcher.prime()[:1]:

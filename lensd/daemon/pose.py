@@ -2,7 +2,9 @@
 
 Fed every bin's :class:`~lensd.daemon.localiser.Estimate`, it publishes one ``lensd.pose/1`` on
 ``<prefix>/<robot>/pose`` per bin (the bus's latest-value queryable answers late joiners).
-A map swap starts a new track on the new map's route (``initialising``); SIGHUP hands it
+A map swap starts a new track on the new map's route (``initialising``), but not a swap to
+another segment of the same atlas: the track is on the atlas's route, one along-route frame
+for all its segments, and goes on across the seam; SIGHUP hands it
 the new noise settings. Without filterpy (the ``track`` extra) it publishes nothing, logs
 one line at start and reports why in the status message's ``track`` field.
 """
@@ -17,6 +19,7 @@ from lensd.core import track
 from lensd.config import Config
 from lensd.daemon.service import Output
 from lensd.errors import MissingPackageError, describe
+from lensd.io import atlas as atlasfile
 
 log = structlog.get_logger("lensd.pose")
 
@@ -42,6 +45,7 @@ class PoseOutput(Output):
         self.pub = None
         self.tracker: track.Tracker | None = None
         self.map_id: str | None = None
+        self.atlas_id: str | None = None  # an atlas's track spans all its segments
         self.last: track.Pose | None = None
 
     def on_bus(self, bus) -> None:
@@ -49,10 +53,16 @@ class PoseOutput(Output):
             self.pub = bus.publisher(protocol.KEY_POSE, protocol.SCHEMA_POSE)
 
     def on_map(self, loaded) -> None:
+        atlas = getattr(loaded, "atlas", None)
         self.map_id = loaded.map_id
+        if atlas is not None and self.atlas_id == atlas.atlas_id and self.tracker is not None:
+            return  # another segment of the same atlas: one along-route frame, the track goes on
+        self.atlas_id = None if atlas is None else atlas.atlas_id
         self.last = None
         if self.factory is not None:
-            self.tracker = track.Tracker(track.Route.from_map(loaded.map), self.settings, kalman_factory=self.factory)
+            route = (track.Route.from_places([p.position for p in atlasfile.route_places(atlas)])
+                     if atlas is not None else track.Route.from_map(loaded.map))
+            self.tracker = track.Tracker(route, self.settings, kalman_factory=self.factory)
 
     def on_estimate(self, est, loaded) -> None:
         if self.tracker is None or self.pub is None:
@@ -62,13 +72,15 @@ class PoseOutput(Output):
         t = est.bin_end_us / 1e6
         if self.last is not None and t <= self.last.t:  # the device clock started again (a reopened device)
             self.tracker.reset()
+        first = getattr(est, "first", 0)  # an atlas segment's places in the atlas-wide frame
         if est.place is None:
             pose = self.tracker.update(t, None, spikes=est.spikes)
         else:
-            pose = self.tracker.update(t, est.place, score=est.score, margin=est.margin, spikes=est.spikes,
-                                       bins=est.bins_seen, top_k=est.top_k)
+            pose = self.tracker.update(t, est.place + first, score=est.score, margin=est.margin, spikes=est.spikes,
+                                       bins=est.bins_seen, top_k=[(i + first, sc) for i, sc in est.top_k])
         self.last = pose
-        self.pub.put(protocol.pose_body(**pose.body(), map_id=self.map_id, bin=est.bin))
+        extra = {} if getattr(est, "segment", None) is None else {"segment": est.segment}
+        self.pub.put(protocol.pose_body(**pose.body(), map_id=self.map_id, bin=est.bin, **extra))
 
     def on_config(self, cfg: Config) -> None:
         settings = track.TrackSettings.from_config(cfg.track)

@@ -93,6 +93,8 @@ class Daemon:
         self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
         self.bin_index = 0
         self._rollback: LoadedMap | None = None  # the map before the last swap, until a bin succeeds
+        self._pilot = None  # (atlas_id, SeamPilot) of the atlas in use
+        self._pending_segment: LoadedMap | None = None  # the segment to swap in before the next bin
         self._status_dirty = True
         self._t_status = 0.0
         self._inputs_mark = 0  # device input events counted up to the last closed bin
@@ -363,6 +365,70 @@ class Daemon:
         self._rollback = None  # the map works: no way back needed
         self._safe_put(self.pub_place, est.body(closed_mono=closed, latency_ms=(time.monotonic() - closed) * 1000.0))
         self._each_output("on_estimate", est, lm)
+        if lm is not None and lm.atlas is not None:
+            self._atlas_step(est, lm)
+
+    # -- atlases: the segment the robot is on stays on the chip ---------------------------
+
+    def along_route(self, est) -> float | None:
+        """The atlas-wide along-route position, in places: the pose track's while it tracks,
+        else this bin's own estimate (None when there is neither)."""
+        for o in self.outputs:
+            pose = getattr(o, "last", None)
+            if o.name == "track" and pose is not None and getattr(pose, "status", None) == "tracking":
+                place = getattr(pose, "place", None)
+                if place is not None:
+                    return float(place)
+        return None if est.atlas_place is None else float(est.atlas_place)
+
+    def _atlas_step(self, est, lm: LoadedMap) -> None:
+        """Prepare the neighbour segment the robot approaches; swap once past the seam."""
+        from lensd.core.atlas import SeamPilot
+
+        atlas = lm.atlas
+        if self._pilot is None or self._pilot[0] != atlas.atlas_id:
+            self._pilot = (atlas.atlas_id, SeamPilot(atlas))
+            self.loader.forget_segments(atlas.atlas_id)
+        pilot = self._pilot[1]
+        pos = self.along_route(est)
+        if pos is None:
+            return
+        nb = pilot.ahead(lm.segment, pos)
+        if nb is not None:
+            self.loader.offer_segment(atlas, nb, lm.origin)
+        target = pilot.target(lm.segment, pos)
+        if target == lm.segment:
+            return
+        ready = self.loader.take_segment(atlas.atlas_id, target)
+        if ready is None:  # not prepared yet: ask, and try again next bin (still inside the overlap)
+            self.loader.offer_segment(atlas, target, lm.origin)
+            self.counters["segment_waits"] = self.counters.get("segment_waits", 0) + 1
+            return
+        self._pending_segment = ready
+
+    def _swap_segment(self, new: LoadedMap) -> bool:
+        """Put another segment of the atlas in use between two bins; the track goes on."""
+        old = self.loaded
+        t0 = time.perf_counter()
+        try:
+            self.device.load_map(new.map)
+        except DeviceError as e:
+            self._error(f"atlas segment {new.segment}: the device refused it: {describe(e, 200)}")
+            try:
+                self.device.load_map(old.map)
+            except DeviceError:
+                pass
+            return False
+        self.localiser.swap(new)
+        ms = (time.perf_counter() - t0) * 1000
+        self.counters["segment_swaps"] = self.counters.get("segment_swaps", 0) + 1
+        log.info("atlas segment swapped", atlas_id=new.atlas.atlas_id, segment=new.segment,
+                 previous=None if old is None else old.segment, swap_ms=round(ms, 2))
+        self._publish_map_event("segment", new.origin, new.map_id, None, ms, new.summary,
+                                previous_segment=None if old is None else old.segment)
+        self._status_dirty = True
+        self._each_output("on_map", new)
+        return True
 
     def _bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
         """Close one bin; a failure is counted, and right after a swap it rolls the map back."""
@@ -480,6 +546,9 @@ class Daemon:
                 bin_start = end
                 if stopping_at is not None:
                     return
+                seg, self._pending_segment = self._pending_segment, None
+                if seg is not None and self._swap_segment(seg):  # between two bins, as a map swap
+                    buf = []
                 try:
                     out = self.loader.ready.get_nowait()  # swap between two bins
                 except queue.Empty:

@@ -90,6 +90,16 @@ class Atlas:
                 "segments": [[s.first, s.places, s.map_id] for s in self.segments]}
 
 
+def route_places(atlas: Atlas) -> list:
+    """The atlas's places in the atlas-wide frame: place i from the first segment that has it."""
+    out: list = []
+    for s in atlas.segments:
+        for j, p in enumerate(s.map.places):
+            if s.first + j >= len(out):
+                out.append(p)
+    return out
+
+
 def is_atlas(data: bytes) -> bool:
     return bytes(data[: len(MAGIC)]) == MAGIC
 

@@ -77,6 +77,41 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
     return m
 
 
+def train_route_atlas(pair: synth.RoutePair, *, segment_places: int, overlap: int | None = None,
+                      sequence_length: int = DEMO_SEQUENCE_LENGTH, model: str = models.DEFAULT_KIND):
+    """The route's reference traverse as an atlas of segment maps (:mod:`lensd.core.atlas`),
+    each trained and calibrated on its own stretch of the drive, as :func:`train_route_map`."""
+    from lensd.core import atlas as core_atlas
+    from lensd.core.chip import max_features
+
+    pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
+    front = FrontEnd.from_preprocessing(pre)
+    frames = synth.input_frames(pair.reference, pair.config, front)
+    counts = frames.reshape(len(frames), -1).astype(np.float64)
+    places = [Place(i, name=f"demo-{i:04d}", position=(float(x), float(y)))
+              for i, (x, y) in enumerate(pair.reference.place_positions[: len(counts)])]
+    t, idx = front(pair.reference.events)
+    t0 = (int(pair.reference.events["t"][0]) // 1_000_000) * 1_000_000 if len(t) else 0
+    t = t - t0
+    bin_us = pre.bin_us
+    firsts = iter(a for a, _ in core_atlas.plan_segments(
+        len(counts), segment_places, overlap or core_atlas.default_overlap(sequence_length)))
+
+    def make(c, ps):
+        a = next(firsts)
+        cfg = TrainConfig(features=max_features(c.shape[1], len(c), pre))
+        m = pipeline.make_map(c, cfg, preprocessing=pre, places=ps, model=model, sequence_length=sequence_length,
+                              source=f"demo route seed {pair.config.seed}, atlas segment from place {a}")
+        m.training["frame_scale"] = float(synth.FRAME_SCALE)
+        lo, hi = np.searchsorted(t, [a * bin_us, (a + len(c)) * bin_us])
+        pipeline.calibrate_events(m, t[lo:hi] - a * bin_us, idx[lo:hi], len(c))
+        return m
+
+    return core_atlas.build_atlas(counts, make, segment_places=segment_places,
+                                  overlap=overlap or core_atlas.default_overlap(sequence_length), places=places,
+                                  source=f"demo route seed {pair.config.seed}")
+
+
 def demo_assets(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None,
                 progress: Progress | None = None) -> tuple[Path, Path]:
     """(map path, query events path) of the demo route, generated on first use

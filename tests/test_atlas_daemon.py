@@ -1,0 +1,123 @@
+"""The daemon on an atlas: the segment the robot is on stays on the chip, the next one is
+prepared ahead and swapped in inside the overlap, with gap-free seq and bins and the pose
+track kept (not reset) across the seam; an atlas refused at load names the segment."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from lensd.bus import protocol
+from lensd.bus.session import Bus
+from lensd.config import ZenohConfig, load_config
+from lensd.daemon.service import Daemon
+from lensd.devices.sim import SimDevice, source_from_events
+from lensd.io import atlas as atlasfile
+from lensd.io import synth
+from lensd.io.demo import train_route_atlas
+from test_daemon import Collector, free_port
+
+
+@pytest.fixture(scope="module")
+def atlas_route(tmp_path_factory):
+    d = tmp_path_factory.mktemp("atlas")
+    pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=30.0))
+    at = train_route_atlas(pair, segment_places=16, sequence_length=3)
+    atlasfile.save(at, d / "route.lensatlas")
+    return d, at, pair
+
+
+def run_daemon(path, pair, tmp_path, *, robot, bins, track=True):
+    port = free_port()
+    bus = Bus.open(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), scouting=False))
+    c = Collector(bus, f"lensd/{robot}/**")
+    maps = tmp_path / "maps"
+    maps.mkdir(exist_ok=True)
+    cfg = load_config(None, {"robot_id": robot, "zenoh.listen": [f"tcp/127.0.0.1:{free_port()}"],
+                             "zenoh.connect": [f"tcp/127.0.0.1:{port}"], "map.file": str(path),
+                             "map.dir": str(maps), "map.poll_s": 0.1, "zenoh.status_period_s": 0.5,
+                             "track.enabled": track})
+    ev = pair.query.events
+    dmn = Daemon(cfg, device_factory=lambda cfg: SimDevice(source_from_events(ev, loop=False, description="q"),
+                                                           speed=20.0))
+    th = threading.Thread(target=dmn.run, daemon=True)
+    th.start()
+    try:
+        c.wait(lambda g: sum(k.endswith("/place") for k, _ in g) >= bins, timeout=30)
+    finally:
+        dmn.stop_requested.set()
+        th.join(timeout=10)
+        bus.close()
+    return dmn, c.got
+
+
+def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atlas_route, tmp_path):
+    d, at, pair = atlas_route
+    assert len(at.segments) >= 3
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl1", bins=26)
+    places = [m for k, m in got if k.endswith("/place")]
+    poses = [m for k, m in got if k.endswith("/pose")]
+    events = [m for k, m in got if k.endswith("/map/event")]
+    assert [m["seq"] for m in places] == list(range(places[0]["seq"], places[0]["seq"] + len(places)))
+    assert [m["bin"] for m in places] == list(range(places[0]["bin"], places[0]["bin"] + len(places)))
+    segs = [m["segment"] for m in places]
+    assert all(m["atlas_id"] == at.atlas_id for m in places)
+    swaps = [m for m in events if m["event"] == "segment"]
+    assert len(swaps) >= 1 and dmn.counters.get("segment_swaps", 0) == len(swaps)
+    assert max(segs) >= 1 and segs == sorted(segs)  # forward drive: segments in order
+    for j in range(1, len(places)):
+        if segs[j] != segs[j - 1]:  # the first bin on the new segment: the robot inside the overlap
+            a, b = at.segments[segs[j - 1]], at.segments[segs[j]]
+            prev = [m["atlas_place"] for m in places[max(0, j - 4):j] if m["atlas_place"] is not None]
+            assert prev and all(b.first - 3 <= p <= a.stop + 3 for p in prev[-1:])
+    ok = [m for m in places if m["status"] == "ok"]
+    assert all(m["atlas_place"] == m["place"] + at.segments[m["segment"]].first for m in ok)
+    # the pose track was not reset at a seam: no "initialising" after it first tracked
+    status = [p["status"] for p in poses]
+    first_tracking = status.index("tracking")
+    assert "initialising" not in status[first_tracking:]
+    seam_bins = {m["bin"] for m, prev in zip(places[1:], places) if m["segment"] != prev["segment"]}
+    around = [p for p in poses if any(abs(p["bin"] - b) <= 2 for b in seam_bins)]
+    assert around and all(p["status"] == "tracking" for p in around)
+    pl = [p["place"] for p in around if p["place"] is not None]
+    assert np.all(np.abs(np.diff(pl)) < 4)  # the pose stays continuous across the seam
+    st = dmn.status_body(rates={"bins_per_s": 0.0, "input_events_per_s": 0.0, "output_spikes_per_s": 0.0})
+    assert st["map"]["atlas_id"] == at.atlas_id and "segment" in st["map"]
+    protocol.validate(protocol.stamp(st, protocol.SCHEMA_STATUS, "r1", 0))
+
+
+def test_a_robot_turning_back_across_a_seam_gets_the_earlier_segment_back(atlas_route):
+    from lensd.core.atlas import SeamPilot
+
+    _, at, _ = atlas_route
+    pilot = SeamPilot(at)
+    seam = pilot.seams[0]
+    path = list(np.arange(seam - 8, seam + 6, 1.0)) + list(np.arange(seam + 6, seam - 10, -1.0))
+    k, seen = 0, []
+    for p in path:
+        k = pilot.target(k, p)
+        seen.append((p, k))
+    assert {k for _, k in seen} == {0, 1}
+    for p, k in seen:  # on the segment in use the position is always covered, a window inside
+        s = at.segments[k]
+        assert s.first + 3 <= p <= s.stop - 3
+
+
+def test_an_atlas_refused_at_load_names_the_segment_and_why(atlas_route, tmp_path):
+    from lensd.daemon.maps import MapCandidate, MapLoader, MapWatcher
+
+    d, at, _ = atlas_route
+    data = bytearray((d / "route.lensatlas").read_bytes())
+    hlen = atlasfile._PREAMBLE.unpack_from(data)[3]
+    off = atlasfile._PREAMBLE.size + hlen + len(at.segments[0].data) + len(at.segments[1].data) + 64
+    data[off] ^= 0x55
+    import hashlib
+    body = bytes(data[:-32])
+    bad = body + hashlib.sha256(body).digest()
+    cfg = load_config(None, {"map.dir": str(tmp_path)})
+    out = MapLoader(lambda: cfg, MapWatcher(tmp_path)).prepare(MapCandidate("remote", data=bad))
+    assert out.loaded is None and out.reason.startswith("segment 2 (atlas places ")
+    good = MapLoader(lambda: cfg, MapWatcher(tmp_path)).prepare(MapCandidate("x", data=bytes((d / "route.lensatlas").read_bytes())))
+    assert good.loaded is not None and good.loaded.segment == 0 and good.loaded.summary["segments"] == len(at.segments)
