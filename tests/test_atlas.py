@@ -116,3 +116,14 @@ def test_cli_train_segment_places_writes_an_atlas_check_and_info_show_it(tmp_pat
     import re
     most = [int(re.search(r"(\d+) places", line).group(1)) for line in text.splitlines()[1:]]
     assert len(most) == 2 and min(most) >= 2048  # template and stdp, 49 inputs
+
+
+def test_watch_and_status_show_the_segment():
+    from lensd.cli.watch import place_text, render_status
+
+    assert place_text({"status": "ok", "place": 5, "name": "n", "segment": 1, "atlas_place": 21}) == "21 s1 n"
+    assert place_text({"status": "ok", "place": 5, "name": None}) == "5"
+    st = {"state": "running", "device": {}, "map": {"map_id": "m", "places": 16, "shape": [100, 100, 16], "source": "x",
+                                                    "atlas_id": "a1", "segment": 1, "segments": 3, "segment_first": 8,
+                                                    "atlas_places": 30}}
+    assert any(line.startswith("atlas      a1: segment 1 of 3") for line in render_status(st))

@@ -165,6 +165,8 @@ def place_text(place: Mapping[str, Any] | None) -> str:
     idx = place.get("place")
     name = place.get("name")
     text = "-" if idx is None else str(idx)
+    if place.get("segment") is not None:  # an atlas: the atlas-wide place and the segment
+        text = f"{place.get('atlas_place', text)} s{place['segment']}"
     return f"{text} {name}" if name else text
 
 
@@ -334,6 +336,9 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     if isinstance(m, Mapping):
         shape = "x".join(str(s) for s in m.get("shape", []))
         lines.append(f"map        {m.get('map_id', '?')}: {m.get('places', '?')} places, {shape}, from {m.get('source', '?')}")
+        if m.get("atlas_id"):
+            lines.append(f"atlas      {m['atlas_id']}: segment {m.get('segment', '?')} of {m.get('segments', '?')} "
+                         f"(atlas places {m.get('segment_first', '?')}.., {m.get('atlas_places', '?')} in all)")
     else:
         lines.append("map        none")
     r = msg.get("rates") or {}
