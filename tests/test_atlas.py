@@ -127,3 +127,22 @@ def test_watch_and_status_show_the_segment():
                                                     "atlas_id": "a1", "segment": 1, "segments": 3, "segment_first": 8,
                                                     "atlas_places": 30}}
     assert any(line.startswith("atlas      a1: segment 1 of 3") for line in render_status(st))
+
+
+def test_relocalisation_finds_the_right_segment_and_stops_when_its_budget_is_spent(small_atlas):
+    rng = np.random.default_rng(5)
+    c = counts()  # the traverse the atlas was made from
+    seg = small_atlas.segments[2]
+    lo = max(small_atlas.segments[1].stop, seg.first)  # places only segment 2 has
+    query = c[lo:lo + 6] + rng.poisson(1.0, (6, c.shape[1]))
+    singles, acts = [], []
+    for s in small_atlas.segments:
+        resp = pipeline.responses(s.map, query, "chip")
+        singles.append(pipeline.scores(s.map, resp, "chip"))
+        acts.append(resp.sum(axis=1))
+    maps = [s.map for s in small_atlas.segments]
+    got = core_atlas.relocalise(singles, acts, maps, 4)
+    assert got.done and got.segment == 2 and abs(seg.first + got.place - (lo + 5)) <= 2
+    ticks = iter(range(100))
+    cut = core_atlas.relocalise(singles, acts, maps, 4, budget_s=2.5, clock=lambda: float(next(ticks)))
+    assert not cut.done and cut.tried == 2 and cut.of == len(maps)

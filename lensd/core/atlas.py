@@ -10,7 +10,8 @@ back and forth), and which neighbour to prepare ahead.
 """
 from __future__ import annotations
 
-from dataclasses import replace
+import time
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -95,3 +96,50 @@ class SeamPilot:
             options.append((abs(position - self.seams[current - 1]), current - 1))
         near = [o for o in options if o[0] <= self.prepare_within]
         return min(near)[1] if near else None
+
+
+@dataclass
+class Relocalisation:
+    """The best segment for the last bins, or None: ``segment``, its ``place`` (segment
+    index) and sequence ``score``; ``tried`` segments of ``of``; ``done`` all were tried
+    (False: the CPU budget ran out first)."""
+
+    segment: int | None
+    place: int | None
+    score: float
+    tried: int
+    of: int
+    done: bool
+    cpu_s: float = 0.0
+
+
+def relocalise(singles, activities, maps, length: int, *, budget_s: float | None = None,
+               clock: Callable[[], float] = time.process_time, kind: str = "auto") -> Relocalisation:
+    """Which segment the last bins come from: each segment's own matcher (fresh) fed those
+    bins' single-bin scores, the segment whose last sequence score is highest wins.
+
+    ``singles[k]`` / ``activities[k]``: segment k's single-bin scores (B, places) and
+    place-layer totals (B,) for the last B bins, or a callable returning both (computed
+    lazily, e.g. the software Speck on the kept events: that is where the CPU goes).
+    Stops when ``budget_s`` CPU seconds (``clock``) are spent, with the best so far.
+    """
+    from lensd.core.matching import matcher_for_map
+
+    t0 = clock()
+    best = Relocalisation(None, None, -np.inf, 0, len(maps), False)
+    tried = 0
+    for k, m in enumerate(maps):
+        if budget_s is not None and clock() - t0 >= budget_s:
+            break
+        s, a = (singles[k](), None) if callable(singles[k]) else (singles[k], activities[k])
+        if isinstance(s, tuple):
+            s, a = s
+        matcher = matcher_for_map(m, kind=kind, length=length)
+        r = None
+        for row, act in zip(np.asarray(s), np.asarray(a)):
+            r = matcher.push(row, activity=float(act))
+        tried += 1
+        if r is not None and r.score > best.score:
+            best = Relocalisation(k, int(r.place), float(r.score), 0, len(maps), False)
+    best.tried, best.done, best.cpu_s = tried, tried == len(maps), clock() - t0
+    return best
