@@ -199,6 +199,7 @@ def test_chip_check_on_the_standin_agrees_and_finds_a_fault():
         else:
             assert rep["spikes_chip"] < rep["spikes_software"] and rep["count_agreement"] < 1.0
         assert "standin" in chip_check.describe(rep)
+        assert len(rep["reconfigure_ms"]) == 3 and "reconfiguration" in chip_check.describe(rep)
 
 
 def test_chip_check_without_a_devkit_exits_69(tmp_path):

@@ -124,7 +124,15 @@ def run(cfg: "Config", m: "PlaceMap", ev: np.ndarray, *, seconds: float | None =
     except UnavailableError as e:  # no devkit, or no (real) samna
         raise DeviceError(f"chip-check needs a Speck2f devkit and samna: {e}") from None
     try:
+        t0 = time.perf_counter()
         dev.load_map(m)
+        # what an atlas's segment swap costs on this board: the configuration written again
+        # (its bins fall inside a segment overlap; unknown until measured on a devkit)
+        reconfigure_ms = [(time.perf_counter() - t0) * 1000.0]
+        for _ in range(2):
+            t0 = time.perf_counter()
+            dev.load_map(m)
+            reconfigure_ms.append((time.perf_counter() - t0) * 1000.0)
         chip = chip_counts(dev, m, ev, n_bins, sleep=sleep)
         warnings = list(getattr(dev, "warnings", []))
         late = dev.stats().get("late_spikes", 0)
@@ -136,7 +144,8 @@ def run(cfg: "Config", m: "PlaceMap", ev: np.ndarray, *, seconds: float | None =
     rep = compare(chip, soft)
     if late:
         warnings.append(f"{late} spikes arrived after their bin had closed (raise device.speck.latency_ms)")
-    rep.update(map_id=m.map_id, device=info, events=int(len(ev)), bin_us=int(bin_us), warnings=warnings + notes)
+    rep.update(map_id=m.map_id, device=info, events=int(len(ev)), bin_us=int(bin_us), warnings=warnings + notes,
+               reconfigure_ms=[round(x, 2) for x in reconfigure_ms])
     return rep
 
 
@@ -149,6 +158,9 @@ def describe(rep: dict[str, Any]) -> str:
         f"mean |chip - software| {rep['mean_abs_diff_per_bin']:.1f} spikes per bin "
         f"({rep['relative_diff']:.1%} of the software's {rep['spikes_software']}); chip {rep['spikes_chip']} spikes",
     ]
+    if rep.get("reconfigure_ms"):
+        lines.append("reconfiguration (a map or atlas segment written to the chip): "
+                     + ", ".join(f"{x:.1f}" for x in rep["reconfigure_ms"]) + " ms")
     if rep.get("mean_correlation") is not None:
         lines.append(f"mean per-bin correlation of place counts {rep['mean_correlation']:.3f}")
     lines += [f"warning: {w}" for w in rep.get("warnings", [])]
