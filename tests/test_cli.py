@@ -94,23 +94,25 @@ def test_map_check_exit_0_for_a_fitting_map(trained, capsys):
 
 
 def test_map_check_exit_1_for_a_map_that_does_not_fit(tmp_path, capsys):
+    # 65 features x 2000 places: more than even a place layer split over every free core holds
     from lensd.core.chip import quantize
     from lensd.core.network import LensNetwork
 
     rng = np.random.default_rng(0)
     net = LensNetwork(
         w_feat=rng.normal(size=(65, 49)).astype(np.float32),
-        w_out=rng.normal(size=(641, 65)).astype(np.float32),
+        w_out=rng.normal(size=(2000, 65)).astype(np.float32),
         thr_feat=np.ones(65, np.float32),
-        thr_out=np.ones(641, np.float32),
+        thr_out=np.ones(2000, np.float32),
     )
     m = mapfile.PlaceMap(network=net, chip=quantize(net), preprocessing=mapfile.Preprocessing(
         sensor_size=(7, 7), roi_origin=(0, 0), roi_cut=(6, 6), stride=1, pixel=(0, 0)),
-        places=[mapfile.Place(i) for i in range(641)])
+        places=[mapfile.Place(i) for i in range(2000)])
     mapfile.save(m, tmp_path / "big.lensmap")
     assert main(["map", "check", str(tmp_path / "big.lensmap")]) == 1
     out = capsys.readouterr().out
     assert "does NOT fit" in out and "output" in out
+    assert "holds at most 1664 places" in out  # split over every core it can take, still too few
 
 
 @pytest.mark.parametrize("matcher", ["online", "offline"])

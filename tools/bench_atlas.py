@@ -152,6 +152,7 @@ def main(argv=None) -> int:
     p.add_argument("--segment-places", type=int, default=200)
     p.add_argument("--starts", type=int, default=20)
     p.add_argument("--reloc-bins", type=int, default=None, help="bins of history relocalisation scores (default L)")
+    p.add_argument("--lengths", default=",".join(map(str, LENGTHS)), help="sequence lengths, e.g. 1,10,30")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if not (a.data / "brisbane-event-vpr").is_dir():
@@ -164,7 +165,7 @@ def main(argv=None) -> int:
     data = load_brisbane(a.data)
     gt = tolerance_truth(data.gt, TOL, "strict")
     result: dict = {"segment_places": a.segment_places, "lengths": {}}
-    for L in LENGTHS:
+    for L in (int(x) for x in a.lengths.split(",")):
         t0 = time.perf_counter()
         single_map = pipeline.make_map(data.reference, model="template", sequence_length=L)
         single = Atlas([Segment(0, single_map, b"")], 0)
@@ -188,15 +189,15 @@ def main(argv=None) -> int:
             "single_near_seams": recall(e_single, gt, near)[0], "near_seam_bins": len(near),
             "seconds": round(time.perf_counter() - t0, 1),
         }
-        if L == 10:
-            res["relocalisation"] = relocalise_runs(at, per_seg, data.query, L, a.starts, 0, gt,
-                                                    a.reloc_bins or L)
         result["lengths"][L] = res
         print(f"L={L:2d}: {res['segments']} segments (overlap {res['overlap']}), {sw} swaps; Recall@1 single map "
               f"{res['single_map']:.3f} (no track {res['single_map_no_track']:.3f}), atlas {res['atlas_warm']:.3f} "
               f"(cold swaps {res['atlas_cold']:.3f}); near seams {res['atlas_warm_near_seams']:.3f} "
               f"({len(near)} bins; single map there {res['single_near_seams']:.3f}), away {res['atlas_warm_away']:.3f}; "
               f"bins without a map 0", flush=True)
+        if L == 10:
+            res["relocalisation"] = relocalise_runs(at, per_seg, data.query, L, a.starts, 0, gt,
+                                                    a.reloc_bins or L)
         if "relocalisation" in res:
             r = res["relocalisation"]
             print(f"      relocalisation, {r['starts']} random starts: relocalised {r['relocalised']:.2f}, first estimate "
