@@ -298,6 +298,17 @@ class MapConfig:
 
 
 @dataclass(frozen=True)
+class AtlasConfig:
+    """Atlases (routes as segment maps); see config/lensd.toml for what each key means."""
+
+    history_bins: int = field(default=0, metadata=_c(_int_range(0, 600)))
+    warm_swaps: bool = field(default=True, metadata=_c())
+    relocalise: bool = field(default=True, metadata=_c())
+    relocalise_after_s: float = field(default=10.0, metadata=_c(_positive))
+    cpu_budget_s: float = field(default=5.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
 class MatcherConfig:
     sequence_length: int = field(default=0, metadata=_c(_int_range(0)))
     min_spikes: int = field(default=1, metadata=_c(_int_range(0)))
@@ -467,6 +478,7 @@ class Config:
     map: MapConfig = field(default_factory=MapConfig)
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
+    atlas: AtlasConfig = field(default_factory=AtlasConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     log: LogConfig = field(default_factory=LogConfig)
     power: PowerConfig = field(default_factory=PowerConfig)

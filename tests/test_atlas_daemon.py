@@ -29,7 +29,7 @@ def atlas_route(tmp_path_factory):
     return d, at, pair
 
 
-def run_daemon(path, pair, tmp_path, *, robot, bins, track=True):
+def run_daemon(path, pair, tmp_path, *, robot, bins, track=True, events=None, extra=None):
     port = free_port()
     bus = Bus.open(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), scouting=False))
     c = Collector(bus, f"lensd/{robot}/**")
@@ -38,8 +38,8 @@ def run_daemon(path, pair, tmp_path, *, robot, bins, track=True):
     cfg = load_config(None, {"robot_id": robot, "zenoh.listen": [f"tcp/127.0.0.1:{free_port()}"],
                              "zenoh.connect": [f"tcp/127.0.0.1:{port}"], "map.file": str(path),
                              "map.dir": str(maps), "map.poll_s": 0.1, "zenoh.status_period_s": 0.5,
-                             "track.enabled": track})
-    ev = pair.query.events
+                             "track.enabled": track, **(extra or {})})
+    ev = pair.query.events if events is None else events
     dmn = Daemon(cfg, device_factory=lambda cfg: SimDevice(source_from_events(ev, loop=False, description="q"),
                                                            speed=20.0))
     th = threading.Thread(target=dmn.run, daemon=True)
@@ -72,6 +72,10 @@ def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atl
             a, b = at.segments[segs[j - 1]], at.segments[segs[j]]
             prev = [m["atlas_place"] for m in places[max(0, j - 4):j] if m["atlas_place"] is not None]
             assert prev and all(b.first - 3 <= p <= a.stop + 3 for p in prev[-1:])
+    first_on_new = [places[j] for j in range(1, len(places)) if segs[j] != segs[j - 1]]
+    # warmed on the host with the kept bins: the new segment answers from its first bin
+    assert all(m["bins_seen"] >= m["sequence_length"] and not m["warmup"] for m in first_on_new)
+    assert dmn.counters.get("handover_cpu_ms", 0) >= 0
     ok = [m for m in places if m["status"] == "ok"]
     assert all(m["atlas_place"] == m["place"] + at.segments[m["segment"]].first for m in ok)
     # the pose track was not reset at a seam: no "initialising" after it first tracked
@@ -121,3 +125,23 @@ def test_an_atlas_refused_at_load_names_the_segment_and_why(atlas_route, tmp_pat
     assert out.loaded is None and out.reason.startswith("segment 2 (atlas places ")
     good = MapLoader(lambda: cfg, MapWatcher(tmp_path)).prepare(MapCandidate("x", data=bytes((d / "route.lensatlas").read_bytes())))
     assert good.loaded is not None and good.loaded.segment == 0 and good.loaded.summary["segments"] == len(at.segments)
+
+
+def test_a_robot_woken_up_mid_route_is_relocalised_onto_its_segment(atlas_route, tmp_path):
+    d, at, pair = atlas_route
+    ev = pair.query.events
+    t0 = 19_000_000  # wake up 19 s into the drive: past segment 0 (places 0..15)
+    ev = ev[ev["t"] >= t0].copy()
+    ev["t"] -= t0
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl2", bins=9, events=ev)
+    places = [m for k, m in got if k.endswith("/place")]
+    events = [m for k, m in got if k.endswith("/map/event")]
+    reloc = [m for m in events if m["event"] == "relocalised"]
+    assert reloc and reloc[0]["relocalisation"]["state"] == "found"
+    assert reloc[0]["relocalisation"]["tried"] == len(at.segments)  # within the default budget: all searched
+    assert any(m["event"] == "segment" and m["map"]["segment"] >= 1 for m in events)
+    later = [m for m in places if m.get("segment", 0) >= 1 and m["status"] == "ok"]
+    assert later and all(m["atlas_place"] >= at.segments[1].first for m in later)
+    assert [m["bin"] for m in places] == list(range(places[0]["bin"], places[0]["bin"] + len(places)))
+    st = dmn.status_body(rates={"bins_per_s": 0.0, "input_events_per_s": 0.0, "output_spikes_per_s": 0.0})
+    assert st["relocalisation"]["searches"] >= 1 and st["relocalisation"]["cpu_s"] > 0

@@ -62,7 +62,8 @@ POSE_UNITS = ("m", "places")
 #: what became of the bin's place estimate in the pose track (``measurement.reason``)
 POSE_REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised")
 DAEMON_STATE = ("starting", "running", "reloading", "stopping")
-MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed", "segment")
+MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed", "segment",
+             "relocalised")
 TEACH_STATE = ("idle", "recording", "building", "done", "failed")
 SPECK_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
 
@@ -368,6 +369,7 @@ BODIES: dict[str, Fields] = {
         "map": (_opt(_map(MAP_SUMMARY)), O),
         "teach": (_map(TEACH_FIELDS), O),
         "previous_segment": (_opt(_uint), O),
+        "relocalisation": (_map({"state": (_str, R), "searches": (_uint, R)}), O),
     },
     SCHEMA_TEACH: dict(TEACH_FIELDS),
     SCHEMA_MAPINFO: dict(MAP_SUMMARY),

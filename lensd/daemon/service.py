@@ -95,6 +95,15 @@ class Daemon:
         self._rollback: LoadedMap | None = None  # the map before the last swap, until a bin succeeds
         self._pilot = None  # (atlas_id, SeamPilot) of the atlas in use
         self._pending_segment: LoadedMap | None = None  # the segment to swap in before the next bin
+        self._pending_warm = None  # (scores, activity) to fill the pending segment's matcher with
+        from lensd.daemon.atlas import Relocaliser
+
+        self._taps: dict[str, Callable] = {}  # the device's event tap, shared: the teacher, the history
+        self.history = None  # lensd.daemon.atlas.EventHistory while an atlas is in use
+        self.relocaliser = Relocaliser(on_progress=lambda st: setattr(self, "_status_dirty", True))
+        self._reloc_wanted: str | None = None  # why a relocalisation is due ("start", "lost")
+        self._lost_handled = False
+        self._bin_end_us = 0
         self._status_dirty = True
         self._t_status = 0.0
         self._inputs_mark = 0  # device input events counted up to the last closed bin
@@ -173,6 +182,7 @@ class Daemon:
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
             bus=self.bus.stats.as_dict() if self.bus is not None else {},
+            **({"relocalisation": self.relocaliser.status()} if lm is not None and lm.atlas is not None else {}),
             **self._output_status(),
         )
 
@@ -308,7 +318,56 @@ class Daemon:
             cand.reply.put(body)
         self._status_dirty = True
         self._each_output("on_map", lm)
+        self._atlas_loaded(lm)
         return True
+
+    # -- the device's event tap, shared --------------------------------------------------------
+
+    def set_event_tap(self, name: str, tap: Callable | None) -> None:
+        """Hand the device's sensor events to ``tap`` under ``name`` (None: stop), beside the
+        others (the teacher records, the atlas history keeps the last bins)."""
+        taps = dict(self._taps)
+        if tap is None:
+            taps.pop(name, None)
+        else:
+            taps[name] = tap
+        if taps:
+            fns = list(taps.values())
+
+            def fan_out(ev, fns=fns):
+                for f in fns:
+                    f(ev)
+
+            self.device.set_event_tap(fns[0] if len(fns) == 1 else fan_out)
+        elif self._taps:
+            self.device.set_event_tap(None)
+        self._taps = taps
+
+    def _atlas_loaded(self, lm: LoadedMap) -> None:
+        """A map or an atlas came: keep the last bins of events for an atlas, relocalise it."""
+        if lm.atlas is None:
+            if self.history is not None:
+                self.history = None
+                try:
+                    self.set_event_tap("history", None)
+                except DeviceError:
+                    pass
+            return
+        from lensd.daemon.atlas import EventHistory
+
+        a = self.cfg.atlas
+        n = a.history_bins or max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
+        if self.history is None or self.history.bins != n + 1:
+            self.history = EventHistory(n + 1, int(round(self.cfg.matcher.bin_s * 1e6)))
+            try:
+                self.set_event_tap("history", self.history)
+            except DeviceError as e:
+                self.history = None
+                self.relocaliser.state, self.relocaliser.reason = "unavailable", describe(e, 200)
+                log.warning("no event history for the atlas: swaps warm up on the chip, no relocalisation",
+                            reason=describe(e))
+        self._reloc_wanted = "start" if a.relocalise and self.history is not None else None
+        self._lost_handled = False
 
     def _roll_back(self, err: BaseException) -> bool:
         """The first bin after a swap failed: put the previous map back. True if done."""
@@ -359,6 +418,7 @@ class Daemon:
         bin_inputs = max(n_in - self._inputs_mark, 0)  # up to the watermark: ~ this bin
         self._inputs_mark = n_in
         lm = self.loaded
+        self._bin_end_us = int(t0 + bin_us)
         est = self.localiser.close_bin(spikes, t0, bin_us, bin_index=self.bin_index, input_events=bin_inputs)
         self.counters["bins"] += 1
         self.counters["no_estimates" if est.status == "no_estimate" else "estimates"] += 1
@@ -390,6 +450,8 @@ class Daemon:
             self._pilot = (atlas.atlas_id, SeamPilot(atlas))
             self.loader.forget_segments(atlas.atlas_id)
         pilot = self._pilot[1]
+        if self._relocalisation_step(lm):
+            return
         pos = self.along_route(est)
         if pos is None:
             return
@@ -406,6 +468,67 @@ class Daemon:
             return
         self._pending_segment = ready
 
+    def _track_lost_s(self) -> float | None:
+        for o in self.outputs:
+            pose = getattr(o, "last", None)
+            if o.name == "track" and pose is not None:
+                return (pose.since_fix_s or 0.0) if pose.status == "lost" else None
+        return None
+
+    def _relocalisation_step(self, lm: LoadedMap) -> bool:
+        """Start a search when one is due (at start: no position known; the track lost for
+        ``atlas.relocalise_after_s``), take its outcome when done. True: a swap is pending."""
+        a, rl, hist = self.cfg.atlas, self.relocaliser, self.history
+        if not a.relocalise or hist is None:
+            return False
+        lost = self._track_lost_s()
+        if lost is None:
+            self._lost_handled = False
+        elif lost >= a.relocalise_after_s and not self._lost_handled and self._reloc_wanted is None:
+            self._reloc_wanted, self._lost_handled = "lost", True
+        n = hist.bins - 1
+        if self._reloc_wanted and not rl.busy and hist.covers(self._bin_end_us, n):
+            L = max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
+            rl.start(lm.atlas, hist, self._bin_end_us, n, min(L, n), a.cpu_budget_s, self._reloc_wanted)
+            log.info("relocalising", why=self._reloc_wanted, bins=n, segments=len(lm.atlas.segments))
+            self._reloc_wanted = None
+            self._status_dirty = True
+        got = rl.take()
+        if got is None:
+            return False
+        res, atlas, scores = got
+        self._status_dirty = True
+        self._publish_map_event("relocalised", lm.origin, lm.map_id, None, None, lm.summary,
+                                relocalisation=rl.status())
+        if atlas.atlas_id != lm.atlas.atlas_id or res.segment == lm.segment:
+            return False
+        from lensd.daemon.localiser import prepare_segment
+
+        cfg = self.cfg
+        new = self.loader.take_segment(atlas.atlas_id, res.segment) or prepare_segment(
+            atlas, res.segment, lm.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
+        self._pending_segment, self._pending_warm = new, scores
+        return True
+
+    def _warm(self, new: LoadedMap) -> None:
+        """Fill the new segment's matcher with the last bins run on the host, so it answers
+        from its first bin on the chip (``atlas.warm_swaps``)."""
+        warm, self._pending_warm = self._pending_warm, None
+        hist = self.history
+        L = new.matcher.length
+        if warm is None and (not self.cfg.atlas.warm_swaps or hist is None or not hist.covers(self._bin_end_us, L)):
+            return
+        c0 = time.thread_time()
+        if warm is None:
+            from lensd.daemon.atlas import host_scores
+
+            warm = host_scores(new.map, hist.recent(self._bin_end_us, L), self._bin_end_us, L)
+        scores, act = warm
+        for row, x in zip(scores[-L:], act[-L:]):
+            new.matcher.push(row, activity=float(x))
+        self.counters["handover_cpu_ms"] = self.counters.get("handover_cpu_ms", 0) + int(round(
+            (time.thread_time() - c0) * 1000))
+
     def _swap_segment(self, new: LoadedMap) -> bool:
         """Put another segment of the atlas in use between two bins; the track goes on."""
         old = self.loaded
@@ -420,6 +543,10 @@ class Daemon:
                 pass
             return False
         self.localiser.swap(new)
+        try:
+            self._warm(new)
+        except Exception as e:  # noqa: BLE001 - a cold segment still localises, after L bins
+            self._error(f"atlas segment {new.segment}: warming its matcher failed: {describe(e, 200)}")
         ms = (time.perf_counter() - t0) * 1000
         self.counters["segment_swaps"] = self.counters.get("segment_swaps", 0) + 1
         log.info("atlas segment swapped", atlas_id=new.atlas.atlas_id, segment=new.segment,

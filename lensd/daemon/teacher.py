@@ -231,7 +231,7 @@ class Teacher:
         except (OSError, LensdError) as e:
             raise ValueError(f"cannot record into map.teach_dir {tdir}: {describe(e, 200)}") from None
         try:
-            self.d.device.set_event_tap(self._tap)
+            self.d.set_event_tap("teach", self._tap)
         except LensdError as e:
             rec.close()
             os.unlink(rec.path)
@@ -242,7 +242,7 @@ class Teacher:
         try:
             self._positions = self._open_positions(params, rec.path, clock)
         except (ValueError, LensdError) as e:
-            self.d.device.set_event_tap(None)
+            self.d.set_event_tap("teach", None)
             rec.close()
             os.unlink(rec.path)
             raise ValueError(f"positions_topic: {describe(e, 300)}") from None
@@ -281,7 +281,9 @@ class Teacher:
 
     def _untap(self) -> None:
         try:
-            if self._device is not None:
+            if self._device is not None and self._device is self.d.device:
+                self.d.set_event_tap("teach", None)
+            elif self._device is not None:
                 self._device.set_event_tap(None)
         except LensdError:
             pass

@@ -1,0 +1,159 @@
+"""The daemon's host side of an atlas: the last bins of sensor events, the software Speck
+on them for a segment that is not on the chip, and relocalisation from anywhere.
+
+- :class:`EventHistory` keeps the last few bins of the device's sensor events (its event
+  tap, :meth:`lensd.devices.Device.set_event_tap`), bounded in bins and in events.
+- :func:`host_scores` runs a segment map's front end and software Speck over kept bins:
+  the single-bin scores and place-layer totals the segment would have given on the chip.
+  A seam's swap uses it to *warm* the incoming segment's matcher with the last L bins, so
+  the new segment answers from its first bin on the chip.
+- :class:`Relocaliser` searches every segment of the atlas with those bins (lensd.core.atlas
+  .relocalise) on a thread of its own at a lowered priority, within a CPU budget
+  (``atlas.cpu_budget_s``), and hands the loop the best segment; its state and progress go
+  into the status message (``relocalisation``) and a ``"relocalised"`` map event.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+import structlog
+
+from lensd.core import chip as chipmod
+from lensd.core import pipeline
+from lensd.core.atlas import Relocalisation, relocalise
+from lensd.io.events import EVENT_DTYPE, FrontEnd
+
+log = structlog.get_logger("lensd.atlas")
+
+#: events kept per bin at most (a bounded memory whatever the scene): 2 M events ~ 24 MB
+MAX_EVENTS = 2_000_000
+
+
+class EventHistory:
+    """The last ``bins`` bins of sensor events (device time), appended from the loop thread."""
+
+    def __init__(self, bins: int, bin_us: int, max_events: int = MAX_EVENTS):
+        self.bins, self.bin_us, self.max_events = int(bins), int(bin_us), int(max_events)
+        self._chunks: list[np.ndarray] = []
+        self._n = 0
+        self._lock = threading.Lock()
+
+    def __call__(self, ev: np.ndarray) -> None:
+        if not len(ev):
+            return
+        with self._lock:
+            self._chunks.append(np.asarray(ev, EVENT_DTYPE))
+            self._n += len(ev)
+            horizon = int(ev["t"][-1]) - (self.bins + 1) * self.bin_us
+            while self._chunks and (int(self._chunks[0]["t"][-1]) < horizon or self._n - len(self._chunks[0]) >= self.max_events):
+                self._n -= len(self._chunks.pop(0))
+
+    def recent(self, end_us: int, n_bins: int) -> np.ndarray:
+        """The events of the ``n_bins`` bins ending at ``end_us`` (a copy)."""
+        with self._lock:
+            chunks = list(self._chunks)
+        if not chunks:
+            return np.zeros(0, EVENT_DTYPE)
+        ev = np.concatenate(chunks)
+        lo = end_us - n_bins * self.bin_us
+        return ev[(ev["t"] >= lo) & (ev["t"] < end_us)]
+
+    def covers(self, end_us: int, n_bins: int) -> bool:
+        with self._lock:
+            return bool(self._chunks) and int(self._chunks[0]["t"][0]) <= end_us - n_bins * self.bin_us + self.bin_us
+
+
+def host_scores(m, ev: np.ndarray, end_us: int, n_bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Segment ``m`` on the host over the ``n_bins`` bins ending at ``end_us``: its single-bin
+    scores (n_bins, places) and place-layer totals (n_bins,), as the chip would have given
+    them (fresh membrane state at the first bin)."""
+    front = FrontEnd.from_preprocessing(m.preprocessing)
+    t, idx = front(ev)
+    start = end_us - n_bins * m.preprocessing.bin_us
+    counts = chipmod.run_events(m.chip, t - start, idx, n_bins, bin_us=m.preprocessing.bin_us).astype(np.float64)
+    return pipeline.scores(m, counts, "chip"), counts.sum(axis=1)
+
+
+class Relocaliser:
+    """One search at a time, on its own thread (lowered priority), within a CPU budget.
+
+    :meth:`start` snapshots the kept bins and searches every segment; :meth:`take` hands
+    the loop the outcome once (a :class:`~lensd.core.atlas.Relocalisation` with the winning
+    segment's host scores for warming its matcher). :meth:`status` is the status field.
+    """
+
+    def __init__(self, on_progress: Callable[[dict[str, Any]], None] | None = None):
+        self.state = "idle"  # idle | searching | found | not_found | unavailable
+        self.reason: str | None = None
+        self.progress: dict[str, Any] = {}
+        self.searches = 0
+        self.cpu_s = 0.0
+        self._result: tuple[Relocalisation, Any, tuple] | None = None
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._on_progress = on_progress
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self, atlas, history: EventHistory, end_us: int, n_bins: int, length: int, budget_s: float,
+              why: str) -> bool:
+        if self.busy:
+            return False
+        ev = history.recent(end_us, n_bins)
+        self.state, self.reason = "searching", why
+        self.progress = {"tried": 0, "of": len(atlas.segments), "bins": n_bins, "events": int(len(ev))}
+        self.searches += 1
+        self._thread = threading.Thread(target=self._run, args=(atlas, ev, end_us, n_bins, length, budget_s),
+                                        name="lensd-relocalise", daemon=True)
+        self._thread.start()
+        return True
+
+    def _run(self, atlas, ev, end_us, n_bins, length, budget_s) -> None:
+        try:  # below the loop (Linux: per thread)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 15)
+        except (AttributeError, OSError):
+            pass
+        cache: dict[int, tuple] = {}
+
+        def lazy(k):
+            def f():
+                out = host_scores(atlas.segments[k].map, ev, end_us, n_bins)
+                cache[k] = out
+                self.progress = dict(self.progress, tried=len(cache))
+                if self._on_progress:
+                    self._on_progress(self.status())
+                return out
+            return f
+
+        try:
+            got = relocalise([lazy(k) for k in range(len(atlas.segments))], None,
+                             [s.map for s in atlas.segments], length, budget_s=budget_s, clock=time.thread_time)
+        except Exception as e:  # noqa: BLE001 - a failed search must not stop the daemon
+            log.exception("relocalisation failed")
+            self.state, self.reason = "not_found", f"{type(e).__name__}: {e}"
+            return
+        self.cpu_s += got.cpu_s
+        self.progress = dict(self.progress, tried=got.tried, cpu_s=round(got.cpu_s, 4), done=got.done,
+                             best_segment=got.segment, best_place=got.place,
+                             best_score=None if got.segment is None else round(got.score, 4))
+        with self._lock:
+            self.state = "found" if got.segment is not None else "not_found"
+            if got.segment is not None:
+                self._result = (got, atlas, cache.get(got.segment))
+        log.info("relocalisation done", segment=got.segment, place=got.place, tried=got.tried, of=got.of,
+                 cpu_s=round(got.cpu_s, 3), budget_spent=not got.done)
+
+    def take(self):
+        with self._lock:
+            out, self._result = self._result, None
+        return out
+
+    def status(self) -> dict[str, Any]:
+        return {"state": self.state, "reason": self.reason, "searches": self.searches,
+                "cpu_s": round(self.cpu_s, 4), **self.progress}
