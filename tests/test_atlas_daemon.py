@@ -29,7 +29,7 @@ def atlas_route(tmp_path_factory):
     return d, at, pair
 
 
-def run_daemon(path, pair, tmp_path, *, robot, bins, track=True, events=None, extra=None):
+def run_daemon(path, pair, tmp_path, *, robot, bins, track=True, events=None, extra=None, speed=20.0):
     port = free_port()
     bus = Bus.open(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), scouting=False))
     c = Collector(bus, f"lensd/{robot}/**")
@@ -41,7 +41,7 @@ def run_daemon(path, pair, tmp_path, *, robot, bins, track=True, events=None, ex
                              "track.enabled": track, **(extra or {})})
     ev = pair.query.events if events is None else events
     dmn = Daemon(cfg, device_factory=lambda cfg: SimDevice(source_from_events(ev, loop=False, description="q"),
-                                                           speed=20.0))
+                                                           speed=speed))
     th = threading.Thread(target=dmn.run, daemon=True)
     th.start()
     try:
@@ -133,7 +133,7 @@ def test_a_robot_woken_up_mid_route_is_relocalised_onto_its_segment(atlas_route,
     t0 = 19_000_000  # wake up 19 s into the drive: past segment 0 (places 0..15)
     ev = ev[ev["t"] >= t0].copy()
     ev["t"] -= t0
-    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl2", bins=9, events=ev)
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl2", bins=10, events=ev, speed=4.0)
     places = [m for k, m in got if k.endswith("/place")]
     events = [m for k, m in got if k.endswith("/map/event")]
     reloc = [m for m in events if m["event"] == "relocalised"]

@@ -64,6 +64,12 @@ class PoseOutput(Output):
                      if atlas is not None else track.Route.from_map(loaded.map))
             self.tracker = track.Tracker(route, self.settings, kalman_factory=self.factory)
 
+    def on_relocalised(self) -> None:
+        """The daemon relocalised onto another segment: the old track is not the robot's."""
+        if self.tracker is not None:
+            self.tracker.reset()
+        self.last = None
+
     def on_estimate(self, est, loaded) -> None:
         if self.tracker is None or self.pub is None:
             return

@@ -96,6 +96,7 @@ class Daemon:
         self._pilot = None  # (atlas_id, SeamPilot) of the atlas in use
         self._pending_segment: LoadedMap | None = None  # the segment to swap in before the next bin
         self._pending_warm = None  # (scores, activity) to fill the pending segment's matcher with
+        self._pending_jump = False  # the pending segment comes from a relocalisation, not a seam
         from lensd.daemon.atlas import Relocaliser
 
         self._taps: dict[str, Callable] = {}  # the device's event tap, shared: the teacher, the history
@@ -452,6 +453,8 @@ class Daemon:
         pilot = self._pilot[1]
         if self._relocalisation_step(lm):
             return
+        if self._reloc_wanted or self.relocaliser.busy:
+            return  # where the robot is comes from the search: no seam is followed meanwhile
         pos = self.along_route(est)
         if pos is None:
             return
@@ -507,19 +510,20 @@ class Daemon:
         cfg = self.cfg
         new = self.loader.take_segment(atlas.atlas_id, res.segment) or prepare_segment(
             atlas, res.segment, lm.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
-        self._pending_segment, self._pending_warm = new, scores
+        self._pending_segment, self._pending_warm, self._pending_jump = new, scores, True
         return True
 
     def _warm(self, new: LoadedMap) -> None:
         """Fill the new segment's matcher with the last bins run on the host, so it answers
         from its first bin on the chip (``atlas.warm_swaps``)."""
-        warm, self._pending_warm = self._pending_warm, None
+        warm, self._pending_warm = self._pending_warm, None  # a relocalisation's (older) bins
         hist = self.history
         L = new.matcher.length
-        if warm is None and (not self.cfg.atlas.warm_swaps or hist is None or not hist.covers(self._bin_end_us, L)):
+        fresh = hist is not None and hist.covers(self._bin_end_us, L)
+        if not fresh and warm is None or not (self.cfg.atlas.warm_swaps or warm is not None):
             return
         c0 = time.thread_time()
-        if warm is None:
+        if fresh:  # the last L bins, up to the bin just closed: the matcher goes on from them
             from lensd.daemon.atlas import host_scores
 
             warm = host_scores(new.map, hist.recent(self._bin_end_us, L), self._bin_end_us, L)
@@ -555,6 +559,14 @@ class Daemon:
                                 previous_segment=None if old is None else old.segment)
         self._status_dirty = True
         self._each_output("on_map", new)
+        jump, self._pending_jump = self._pending_jump, False
+        if jump:  # relocalised: the robot is elsewhere; the track starts again from the new segment
+            for o in self.outputs:
+                if hasattr(o, "on_relocalised"):
+                    try:
+                        o.on_relocalised()
+                    except Exception as e:  # noqa: BLE001
+                        self._error(f"output {o.name}: {type(e).__name__}: {describe(e, 200)}")
         return True
 
     def _bin(self, spikes: np.ndarray, t0: int, bin_us: int) -> None:
