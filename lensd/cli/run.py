@@ -132,7 +132,10 @@ def cmd_push(a) -> int:
     except OSError as e:
         raise mf.MapError(f"{a.file}: {e.strerror or e}") from None
     try:
-        mf.loads(data)  # refuse locally what the daemon would refuse
+        from lensd.io import atlas as atlasfile
+
+        # refuse locally what the daemon would refuse (an atlas: every segment)
+        atlasfile.loads(data) if atlasfile.is_atlas(data) else mf.loads(data)
     except mf.MapError as e:
         raise mf.MapError(f"{a.file}: {e}") from None
     from lensd.config import client_zenoh_from_file

@@ -163,10 +163,12 @@ class MapLoader:
             got = self._segments.get((atlas_id, int(k)))
         return got if isinstance(got, LoadedMap) else None
 
-    def forget_segments(self, keep: str | None) -> None:
-        """Drop prepared segments of atlases other than ``keep`` (a new map came)."""
+    def forget_segments(self, keep: str | None, near: int | None = None) -> None:
+        """Drop prepared segments of atlases other than ``keep`` (a new map came) and, with
+        ``near``, those of ``keep`` further than one segment from it (memory stays flat)."""
         with self._lock:
-            for key in [k for k in self._segments if k[0] != keep]:
+            for key in [k for k in self._segments
+                        if k[0] != keep or (near is not None and abs(k[1] - near) > 1)]:
                 del self._segments[key]
 
     def _prepare_segment(self, atlas, k: int, origin: str) -> None:

@@ -547,6 +547,7 @@ class Daemon:
                 pass
             return False
         self.localiser.swap(new)
+        self.loader.forget_segments(new.atlas.atlas_id, near=new.segment)
         try:
             self._warm(new)
         except Exception as e:  # noqa: BLE001 - a cold segment still localises, after L bins
