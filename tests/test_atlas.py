@@ -3,8 +3,8 @@ the seam pilot (forward, a robot turning back across a seam)."""
 import numpy as np
 import pytest
 
-from lensd.core import atlas as core_atlas
-from lensd.core import pipeline
+from lensd.maps import atlas as core_atlas
+from lensd.maps import pipeline
 from lensd.core.network import TrainConfig
 from lensd.io import atlas as atlasfile
 from lensd.io import mapfile

@@ -16,8 +16,8 @@ from lensd.daemon.service import Daemon
 from lensd.devices.sim import SimDevice, source_from_events
 from lensd.io import atlas as atlasfile
 from lensd.io import synth
-from lensd.io.demo import train_route_atlas
-from test_daemon import Collector, free_port
+from lensd.maps.demo import train_route_atlas
+from helpers import Collector, free_port
 
 
 @pytest.fixture(scope="module")
@@ -64,13 +64,14 @@ def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atl
     assert [m["bin"] for m in places] == list(range(places[0]["bin"], places[0]["bin"] + len(places)))
     segs = [m["segment"] for m in places]
     assert all(m["atlas_id"] == at.atlas_id for m in places)
+    assert all(("atlas_place" in m) == (m["status"] == "ok") for m in places)  # optional: absent unless ok
     swaps = [m for m in events if m["event"] == "segment"]
     assert len(swaps) >= 1 and dmn.counters.get("segment_swaps", 0) == len(swaps)
     assert max(segs) >= 1 and segs == sorted(segs)  # forward drive: segments in order
     for j in range(1, len(places)):
         if segs[j] != segs[j - 1]:  # the first bin on the new segment: the robot inside the overlap
             a, b = at.segments[segs[j - 1]], at.segments[segs[j]]
-            prev = [m["atlas_place"] for m in places[max(0, j - 4):j] if m["atlas_place"] is not None]
+            prev = [m["atlas_place"] for m in places[max(0, j - 4):j] if m.get("atlas_place") is not None]
             assert prev and all(b.first - 3 <= p <= a.stop + 3 for p in prev[-1:])
     first_on_new = [places[j] for j in range(1, len(places)) if segs[j] != segs[j - 1]]
     # warmed on the host with the kept bins: the new segment answers from its first bin
@@ -93,7 +94,7 @@ def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atl
 
 
 def test_a_robot_turning_back_across_a_seam_gets_the_earlier_segment_back(atlas_route):
-    from lensd.core.atlas import SeamPilot
+    from lensd.maps.atlas import SeamPilot
 
     _, at, _ = atlas_route
     pilot = SeamPilot(at)

@@ -63,7 +63,7 @@ def test_software_speck_on_the_split_graph_equals_the_unsplit_layer(parts):
 def test_split_configuration_read_back_runs_spike_for_spike_the_unsplit_map():
     import itertools
 
-    from tests.test_speck_config import sensor_events, synthetic_map
+    from helpers import sensor_events, synthetic_map
 
     from lensd.devices.sim import SimDevice, source_from_events
     from lensd.devices.speck import spikes_from_samna

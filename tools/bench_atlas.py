@@ -9,7 +9,7 @@ sunset2 -> sunset1, strict +-3 places. The single map holds all 641 places; the 
 the same traverse into segments of ``--segment-places`` (as if a chip held that many),
 overlapping by 2 L + 2 places, each segment trained and calibrated on its own stretch.
 The atlas is run the daemon's way, bin by bin: the segment in use is chosen by
-:class:`lensd.core.atlas.SeamPilot` from the pose track's atlas-wide position (the bin's
+:class:`lensd.maps.atlas.SeamPilot` from the pose track's atlas-wide position (the bin's
 own estimate while the track is not tracking); at a swap the new segment's matcher is
 *warmed* with the last L bins run on the host (the software Speck's responses to the same
 bins: the daemon keeps the last bins' events for this), or left *cold* (``cold`` rows: it
@@ -17,7 +17,7 @@ warms up on the chip, L bins without an estimate). Reported: Recall@1 over every
 after the first L - 1, near seams (queries whose true place lies within L places of a
 seam) and away from them, bins without a map (always 0: a swap is between two bins), and
 the swaps. Relocalisation: ``--starts`` random start bins; from each, the last bins are
-scored against every segment (:func:`lensd.core.atlas.relocalise`), the best segment is
+scored against every segment (:func:`lensd.maps.atlas.relocalise`), the best segment is
 loaded, and the run goes on; reported: the fraction whose first place estimate after
 relocalising is correct, the bins (= seconds) to that first correct place, the host CPU
 seconds relocalisation took. Data: ``../shared/data`` (never copied).
@@ -44,8 +44,8 @@ TOL = 3
 
 
 def segment_maps(reference, segment_places: int, L: int):
-    from lensd.core import atlas as core_atlas
-    from lensd.core import pipeline
+    from lensd.maps import atlas as core_atlas
+    from lensd.maps import pipeline
 
     overlap = core_atlas.default_overlap(L)
 
@@ -56,7 +56,7 @@ def segment_maps(reference, segment_places: int, L: int):
 
 
 def responses(at, query):
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
 
     out = []
     for s in at.segments:
@@ -68,7 +68,7 @@ def responses(at, query):
 def run_atlas(at, per_seg, L: int, *, warm: bool = True, start: int = 0, first_segment: int = 0, use_track=True):
     """The daemon's loop over the query bins from ``start``: (atlas place or -1 per bin, swaps)."""
     from lensd.core import matching, track
-    from lensd.core.atlas import SeamPilot
+    from lensd.maps.atlas import SeamPilot
     from lensd.io.atlas import route_places
 
     pilot = SeamPilot(at)
@@ -120,7 +120,7 @@ def recall(est, gt_wide, rows):
 def relocalise_runs(at, per_seg, query, L: int, starts: int, seed: int, gt_wide, bins: int):
     """Relocalisation from random start bins: score the last ``bins`` bins against every
     segment on the host, load the best, run on; first correct place, CPU."""
-    from lensd.core.atlas import relocalise
+    from lensd.maps.atlas import relocalise
 
     rng = np.random.default_rng(seed)
     n_q = len(query)
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
     if not (a.data / "brisbane-event-vpr").is_dir():
         print(f"Brisbane data not found under {a.data}", file=sys.stderr)
         return 69
-    from lensd.core import pipeline
+    from lensd.maps import pipeline
     from lensd.core.metrics import tolerance_truth
     from lensd.io.atlas import Atlas, Segment
 

@@ -58,7 +58,7 @@ def query_positions(n: int, seed: int = 1):
 def events_from_counts(counts: np.ndarray, pre, seed: int = 2):
     """Sensor events whose front-end inputs are ``counts`` per bin, each in its chip step."""
     from lensd.core.chip import spread_counts
-    from lensd.io.events import EVENT_DTYPE
+    from lensd.core.events import EVENT_DTYPE
 
     gw, gh = pre.input_shape
     c = np.asarray(counts, dtype=np.int64)
@@ -86,7 +86,7 @@ def run(path, ev, *, robot, bins, speed, extra=None, sample_rss=False, timeout=N
     from lensd.config import ZenohConfig, load_config
     from lensd.daemon.service import Daemon
     from lensd.devices.sim import SimDevice, source_from_events
-    from test_daemon import Collector, free_port
+    from helpers import Collector, free_port
 
     port = free_port()
     bus = Bus.open(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), scouting=False))
@@ -126,8 +126,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("/tmp/lensd-bench-atlas"))
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    from lensd.core import atlas as core_atlas
-    from lensd.core import pipeline
+    from lensd.maps import atlas as core_atlas
+    from lensd.maps import pipeline
     from lensd.io import atlas as atlasfile
     from lensd.io.mapfile import Place, Preprocessing
 

@@ -7,7 +7,7 @@ on them for a segment that is not on the chip, and relocalisation from anywhere.
   the single-bin scores and place-layer totals the segment would have given on the chip.
   A seam's swap uses it to *warm* the incoming segment's matcher with the last L bins, so
   the new segment answers from its first bin on the chip.
-- :class:`Relocaliser` searches every segment of the atlas with those bins (lensd.core.atlas
+- :class:`Relocaliser` searches every segment of the atlas with those bins (lensd.maps.atlas
   .relocalise) on a thread of its own at a lowered priority, within a CPU budget
   (``atlas.cpu_budget_s``), and hands the loop the best segment; its state and progress go
   into the status message (``relocalisation``) and a ``"relocalised"`` map event.
@@ -23,9 +23,10 @@ import numpy as np
 import structlog
 
 from lensd.core import chip as chipmod
-from lensd.core import pipeline
-from lensd.core.atlas import Relocalisation, relocalise
-from lensd.io.events import EVENT_DTYPE, FrontEnd
+from lensd.maps import pipeline
+from lensd.maps.atlas import Relocalisation, relocalise
+from lensd.core.events import EVENT_DTYPE
+from lensd.core.frontend import FrontEnd
 
 log = structlog.get_logger("lensd.atlas")
 
@@ -82,7 +83,7 @@ class Relocaliser:
     """One search at a time, on its own thread (lowered priority), within a CPU budget.
 
     :meth:`start` snapshots the kept bins and searches every segment; :meth:`take` hands
-    the loop the outcome once (a :class:`~lensd.core.atlas.Relocalisation` with the winning
+    the loop the outcome once (a :class:`~lensd.maps.atlas.Relocalisation` with the winning
     segment's host scores for warming its matcher). :meth:`status` is the status field.
     """
 

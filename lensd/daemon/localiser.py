@@ -22,14 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from lensd.io import mapfile
-from lensd.core import pipeline
 from lensd.bus import protocol
-from lensd.core.chip import count_spikes
 from lensd.config import MatcherConfig
-from lensd.errors import describe
-from lensd.io.mapfile import MapError, PlaceMap
+from lensd.core.chip import count_spikes
 from lensd.core.matching import OnlineMatcher, matcher_for_map
+from lensd.errors import describe
+from lensd.io import mapfile
+from lensd.io.mapfile import MapError, PlaceMap
+from lensd.maps import pipeline
 
 #: Longest matching sequence a map or the configuration may ask for: 10 minutes of 1 s
 #: bins. The online matcher keeps L x places floats and costs O(L x places) per bin, so
@@ -79,48 +79,16 @@ class LoadedMap:
 
 
 @dataclass(frozen=True)
-class Estimate:
-    """One bin's answer, in the fields of ``lensd.place/1`` (see docs/protocol.md)."""
+class Estimate(protocol.PlaceMessage):
+    """One bin's answer: the ``lensd.place/1`` message (:class:`lensd.bus.protocol.PlaceMessage`)
+    and what the daemon's outputs want beside it."""
 
-    bin: int
-    bin_start_us: int
-    bin_end_us: int
-    status: str  # "ok" | "warming_up" | "no_estimate"
-    place: int | None
-    name: str | None
-    position: tuple[float, float] | None
-    score: float | None
-    margin: float | None
-    top_k: tuple[tuple[int, float], ...]
-    warmup: bool
-    bins_seen: int
-    sequence_length: int
-    spikes: int
-    map_id: str
-    input_events: int = 0
     #: the best place and its score even while warming up (for a pose track that wants
     #: to start early); not published in the place message
     candidate: int | None = None
-    #: on an atlas: the segment in use, its first atlas place and the atlas's id
-    segment: int | None = None
+    #: on an atlas: the first atlas place of the segment in use (``segment``, ``atlas_place``
+    #: and ``atlas_id`` are message fields)
     first: int = 0
-    atlas_id: str | None = None
-
-    @property
-    def atlas_place(self) -> int | None:
-        """The place in the atlas-wide frame (the place itself on a plain map)."""
-        return None if self.place is None else self.place + self.first
-
-    def body(self, **extra: Any) -> dict[str, Any]:
-        """The ``lensd.place/1`` body."""
-        return protocol.place_body(
-            bin=self.bin, bin_start_us=self.bin_start_us, bin_end_us=self.bin_end_us, status=self.status,
-            place=self.place, name=self.name, position=self.position, score=self.score, margin=self.margin,
-            top_k=self.top_k, warmup=self.warmup, bins_seen=self.bins_seen, sequence_length=self.sequence_length,
-            spikes=self.spikes, map_id=self.map_id, input_events=self.input_events,
-            **({} if self.segment is None else {"segment": self.segment, "atlas_place": self.atlas_place,
-                                                 "atlas_id": self.atlas_id}), **extra,
-        )
 
 
 # --- validation -----------------------------------------------------------------------------
@@ -326,4 +294,5 @@ class Localiser:
             sequence_length=lm.matcher.length, spikes=total, map_id=lm.map_id, input_events=int(input_events),
             candidate=match.place if estimate else None,
             segment=lm.segment, first=lm.first, atlas_id=None if lm.atlas is None else lm.atlas.atlas_id,
+            atlas_place=match.place + lm.first if ok and lm.atlas is not None else None,
         )

@@ -13,13 +13,14 @@ from typing import Callable
 
 import numpy as np
 
-from lensd.io import mapfile
 from lensd.core import models
-from lensd.core import pipeline
-from lensd.io import synth
-from lensd.io.events import EventError, FrontEnd, open_events, write_events_npy
-from lensd.io.mapfile import Place, Preprocessing
+from lensd.core.events import EventError
+from lensd.core.frontend import FrontEnd
 from lensd.core.network import TrainConfig
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import open_events, write_events_npy
+from lensd.io.mapfile import Place, Preprocessing
+from lensd.maps import pipeline
 
 DEMO_SECONDS = 90.0
 DEMO_SEED = 0
@@ -79,9 +80,9 @@ def train_route_map(pair: synth.RoutePair, *, seed: int = 0, sequence_length: in
 
 def train_route_atlas(pair: synth.RoutePair, *, segment_places: int, overlap: int | None = None,
                       sequence_length: int = DEMO_SEQUENCE_LENGTH, model: str = models.DEFAULT_KIND):
-    """The route's reference traverse as an atlas of segment maps (:mod:`lensd.core.atlas`),
+    """The route's reference traverse as an atlas of segment maps (:mod:`lensd.maps.atlas`),
     each trained and calibrated on its own stretch of the drive, as :func:`train_route_map`."""
-    from lensd.core import atlas as core_atlas
+    from lensd.maps import atlas as core_atlas
     from lensd.core.chip import max_features
 
     pre = Preprocessing(sensor_size=tuple(pair.config.sensor_size))
