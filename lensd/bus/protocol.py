@@ -64,7 +64,8 @@ POSE_UNITS = ("m", "places")
 #: what became of the bin's place estimate in the pose track (``measurement.reason``)
 POSE_REASONS = ("accepted", "gated", "no_estimate", "collecting", "initialised", "seeded")
 DAEMON_STATE = ("starting", "running", "reloading", "stopping")
-MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed")
+MAP_EVENT = ("loaded", "rejected", "teach_started", "teach_progress", "teach_built", "teach_failed", "segment",
+             "relocalised")
 TEACH_STATE = ("idle", "recording", "building", "done", "failed")
 SPECK_TRACKS = ("io", "ram", "logic", "vddd", "vdda")
 
@@ -256,6 +257,12 @@ MAP_SUMMARY: Fields = {
     "bytes": (_uint, O),
     "loaded_stamp": (_float, O),
     "sequence_length": (_uint, O),
+    # an atlas's segment (docs/protocol.md, "Atlases")
+    "atlas_id": (_str, O),
+    "segment": (_uint, O),
+    "segments": (_uint, O),
+    "segment_first": (_uint, O),
+    "atlas_places": (_uint, O),
 }
 
 # What a teach reports: its state, and whatever is known so far.
@@ -312,6 +319,10 @@ class PlaceMessage:
     map_id: str | None = _field(_opt(_str), default=None)
     input_events: int | None = _field(_uint, required=False, default=None)
     latency_ms: float | None = _field(_float, required=False, default=None)
+    # on an atlas (docs/protocol.md, "Atlases"): the segment in use, the atlas-wide place
+    segment: int | None = _field(_uint, required=False, default=None)
+    atlas_place: int | None = _field(_uint, required=False, default=None)
+    atlas_id: str | None = _field(_str, required=False, default=None)
 
     def body(self, **extra: Any) -> dict[str, Any]:
         """The checked body, with ``extra`` fields set (a field given twice: ``extra`` wins)."""
@@ -357,6 +368,7 @@ BODIES: dict[str, Fields] = {
         "map_id": (_opt(_str), R),
         "since_fix_s": (_opt(_float), O),
         "bin": (_uint, O),
+        "segment": (_uint, O),
     },
     SCHEMA_POWER: {
         "tracks": (_dict_of(_float), R),
@@ -399,6 +411,8 @@ BODIES: dict[str, Fields] = {
         "swap_ms": (_opt(_float), R),
         "map": (_opt(_map(MAP_SUMMARY)), O),
         "teach": (_map(TEACH_FIELDS), O),
+        "previous_segment": (_opt(_uint), O),
+        "relocalisation": (_map({"state": (_str, R), "searches": (_uint, R)}), O),
     },
     SCHEMA_TEACH: dict(TEACH_FIELDS),
     SCHEMA_MAPINFO: dict(MAP_SUMMARY),

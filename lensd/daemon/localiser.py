@@ -65,6 +65,14 @@ class LoadedMap:
     info: dict[str, Any]
     matcher: OnlineMatcher
     loaded_stamp: float = field(default_factory=time.time)
+    #: an atlas's segment: the parsed atlas (every segment validated) and which one this is
+    atlas: Any = None
+    segment: int | None = None
+
+    @property
+    def first(self) -> int:
+        """The atlas place of this map's place 0 (0 for a plain map)."""
+        return 0 if self.atlas is None else self.atlas.segments[self.segment].first
 
     @property
     def places(self) -> int:
@@ -85,6 +93,9 @@ class Estimate(protocol.PlaceMessage):
     #: the best place and its score even while warming up (for a pose track that wants
     #: to start early); not published in the place message
     candidate: int | None = None
+    #: on an atlas: the first atlas place of the segment in use (``segment``, ``atlas_place``
+    #: and ``atlas_id`` are message fields)
+    first: int = 0
 
 
 # --- validation -----------------------------------------------------------------------------
@@ -190,6 +201,18 @@ def prepare_map(data: bytes, origin: str, cfg: MatcherConfig, *, max_bytes: int 
     return LoadedMap(map=m, data=bytes(data), map_id=map_id, origin=origin, summary=summary, info=info, matcher=matcher)
 
 
+def prepare_segment(atlas, k: int, origin: str, cfg: MatcherConfig, *,
+                    max_bytes: int = mapfile.DEFAULT_MAX_BYTES) -> LoadedMap:
+    """Segment ``k`` of a parsed (validated) atlas, ready to swap in: a map with the atlas's
+    fields in its summary (``atlas_id``, ``segment``, ``segments``, ``segment_first``,
+    ``atlas_places``)."""
+    seg = atlas.segments[k]
+    lm = prepare_map(seg.data, origin, cfg, max_bytes=max_bytes)
+    extra = {"atlas_id": atlas.atlas_id, "segment": int(k), "segments": len(atlas.segments),
+             "segment_first": int(seg.first), "atlas_places": int(atlas.places)}
+    return replace(lm, atlas=atlas, segment=int(k), summary=dict(lm.summary, **extra), info=dict(lm.info, **extra))
+
+
 def map_details(m: PlaceMap) -> dict[str, Any]:
     """The documented extra fields of ``lensd.mapinfo/1`` (docs/protocol.md)."""
     s = mapfile.summary(m)
@@ -281,4 +304,6 @@ class Localiser:
             top_k=tuple(match.top_k) if ok else (), warmup=match.warming_up, bins_seen=match.bins,
             sequence_length=lm.matcher.length, spikes=total, map_id=lm.map_id, input_events=int(input_events),
             candidate=match.place if estimate else None,
+            segment=lm.segment, first=lm.first, atlas_id=None if lm.atlas is None else lm.atlas.atlas_id,
+            atlas_place=match.place + lm.first if ok and lm.atlas is not None else None,
         )
