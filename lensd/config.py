@@ -568,7 +568,20 @@ def _coerce(key: str, t: Any, value: object, origin: str) -> object:
             value = tuple(value)  # type: ignore[arg-type]
     if not ok:
         raise ConfigError.bad_value(key, value, "must be " + _type_name(t), origin)
+    for text in (value,) if isinstance(value, str) else value if isinstance(value, tuple) else ():
+        if not is_utf8(text):  # e.g. a lone surrogate from a command line of non-UTF-8 bytes
+            raise ConfigError.bad_value(key, value, "must be valid UTF-8 text (it holds a lone surrogate)", origin)
     return value
+
+
+def is_utf8(text: str) -> bool:
+    """Whether ``text`` can be encoded as UTF-8 (no lone surrogates): the one check every
+    string of a config, a map and a bus payload passes before it is accepted."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def _build(cls: Any, table: Mapping[str, Any], prefix: str, origins: Mapping[str, str]) -> Any:
@@ -634,7 +647,7 @@ def _cross_check_security(z: ZenohConfig, origins: Mapping[str, str]) -> None:
         raise ConfigError.bad_value("zenoh." + key, value, why, where(blame) or where(key))
 
     t, a, acl = z.tls, z.auth, z.access
-    if z.mode != "client" and any(ep.startswith("tls/") for ep in z.listen):
+    if z.mode != "client" and any(ep.startswith(_TLS_PROTOS) for ep in z.listen):
         for k in ("listen_certificate", "listen_private_key"):
             if not getattr(t, k):
                 need(f"tls.{k}", "", "required to listen on a tls/ endpoint", "listen")
@@ -666,9 +679,144 @@ def _cross_check_security(z: ZenohConfig, origins: Mapping[str, str]) -> None:
     if acl.file:
         files["access.file"] = acl.file
     for key, path in files.items():
-        problem = file_problem(path)
+        problem = file_problem(path) or content_problem(key, path)
         if problem:
             need(key, path, problem, key)
+    for side in ("listen", "connect"):
+        problem = _pair_problem(getattr(t, f"{side}_certificate"), getattr(t, f"{side}_private_key"))
+        if problem:
+            need(f"tls.{side}_private_key", getattr(t, f"{side}_private_key"), problem, f"tls.{side}_private_key")
+    if acl.enabled and acl.file:
+        problem = _acl_problem(acl.file)
+        if problem:
+            need("access.file", acl.file, problem, "access.file")
+    listens_tls = z.mode != "client" and any(ep.startswith(_TLS_PROTOS) for ep in z.listen)
+    if t.enable_mtls and z.mode != "client" and z.listen and not all(ep.startswith(_TLS_PROTOS) for ep in z.listen):
+        plain = next(ep for ep in z.listen if not ep.startswith(_TLS_PROTOS))
+        need("listen", list(z.listen), f"has {plain!r}, which is not TLS: with tls.enable_mtls = true a peer without a "
+             "certificate could connect there; listen on tls/ endpoints only", "listen")
+    if t.enable_mtls and not listens_tls and not any(ep.startswith(_TLS_PROTOS) for ep in z.connect):
+        need("tls.enable_mtls", True, "no tls/ endpoint in zenoh.listen or zenoh.connect, so mutual TLS would check nobody",
+             "tls.enable_mtls")
+
+
+_TLS_PROTOS = ("tls/", "quic/")
+_PEM_CERT_RE = re.compile(rb"-----BEGIN CERTIFICATE-----\s*[A-Za-z0-9+/=\s]+-----END CERTIFICATE-----")
+_PEM_KEY_RE = re.compile(rb"-----BEGIN ((?:RSA |EC |ENCRYPTED )?PRIVATE KEY)-----\s*[A-Za-z0-9+/=\s]+-----END \1-----")
+MAX_SECRET_BYTES = 1 << 20
+"""A certificate, key, password, dictionary or access-control file is a few kB."""
+
+
+def _read_limited(path: str) -> bytes:
+    with open(Path(path).expanduser(), "rb") as f:
+        return f.read(MAX_SECRET_BYTES + 1)
+
+
+def read_password(path: str) -> str | None:
+    """The password in ``path`` (its first line, stripped), or None if there is none."""
+    try:
+        lines = _read_limited(path).decode("utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return None
+    return (lines[0].strip() if lines else "") or None
+
+
+def content_problem(key: str, path: str) -> str | None:
+    """Why the security file at ``path`` (for zenoh key ``key``) would not protect what the
+    configuration says it protects, or None. A file zenoh would take as "no setting"
+    (an empty dictionary, a certificate with no certificate in it) is refused here."""
+    try:
+        raw = _read_limited(path)
+    except OSError as exc:
+        return f"cannot be read by uid {os.getuid()}: {exc.strerror or exc}"
+    if len(raw) > MAX_SECRET_BYTES:
+        return f"is over {MAX_SECRET_BYTES} bytes"
+    name = key.rsplit(".", 1)[-1]
+    if key.startswith("tls."):
+        if name.endswith("private_key"):
+            if not _PEM_KEY_RE.search(raw):
+                return "holds no PEM private key (-----BEGIN PRIVATE KEY-----)"
+            if b"ENCRYPTED PRIVATE KEY" in raw:
+                return "is an encrypted private key, which zenoh cannot use"
+        elif not _PEM_CERT_RE.search(raw):
+            return "holds no PEM certificate (-----BEGIN CERTIFICATE-----)"
+        return None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return f"is not UTF-8 text ({exc.reason} at byte {exc.start})"
+    if name == "password_file":
+        lines = text.splitlines()
+        if not (lines and lines[0].strip()):
+            return "is empty: its first line is the password"
+    elif name == "dictionary_file":
+        entries = [ln for ln in text.splitlines() if ln.strip()]
+        if not entries:
+            return "has no user:password lines, so zenoh would turn authentication off"
+        for i, ln in enumerate(text.splitlines(), 1):
+            if ln.strip() and not re.fullmatch(r"[^:\s]+:\S+", ln.strip()):
+                return f"line {i} is not user:password (a non-empty user without ':' and a non-empty password)"
+    return None
+
+
+def _pair_problem(cert: str, key: str) -> str | None:
+    """Whether private key ``key`` belongs to certificate ``cert`` (needs the optional
+    ``cryptography`` package; without it zenoh's own check at start is what refuses)."""
+    if not (cert and key):
+        return None
+    try:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import serialization
+    except ImportError:
+        return None
+    try:
+        c = x509.load_pem_x509_certificate(_read_limited(cert))
+    except (OSError, ValueError) as exc:
+        return f"its certificate cannot be parsed: {_cap(str(exc), 200)}"
+    try:
+        k = serialization.load_pem_private_key(_read_limited(key), password=None)
+    except (OSError, ValueError, TypeError) as exc:
+        return f"cannot be parsed: {_cap(str(exc), 200)}"
+    der = serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+    if c.public_key().public_bytes(*der) != k.public_key().public_bytes(*der):
+        return f"does not belong to the certificate {cert!r} (the public keys differ)"
+    return None
+
+
+def _acl_problem(path: str) -> str | None:
+    """Why zenoh would not take the access-control JSON5 in ``path``, or None."""
+    try:
+        text = _read_limited(path).decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        return f"cannot be read as UTF-8 text: {getattr(exc, 'strerror', None) or exc}"
+    if not text.strip():
+        return "is empty: it must hold a zenoh access_control object"
+    try:
+        import zenoh
+    except ImportError:  # pragma: no cover - zenoh is a dependency
+        return None
+    try:
+        zenoh.Config().insert_json5("access_control", text)
+    except Exception as exc:  # zenoh.ZError; the message is zenoh's JSON5 reason
+        return "is not a zenoh access_control object: " + clean_zenoh_reason(str(exc))
+    return None
+
+
+_ZENOH_AT_RE = re.compile(r"\s+at\s+/\S+?\.rs:\d+\.?")
+_JSON5_MSG_RE = re.compile(r'Json5Err\(Message \{ msg: "(?P<msg>(?:[^"\\]|\\.)*)"(?:, location: Some\(Location \{ line: (?P<line>\d+), column: (?P<col>\d+) \}\))?.*', re.S)
+
+
+def clean_zenoh_reason(text: str) -> str:
+    """zenoh's error text without the build paths of zenoh's own source
+    (`` at /root/.cargo/.../x.rs:123.``) and without Rust's debug wrapping, on one line."""
+    text = _ZENOH_AT_RE.sub("", text).strip()
+    m = _JSON5_MSG_RE.search(text)
+    if m:
+        msg = m.group("msg").encode().decode("unicode_escape", "replace")
+        msg = msg.strip().splitlines()[-1].lstrip(" =") if "-->" in msg else msg
+        where = f" (line {m.group('line')}, column {m.group('col')})" if m.group("line") else ""
+        text = text[: m.start()] + msg + where
+    return _cap(" ".join(text.split()).rstrip(" ."), 300)
 
 
 def file_problem(path: str) -> str | None:

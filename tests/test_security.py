@@ -13,6 +13,9 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import json
+import os
+import subprocess
+import sys
 import time
 from contextlib import ExitStack
 from pathlib import Path
@@ -22,7 +25,7 @@ import pytest
 
 from lensd.bus import protocol as P
 from lensd.bus.session import READ_QUERY_KEYS, Bus, BusError, access_control
-from lensd.config import ConfigError, ZenohConfig, client_zenoh, client_zenoh_from_file, load_config
+from lensd.config import AccessConfig, AuthConfig, ConfigError, TlsConfig, ZenohConfig, client_zenoh, client_zenoh_from_file, load_config
 
 x509 = pytest.importorskip("cryptography.x509", reason="the TLS tests need the 'cryptography' package (pip install 'lensd[test]')")
 from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
@@ -395,9 +398,11 @@ def test_a_secret_file_the_daemon_cannot_read_is_named(tmp_path: Path) -> None:
     assert e.value.key == "zenoh.auth.password_file" and "is not a file" in str(e.value)
     empty = tmp_path / "empty.pw"
     empty.write_text("\n")
-    zcfg = load_config(None, {"zenoh.auth.user": "robot", "zenoh.auth.password_file": str(empty)}).zenoh
-    with pytest.raises(BusError, match="is empty"):
-        Bus.open(zcfg, "r1")
+    with pytest.raises(ConfigError, match="is empty") as e:  # at load (exit 78), not at open (69)
+        load_config(None, {"zenoh.auth.user": "robot", "zenoh.auth.password_file": str(empty)})
+    assert e.value.key == "zenoh.auth.password_file"
+    with pytest.raises(ConfigError, match="is empty"):  # a ZenohConfig made in code: the same, at open
+        Bus.open(ZenohConfig(listen=(), mode="peer", scouting=False, auth=AuthConfig(user="robot", password_file=str(empty))), "r1")
 
 
 def test_client_zenoh_keeps_the_connecting_side_only(pki: dict[str, Any], tmp_path: Path) -> None:
@@ -414,3 +419,91 @@ def test_client_zenoh_keeps_the_connecting_side_only(pki: dict[str, Any], tmp_pa
     assert client_zenoh_from_file(f, ["tcp/127.0.0.1:1"], prefix="lensd").connect == ("tcp/127.0.0.1:1",)
     with pytest.raises(ConfigError):
         client_zenoh(None, ["nonsense"])
+
+
+# --- security settings fail closed (issue 19) ---------------------------------------------------
+
+def _bad_files(pki: dict[str, Any], d: Path) -> dict[str, Path]:
+    (d / "empty").write_text("")
+    (d / "blank").write_text("\n  \n")
+    (d / "garbage.pem").write_text("garbage\n")
+    (d / "nouser").write_text("laptop:load-pw\njust-a-line\n")
+    (d / "bad.json5").write_text("{rules: [{idd: 'x'}]}")
+    (d / "broken.json5").write_text("{rules: [")
+    (d / "latin1").write_bytes(b"laptop:p\xe4ss\n")
+    return {p.name: p for p in d.iterdir()}
+
+
+@pytest.mark.parametrize("overrides, key, phrase", [
+    ({"zenoh.auth.dictionary_file": "empty", "zenoh.access.enabled": True}, "zenoh.auth.dictionary_file", "has no user:password lines"),
+    ({"zenoh.auth.dictionary_file": "blank"}, "zenoh.auth.dictionary_file", "has no user:password lines"),
+    ({"zenoh.auth.dictionary_file": "nouser"}, "zenoh.auth.dictionary_file", "line 2 is not user:password"),
+    ({"zenoh.auth.dictionary_file": "latin1"}, "zenoh.auth.dictionary_file", "not UTF-8"),
+    ({"zenoh.auth.user": "robot", "zenoh.auth.password_file": "blank"}, "zenoh.auth.password_file", "is empty"),
+    ({"zenoh.tls.root_ca_certificate": "garbage.pem"}, "zenoh.tls.root_ca_certificate", "holds no PEM certificate"),
+    ({"zenoh.listen": ["tls/127.0.0.1:7447"], "zenoh.tls.listen_certificate": "garbage.pem", "zenoh.tls.listen_private_key": "KEY"},
+     "zenoh.tls.listen_certificate", "holds no PEM certificate"),
+    ({"zenoh.listen": ["tls/127.0.0.1:7447"], "zenoh.tls.listen_certificate": "CERT", "zenoh.tls.listen_private_key": "garbage.pem"},
+     "zenoh.tls.listen_private_key", "holds no PEM private key"),
+    ({"zenoh.listen": ["tls/127.0.0.1:7447"], "zenoh.tls.listen_certificate": "CERT", "zenoh.tls.listen_private_key": "OTHERKEY"},
+     "zenoh.tls.listen_private_key", "does not belong to the certificate"),
+    ({"zenoh.access.enabled": True, "zenoh.access.file": "bad.json5"}, "zenoh.access.file", "unknown field `idd`"),
+    ({"zenoh.access.enabled": True, "zenoh.access.file": "broken.json5"}, "zenoh.access.file", "not a zenoh access_control object"),
+    ({"zenoh.access.enabled": True, "zenoh.access.file": "empty"}, "zenoh.access.file", "is empty"),
+    ({"zenoh.listen": ["tls/127.0.0.1:7447", "tcp/127.0.0.1:7448"], "zenoh.tls.listen_certificate": "CERT",
+      "zenoh.tls.listen_private_key": "KEY", "zenoh.tls.enable_mtls": True, "zenoh.tls.root_ca_certificate": "CA"},
+     "zenoh.listen", "which is not TLS"),
+    ({"zenoh.tls.enable_mtls": True, "zenoh.tls.root_ca_certificate": "CA", "zenoh.mode": "client",
+      "zenoh.connect": ["tcp/127.0.0.1:7447"]}, "zenoh.tls.enable_mtls", "would check nobody"),
+])
+def test_security_files_that_would_protect_less_than_configured_are_refused_at_load(
+        overrides: dict, key: str, phrase: str, pki: dict[str, Any], tmp_path: Path) -> None:
+    files = _bad_files(pki, tmp_path)
+    cert, k = pki["robot"]
+    subst = {"CA": pki["ca"], "CERT": cert, "KEY": k, "OTHERKEY": pki["laptop"][1]}
+    overrides = {o: str(subst.get(v) or files[v]) if isinstance(v, str) and (v in subst or v in files) else v
+                 for o, v in overrides.items()}
+    with pytest.raises(ConfigError) as e:
+        load_config(None, overrides)
+    assert e.value.key == key and phrase in str(e.value), str(e.value)
+    assert e.value.exit_code == 78 and "/root/.cargo" not in str(e.value) and ".rs:" not in str(e.value)
+
+
+def test_zenoh_refusing_a_security_setting_at_open_is_a_config_error_without_build_paths(
+        pki: dict[str, Any], tmp_path: Path) -> None:
+    """What only zenoh can tell (a key that is not the certificate's, an access rule it
+    cannot take) is still exit 78, naming the lensd key, in zenoh's words without its paths."""
+    cert, _ = pki["robot"]
+    _, other_key = pki["laptop"]
+    ep = f"tls/127.0.0.1:{_free_port()}"
+    zcfg = ZenohConfig(listen=(ep,), scouting=False, gossip=False,
+                       tls=TlsConfig(listen_certificate=str(cert), listen_private_key=str(other_key)))
+    with pytest.raises(ConfigError) as e:
+        Bus.open(zcfg, "r1")
+    assert e.value.key == "zenoh.tls.listen_private_key" and "zenoh refuses it" in str(e.value), str(e.value)
+    assert "/root/.cargo" not in str(e.value) and ".rs:" not in str(e.value)
+    bad = tmp_path / "acl.json5"
+    bad.write_text("{rules: [{idd: 'x'}]}")
+    zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), scouting=False, gossip=False,
+                       access=AccessConfig(enabled=True, file=str(bad)))
+    with pytest.raises(ConfigError) as e:
+        Bus.open(zcfg, "r1")
+    assert e.value.key == "zenoh.access.file" and "unknown field `idd`" in str(e.value) and "Json5Err" not in str(e.value)
+    empty = tmp_path / "users"
+    empty.write_text("")
+    zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), scouting=False, gossip=False,
+                       auth=AuthConfig(dictionary_file=str(empty)))
+    with pytest.raises(ConfigError, match="has no user:password lines"):
+        Bus.open(zcfg, "r1")
+
+
+def test_lensd_run_with_an_empty_dictionary_exits_78_naming_the_key(tmp_path: Path) -> None:
+    users = tmp_path / "users"
+    users.write_text("")
+    f = tmp_path / "lensd.toml"
+    f.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{_free_port()}"]\n[zenoh.auth]\ndictionary_file = "{users}"\n'
+                 '[zenoh.access]\nenabled = true\n')
+    r = subprocess.run([sys.executable, "-m", "lensd.cli.main", "run", "--config", str(f)], capture_output=True, text=True,
+                       timeout=60, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 78, (r.returncode, r.stderr)
+    assert "zenoh.auth.dictionary_file" in r.stderr and "has no user:password lines" in r.stderr

@@ -68,7 +68,7 @@ import structlog
 import zenoh
 
 from lensd.bus import protocol
-from lensd.config import ZenohConfig
+from lensd.config import ConfigError, ZenohConfig, clean_zenoh_reason, content_problem, file_problem
 
 _log = structlog.get_logger("lensd.bus")
 
@@ -388,8 +388,10 @@ def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None, *,
     The security keys (``zenoh.tls``, ``zenoh.auth``, ``zenoh.access``) map onto
     zenoh's ``transport/link/tls``, ``transport/auth/usrpwd`` and ``access_control``;
     generated access rules need the ``robot_id`` (and ``prefix``, default the
-    config's key_prefix) whose keys they protect. Raises :class:`BusError` for a
-    password or ACL file that cannot be read, or generated rules without a robot id.
+    config's key_prefix) whose keys they protect. Raises :class:`ConfigError` for a
+    security file that would not protect what it says (the checks of
+    :func:`lensd.config.load_config`, repeated for a ZenohConfig made in code), and
+    :class:`BusError` for generated rules without a robot id.
     """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(zcfg.mode))
@@ -401,6 +403,13 @@ def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None, *,
     if max_message_bytes is not None:
         c.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
     tls = zcfg.tls
+    files = {f"tls.{k}": v for k, v in tls.files().items() if isinstance(v, str)}
+    if zcfg.auth.dictionary_file:
+        files["auth.dictionary_file"] = zcfg.auth.dictionary_file
+    for key, path in files.items():
+        problem = file_problem(path) or content_problem(key, path)
+        if problem:
+            raise ConfigError.bad_value("zenoh." + key, path, problem)
     for key, path in tls.files().items():
         c.insert_json5(f"transport/link/tls/{key}", json.dumps(os.path.expanduser(path)))
     if tls.files() or tls.enable_mtls:
@@ -416,7 +425,11 @@ def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None, *,
     if acl.enabled:
         if acl.file:
             text = _read_secret(acl.file, "zenoh.access.file", first_line=False)
-            c.insert_json5("access_control", text)
+            try:
+                c.insert_json5("access_control", text)
+            except zenoh.ZError as exc:
+                raise ConfigError.bad_value("zenoh.access.file", acl.file,
+                                            f"is not a zenoh access_control object: {_short(exc)}") from None
             c.insert_json5("access_control/enabled", "true")
         else:
             if robot_id is None:
@@ -428,17 +441,41 @@ def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None, *,
 
 
 def _read_secret(path: str, key: str, first_line: bool = True) -> str:
+    """The password (first line) or whole text of a security file; a file that cannot give
+    one is a :class:`ConfigError` naming ``key`` (exit 78: systemd does not restart)."""
     try:
         text = open(os.path.expanduser(path), encoding="utf-8").read()
     except (OSError, UnicodeDecodeError) as exc:
-        raise BusError(f"{key} {path!r} cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
+        raise ConfigError.bad_value(key, path, f"cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
     if not first_line:
         return text
     lines = text.splitlines()
     secret = lines[0].strip() if lines else ""
     if not secret:
-        raise BusError(f"{key} {path!r} is empty: its first line is the password")
+        raise ConfigError.bad_value(key, path, "is empty: its first line is the password")
     return secret
+
+
+def _security_key(zcfg: ZenohConfig, reason: str) -> str | None:
+    """The lensd key a zenoh refusal at open is about, or None when it is not a security setting."""
+    low = reason.lower()
+    if "unable to connect" in low:  # nothing reachable: not a setting (a client's BusError, 69)
+        return None
+    if any(w in low for w in ("tls listener", "tls server", "tls client", "certificate", "private key", "keymismatch",
+                              "keys may not be consistent", "root ca")):
+        t = zcfg.tls
+        if "private key" in low or "keymismatch" in low or "keys may not be consistent" in low:
+            return "zenoh.tls.listen_private_key" if t.listen_private_key else "zenoh.tls.connect_private_key"
+        if "listener" in low and t.listen_certificate:
+            return "zenoh.tls.listen_certificate"
+        if t.root_ca_certificate:
+            return "zenoh.tls.root_ca_certificate"
+        return "zenoh.tls.listen_certificate" if t.listen_certificate else "zenoh.tls.connect_certificate"
+    if "usrpwd" in low or "user-password" in low or "dictionary" in low:
+        return "zenoh.auth.dictionary_file" if zcfg.auth.dictionary_file else "zenoh.auth.password_file"
+    if any(w in low for w in ("acl", "access control", "access_control", "json5", "policy", "subject", "rule")):
+        return "zenoh.access.file" if zcfg.access.file else "zenoh.access.enabled"
+    return None
 
 
 READ_QUERY_KEYS = ("*/*", "*/map/event")
@@ -565,7 +602,12 @@ class Bus:
         try:
             session = zenoh.open(zenoh_config(zcfg, max_message_bytes, robot_id=robot_id, prefix=prefix))  # can raise on a bad endpoint
         except zenoh.ZError as exc:
-            raise BusError(f"cannot open zenoh session ({zcfg.mode}): {_short(exc)}") from None
+            reason = _short(exc)
+            key = _security_key(zcfg, str(exc))
+            if key is not None:  # a security setting zenoh cannot use: fail closed, as a config error
+                value = {"zenoh.access.enabled": True}.get(key) or _config_value(zcfg, key)
+                raise ConfigError.bad_value(key, value, f"zenoh refuses it: {reason}") from None
+            raise BusError(f"cannot open zenoh session ({zcfg.mode}): {reason}") from None
         return cls(session, robot_id, zcfg.key_prefix if prefix is None else prefix)
 
     # -- state ---------------------------------------------------------------------
@@ -843,7 +885,12 @@ def _params(parameters: Any) -> dict[str, str]:
 
 
 def _short(exc: BaseException) -> str:
-    """zenoh errors end with ' at /root/.cargo/.../file.rs:123.': keep the message."""
-    text = str(exc).strip()
-    cut = text.rfind(" at /")
-    return text[:cut].rstrip(" .!") if cut > 0 else text
+    """zenoh's message without the build paths of its own source (' at /root/.cargo/...rs:123.')."""
+    return clean_zenoh_reason(str(exc))
+
+
+def _config_value(zcfg: ZenohConfig, key: str) -> object:
+    node: Any = zcfg
+    for part in key.split(".")[1:]:
+        node = getattr(node, part, None)
+    return node
