@@ -16,6 +16,7 @@ documentation in ``config/lensd.toml`` cannot drift apart without a test failing
 """
 from __future__ import annotations
 
+from lensd.text import is_utf8
 from lensd.errors import EX_CONFIG, LensdError
 
 import difflib
@@ -573,15 +574,6 @@ def _coerce(key: str, t: Any, value: object, origin: str) -> object:
             raise ConfigError.bad_value(key, value, "must be valid UTF-8 text (it holds a lone surrogate)", origin)
     return value
 
-
-def is_utf8(text: str) -> bool:
-    """Whether ``text`` can be encoded as UTF-8 (no lone surrogates): the one check every
-    string of a config, a map and a bus payload passes before it is accepted."""
-    try:
-        text.encode("utf-8")
-    except UnicodeEncodeError:
-        return False
-    return True
 
 
 def _build(cls: Any, table: Mapping[str, Any], prefix: str, origins: Mapping[str, str]) -> Any:

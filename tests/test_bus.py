@@ -428,3 +428,14 @@ def test_status_once_and_no_reply_exit_code(buses: Buses) -> None:
     err = io.StringIO()
     assert args.func(args, out=io.StringIO(), err=err) == 1
     assert "cannot reach" in err.getvalue()
+
+
+def test_a_message_that_cannot_be_encoded_leaves_a_seq_gap_and_is_counted(buses: Buses) -> None:
+    """issue 19: a publish that fails must show as a seq gap or a counted drop, never as silence."""
+    bus, _ = buses.listener("r1")
+    pub = bus.publisher(P.KEY_PLACE, P.SCHEMA_PLACE)
+    assert pub.put(place(0))["seq"] == 0
+    with pytest.raises(P.ProtocolError, match="UTF-8"):
+        pub.put(place(1, name="\ud800"))
+    assert pub.put(place(2))["seq"] == 2  # seq 1 was spent: a subscriber sees the gap
+    assert bus.stats.as_dict()["publish_errors"] == 1

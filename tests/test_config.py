@@ -198,3 +198,12 @@ def test_show_value_is_capped_for_any_value():
         deep = [deep]
     for v in (deep, "x" * 10**6, 10**4000, {"k" * 1000: list(range(10**5))}):
         assert len(C.show_value(v)) <= C.MAX_SHOWN
+
+
+def test_a_string_value_that_is_not_utf8_is_refused() -> None:
+    """issue 19: a command line of non-UTF-8 bytes decodes to lone surrogates (os.fsdecode)."""
+    with pytest.raises(ConfigError, match="UTF-8") as e:
+        load_config(None, {"device.sim.path": "/tmp/m\udcff.npz"})
+    assert e.value.key == "device.sim.path"
+    with pytest.raises(ConfigError, match="UTF-8"):
+        load_config(None, {"zenoh.access.map_loaders": ["a\ud800"]})

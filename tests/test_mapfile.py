@@ -600,3 +600,22 @@ def test_integers_beyond_the_float_range_are_map_errors(valid: bytes, where: str
 
     with pytest.raises(MapError, match="position must be a pair of numbers|beyond the range of a float"):
         mf.loads(edited(valid, edit))
+
+
+def test_a_lone_surrogate_in_any_string_of_a_map_is_refused_on_save_and_on_load(small_map: PlaceMap) -> None:
+    """issue 19: a place named "\\ud800" was validated and loaded, then 43 of 96 bins failed
+    to publish. Every string of a map is valid UTF-8, or the map is refused."""
+    bad = replace(small_map, places=[replace(p, name="\ud800") if p.index == 0 else p for p in small_map.places])
+    with pytest.raises(MapError, match="not valid UTF-8"):
+        mf.validate(bad)
+    with pytest.raises(MapError, match="not valid UTF-8"):
+        mf.validate(replace(small_map, training={"note\udcff": 1}))
+    with pytest.raises(MapError, match="not valid UTF-8"):
+        mf.validate(replace(small_map, source="rec\udcff.npz"))
+    data = mf.dumps(small_map)
+
+    def name_it(h: dict) -> None:
+        h["places"][0]["name"] = "\ud800"  # json.dumps writes the escape \ud800: valid JSON
+
+    with pytest.raises(MapError, match="places\\[0\\].name is not valid UTF-8"):
+        mf.loads(edited(data, name_it))

@@ -342,3 +342,15 @@ def test_every_full_example_in_the_protocol_document_decodes():
     for msg in examples:
         decoded = P.decode(msgpack.packb(msg, use_bin_type=True), msg["schema"])
         assert decoded["schema"] == msg["schema"]
+
+
+def test_a_lone_surrogate_in_any_string_field_is_refused_before_it_is_sent() -> None:
+    """issue 19: msgpack refuses a lone surrogate only when packing; validation says so first."""
+    msg = P.stamp(P.map_event_body(event="loaded", origin="remote", map_id="m\ud800"), P.SCHEMA_MAP, "r1", 0)
+    with pytest.raises(P.ProtocolError) as e:
+        P.validate(msg)
+    assert e.value.field == "map_id" and "UTF-8" in str(e.value)
+    nested = P.stamp(P.map_event_body(event="loaded", origin="remote", map_id="m", note={"n\udcff": 1}),
+                     P.SCHEMA_MAP, "r1", 0)
+    with pytest.raises(P.ProtocolError, match="UTF-8"):
+        P.encode(nested)

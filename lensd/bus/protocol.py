@@ -25,6 +25,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import msgpack
 
+from lensd.text import bad_text_path
+
 # --- names -----------------------------------------------------------------------------
 
 SCHEMA_PLACE = "lensd.place/1"
@@ -403,6 +405,9 @@ def validate(msg: Mapping[str, Any], expected_schema: str | None = None) -> None
     if expected_schema is not None and schema != expected_schema:
         raise ProtocolError(SCHEMA_MISMATCH, f"expected {expected_schema!r}, got {schema!r}", "schema")
     _check_fields(msg, BODIES[schema])
+    where = bad_text_path(dict(msg))
+    if where is not None:  # msgpack would refuse it at encode: a message half-sent is worse than none
+        raise ProtocolError(BAD_VALUE, "not valid UTF-8 text (it holds a lone surrogate)", where)
 
 
 def stamp(

@@ -53,7 +53,7 @@ third-party client in any other zenoh binding could not use it.
 """
 from __future__ import annotations
 
-from lensd.errors import UnavailableError
+from lensd.errors import UnavailableError, describe
 
 import atexit
 import collections
@@ -274,8 +274,17 @@ class Publisher:
         """
         with self._lock:
             msg = protocol.stamp(body, self.schema, self.robot_id, self._seq)
-            data = protocol.encode(msg)
+            # The seq is spent before encoding: a message that cannot be encoded leaves a
+            # gap a subscriber can see, and is counted, never silence.
             self._seq += 1
+            try:
+                data = protocol.encode(msg)
+            except Exception as exc:  # ProtocolError, or msgpack's own refusal of a value
+                self._bus.stats.add("publish_errors")
+                _log.warning("publish failed: message not encodable", key=self.key, seq=msg["seq"], error=describe(exc))
+                if isinstance(exc, protocol.ProtocolError):
+                    raise
+                raise protocol.ProtocolError(protocol.BAD_VALUE, describe(exc)) from None
             self._last, self._last_bytes = msg, data
             try:
                 self._pub.put(data, encoding=self.encoding)

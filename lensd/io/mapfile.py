@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from lensd.errors import DataError
+from lensd.text import bad_text_path
 
 import hashlib
 import json
@@ -381,6 +382,7 @@ def _canonical(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "source": m.source,
         "created": _check_created(m.created),
     }
+    _check_text(header)
     return header, arrays
 
 
@@ -467,15 +469,25 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return d
 
 
+def _check_text(header: Any) -> None:
+    """Every string of a map (names, metadata, calibration names) is valid UTF-8: a lone
+    surrogate (JSON ``"\\ud800"``) would pass as a ``str`` and fail when published."""
+    where = bad_text_path(header)
+    if where is not None:
+        raise MapError(f"{where} is not valid UTF-8 text (it holds a lone surrogate)")
+
+
 def _parse_json(raw: bytes) -> Any:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise MapError(f"header is not valid UTF-8: {e}") from None
     try:
-        return json.loads(
+        obj = json.loads(
             text, parse_float=_finite_float, parse_constant=_no_constants, object_pairs_hook=_unique_keys
         )
+        _check_text(obj)
+        return obj
     except RecursionError:
         raise MapError("header is not valid JSON: nested too deeply") from None
     except ValueError as e:
@@ -804,6 +816,7 @@ def _canonical_chain(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]
         "source": m.source,
         "created": _check_created(m.created),
     }
+    _check_text(header)
     return header, arrays
 
 
