@@ -257,9 +257,11 @@ def _usb_address(v: str) -> str | None:
 
 
 def _usb_ids(v: tuple[str, ...]) -> str | None:
-    if v and all(re.fullmatch(r"[0-9a-fA-F]{4}", x) for x in v):
+    from lensd.devices.usbids import parse_id
+
+    if v and all(parse_id(x) for x in v):
         return None
-    return 'must be a non-empty list of 4-digit hex USB vendor ids, e.g. ["337d"]'
+    return 'must be a non-empty list of USB ids, a vendor ("337d": any product) or vendor:product ("04b4:00f3")'
 
 
 @dataclass(frozen=True)
@@ -270,7 +272,8 @@ class SpeckConfig:
     # (recorded samna serial numbers are empty, so they cannot tell boards apart)
     index: int = field(default=0, metadata=_c(_int_range(0, 63)))
     usb: str = field(default="", metadata=_c(_usb_address))
-    vendor_ids: tuple[str, ...] = field(default=("337d", "04b4", "152a"), metadata=_c(_usb_ids))
+    # the devkits looked for: lensd.devices.usbids.DEVKIT_USB_IDS, the list the udev rule grants
+    vendor_ids: tuple[str, ...] = field(default=("337d", "04b4:00f3"), metadata=_c(_usb_ids))
     power_monitor: bool = field(default=True, metadata=_c())
     power_rate_hz: float = field(default=20.0, metadata=_c(_positive))
     latency_ms: float = field(default=100.0, metadata=_c(_non_negative))

@@ -296,3 +296,78 @@ def test_settings_newer_than_the_target_systemd_are_left_out() -> None:
     assert "ProtectProc=invisible" in new.splitlines()
     assert I.systemd_version(lambda argv: "systemd 245 (245.4-4ubuntu3.24)\n+PAM +AUDIT\n") == 245
     assert I.systemd_version(lambda argv: "") is None
+
+
+# --- issue 19 ---------------------------------------------------------------------------------
+
+def _exec_start(unit: str) -> str:
+    return next(ln for ln in unit.splitlines() if ln.startswith("ExecStart="))
+
+
+def test_execstart_escapes_percent_and_dollar_so_systemd_runs_that_very_lensd(tmp_path: Path) -> None:
+    """issue 19: a venv at ``.../v e%n$v/bin`` gave a unit that ran something else."""
+    venv = tmp_path / "v e%n$v" / "bin"
+    venv.mkdir(parents=True)
+    exe = venv / "lensd"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    arg = str(tmp_path / "a$HOME%h\"q'x")
+    unit = I.render_unit(I.resource("unit"), [str(exe), arg], I.Layout.system())
+    line = _exec_start(unit)
+    assert "%%n" in line and '\\"q' in line and "$$HOME%%h" in line, line
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze is not installed: the unit's quoting was checked by text only")
+    import subprocess
+
+    probe = tmp_path / "probe.service"
+    probe.write_text("[Service]\n" + line + "\n")
+    r = subprocess.run(["systemd-analyze", "verify", str(probe)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "not executable" not in r.stderr, r.stderr
+
+
+def test_uninstall_purge_removes_a_symlinked_state_dir_as_a_link_and_keeps_its_target(root: Path) -> None:
+    """issue 19: --purge with /var/lib/lensd a symbolic link exited 73 (rmtree on a link)."""
+    elsewhere = root.parent / "data-lensd"
+    (elsewhere / "maps").mkdir(parents=True)
+    (elsewhere / "maps" / "keep.lensmap").write_bytes(b"x")
+    (root / "var/lib").mkdir(parents=True)
+    (root / "var/lib/lensd").symlink_to(elsewhere)
+    steps = I.plan_uninstall(str(root), purge=True, systemd=False)
+    link = next(s for s in steps if s.target == "/var/lib/lensd")
+    assert link.kind == "remove" and "symbolic link" in link.note
+    I.apply(steps, str(root))
+    assert not (root / "var/lib/lensd").is_symlink() and (elsewhere / "maps" / "keep.lensmap").exists()
+
+
+def test_install_under_root_refuses_a_symlink_that_leads_out_of_the_root(root: Path) -> None:
+    """issue 19: with <root>/etc/lensd -> /somewhere, lensd.toml was written outside the root."""
+    outside = root.parent / "outside"
+    outside.mkdir()
+    (root / "etc").mkdir(parents=True, exist_ok=True)
+    (root / "etc/lensd").symlink_to(outside)
+    with pytest.raises(I.InstallError, match="symbolic link that leads out of the root") as e:
+        I.plan_install(str(root), command=["/opt/lensd/bin/lensd"], systemd=False)
+    assert e.value.exit_code == 73 and str(root / "etc/lensd") in str(e.value)
+    assert list(outside.iterdir()) == []
+    inside = root / "srv-lensd"
+    inside.mkdir()
+    (root / "etc/lensd").unlink()
+    (root / "etc/lensd").symlink_to(inside)  # a relative-in-host link that stays inside: fine
+    I.apply(I.plan_install(str(root), command=["/opt/lensd/bin/lensd"], systemd=False), str(root))
+    assert (inside / "lensd.toml").exists()
+
+
+def test_discovery_the_udev_rule_and_udevadm_trigger_use_one_list_of_ids() -> None:
+    """issue 19: discovery looked for 337d, 04b4 (every Cypress device) and 152a; the rule
+    granted 337d and 04b4:00f3."""
+    from lensd.devices.usbids import DEVKIT_USB_IDS, DEFAULT_ID_TEXTS, matches, udev_rule_ids
+
+    rule = (ROOT / "systemd/60-lensd-speck.rules").read_text()
+    assert udev_rule_ids(rule) == set(DEVKIT_USB_IDS)
+    assert load_config(None).device.speck.vendor_ids == DEFAULT_ID_TEXTS
+    assert matches(DEVKIT_USB_IDS, "04b4", "00f3") and not matches(DEVKIT_USB_IDS, "04b4", "0003")
+    assert not matches(DEVKIT_USB_IDS, "152a", "0001") and matches(DEVKIT_USB_IDS, "337d", "5bc9")
+    runs = [s.argv for s in I.plan_install("/", command=["/opt/lensd/bin/lensd"], systemd=True, which=lambda c: c)
+            if s.kind == "run" and s.argv[:2] == ["udevadm", "trigger"]]
+    assert runs == [["udevadm", "trigger", "--subsystem-match=usb", "--attr-match=idVendor=337d"],
+                    ["udevadm", "trigger", "--subsystem-match=usb", "--attr-match=idVendor=04b4", "--attr-match=idProduct=00f3"]]

@@ -31,7 +31,7 @@ exactly the directories the interpreter needs.
 from __future__ import annotations
 
 import os
-import shlex
+import re
 import shutil
 import stat
 import subprocess
@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence, TextIO
 
+from lensd.devices.usbids import DEVKIT_USB_IDS, udev_rule_ids, udevadm_triggers
 from lensd.errors import LensdError, OutputError, UsageError
 
 UNIT_NAME = "lensd.service"
@@ -194,7 +195,9 @@ def render_unit(template: str, command: Sequence[str], layout: Layout, home_path
     a user unit leaves out the settings a user manager cannot apply (and the comments
     above them), and settings newer than ``systemd`` (the target's version, when known)
     are left out with a comment saying so."""
-    exec_start = " ".join(shlex.quote(c) for c in command) + f" run --config {layout.config}"
+    # systemd expands $VAR in the arguments but not in the executable's path (systemd-analyze verify)
+    exec_start = " ".join([systemd_word(command[0], env=False),
+                           *(systemd_word(c) for c in [*command[1:], "run", "--config", layout.config])])
     out: list[str] = []
     comments: list[str] = []
     in_header = True
@@ -226,13 +229,13 @@ def render_unit(template: str, command: Sequence[str], layout: Layout, home_path
         if key == "ExecStart":
             line = f"ExecStart={exec_start}"
         elif key == "Documentation":
-            line = f"Documentation=file://{layout.doc}"
+            line = "Documentation=file://" + _specifiers(layout.doc).replace(" ", "%20")
         elif layout.user and key == "WantedBy":
             line = "WantedBy=default.target"
         elif key == "ProtectHome" and home_paths:
             out.append("# the interpreter and lensd live under a home directory: an empty /home, plus those, read-only")
             out.append("ProtectHome=tmpfs")
-            line = "BindReadOnlyPaths=" + " ".join(home_paths)
+            line = "BindReadOnlyPaths=" + " ".join(systemd_word(p, env=False) for p in home_paths)
         if layout.user and line.startswith("[Unit]"):
             out.append("# A user unit (lensd install --user): no udev rule, no system user, and only the parts")
             out.append("# of the system unit's sandbox that a user manager can set up without privileges.")
@@ -241,6 +244,31 @@ def render_unit(template: str, command: Sequence[str], layout: Layout, home_path
     while out and not out[-1].strip():
         out.pop()
     return "\n".join(out) + "\n"
+
+
+_PLAIN_WORD = re.compile(r"^[A-Za-z0-9_@%+=:,./-]+$")
+
+
+def _specifiers(text: str) -> str:
+    """``%`` doubled: systemd expands ``%h``, ``%n``, ... in most unit settings."""
+    return text.replace("%", "%%")
+
+
+def systemd_word(arg: str, env: bool = True) -> str:
+    """``arg`` as one word of a unit setting that systemd splits like a command line
+    (ExecStart=, BindReadOnlyPaths=), meaning exactly ``arg``: ``%`` doubled (specifiers),
+    ``$`` doubled where systemd expands environment variables (``env``: ExecStart='s
+    arguments, not its executable), and a word with
+    anything but plain path characters in double quotes with C escapes (systemd's own
+    quoting, which is not the shell's: ``'"'"'`` does not work there)."""
+    if any(ord(ch) < 0x20 or ord(ch) == 0x7F for ch in arg):
+        raise InstallError(f"{arg!r} holds a control character, which a unit file cannot carry")
+    word = _specifiers(arg)
+    if env:
+        word = word.replace("$", "$$")
+    if _PLAIN_WORD.match(word):
+        return word
+    return '"' + word.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
 def render_config(template: str, layout: Layout) -> str:
@@ -274,7 +302,19 @@ class Step:
 
 
 def _real(root: str, path: str) -> Path:
-    return Path(root + path) if root not in ("", "/") else Path(path)
+    """Where ``path`` of the target system is on this one. Under ``--root``, a symbolic
+    link in the image (``/etc/lensd -> /data/lensd``) means a path of the image, but this
+    process would follow it on the host, out of the root: refused, naming the link."""
+    if root in ("", "/"):
+        return Path(path)
+    p = Path(root + path)
+    top = os.path.realpath(root)
+    where = os.path.realpath(p.parent)
+    if where != top and not where.startswith(top.rstrip("/") + "/"):
+        link = next((str(a) for a in [*reversed(p.parents), p] if a.is_symlink()), str(p.parent))
+        raise InstallError(f"{path} under --root {root}: {link} is a symbolic link that leads out of the root "
+                           f"(to {where}); lensd writes nothing outside --root (make it a directory, or install without --root)")
+    return p
 
 
 def _file_step(root: str, target: str, text: str, mode: int = 0o644, keep_existing: bool = False, note: str = "") -> Step:
@@ -312,8 +352,7 @@ def _commands(root: str, layout: Layout, changed: bool, *, systemd: bool, user_m
         why = "no systemd user manager is running for this user"
     else:
         cmds = [["systemd-sysusers", layout.sysusers or ""], ["systemctl", "daemon-reload"],
-                ["udevadm", "control", "--reload"],
-                ["udevadm", "trigger", "--subsystem-match=usb", "--attr-match=idVendor=337d"]]
+                ["udevadm", "control", "--reload"], *udevadm_triggers()]
         live = systemd
         why = "systemd is not running here (PID 1 is not systemd)"
     if root not in ("", "/"):
@@ -347,7 +386,11 @@ def plan_install(root: str = "/", *, user: bool = False, command: Sequence[str] 
         _file_step(root, layout.config, render_config(resource("config"), layout), keep_existing=True),
     ]
     if layout.udev:
-        steps.append(_file_step(root, layout.udev, resource("udev")))
+        rule = resource("udev")
+        if udev_rule_ids(rule) != set(DEVKIT_USB_IDS):  # a packaging mistake: never grant what discovery does not mean
+            raise InstallError(f"the packaged udev rule grants {sorted(udev_rule_ids(rule), key=str)}, not the devkit ids "
+                               f"{list(DEVKIT_USB_IDS)}: reinstall lensd")
+        steps.append(_file_step(root, layout.udev, rule))
     if layout.sysusers:
         steps.append(_file_step(root, layout.sysusers, resource("sysusers")))
     steps.append(_file_step(root, layout.doc, resource("doc")))
@@ -388,8 +431,13 @@ def plan_uninstall(root: str = "/", *, user: bool = False, purge: bool = False, 
     if purge:
         steps.append(Step("remove", layout.config, "remove" if _real(root, layout.config).exists() else "absent"))
         for d in (state_root, layout.state[2]):
-            steps.append(Step("rmtree", d, "remove" if _real(root, d).exists() else "absent",
-                              note="maps and state" if d == state_root else "cache"))
+            what = "maps and state" if d == state_root else "cache"
+            p = _real(root, d)
+            if p.is_symlink():  # the link is lensd's; where it points is not known to be
+                steps.append(Step("remove", d, "remove", note=f"{what}: a symbolic link to {os.readlink(p)}; "
+                                  "the link is removed, what it points to is left as it is"))
+            else:
+                steps.append(Step("rmtree", d, "remove" if p.exists() else "absent", note=what))
         cfg_dir = str(Path(layout.config).parent)
         steps.append(Step("rmdir", cfg_dir, "remove" if _real(root, cfg_dir).is_dir() else "absent",
                           note="if empty (certificates and keys you put there stay)"))

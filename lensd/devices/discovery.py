@@ -1,9 +1,9 @@
 """Finding a Speck2f devkit: USB by vendor id (pyusb), samna present and real, and the
 ``auto`` backend choice. ``lensd devices`` prints :func:`report`.
 
-SynSense publishes no product ids (337d:5bc9 is one unverified report), so devkits are
-matched by vendor id alone: 337d SynSense, 04b4 Cypress (the FX3 boot loader), 152a
-[doc 1a]; the list is ``device.speck.vendor_ids``. The pyusb backend and the samna probe
+Devkits are matched by the one list in :mod:`lensd.devices.usbids` (337d SynSense, any
+product; 04b4:00f3, the FX3 boot loader, only), the same the udev rule grants; the config
+key ``device.speck.vendor_ids`` defaults to it. The pyusb backend and the samna probe
 are handed in, so tests need neither libusb nor samna.
 """
 from __future__ import annotations
@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
 from lensd.devices.speck import SamnaStatus, samna_status
+from lensd.devices.usbids import matches, parse_id
 
 if TYPE_CHECKING:
     from lensd.config import Config
@@ -97,16 +98,17 @@ def _hex(v: int) -> str:
 
 
 def list_usb(vendor_ids: tuple[str, ...], backend: Any = None) -> tuple[list[UsbDevice], str | None]:
-    """USB devices with one of ``vendor_ids``, and a problem string (libusb missing, or
+    """USB devices matching one of ``vendor_ids`` ("337d" any product, "04b4:00f3" that one), and a problem string (libusb missing, or
     listing failed) or None. ``backend`` is a pyusb backend (None: pyusb's default)."""
     try:
         import usb.core
         import usb.util
     except ImportError:
         return [], "pyusb is not installed (pip install pyusb)"
-    ids = {v.lower() for v in vendor_ids}
+    ids = tuple(p for p in (parse_id(v) for v in vendor_ids) if p is not None)
     try:
-        found = list(usb.core.find(find_all=True, backend=backend, custom_match=lambda d: _hex(d.idVendor) in ids))
+        found = list(usb.core.find(find_all=True, backend=backend,
+                                   custom_match=lambda d: matches(ids, _hex(d.idVendor), _hex(d.idProduct))))
     except usb.core.NoBackendError:
         return [], f"libusb is missing, so USB cannot be listed: {LIBUSB_FIX}"
     except Exception as e:  # noqa: BLE001 - a USB stack failure is a finding, not a crash
