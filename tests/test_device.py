@@ -123,11 +123,33 @@ def test_rate_code_spikes_with_the_pixel_probability():
     assert np.all(np.diff(t) >= 0) and t.max() < 4_000_000
 
 
-def test_power_model_says_it_is_a_model():
-    r = PowerModel().reading(1e6)
-    assert r.source == "model" and set(r.tracks) == {"io", "ram", "logic", "vddd", "vdda"}
-    assert 0.001 < r.total_w < 0.01
-    assert PowerModel().reading(1e8).total_w > r.total_w
+def test_power_model_says_it_is_a_model_and_moves_with_activity():
+    """issue 19: the model was flat in activity; the real trace moves between 1.0 and 5.5 mW."""
+    from lensd.devices.sim import REFERENCE_EVENTS_PER_S
+
+    m = PowerModel()
+    idle, typical, busy = m.reading(0.0), m.reading(REFERENCE_EVENTS_PER_S), m.reading(1e9)
+    assert idle.source == "model" and set(idle.tracks) == {"io", "ram", "logic", "vddd", "vdda"}
+    assert abs(idle.total_w - 1.056e-3) < 2e-5 and abs(busy.total_w - 5.487e-3) < 2e-5  # the trace's range
+    assert abs(typical.total_w - 2.664e-3) < 2e-5
+    assert idle.total_w < m.reading(REFERENCE_EVENTS_PER_S / 2).total_w < typical.total_w < busy.total_w
+    # the real trace's per-channel means at the typical rate (the model's constants are in code)
+    for name, mw in {"io": 0.059, "ram": 0.609, "logic": 1.281, "vddd": 0.086, "vdda": 0.639}.items():
+        assert abs(typical.tracks[name] * 1e3 - mw) <= 0.01 * mw + 0.002, (name, typical.tracks[name])
+    assert busy.tracks["logic"] > 4 * idle.tracks["logic"] and abs(busy.tracks["vdda"] - idle.tracks["vdda"]) < 5e-5
+    assert all(v >= 0 for v in idle.tracks.values())
+
+
+@pytest.mark.skipif(not (SHARED / "speck-power").is_dir(), reason="../shared/data/speck-power not present")
+def test_power_model_constants_are_the_fit_of_the_real_trace():
+    from lensd.devices.sim import POWER_FIT, fit_power_trace
+
+    fit = fit_power_trace(np.load(SHARED / "speck-power" / "speck2f_lens_localization_power.npy"))
+    for key in ("idle_w", "mean_w", "max_w"):
+        assert fit[key] == pytest.approx(POWER_FIT[key], rel=1e-3), key
+    for name, (a, b) in fit["lines"].items():
+        assert POWER_FIT["lines"][name] == pytest.approx((a, b), rel=1e-3, abs=1e-8), name
+        assert POWER_FIT["track_means_w"][name] == pytest.approx(fit["track_means_w"][name], rel=1e-3)
 
 
 @pytest.mark.skipif(not (SHARED / "speck-power").is_dir(), reason="../shared/data/speck-power not present")

@@ -2,10 +2,11 @@
 frames, paced in device time against the wall clock (``speed`` times real time)."""
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -281,22 +282,75 @@ class PowerTrace:
         return PowerReading(dict(zip(SPECK2F_POWER_TRACKS, map(float, means))), f"replay:{self.name}")
 
 
+def fit_power_trace(trace: np.ndarray) -> dict[str, Any]:
+    """The constants of :class:`PowerModel` from a recorded trace ``(5 tracks, samples,
+    (t_us, W))``: per-second means of each track; the idle total (the mean of the seconds
+    within 5 % of the quietest one); the mean and the highest per-second total; and per
+    track the least-squares line ``track = intercept + share * total`` over the seconds
+    (the shares sum to 1). How :data:`POWER_FIT` was made, and what its test re-checks."""
+    t, w = trace[0, :, 0], trace[:, :, 1].astype(np.float64)
+    sec = ((t - t[0]) // 1_000_000).astype(np.int64)
+    n = int(sec.max()) + 1
+    counts = np.bincount(sec, minlength=n)
+    keep = counts > 0
+    per = np.stack([np.bincount(sec, weights=w[i], minlength=n)[keep] / counts[keep] for i in range(w.shape[0])])
+    total = per.sum(axis=0)
+    idle = float(total[total <= total.min() * 1.05].mean())
+    x = np.vstack([np.ones_like(total), total]).T
+    lines = {name: tuple(float(v) for v in np.linalg.lstsq(x, per[i], rcond=None)[0])
+             for i, name in enumerate(SPECK2F_POWER_TRACKS)}
+    return {"idle_w": idle, "mean_w": float(total.mean()), "max_w": float(total.max()),
+            "track_means_w": {name: float(per[i].mean()) for i, name in enumerate(SPECK2F_POWER_TRACKS)},
+            "lines": lines}
+
+
+POWER_FIT: dict[str, Any] = {
+    "idle_w": 0.001056, "mean_w": 0.002664, "max_w": 0.005487,
+    "track_means_w": {"io": 5.892e-05, "ram": 0.0006053, "logic": 0.001275, "vddd": 8.564e-05, "vdda": 0.0006393},
+    "lines": {  # track = intercept + share * total (W)
+        "io": (3.543e-05, 0.008817), "ram": (-0.0003349, 0.3529), "logic": (-0.0003512, 0.6103),
+        "vddd": (3.042e-05, 0.02073), "vdda": (0.0006202, 0.007172),
+    },
+}
+"""``fit_power_trace`` of ``speck-power/speck2f_lens_localization_power.npy`` (the Speck2f
+devkit running LENS localisation on the hexapod, 123 s at 20 Hz), rounded to 4 digits."""
+
+REFERENCE_EVENTS_PER_S = 650.0
+"""The input event rate (events per second into the network, after the front end) that the
+model maps to the trace's mean power. The trace carries no event counts, so this scale is
+an assumption: the software Speck's own demo route averages 648 events/s into its 100-input
+map, and the model then gives that route the trace's mean (2.66 mW)."""
+
+
 @dataclass
 class PowerModel:
-    """A simple power model of Speck2f running LENS, for when no trace is given.
+    """The software Speck's power: a model of Speck2f running LENS, fitted to the recorded
+    trace (:data:`POWER_FIT`), for when no trace is replayed (``device.sim.power_trace``).
 
-    Static power per track (the means of the recorded hexapod trace, ~2.6 mW in all) plus
-    a per-event energy on the logic track for synaptic operations. Approximate by design:
-    the message says ``source = "model"``.
+    What it models: the chip's total power rises linearly from its idle level (1.05 mW,
+    the trace's quiet seconds) with the input event rate, reaching the trace's mean total
+    (2.66 mW) at :data:`REFERENCE_EVENTS_PER_S` and capped at the trace's busiest second
+    (5.49 mW); each track (io, ram, logic, vddd, vdda) takes its least-squares line against
+    the total, so at the reference rate the tracks are the trace's per-channel means (io
+    0.059, ram 0.61, logic 1.28, vddd 0.086, vdda 0.64 mW) and, as in the trace, ram and
+    logic carry the activity while vdda stays near 0.63 mW. What it does not model: the
+    trace's noise, the network's size (the fit is of one 49-63-641-class LENS network), a
+    map's spike rates beyond the input events, and temperature. Readings say
+    ``source = "model"``.
     """
 
-    static_w: dict[str, float] = field(default_factory=lambda: {
-        "io": 0.00038, "ram": 0.00029, "logic": 0.00070, "vddd": 0.00093, "vdda": 0.00035})
-    joules_per_sop: float = 1.2e-11
+    fit: dict[str, Any] = field(default_factory=lambda: POWER_FIT)
+    reference_events_per_s: float = REFERENCE_EVENTS_PER_S
 
-    def reading(self, synops_per_s: float) -> PowerReading:
-        tracks = dict(self.static_w)
-        tracks["logic"] += self.joules_per_sop * synops_per_s
+    def total_w(self, events_per_s: float) -> float:
+        f = self.fit
+        rate = max(0.0, float(events_per_s)) if math.isfinite(events_per_s) else 0.0
+        dynamic = (f["mean_w"] - f["idle_w"]) * rate / self.reference_events_per_s
+        return min(f["idle_w"] + dynamic, f["max_w"])
+
+    def reading(self, events_per_s: float) -> PowerReading:
+        total = self.total_w(events_per_s)
+        tracks = {name: max(0.0, a + b * total) for name, (a, b) in self.fit["lines"].items()}
         return PowerReading(tracks, "model")
 
 
@@ -332,8 +386,7 @@ class SimDevice(Device):
         self._front: FrontEnd | None = None
         self._power = PowerTrace(power_trace) if power_trace else None
         self._model = PowerModel()
-        self._synops = 0
-        self._synops_mark = (0, clock())
+        self._inputs_mark = (0, clock())
         self._inputs = 0  # device-lifetime counters: they survive map swaps (chip resets)
         self._outputs = 0
         self._closed = False
@@ -434,11 +487,9 @@ class SimDevice(Device):
                 idx = a
             if len(t):
                 parts.append(self._chip.feed(t, idx))
-                self._synops += int(len(t)) * self._chip.chip.shape[1]
                 self._inputs += int(len(t))
             self._t_dev = t1
         spikes = np.concatenate(parts) if parts else np.zeros(0, SPIKE_DTYPE)
-        self._synops += int(len(spikes))
         self._outputs += int(len(spikes))
         return spikes, self._t_dev
 
@@ -454,10 +505,10 @@ class SimDevice(Device):
         return not self.source.loop and self._t_dev >= self.source.duration_us
 
     def power(self) -> PowerReading:
-        n0, t0 = self._synops_mark
+        n0, t0 = self._inputs_mark
         now = self._clock()
-        rate = (self._synops - n0) / max(now - t0, 1e-6) / self.speed  # per device second
-        self._synops_mark = (self._synops, now)
+        rate = (self._inputs - n0) / max(now - t0, 1e-6) / self.speed  # input events per device second
+        self._inputs_mark = (self._inputs, now)
         if self._power is not None:
             return self._power.reading(1.0)
         return self._model.reading(rate)
