@@ -157,3 +157,14 @@ def test_the_localiser_finds_places_on_the_synthetic_route(short_route):
     recall = float(np.mean(hit))
     print(f"Recall@1 {recall:.3f} chance {chance:.3f}")
     assert recall > max(0.3, 3 * chance), f"Recall@1 {recall:.2f} (chance {chance:.2f})"
+
+
+def test_a_map_without_a_sequence_length_runs_at_the_one_default_everywhere(small_map):
+    """issue 19: such a map ran at L = 4 in the daemon and L = 10 in `lensd eval`."""
+    from lensd.core.matching import DEFAULT_SEQUENCE_LENGTH, matcher_for_map
+
+    bare = dataclasses.replace(small_map, matching={k: v for k, v in small_map.matching.items() if k != "sequence_length"})
+    assert bare.sequence_length == DEFAULT_SEQUENCE_LENGTH
+    assert prepare_map(_bytes(bare), "x", CFG).matcher.length == DEFAULT_SEQUENCE_LENGTH  # the daemon
+    assert matcher_for_map(bare).length == DEFAULT_SEQUENCE_LENGTH  # lensd.core.matching (eval, teach)
+    assert small_map.sequence_length == 4  # a stored one wins

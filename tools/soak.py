@@ -178,7 +178,7 @@ def make_maps(work: Path) -> tuple[Path, Path]:
 
     mp, _ = demo.demo_assets()
     a = mapfile.load(mp)
-    b = dataclasses.replace(a, matching={**a.matching, "sequence_length": int(a.matching.get("sequence_length", 4)) + 2},
+    b = dataclasses.replace(a, matching={**a.matching, "sequence_length": a.sequence_length + 2},
                             source=a.source + " (soak variant)")
     pa, pb = work / "a.lensmap", work / "b.lensmap"
     mapfile.save(a, pa)

@@ -45,7 +45,7 @@ def cmd_eval(a) -> int:
     q = _input_counts(m, a.query, a.csv)
     r = _input_counts(m, a.reference, a.reference_csv) if a.reference else None
     gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
-    L = a.sequence_length or int(m.matching.get("sequence_length", 10))
+    L = a.sequence_length or m.sequence_length
     whose = "--sequence-length" if a.sequence_length else "the map's sequence length"
     if L > len(q):
         raise UsageError(f"{whose} {L} is longer than the {len(q)} queries: nothing to evaluate")

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 
+from lensd.core.matching import DEFAULT_SEQUENCE_LENGTH
 from lensd.cli import teach
 from lensd.cli.common import Progress, command, feature_count, int_at_least, number_at_least, out_dir, out_file, save_output
 from lensd.cli.evaluate import _input_counts
@@ -155,7 +156,7 @@ def add_arguments(sub) -> argparse._SubParsersAction:
     t.add_argument("--epochs-out", type=int_at_least(1), default=128, metavar="N", help="place-layer (delta rule) epochs")
     t.add_argument("--input-size", type=int_at_least(1), default=10, metavar="PIXELS",
                    help="side of the input grid, in pixels, for frames larger than it")
-    t.add_argument("--sequence-length", type=int_at_least(1), default=10, metavar="PLACES",
+    t.add_argument("--sequence-length", type=int_at_least(1), default=DEFAULT_SEQUENCE_LENGTH, metavar="PLACES",
                    help="matcher sequence length stored in the map, in places (bins)")
     t.add_argument("--model", choices=("stdp", "template"), default="template",  # lensd.core.models.DEFAULT_KIND
                    help="map kind: fixed knee features with one-shot place templates (default), "
@@ -183,7 +184,8 @@ def add_arguments(sub) -> argparse._SubParsersAction:
     x.add_argument("map", metavar="PTH", help="the .pth model file")
     x.add_argument("--out", metavar="MAP", help="the .lensmap to write; default: the .pth's name with .lensmap, here")
     x.add_argument("--sequence-length", type=int_at_least(1), default=None, metavar="PLACES",
-                   help="matcher sequence length to store, in places (bins); default: the model's, else 10")
+                   help="matcher sequence length to store, in places (bins); default: the model's, else none "
+                        f"(a map without one runs at {DEFAULT_SEQUENCE_LENGTH})")
     x.add_argument("--reference", metavar="DIR", help="the model's reference frames, to calibrate the place responses")
     x.add_argument("--csv", metavar="FILE", help="frame order of --reference")
     mp.set_defaults(func=cmd_map, _parser=mp)

@@ -221,7 +221,7 @@ def cmd_eval_events(a) -> int:
     elif a.reference_positions:
         raise UsageError("--reference-positions goes with --reference-events")
     resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
-    L = a.sequence_length or int(m.matching.get("sequence_length", 10))
+    L = a.sequence_length or m.sequence_length
     res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
                        tolerance_mode=a.tolerance_mode, responses=resp)
     head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "

@@ -11,6 +11,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
+DEFAULT_SEQUENCE_LENGTH = 10
+"""The matcher's sequence length (places, i.e. one-second bins) for a map that does not
+store one (what ``lensd map import`` writes without ``--sequence-length``), and what
+``lensd train`` stores by default: the one default, read through
+:attr:`lensd.io.mapfile.PlaceMap.sequence_length` by the daemon, eval and teach alike."""
+MAX_SEQUENCE_LENGTH = 600
+"""Ten minutes of bins: a longer sequence is a mistake, not a setting."""
+
+
+def stored_sequence_length(matching: dict) -> int:
+    """The sequence length in a map's ``matching`` settings, or :data:`DEFAULT_SEQUENCE_LENGTH`
+    when it has none. ValueError for one that is not an integer in 1..MAX_SEQUENCE_LENGTH."""
+    raw = matching.get("sequence_length")
+    if raw is None:
+        return DEFAULT_SEQUENCE_LENGTH
+    if isinstance(raw, bool) or not isinstance(raw, (int, np.integer)):
+        raise ValueError(f"matching.sequence_length must be an integer, got {type(raw).__name__} {str(raw)[:40]!r}")
+    if not 1 <= int(raw) <= MAX_SEQUENCE_LENGTH:
+        raise ValueError(f"matching.sequence_length {int(raw)} is outside 1..{MAX_SEQUENCE_LENGTH}")
+    return int(raw)
+
 
 def sad_distance(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Sum of absolute differences between every query and reference frame (pixel-wise).
@@ -428,7 +449,7 @@ def matcher_for_map(m, *, kind: str = "auto", length: int = 0, top_k: int = 5, n
         kind = str(m.matching.get("kind", "diagonal"))
     if kind not in MATCHER_KINDS:
         raise ValueError(f"matcher kind must be one of {MATCHER_KINDS} or 'auto', got {kind!r}")
-    length = int(length) or int(m.matching.get("sequence_length", 4))
+    length = int(length) or m.sequence_length
     places = m.shape[2]
     if kind == "diagonal":
         return OnlineMatcher(places, length, top_k=top_k)

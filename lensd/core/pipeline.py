@@ -89,7 +89,7 @@ def make_map(
     preprocessing: Preprocessing | None = None,
     places: list[Place] | None = None,
     input_scale: float | None = None,
-    sequence_length: int = 10,
+    sequence_length: int = matching.DEFAULT_SEQUENCE_LENGTH,
     source: str = "lensd train",
     progress=None,
     model: str = "stdp",
@@ -373,7 +373,7 @@ def _extend_stdp(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calib
                       {"from_map": m.map_id, "old_places": n_old, "new_places": n_new,
                        "train_seconds": round(t_train, 3), "clipped_weights": clipped}]},
         source=m.source)
-    window = int(m.matching.get("sequence_length", 10)) if isinstance(m.matching.get("sequence_length"), int) else 10
+    window = m.sequence_length
     n_cal_new = n_new
     old = None
     if earlier is not None:

@@ -29,12 +29,11 @@ from lensd.core.chip import count_spikes
 from lensd.config import MatcherConfig
 from lensd.errors import describe
 from lensd.io.mapfile import MapError, PlaceMap
-from lensd.core.matching import OnlineMatcher, matcher_for_map
+from lensd.core.matching import MAX_SEQUENCE_LENGTH, OnlineMatcher, matcher_for_map  # noqa: F401 - re-exported
 
 #: Longest matching sequence a map or the configuration may ask for: 10 minutes of 1 s
 #: bins. The online matcher keeps L x places floats and costs O(L x places) per bin, so
 #: this bounds both (641 places: 3 MB, well under a millisecond per bin).
-MAX_SEQUENCE_LENGTH = 600
 #: Largest sensor a map may describe. Speck2f's is 128x128; a DAVIS346 (the Brisbane
 #: recordings' camera) is 346x260. The front end's lookup table is sized by the sensor.
 MAX_SENSOR_SIDE = 1024
@@ -110,12 +109,7 @@ def sequence_length(m: PlaceMap, cfg: MatcherConfig) -> int:
     """The matching sequence length for ``m``: the configuration's, else the map's own."""
     if cfg.sequence_length:
         return int(cfg.sequence_length)
-    raw = m.matching.get("sequence_length", 4)
-    if isinstance(raw, bool) or not isinstance(raw, (int, np.integer)):
-        raise MapError(f"matching.sequence_length must be an integer, got {_show(raw)}")
-    if not 1 <= int(raw) <= MAX_SEQUENCE_LENGTH:
-        raise MapError(f"matching.sequence_length {_show(raw)} is outside 1..{MAX_SEQUENCE_LENGTH}")
-    return int(raw)
+    return m.sequence_length
 
 
 def new_matcher(m: PlaceMap, cfg: MatcherConfig) -> OnlineMatcher:

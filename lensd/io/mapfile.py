@@ -157,6 +157,17 @@ class PlaceMap:
         return self.network.kind if isinstance(self.network, ChainNetwork) else "stdp"
 
     @property
+    def sequence_length(self) -> int:
+        """The matcher sequence length the map stores, else the one default
+        (:data:`lensd.core.matching.DEFAULT_SEQUENCE_LENGTH`). MapError for a bad one."""
+        from lensd.core.matching import stored_sequence_length
+
+        try:
+            return stored_sequence_length(self.matching)
+        except ValueError as e:
+            raise MapError(str(e)) from None
+
+    @property
     def map_id(self) -> str:
         """First 16 hex digits of the file's content hash.
 

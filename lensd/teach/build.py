@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lensd.core.matching import DEFAULT_SEQUENCE_LENGTH
 from lensd.core import chip as chipmod
 from lensd.core import pipeline
 from lensd.teach import route
@@ -138,7 +139,7 @@ def _origin_note(track: route.Track | None) -> dict:
 
 def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
               every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
-              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = 10,
+              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
               min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
               model: str = "stdp", progress: Callable | None = None) -> tuple[PlaceMap, dict]:
     """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
