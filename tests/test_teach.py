@@ -1,6 +1,7 @@
 """Teach and repeat: recording, positions, places from events, eval from positions, extend."""
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import tracemalloc
@@ -369,7 +370,9 @@ def test_extend_keeps_old_places_bit_identical_and_adds_new_ones(drive, tmp_path
     with EventRecorder(head) as rec:
         rec.append(np.array(slice_time(ev, 0, half)))
     part, _ = teach.build_map(head, track=tr, sequence_length=3)
-    assert part.training["recordings"] == [str(head.resolve())]
+    # issue 19: a file name and a content hash, never the teaching machine's path
+    assert part.training["recordings"] == [{"name": "head.npy", "sha256": hashlib.sha256(head.read_bytes()).hexdigest()}]
+    assert str(tmp_path) not in json.dumps(part.training)
     first = tmp_path / "first.lensmap"
     mapfile.save(part, first)
     rest = tmp_path / "rest.npy"
@@ -381,7 +384,10 @@ def test_extend_keeps_old_places_bit_identical_and_adds_new_ones(drive, tmp_path
     said = capsys.readouterr().out
     assert "unchanged" in said and "recalibrated on all drives" in said  # the map names its recording
     ext = mapfile.load(out)
-    assert ext.training["recordings"] == [str(head.resolve()), str(rest.resolve())]
+    assert [r["name"] for r in ext.training["recordings"]] == ["head.npy", "rest.npy"]
+    assert str(tmp_path) not in json.dumps(ext.training)
+    head.write_bytes(head.read_bytes()[:-8] + b"\0" * 8)  # same name, other content: not the drive the map names
+    assert teach.earlier_recordings(part, [tmp_path]) is None
     assert ext.training["calibration_bins"] == 20
     est, rep = teach.extend(part, rest, earlier=None)  # without the earlier drive: estimated
     assert rep["recalibrated_on"].startswith("the new drive") and np.array_equal(est.chip.w_out, ext.chip.w_out)

@@ -114,7 +114,7 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
     assert m.map_id == new_id and m.shape[2] >= 11
     x = np.array([p.position[0] for p in m.places])  # places every device second: 1 m apart
     assert np.median(np.diff(x)) == pytest.approx(1.0, abs=0.05)
-    rec = Path(m.training["recordings"][0])
+    rec = tmp_path / "teach" / m.training["recordings"][0]["name"]
     assert json.loads(Path(str(rec) + ".json").read_text())["device_rate"] == 10.0  # the anchor is kept beside
     e = mapfile.load(maps / "route-b2.lensmap")
     n = m.shape[2]

@@ -231,7 +231,7 @@ def cmd_eval_events(a) -> int:
     extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
              "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
     if refs is None:
-        known = teach.earlier_recordings(m)
+        known = teach.recording_names(m)
         extra["sad_absent"] = ("a map keeps no reference frames: SAD needs the drive(s) the map was made from, "
                                "--reference-events FILE" + (f" (this map names {', '.join(known)})" if known else ""))
     _print_evaluation(a, head, res, extra)

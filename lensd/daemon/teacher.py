@@ -40,6 +40,7 @@ import numpy as np
 import structlog
 
 from lensd.bus import protocol
+from lensd.core.matching import DEFAULT_SEQUENCE_LENGTH
 from lensd.errors import LensdError, describe
 
 log = structlog.get_logger("lensd.teach")
@@ -411,7 +412,7 @@ class Teacher:
                                       progress=self._progress)
             else:
                 pre = serving.map.preprocessing if serving is not None else Preprocessing()
-                length = sequence_length(serving.map, cfg.matcher) if serving is not None else 10
+                length = sequence_length(serving.map, cfg.matcher) if serving is not None else DEFAULT_SEQUENCE_LENGTH
                 kind = serving.map.kind if serving is not None else "stdp"  # a map like the serving one
                 m, rep = teach.build_map(path, pre=pre, track=track, every_s=every_s, every_m=every_m,
                                          sequence_length=length, source_note=note, model=kind,

@@ -10,8 +10,9 @@ on the drive's own 1 s bins through the chip's event path, and fit-checked for S
 """
 from __future__ import annotations
 
+import hashlib
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -175,19 +176,64 @@ def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Trac
     return m, _report(drive, bins, m)
 
 
+def file_sha256(path: str | Path) -> str:
+    """The hex SHA-256 of a file's content (read in 1 MiB pieces)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def recording_entry(source) -> dict[str, str]:
+    """How a map names a recording it was made from: the file's name and its content hash,
+    never its path (a path of the teaching machine would travel in every shared map)."""
+    if isinstance(source, np.ndarray):
+        return {"name": "<array>", "sha256": hashlib.sha256(np.ascontiguousarray(source).tobytes()).hexdigest()}
+    return {"name": Path(source).name, "sha256": file_sha256(source)}
+
+
 def _recordings(before: list, source) -> dict:
     """The recordings a map was made from (for an exact recalibration when extending); past
-    :data:`MAX_RECORDINGS` the list is dropped (the map's description must fit a message)."""
-    rec = list(before) + ["<array>" if isinstance(source, np.ndarray) else str(Path(source).resolve())]
+    :data:`MAX_RECORDINGS` the list is dropped (the map's description must fit a message).
+    Entries of older maps (absolute paths) are carried over as their file names."""
+    old = [r if isinstance(r, dict) else {"name": Path(str(r)).name} for r in before]
+    rec = old + [recording_entry(source)]
     return {"recordings": rec if len(rec) <= MAX_RECORDINGS else []}
 
 
-def earlier_recordings(m: PlaceMap) -> list[str] | None:
-    """The recordings ``m`` was made from, if every one is still on disk (else None)."""
+def recording_names(m: PlaceMap) -> list[str]:
+    """The file names of the recordings ``m`` says it was made from."""
     rec = m.training.get("recordings")
-    if not isinstance(rec, list) or not rec or not all(isinstance(r, str) and Path(r).is_file() for r in rec):
+    if not isinstance(rec, list):
+        return []
+    return [str(r.get("name")) if isinstance(r, dict) else Path(str(r)).name for r in rec]
+
+
+def earlier_recordings(m: PlaceMap, near: Iterable[str | Path] = ()) -> list[str] | None:
+    """The recordings ``m`` was made from, found by name in the directories ``near`` and
+    checked by content hash, if every one is there (else None). An older map's absolute
+    path counts when that file still exists."""
+    rec = m.training.get("recordings")
+    if not isinstance(rec, list) or not rec:
         return None
-    return rec
+    dirs = [Path(d) for d in near]
+    found: list[str] = []
+    for r in rec:
+        if isinstance(r, str):  # an older map: an absolute path
+            if not Path(r).is_file():
+                return None
+            found.append(r)
+            continue
+        if not isinstance(r, dict) or not isinstance(r.get("name"), str) or not isinstance(r.get("sha256"), str):
+            return None
+        name = Path(r["name"]).name  # a name, never a path (a map may come from anybody)
+        hit = next((str(d / name) for d in dirs if name not in ("", ".", "..") and (d / name).is_file()
+                    and file_sha256(d / name) == r["sha256"]), None)
+        if hit is None:
+            return None
+        found.append(hit)
+    return found
 
 
 def _report(drive: Drive, bins: route.PlaceBins, m: PlaceMap) -> dict:
@@ -221,8 +267,9 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
     if bins.n < max(1, min_places):
         raise TeachError(f"the new drive is too short: {bins.n} places, need at least {max(1, min_places)}")
     counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, m.preprocessing.bin_us)
-    if earlier == "auto":
-        earlier = earlier_recordings(m)
+    if earlier == "auto":  # beside the new drive (a teach directory), or here
+        near = ([Path(source).parent] if not isinstance(source, np.ndarray) else []) + [Path.cwd()]
+        earlier = earlier_recordings(m, near)
     old_drives = [read_drive(src, m.preprocessing) for src in earlier] if earlier else None
 
     def earlier_responses(new: PlaceMap) -> dict:
