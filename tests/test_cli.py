@@ -276,3 +276,46 @@ def test_train_loop_marks_a_closed_route_for_the_pose_track(frames, tmp_path):
     assert main(["train", "--reference", str(frames["ref"]), "--csv", str(frames["csv"]), "--out", str(out), "--loop", *FAST]) == 0
     m = mapfile.load(out)
     assert m.matching["loop"] is True and track.Route.from_map(m).loop
+
+
+def test_the_host_guard_fails_a_test_that_writes_to_the_users_home() -> None:
+    """issue 19: the guard in conftest.py is itself tested: a test writing into ~ fails."""
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    from conftest import _REAL_HOME
+
+    here = Path(__file__).resolve().parent
+    probe = textwrap.dedent(f"""
+        import os, subprocess, sys
+        from pathlib import Path
+        REAL = {_REAL_HOME!r}
+
+        def test_in_process_write_to_home():
+            p = Path(REAL) / ".lensd-guard-probe"
+            try:
+                p.write_text("x")
+            finally:
+                p.unlink(missing_ok=True)
+
+        def test_child_sees_a_throwaway_home():
+            out = subprocess.run([sys.executable, "-c", "import os; print(os.path.expanduser('~'))"],
+                                 capture_output=True, text=True).stdout.strip()
+            assert out != REAL
+
+        def test_a_write_into_tmp_is_fine(tmp_path):
+            (tmp_path / "ok").write_text("x")
+    """)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        (Path(d) / "conftest.py").write_text((here / "conftest.py").read_text())
+        (Path(d) / "test_probe.py").write_text(probe)
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfE", d],
+                           capture_output=True, text=True, timeout=120, cwd=d,
+                           env=dict(__import__("os").environ, PYTHONPATH=str(here.parent)))
+    out = r.stdout + r.stderr
+    assert "touched the host" in out and "test_in_process_write_to_home" in out, out[-2000:]
+    assert "1 error" in out and "3 passed" in out, out[-2000:]  # the guard fails it at teardown

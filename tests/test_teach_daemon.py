@@ -162,22 +162,36 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
     from lensd.core import pipeline
 
     d, served = template_route
-    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach",))
+    cfg = tmp_path / "teach.toml"  # issue 19: no teach_dir wrote into the host's /var/lib/lensd/teach
+    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
+    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
     try:
         with connect_when_up(port) as bus:
             c = Collector(bus, "lensd/r1/**")
             assert c.wait(lambda g: len(places(g)) >= 1)
+            # issue 19: a spacing that cannot make a map is refused at start, not after the drive
+            for bad in ("1e-9", "1e308"):
+                said = teach(bus, "start", place_every=bad)
+                assert isinstance(said, str) and "place spacing must be" in said, said
+            assert teach(bus, "status")["state"] == "idle"
+            assert "place spacing" in teach(bus, "start", place_every_m="0.0000001")
+            assert teach(bus, "start")["state"] == "recording"
+            assert teach(bus, "cancel")["state"] == "idle"  # and says so in the log (below)
             assert teach(bus, "start", extend="1", name="grown")["extend"] is True
             n0 = len(places(c.got))
             assert c.wait(lambda g: len(places(g)) >= n0 + 6)
             teach(bus, "stop")
-            assert c.wait(lambda g: any(m["event"] in ("teach_built", "teach_failed") for m in map_events(g)), timeout=60)
-            done = next(m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed"))
+            def ended(g):
+                return [m for m in map_events(g) if m["event"] in ("teach_built", "teach_failed") and m["reason"] != "cancelled"]
+
+            assert c.wait(ended, timeout=60)
+            done = ended(c.got)[0]
             assert done["event"] == "teach_built", done
             assert c.wait(lambda g: any(m["map_id"] == done["map_id"] for m in places(g)))
     finally:
         rc, _, out = stop(p)
     assert rc == 0, out
+    assert "teach cancelled" in out, out[-3000:]
     e = mapfile.load(maps / "grown.lensmap")
     assert e.map_id == done["map_id"] and e.kind == "template" and e.shape[2] >= served.shape[2] + 5
     assert pipeline.old_rows_unchanged(served, e)

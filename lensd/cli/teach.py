@@ -44,9 +44,12 @@ def _positions_beside(a) -> None:
 def _spacing(a) -> dict:
     if a.place_every is not None and a.place_every_m is not None:
         raise UsageError("give --place-every SECONDS or --place-every-m METRES, not both")
-    for name, v in (("--place-every", a.place_every), ("--place-every-m", a.place_every_m)):
-        if v is not None and not v > 0:
-            raise UsageError(f"{name} must be > 0, got {v}")
+    from lensd.teach.route import spacing_problem
+
+    for name, v, kw in (("--place-every", a.place_every, "every_s"), ("--place-every-m", a.place_every_m, "every_m")):
+        problem = spacing_problem(**{kw: v}) if v is not None else None
+        if problem:
+            raise UsageError(f"{name}: {problem}")
     return {"every_s": a.place_every, "every_m": a.place_every_m}
 
 

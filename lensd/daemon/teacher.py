@@ -216,9 +216,15 @@ class Teacher:
         extend = _flag(params, "extend", False)
         if extend and self.d.loaded is None:
             raise ValueError("extend needs a serving map")
-        _positive(params, "place_every"), _positive(params, "place_every_m"), _flag(params, "load", True)
-        if "place_every" in params and "place_every_m" in params:
+        every_s, every_m = _positive(params, "place_every"), _positive(params, "place_every_m")
+        _flag(params, "load", True)
+        if every_s is not None and every_m is not None:
             raise ValueError("give place_every (seconds) or place_every_m (metres), not both")
+        from lensd.teach.route import spacing_problem
+
+        problem = spacing_problem(every_s, every_m)  # at start: not after a drive was recorded
+        if problem:
+            raise ValueError(f"place_every{'_m' if every_m is not None else ''}: {problem}")
         name = params.get("name")
         if name is not None and (not _NAME_RE.match(name) or name.startswith(".")):
             raise ValueError("name: 1-64 characters from A-Z a-z 0-9 _ . - (not starting with '.')")
@@ -318,6 +324,8 @@ class Teacher:
                 pass
         self.state = "idle"
         self.detail = {"reason": "cancelled"}
+        log.info("teach cancelled; the recording is deleted", seconds=self.seconds, events=self.events,
+                 recording=str(self._recorder.path))
         self._event("teach_failed", "cancelled")
         return self.body()
 

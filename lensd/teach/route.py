@@ -258,12 +258,30 @@ class PlaceBins:
         return np.diff(self.edges)
 
 
+PLACE_EVERY_S = (0.02, 3600.0)
+"""Time place spacing bounds, seconds: one 20 ms chip step to an hour."""
+PLACE_EVERY_M = (0.01, 100_000.0)
+"""Distance place spacing bounds, metres."""
+
+
+def spacing_problem(every_s: float | None = None, every_m: float | None = None) -> str | None:
+    """Why a place spacing cannot make a map (checked when a teach starts, not when it
+    ends), or None: both given, or one outside :data:`PLACE_EVERY_S` / :data:`PLACE_EVERY_M`."""
+    if every_s is not None and every_m is not None:
+        return "give a time spacing (seconds) or a distance spacing (metres), not both"
+    for v, (lo, hi), unit in ((every_s, PLACE_EVERY_S, "seconds"), (every_m, PLACE_EVERY_M, "metres")):
+        if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+            return f"place spacing must be {lo:g} to {hi:g} {unit}, got {v:g}"
+    return None
+
+
 def time_places(t_first: int, t_end: int, every_s: float = 1.0, track: Track | None = None,
                 align_us: int = 1_000_000) -> PlaceBins:
     """Fixed time bins of ``every_s`` from ``t_first`` (floored to ``align_us``, as the
     device's bins are) to ``t_end``; a last bin less than half covered is dropped."""
-    if not (every_s > 0 and math.isfinite(every_s)):
-        raise ValueError(f"place spacing must be > 0 seconds, got {every_s}")
+    problem = spacing_problem(every_s=every_s)
+    if problem:
+        raise ValueError(problem)
     every = int(round(every_s * 1e6))
     t0 = (int(t_first) // align_us) * align_us
     span = max(int(t_end) - t0, 0)
@@ -278,8 +296,9 @@ def distance_places(track: Track, every_m: float, t_first: int | None = None, t_
     span ``[t_first, t_end)`` when given): place k covers the time the robot took from
     ``k * every_m`` to ``(k + 1) * every_m``; its position is the track's at the middle
     distance. A partial last stretch (under half of ``every_m``) is dropped."""
-    if not (every_m > 0 and math.isfinite(every_m)):
-        raise ValueError(f"place spacing must be > 0 metres, got {every_m}")
+    problem = spacing_problem(every_m=every_m)
+    if problem:
+        raise ValueError(problem)
     lo = int(track.t[0]) if t_first is None else max(int(track.t[0]), int(t_first))
     hi = int(track.t[-1]) if t_end is None else min(int(track.t[-1]), int(t_end))
     if hi <= lo:
