@@ -388,8 +388,9 @@ def test_watch_json_streams_latest_then_live_messages(buses: Buses) -> None:
         t.join()
     assert rc == 0, err.getvalue()
     lines = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert len(lines) == 6  # issue 19: --count 6 printed 7 lines (the liveliness line was extra)
     msgs = [m for m in lines if "schema" in m]
-    assert len(msgs) == 6
+    assert len(msgs) == 5
     keys = {m["key"] for m in msgs}
     assert {"lensd/r1/place", "lensd/r1/status"} <= keys
     places = [m["seq"] for m in msgs if m["key"] == "lensd/r1/place"]

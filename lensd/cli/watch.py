@@ -460,8 +460,11 @@ def handle_event(ev: tuple[Any, ...], state: WatchState, *, as_json: bool, count
     if ev[0] == "alive":
         _, key, alive = ev
         state.on_liveliness(key, alive, now)
-        if as_json:
+        if as_json:  # a line of the stream like any other: --count counts it
+            if count is not None and state.messages >= count:
+                return
             print(json.dumps({"key": key, "alive": alive}, separators=(",", ":")), file=out, flush=True)
+            state.messages += 1
         return
     item = ev[1]
     if getattr(item, "kind", "put") == "delete":
