@@ -349,6 +349,8 @@ BODIES: dict[str, Fields] = {
         "uptime_s": (_float, R),
         "version": (_str, R),
         "bus": (_dict_of(_uint), O),
+        # what this daemon allows over the bus: map/teach, map/load (absent from older daemons)
+        "features": (_map({"teach": (_bool, R), "remote_load": (_bool, R)}), O),
         "track": (_map({"enabled": (_bool, R), "status": (_opt(_str), R), "reason": (_opt(_str), R)}), O),
     },
     SCHEMA_MAP: {

@@ -71,6 +71,9 @@ class Daemon:
         self.overrides = overrides or {}
         self.device_factory = device_factory
         self.outputs: list[Output] = list(outputs or [])
+        for o in self.outputs:  # the loop calls every hook of the interface on each of them
+            if not isinstance(o, Output):
+                raise TypeError(f"daemon output {o!r} is not a lensd.daemon.output.Output")
         if cfg.track.enabled and not any(o.name == "track" for o in self.outputs):
             from lensd.daemon.pose import PoseOutput
 
@@ -171,6 +174,7 @@ class Daemon:
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
             bus=self.bus.stats.as_dict() if self.bus is not None else {},
+            features={"teach": bool(self.cfg.map.allow_teach), "remote_load": bool(self.cfg.map.allow_remote_load)},
             **self._output_status(),
         )
 
@@ -262,8 +266,6 @@ class Daemon:
         b.queryable(protocol.KEY_MAP, on_map)
         if self.cfg.map.allow_remote_load:
             b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
-        if self.teacher is not None:  # positions CSV as the payload of a stop
-            b.queryable(protocol.KEY_MAP_TEACH, self.teacher.on_query, max_payload=self.cfg.map.max_bytes)
         self.token = b.liveliness_token()
 
     # -- maps ------------------------------------------------------------------------------

@@ -40,6 +40,7 @@ import numpy as np
 import structlog
 
 from lensd.bus import protocol
+from lensd.daemon.output import Output
 from lensd.core.matching import DEFAULT_SEQUENCE_LENGTH
 from lensd.errors import LensdError, describe
 
@@ -78,8 +79,9 @@ def _positive(params: dict[str, str], key: str) -> float | None:
     return x
 
 
-class Teacher:
-    """See the module docstring. Thread use: ``on_query`` on zenoh's threads (hands
+class Teacher(Output):
+    """An :class:`~lensd.daemon.output.Output` of the daemon (see the module docstring):
+    ``on_bus`` declares ``map/teach``, ``on_estimate`` runs the requests. Thread use: ``on_query`` on zenoh's threads (hands
     requests to the loop and waits), ``on_estimate`` on the loop thread (owns the device
     and the recorder), the builder on its own thread (publishes progress, talks to the
     map loader through its queue)."""
@@ -144,14 +146,9 @@ class Teacher:
 
     # -- loop side -------------------------------------------------------------------------
 
-    def on_map(self, loaded) -> None:
-        pass
-
-    def on_status(self, status) -> None:
-        pass
-
-    def on_config(self, cfg) -> None:
-        pass
+    def on_bus(self, bus) -> None:
+        """Declare ``map/teach`` (a positions CSV may come as the payload of a stop)."""
+        bus.queryable(protocol.KEY_MAP_TEACH, self.on_query, max_payload=self.d.cfg.map.max_bytes)
 
     def on_estimate(self, est, loaded) -> None:
         """Each closed bin: take pending requests, keep the recording's figures."""
