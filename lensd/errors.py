@@ -25,9 +25,10 @@ EX_INTERRUPTED = 130  # Ctrl-C
 EXIT_CODES: dict[int, str] = {
     EX_OK: "success",
     EX_FAILURE: "the command ran and the answer is no (a push refused, a check that failed)",
-    EX_USAGE: "bad command-line arguments or values",
+    EX_USAGE: "bad command-line arguments or values (a malformed --connect endpoint too, for every command)",
     EX_DATAERR: "an input (map, event file, frames, .pth, payload) is unusable; the daemon: every map offered at start was refused",
-    EX_UNAVAILABLE: "a device, a daemon, or an optional package is not available",
+    EX_UNAVAILABLE: "a device, a daemon, or an optional package is not available (every client of a daemon: "
+                    "nothing answers, or the feature asked for is off there)",
     EX_SOFTWARE: "an internal error in lensd (please report it, with LENSD_DEBUG=1 output)",
     EX_CANTCREAT: "an output file or directory cannot be written",
     EX_CONFIG: "the configuration is invalid (systemd shows status=78/CONFIG and does not restart)",

@@ -422,13 +422,16 @@ def test_status_once_and_no_reply_exit_code(buses: Buses) -> None:
     assert json.loads(out.getvalue())["schema"] == P.SCHEMA_STATUS
     args = _parse(["status", "r9", "--connect", ep, "--timeout", "0.5"])
     err = io.StringIO()
-    assert args.func(args, out=io.StringIO(), err=err) == 1
+    assert args.func(args, out=io.StringIO(), err=err) == 69  # issue 19: one rule, daemon not reachable = 69
     assert "no status from r9" in err.getvalue()
     dead = f"tcp/127.0.0.1:{_free_port()}"
     args = _parse(["status", "r1", "--connect", dead, "--timeout", "0.5"])
     err = io.StringIO()
-    assert args.func(args, out=io.StringIO(), err=err) == 1
+    assert args.func(args, out=io.StringIO(), err=err) == 69
     assert "cannot reach" in err.getvalue()
+    with pytest.raises(SystemExit) as e:  # a malformed endpoint: a usage error, 2, for every client
+        _parse(["status", "r1", "--connect", "127.0.0.1:7447"])
+    assert e.value.code == 2
 
 
 def test_a_message_that_cannot_be_encoded_leaves_a_seq_gap_and_is_counted(buses: Buses) -> None:

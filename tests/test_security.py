@@ -292,7 +292,7 @@ def test_status_and_map_push_from_a_config_file(pki: dict[str, Any], tmp_path: P
         assert cli.main(["status", "r1", "--json", "--config", str(client_file("viewer")), "--timeout", "2"]) == 0
         assert json.loads(capsys.readouterr().out)["device"]["name"] == "stand-in"
         # and without the file's certificate, the same command cannot reach the robot
-        assert cli.main(["status", "r1", "--connect", ep, "--timeout", "1"]) == 1
+        assert cli.main(["status", "r1", "--connect", ep, "--timeout", "1"]) == 69
         assert "cannot reach" in capsys.readouterr().err
 
 

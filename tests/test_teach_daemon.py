@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -133,6 +135,14 @@ def test_teach_is_off_unless_allowed(route, tmp_path):
             c = Collector(bus, "lensd/r1/**")
             assert c.wait(lambda g: len(places(g)) >= 1)
             assert bus.get(KEY, params={"action": "status"}, timeout=2) == []
+            assert bus.get("lensd/r1/status", timeout=5)[0].decode()["features"]["teach"] is False
+            # issue 19: the CLI tells "teach is off" from "daemon down" (both exit 69)
+            r = subprocess.run([sys.executable, "-m", "lensd", "teach", "start", "r1", "--connect",
+                                f"tcp/127.0.0.1:{port}", "--timeout", "2"], capture_output=True, text=True, timeout=60)
+            assert r.returncode == 69 and "teach is off on r1" in r.stderr, (r.returncode, r.stderr)
+            r = subprocess.run([sys.executable, "-m", "lensd", "status", "r1", "--connect", f"tcp/127.0.0.1:{port}"],
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0 and "teach off" in r.stdout and "remote map loading off" in r.stdout, r.stdout
     finally:
         stop(p)
 
@@ -169,6 +179,11 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
         with connect_when_up(port) as bus:
             c = Collector(bus, "lensd/r1/**")
             assert c.wait(lambda g: len(places(g)) >= 1)
+            # issue 19: the teacher is a real output (no "'Teacher' object has no attribute 'on_bus'"),
+            # and the status says teach is on
+            st = bus.get("lensd/r1/status", timeout=5)[0].decode(protocol.SCHEMA_STATUS)
+            assert st["counters"]["errors"] == 0 and st["last_error"] is None, st
+            assert st["features"] == {"teach": True, "remote_load": False}
             # issue 19: a spacing that cannot make a map is refused at start, not after the drive
             for bad in ("1e-9", "1e308"):
                 said = teach(bus, "start", place_every=bad)

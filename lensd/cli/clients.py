@@ -6,7 +6,7 @@ import sys
 
 
 from lensd.cli.common import add_client_arguments, command, int_at_least, number_at_least
-from lensd.errors import EX_USAGE
+from lensd.errors import EX_UNAVAILABLE, EX_USAGE
 from lensd.cli.text import printable
 
 
@@ -27,7 +27,7 @@ def _open_client(args, command: str, err):
                                       scout=args.scout, prefix=args.prefix)
         args.prefix = zcfg.key_prefix
         return Bus.open(zcfg, None, args.prefix)
-    except (ConfigError, BusError) as exc:
+    except BusError as exc:  # a bad --config is a ConfigError: 78, from the one handler
         where = ", ".join(args.connect or ()) or ("multicast scouting" if args.scout else DEFAULT_LISTEN)
         print(printable(f"lensd {command}: cannot reach {where}: {exc}"), file=err)
         return None
@@ -47,7 +47,7 @@ class _Terminated(Exception):
 
 
 def cmd_watch(args, out=None, err=None) -> int:
-    """``lensd watch``: 0 when stopped (Ctrl-C, SIGTERM, --count, --duration), 1 when the
+    """``lensd watch``: 0 when stopped (Ctrl-C, SIGTERM, --count, --duration), 69 when the
     bus cannot be reached, 2 for a bad robot id."""
     import queue
 
@@ -61,7 +61,7 @@ def cmd_watch(args, out=None, err=None) -> int:
         return EX_USAGE
     bus = _open_client(args, "watch", err)
     if bus is None:
-        return 1
+        return EX_UNAVAILABLE
     events: queue.Queue = queue.Queue()
     sel = "*" if args.robot == "all" else args.robot
     prefix = args.prefix
@@ -99,7 +99,8 @@ def cmd_watch(args, out=None, err=None) -> int:
 
 
 def cmd_status(args, out=None, err=None) -> int:
-    """``lensd status``: 0 with at least one status, 1 with none in time."""
+    """``lensd status``: 0 with at least one status, 69 with none in time (the daemon not
+    reachable: the one rule of every client, see lensd.errors)."""
     from lensd.bus import protocol
     from lensd.cli import watch
 
@@ -109,7 +110,7 @@ def cmd_status(args, out=None, err=None) -> int:
         return EX_USAGE
     bus = _open_client(args, "status", err)
     if bus is None:
-        return 1
+        return EX_UNAVAILABLE
     try:
         sel = "*" if args.robot == "all" else args.robot
         replies = bus.get(f"{args.prefix}/{sel}/{protocol.KEY_STATUS}", timeout=args.timeout)
@@ -118,7 +119,7 @@ def cmd_status(args, out=None, err=None) -> int:
     found = watch.statuses(replies, err)
     if not found:
         print(f"lensd status: no status from {args.robot} within {args.timeout:g} s", file=err)
-        return 1
+        return EX_UNAVAILABLE
     try:
         for i, (key, msg) in enumerate(found):
             if args.json:
@@ -142,13 +143,14 @@ def add_arguments(sub) -> None:
     w.add_argument("robot", nargs="?", default="all", help="robot id, or 'all' (default)")
     add_client_arguments(w)
     w.add_argument("--json", action="store_true", help="one JSON line per message instead of the table")
-    w.add_argument("--count", type=int_at_least(1), metavar="N", help="stop after N messages (default: never)")
+    w.add_argument("--count", type=int_at_least(1), metavar="N",
+                   help="stop after N messages (with --json: N lines, liveliness lines included; default: never)")
     w.add_argument("--duration", type=number_at_least(0, strict=True), metavar="S",
                    help="stop after S seconds (default: never)")
     w.set_defaults(func=cmd_watch)
 
-    s = command(sub, "status", "ask a robot for its status once (exit 1 if no reply)",
-                "Query <prefix>/<robot>/status and print it; exit 1 when no robot answers in time, so it doubles "
+    s = command(sub, "status", "ask a robot for its status once (exit 69 if no reply)",
+                "Query <prefix>/<robot>/status and print it; exit 69 when no robot answers in time, so it doubles "
                 "as a health check in scripts.")
     s.add_argument("robot", help="robot id, or 'all'")
     add_client_arguments(s)

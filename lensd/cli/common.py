@@ -210,11 +210,52 @@ def add_config_argument(p: argparse.ArgumentParser, uses: str) -> None:
     p.add_argument("--config", metavar="FILE", default=None, help=f"a lensd.toml: {uses}")
 
 
+def endpoint(text: str) -> str:
+    """A zenoh endpoint (``tcp/HOST:PORT``...): a malformed one is a usage error (exit 2)
+    at parse time, the same for every command that connects."""
+    from lensd.config import endpoint_problem
+
+    problem = endpoint_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{text!r} {problem}")
+    return text
+
+
+FEATURE_NAMES = {"teach": ("teach", "map.allow_teach", "--allow-teach", "use map/teach"),
+                 "remote_load": ("remote map loading", "map.allow_remote_load", "--allow-remote-load",
+                                 "load maps (map_loaders, map_loader_certs)")}
+
+
+def unavailable(bus, prefix: str, robot: str, feature: str, where: str, timeout: float = 2.0) -> int:
+    """The one answer when a daemon's feature query got no reply (exit 69, EX_UNAVAILABLE):
+    its status tells "the feature is off there" from "nothing answers there"."""
+    from lensd.bus import protocol
+    from lensd.errors import EX_UNAVAILABLE
+
+    name, key, flag, may = FEATURE_NAMES[feature]
+    status = None
+    try:
+        for r in bus.get(protocol.key(prefix, robot, protocol.KEY_STATUS), timeout=timeout):
+            if r.ok:
+                status = r.decode(protocol.SCHEMA_STATUS)
+                break
+    except Exception:  # noqa: BLE001 - a status that cannot be read says nothing either way
+        status = None
+    if status is None:
+        return fail(f"no reply from {robot} at {where}: is the daemon running there, with {key} on, and does "
+                    f"its zenoh.access let you {may}?", EX_UNAVAILABLE)
+    on = (status.get("features") or {}).get(feature)
+    if on is False:
+        return fail(f"{name} is off on {robot} ({key} = false; start it with {flag})", EX_UNAVAILABLE)
+    return fail(f"{robot} is up but did not answer its {name} query in time" + (
+        "" if on else " (an older lensd: is " + key + " on?)") + f"; does its zenoh.access let you {may}?", EX_UNAVAILABLE)
+
+
 def add_connect_argument(p: argparse.ArgumentParser, what: str | None = None) -> None:
     """``--connect ENDPOINT`` (repeatable); ``what`` says which endpoint and its default."""
     from lensd.config import DEFAULT_LISTEN
 
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", type=endpoint,
                    help=what or f"the daemon's zenoh endpoint, repeatable (default: {DEFAULT_LISTEN}, the daemon's default)")
 
 

@@ -20,9 +20,9 @@ from typing import Any, TextIO
 from lensd.ros import formats as ros
 from lensd.config import DEFAULT_LISTEN, ConfigError, RosConfig, ZenohConfig, endpoint_problem, load_config
 from lensd.cli.common import add_config_argument, add_connect_argument
-from lensd.errors import EX_CONFIG, LensdError
+from lensd.errors import EX_CONFIG, EX_UNAVAILABLE, LensdError
 
-EXIT_OK, EXIT_NOTHING = 0, 1
+EXIT_OK, EXIT_NOTHING = 0, EX_UNAVAILABLE  # nothing heard: the daemon (or its ROS output) not reachable
 LEVELS = {ros.LEVEL_OK: "OK", ros.LEVEL_WARN: "WARN", ros.LEVEL_ERROR: "ERROR", ros.LEVEL_STALE: "STALE"}
 
 
@@ -105,7 +105,7 @@ def echo_main(a: argparse.Namespace, out: TextIO | None = None, err: TextIO | No
         bus = Bus.open(ZenohConfig(mode="client", listen=(), connect=connect, scouting=False, gossip=False))
     except BusError as exc:
         print(f"lensd ros-echo: cannot reach {', '.join(connect)}: {exc}", file=err)
-        return EXIT_NOTHING
+        return EX_UNAVAILABLE
     subs: list = []
     try:
         try:

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 
-from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command, fail, number_at_least
+from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command, fail, number_at_least, unavailable
 from lensd.errors import UsageError
 from lensd.cli.text import printable
 
@@ -142,10 +142,8 @@ def cmd_push(a) -> int:
     where = ", ".join(zc.connect)
     with Bus.open(zc) as bus:
         replies = bus.get(protocol.key(zc.key_prefix, a.robot_id, protocol.KEY_MAP_LOAD), payload=data, timeout=a.timeout)
-    if not replies:
-        return fail(f"no daemon {a.robot_id!r} answered map/load at {where} "
-                     "(is it running there, with map.allow_remote_load on, and does its zenoh.access "
-                     "let you load maps (map_loaders, map_loader_certs)?)", EX_UNAVAILABLE)
+        if not replies:  # off there, or nothing there: the status says which (69 either way)
+            return unavailable(bus, zc.key_prefix, a.robot_id, "remote_load", where)
     r = replies[0]
     if not r.ok:
         return fail(f"{a.robot_id} refused: {r.error_reason()}", EX_FAILURE)

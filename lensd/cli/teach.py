@@ -11,7 +11,7 @@ import numpy as np
 
 from lensd.ros import positions as rospositions
 from lensd.teach import route
-from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command
+from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command, unavailable
 from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
 
 
@@ -322,8 +322,7 @@ def cmd_teach(a) -> int:
     with Bus.open(zc) as bus:
         replies = bus.get(key, payload=payload, timeout=a.timeout, params=params)
         if not replies:
-            print(f"lensd: no reply from {a.robot_id} (is it up, and is map.allow_teach on?)", file=sys.stderr)
-            return EX_FAILURE
+            return unavailable(bus, zc.key_prefix, a.robot_id, "teach", ", ".join(zc.connect) or "scouting")
         msg = _teach_reply(a, replies[0])
         t_end = time.monotonic() + a.wait
         while msg is not None and msg.get("state") == "building" and time.monotonic() < t_end:

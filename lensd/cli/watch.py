@@ -343,6 +343,10 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     )
     c = msg.get("counters") or {}
     lines.append("counters   " + ", ".join(f"{k} {v}" for k, v in c.items()))
+    feats = msg.get("features")
+    if isinstance(feats, Mapping):  # what the daemon allows over the bus (lensd >= 0.x: always sent)
+        lines.append(f"features   teach {'on' if feats.get('teach') else 'off'}, "
+                     f"remote map loading {'on' if feats.get('remote_load') else 'off'}")
     trk = msg.get("track")
     if isinstance(trk, Mapping):  # only with track.enabled
         lines.append(f"pose track {trk.get('reason') or trk.get('status') or 'no bins yet'}")
