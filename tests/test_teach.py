@@ -271,7 +271,7 @@ def test_train_and_eval_from_events(drive, tmp_path, capsys):
         assert res["tolerance_m"] == 8.0 and res["ground_truth"] == "positions"
         assert res["queries"] == pair.query.n_places
         assert res["lens"]["recall"]["1"] > 0.3  # chance is ~0.1 at +-8 m on a ~150 m route
-        assert "sad" not in res and "--reference-events" in res["sad_absent"] and str(ref) in res["sad_absent"]
+        assert "sad" not in res and "--reference-events" in res["sad_absent"] and ref.name in res["sad_absent"] and str(ref) not in res["sad_absent"]
     # SAD beside LENS: the map's places rebuilt from its own drive, through its front end
     for m_path, more in ((out_t, []), (out_d, ["--reference-positions", str(rp)])):
         assert cli.main(["eval", "--map", str(m_path), "--events", str(q), "--positions", str(qp), "--tolerance-m", "8",
@@ -435,9 +435,21 @@ def test_lensd_record_from_the_sim_device(tmp_path, capsys):
     assert np.array_equal(np.load(out), ev)
     meta = json.loads((tmp_path / "rec.npy.json").read_text())
     assert meta["events"] == len(ev) and meta["device"]["backend"] == "sim"
-    assert cli.main(args + ["--append"]) == 65  # the device clock restarted: refused, says why
-    assert "same device clock" in capsys.readouterr().err
-    assert np.array_equal(np.load(out), ev)  # and the recording is intact
+    # issue 19: appending to a software-Speck recording failed ("events out of time order": its
+    # clock restarts at 0); it continues the device time from the next whole second instead
+    assert cli.main(args + ["--append"]) == 0
+    assert "device clock restarted" in capsys.readouterr().err
+    both = np.load(out)
+    assert len(both) == 2 * len(ev) and np.array_equal(both[: len(ev)], ev)
+    shift = (int(ev["t"][-1]) // 1_000_000 + 1) * 1_000_000
+    assert np.array_equal(both["t"][len(ev):], ev["t"] + shift) and np.all(np.diff(both["t"]) >= 0)
+    assert np.array_equal(both[["x", "y", "p"]][len(ev):], ev[["x", "y", "p"]])
+    meta = json.loads((tmp_path / "rec.npy.json").read_text())
+    assert meta["events"] == 2 * len(ev)
+    # issue 19: into a directory that does not exist: refused like train (2), nothing created
+    missing = tmp_path / "no" / "such" / "dir" / "x.npy"
+    assert cli.main(args[:-1] + [str(missing)]) == 2
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "no").exists()
 
 
 # --- extend a template map ---------------------------------------------------------------------
