@@ -11,7 +11,7 @@ import numpy as np
 
 from lensd.ros import positions as rospositions
 from lensd.teach import route
-from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command, unavailable
+from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command, out_file, unavailable
 from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
 
 
@@ -86,17 +86,26 @@ def cmd_record(a) -> int:
     bus = None
     summary = None
     try:
-        clock = rospositions.LiveClock(dev.clock_rate)
-        rospositions.observe_device(clock, dev)
-        if getattr(a, "positions_topic", None):
-            bus, pos = _positions_recorder(a, cfg, clock, beside)
         if a.map:
             dev.load_map(mapfile.load(a.map))
         rec = EventRecorder(a.out, append=a.append)
         n0 = rec.count
+        # --append to a recording whose device clock has since restarted (the software Speck's
+        # starts at 0 each time): device time continues from the next whole second after the
+        # recording's end, for the events, the sidecar's anchor and the positions alike
+        now = getattr(dev, "now_us", None)
+        shift = _append_shift(rec.t_last, int(now())) if a.append and callable(now) else 0
+        if shift:
+            print(f"appending: the device clock restarted, so its time continues at {(rec.t_last + 1) / 1e6:.1f} s "
+                  f"of the recording (+{shift / 1e6:g} s)", file=sys.stderr)
+        timed = _Shifted(dev, shift)
+        clock = rospositions.LiveClock(dev.clock_rate)
+        rospositions.observe_device(clock, timed)
+        if getattr(a, "positions_topic", None):
+            bus, pos = _positions_recorder(a, cfg, clock, beside)
         info = dev.info()
         try:
-            dev.set_event_tap(rec)
+            dev.set_event_tap(rec if not shift else timed.tap(rec))
             start = None
             end = None
             while True:
@@ -104,7 +113,7 @@ def cmd_record(a) -> int:
                     _, mark = dev.read(0.2)
                 except KeyboardInterrupt:
                     break
-                rospositions.observe_device(clock, dev, mark=mark)
+                rospositions.observe_device(clock, timed, mark=mark + shift)
                 if start is None:
                     start = mark
                     end = None if a.seconds is None else start + int(a.seconds * 1e6)
@@ -136,6 +145,32 @@ def cmd_record(a) -> int:
             print(f"lensd: no positions received on {summary['topic']} ({summary['key']}): check the topic, "
                   "[ros] flavour/distro/domain and --connect (lensd ros-echo uses the same settings)", file=sys.stderr)
     return 0
+
+
+def _append_shift(t_last: int | None, now_us: int) -> int:
+    """How far to move a device's times so they continue a recording that ends at
+    ``t_last``: 0 when the device's clock is already past it, else from the device's
+    current second to the next whole second after the recording (bins stay on seconds)."""
+    if t_last is None or now_us > t_last:
+        return 0
+    return ((t_last // 1_000_000) + 1) * 1_000_000 - (now_us // 1_000_000) * 1_000_000
+
+
+class _Shifted:
+    """A device's clock moved by ``shift`` µs (``now_us``), and a tap that moves events so."""
+
+    def __init__(self, dev, shift: int) -> None:
+        self.dev, self.shift = dev, int(shift)
+
+    def now_us(self) -> int:
+        return int(self.dev.now_us()) + self.shift
+
+    def tap(self, rec):
+        def put(ev):
+            moved = ev.copy()
+            moved["t"] += self.shift
+            rec(moved)
+        return put
 
 
 def _positions_recorder(a, cfg, clock, path):
@@ -399,7 +434,8 @@ def add_arguments(sub, map_sub) -> None:
                 "config's [ros] flavour, distro, domain and namespace) is written beside it as FILE.npy.positions.csv: "
                 "t,x,y (or t,lat,lon) with t on the device clock, which train, eval and map extend --events FILE "
                 "then use when --positions is not given.")
-    r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
+    r.add_argument("--out", required=True, metavar="FILE.npy", type=out_file,
+                   help="the recording to write (its directory must exist)")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
     r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
     add_config_argument(r, "its [device] section is used")

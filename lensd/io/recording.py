@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lensd.errors import OutputError
 from lensd.io.events import EVENT_DTYPE, EventError, read_events
 
 HEADER_BYTES = 256
@@ -100,9 +101,11 @@ class EventRecorder:
                 self._f.seek(HEADER_BYTES)
                 self.t_first = int(np.frombuffer(self._f.read(_ITEM), dtype=EVENT_DTYPE)["t"][0])
             self._f.truncate(HEADER_BYTES + self.count * _ITEM)  # drop records past the count
-        else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(self.path, "w+b")
+        else:  # lensd does not invent directories (the one rule of every output)
+            try:
+                self._f = open(self.path, "w+b")
+            except OSError as e:
+                raise OutputError(f"cannot write the recording {str(self.path)!r}: {e.strerror or e}") from None
             self._f.write(_header(0))
         self._f.seek(HEADER_BYTES + self.count * _ITEM)
         self.closed = False
