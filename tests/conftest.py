@@ -134,103 +134,55 @@ def listening_peer(robot_id: str | None = None, attempts: int = 10):
 
 # ----- the host guard: no test writes to /var/lib/lensd, /etc/lensd or the user's home -----
 #
-# Two halves. In this process an audit hook sees every open-for-writing, mkdir, rename,
-# remove, rmtree and chmod, and a test that aims one at a protected place fails (the call
-# itself still happens: the hook only records). Child processes (daemons under test) get a
-# throw-away HOME and XDG directories for the session, and the protected lensd directories
-# are compared before and after every test, so what a child wrote there fails the test too.
+# An audit hook (tests/hostguard/guard.py) sees every open-for-writing, mkdir, rename,
+# remove, rmtree and chmod, in this process and -- through tests/hostguard/sitecustomize.py,
+# put on the children's PYTHONPATH -- in every Python child a test starts (the daemons under
+# test, the CLIs). A hit is appended to a log; the test that was running fails. Children also
+# get a throw-away HOME and XDG directories, so a default path lands in a temporary directory.
+# (Nothing is compared on disk: other users of the machine may touch those directories.)
 
 import os as _os
 import sys as _sys
 import tempfile as _tempfile
+from pathlib import Path as _Path
+
+_GUARD_DIR = _Path(__file__).resolve().parent / "hostguard"
+_sys.path.insert(0, str(_GUARD_DIR))
+import guard as _hostguard  # noqa: E402
 
 # (a pytest run inside a test -- the guard's own test -- inherits the throw-away HOME: it
 # is told the real one)
 _REAL_HOME = _os.path.realpath(_os.environ.get("LENSD_TEST_REAL_HOME") or _os.path.expanduser("~"))
 _os.environ["LENSD_TEST_REAL_HOME"] = _REAL_HOME
-_PROTECTED = ("/var/lib/lensd", "/etc/lensd", _REAL_HOME)
-_WATCHED = ("/var/lib/lensd", "/etc/lensd", *(_os.path.join(_REAL_HOME, d) for d in (
-    ".cache/lensd", ".config/lensd", ".local/state/lensd", ".local/share/lensd", ".local/share/doc/lensd",
-    ".config/systemd/user/lensd.service")))
-_ALLOWED = tuple({_os.path.realpath(p) for p in (
-    str(__import__("pathlib").Path(__file__).resolve().parents[1]),  # this checkout (.pytest_cache, __pycache__)
-    _sys.prefix, _sys.base_prefix, _sys.exec_prefix, _tempfile.gettempdir(),
-    *(p for p in _sys.path if p and _os.path.isdir(p) and "site-packages" in p))})
-_guard: dict = {"on": False, "hits": []}
-_WRITE_FLAGS = _os.O_WRONLY | _os.O_RDWR | _os.O_CREAT | _os.O_TRUNC | _os.O_APPEND
+_GUARD_LOG = _os.environ.get("LENSD_TEST_GUARD_LOG") or _os.path.join(
+    _tempfile.mkdtemp(prefix="lensd-hostguard-"), "hits.log")
+_os.environ.update(
+    LENSD_TEST_GUARD_LOG=_GUARD_LOG,
+    LENSD_TEST_PROTECTED=_os.pathsep.join(("/var/lib/lensd", "/etc/lensd", _REAL_HOME)),
+    LENSD_TEST_ALLOWED=_os.pathsep.join(sorted({_os.path.realpath(p) for p in (
+        str(_Path(__file__).resolve().parents[1]),  # this checkout (.pytest_cache, __pycache__)
+        _sys.prefix, _sys.base_prefix, _sys.exec_prefix, _tempfile.gettempdir(),
+        *(p for p in _sys.path if p and _os.path.isdir(p) and "site-packages" in p))})),
+    PYTHONPATH=_os.pathsep.join([str(_GUARD_DIR), *filter(None, [_os.environ.get("PYTHONPATH")])]),
+)
+_hostguard.install()
 
 
-def _inside(path: str, roots) -> bool:
-    return any(path == r or path.startswith(r.rstrip("/") + "/") for r in roots)
-
-
-def _guarded_path(p) -> str | None:
-    if isinstance(p, int) or p is None:
-        return None
+def _log_size() -> int:
     try:
-        path = _os.path.abspath(_os.fsdecode(p))
-    except (TypeError, ValueError):
-        return None
-    if not _inside(path, _PROTECTED):
-        return None
-    real = _os.path.realpath(path)
-    if _inside(real, _ALLOWED) or _inside(path, _ALLOWED):
-        return None
-    return path
-
-
-def _audit(event: str, args: tuple) -> None:
-    if not _guard["on"]:
-        return
-    if event == "open":
-        path, mode, flags = (tuple(args) + (None, None, None))[:3]
-        writes = (isinstance(mode, str) and any(c in mode for c in "wax+")) or \
-                 (isinstance(flags, int) and bool(flags & _WRITE_FLAGS))
-        targets = [path] if writes else []
-    elif event in ("os.mkdir", "os.remove", "os.rmdir", "os.chmod", "os.truncate", "os.symlink", "os.link",
-                   "shutil.rmtree", "os.utime", "os.chown"):
-        targets = [args[0]] if args else []
-    elif event == "os.rename":
-        targets = list(args[:2])
-    else:
-        return
-    for t in targets:
-        hit = _guarded_path(t)
-        if hit is not None:
-            _guard["hits"].append(f"{event} {hit}")
-
-
-_sys.addaudithook(_audit)
-
-
-def _snapshot() -> dict:
-    out = {}
-    for top in _WATCHED:
-        if not _os.path.lexists(top):
-            continue
-        for dirpath, dirnames, files in _os.walk(top) if _os.path.isdir(top) else [(_os.path.dirname(top), [], [_os.path.basename(top)])]:
-            for name in [*dirnames, *files]:
-                p = _os.path.join(dirpath, name)
-                try:
-                    st = _os.lstat(p)
-                except OSError:
-                    continue
-                out[p] = (st.st_mtime_ns, st.st_size)
-        try:
-            out[top] = (_os.lstat(top).st_mtime_ns, 0)
-        except OSError:
-            pass
-    return out
+        return _os.path.getsize(_GUARD_LOG)
+    except OSError:
+        return 0
 
 
 @pytest.fixture(scope="session", autouse=True)
 def _throwaway_home(tmp_path_factory):
     """Children of the tests (daemons, CLIs) see a HOME and XDG directories of their own."""
     home = tmp_path_factory.mktemp("home")
-    saved = {k: _os.environ.get(k) for k in ("HOME", "XDG_CACHE_HOME", "XDG_CONFIG_HOME", "XDG_STATE_HOME", "XDG_DATA_HOME")}
+    names = ("HOME", "XDG_CACHE_HOME", "XDG_CONFIG_HOME", "XDG_STATE_HOME", "XDG_DATA_HOME")
+    saved = {k: _os.environ.get(k) for k in names}
     _os.environ["HOME"] = str(home)
-    for k, sub in (("XDG_CACHE_HOME", ".cache"), ("XDG_CONFIG_HOME", ".config"), ("XDG_STATE_HOME", ".local/state"),
-                   ("XDG_DATA_HOME", ".local/share")):
+    for k, sub in zip(names[1:], (".cache", ".config", ".local/state", ".local/share")):
         _os.environ[k] = str(home / sub)
     yield home
     for k, v in saved.items():
@@ -241,18 +193,17 @@ def _throwaway_home(tmp_path_factory):
 
 
 @pytest.fixture(autouse=True)
-def _host_guard(request):
-    """Fail a test that wrote to /var/lib/lensd, /etc/lensd or the user's home."""
-    before = _snapshot()
-    _guard["hits"] = []
-    _guard["on"] = True
+def _host_guard():
+    """Fail a test that wrote (itself or through a child) to /var/lib/lensd, /etc/lensd or ~."""
+    start = _log_size()
+    _hostguard.STATE["on"] = True
     try:
         yield
     finally:
-        _guard["on"] = False
-    after = _snapshot()
-    changed = sorted(p for p in set(before) | set(after) if before.get(p) != after.get(p))
-    hits = list(dict.fromkeys(_guard["hits"]))
-    if hits or changed:
-        pytest.fail("this test touched the host, outside its temporary directories: "
-                    + "; ".join(hits[:5] + [f"changed {p}" for p in changed[:5]]), pytrace=False)
+        _hostguard.STATE["on"] = False
+    if _log_size() > start:
+        with open(_GUARD_LOG, encoding="utf-8", errors="replace") as f:
+            f.seek(start)
+            hits = list(dict.fromkeys(f.read().splitlines()))
+        pytest.fail("this test touched the host, outside its temporary directories: " + "; ".join(hits[:6]),
+                    pytrace=False)

@@ -305,6 +305,10 @@ def test_the_host_guard_fails_a_test_that_writes_to_the_users_home() -> None:
                                  capture_output=True, text=True).stdout.strip()
             assert out != REAL
 
+        def test_a_child_writing_to_home():
+            subprocess.run([sys.executable, "-c", f"open({{REAL!r}} + '/.lensd-guard-probe2', 'w').close(); "
+                            f"import os; os.unlink({{REAL!r}} + '/.lensd-guard-probe2')"], check=True)
+
         def test_a_write_into_tmp_is_fine(tmp_path):
             (tmp_path / "ok").write_text("x")
     """)
@@ -312,10 +316,15 @@ def test_the_host_guard_fails_a_test_that_writes_to_the_users_home() -> None:
 
     with tempfile.TemporaryDirectory() as d:
         (Path(d) / "conftest.py").write_text((here / "conftest.py").read_text())
+        import shutil
+
+        shutil.copytree(here / "hostguard", Path(d) / "hostguard")
         (Path(d) / "test_probe.py").write_text(probe)
         r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfE", d],
                            capture_output=True, text=True, timeout=120, cwd=d,
-                           env=dict(__import__("os").environ, PYTHONPATH=str(here.parent)))
+                           env=dict(__import__("os").environ, PYTHONPATH=str(here.parent),
+                                    LENSD_TEST_GUARD_LOG=str(Path(d) / "hits.log")))  # its own log, not ours
     out = r.stdout + r.stderr
     assert "touched the host" in out and "test_in_process_write_to_home" in out, out[-2000:]
-    assert "1 error" in out and "3 passed" in out, out[-2000:]  # the guard fails it at teardown
+    assert "test_a_child_writing_to_home" in out and ".lensd-guard-probe2" in out, out[-2000:]
+    assert "2 error" in out and "4 passed" in out, out[-2000:]  # the guard fails them at teardown
