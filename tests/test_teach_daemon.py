@@ -39,10 +39,10 @@ def teach(bus, action, payload=None, **params):
     return r.decode(protocol.SCHEMA_TEACH) if r.ok else r.error_reason()
 
 
-def wall_positions(now: float) -> str:
+def wall_positions(now: float, step: float = 0.5) -> str:
     """Unix-time positions from a minute before ``now`` to a minute after, 10 m per wall
     second: at the daemon's 10x sim speed, 1 m per device second."""
-    t = now + np.arange(-60.0, 60.0, 0.5)
+    t = now + np.arange(-60.0, 60.0, step)
     return "t,x,y\n" + "".join(f"{ti:.6f},{10 * (ti - now):.3f},0\n" for ti in t)
 
 
@@ -80,10 +80,18 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
             said = teach(bus, "stop", payload=old.encode(), positions_clock="wall")
             assert isinstance(said, str) and "do not overlap the recording" in said and "converted from wall time" in said
             assert teach(bus, "status")["state"] == "recording"
+            # issue 19: a positions CSV of many MB (under the payload limit) goes through within the
+            # --timeout given: it was "refused: Timeout" after 5 s, then carried out anyway
             csv = tmp_path / "wall.csv"
-            csv.write_text(wall_positions(time.time()))
+            csv.write_text(wall_positions(time.time(), step=0.0002))
+            assert csv.stat().st_size > 12_000_000
+            # ... and one the daemon cannot do in the asker's time is refused and not done later
             assert cli.main(["teach", "stop", "r1", "--connect", f"tcp/127.0.0.1:{port}", "--positions", str(csv),
-                             "--json"]) == 0  # --positions-clock auto: unix times are wall
+                             "--timeout", "1"]) != 0
+            time.sleep(8)  # past the daemon's parse of it
+            assert teach(bus, "status")["state"] == "recording"
+            assert cli.main(["teach", "stop", "r1", "--connect", f"tcp/127.0.0.1:{port}", "--positions", str(csv),
+                             "--json", "--timeout", "40"]) == 0  # --positions-clock auto: unix times are wall
             stopped = teach(bus, "status")
             assert stopped["state"] in ("building", "done") and stopped["events"] > 0
             assert c.wait(lambda g: any(m["event"] == "teach_built" for m in map_events(g)), timeout=60)

@@ -389,6 +389,11 @@ class Token:
                 pass
 
 
+QUERY_ROUTING_TIMEOUT_S = 600.0
+"""The longest a query to this session's queryables may take (the daemon's longest
+request, a teach stop, is bounded by its asker's timeout, at most this)."""
+
+
 def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None, *,
                  robot_id: str | None = None, prefix: str | None = None) -> zenoh.Config:
     """The zenoh.Config for a :class:`lensd.config.ZenohConfig`, every relevant key
@@ -409,6 +414,10 @@ def zenoh_config(zcfg: ZenohConfig, max_message_bytes: int | None = None, *,
     c.insert_json5("connect/endpoints", json.dumps(list(zcfg.connect)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.scouting)))
     c.insert_json5("scouting/gossip/enabled", json.dumps(bool(zcfg.gossip)))
+    # a query routed to a queryable of this session is answered "Timeout" by zenoh after this
+    # (default 10 s) whatever the asker's own timeout: a teach stop with a big positions CSV
+    # may take longer, within the asker's --timeout; the asker's timeout still ends its wait
+    c.insert_json5("queries_default_timeout", json.dumps(int(QUERY_ROUTING_TIMEOUT_S * 1000)))
     if max_message_bytes is not None:
         c.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
     tls = zcfg.tls

@@ -329,7 +329,8 @@ def cmd_teach(a) -> int:
     from lensd.bus.session import Bus
     from lensd.config import client_zenoh_from_file
 
-    params = {"action": a.action}
+    # the daemon answers within the time this command waits (its query's), or does nothing
+    params = {"action": a.action, "timeout": f"{a.timeout:g}"}
     if a.action == "start":
         if a.extend:
             params["extend"] = "1"

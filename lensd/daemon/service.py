@@ -225,7 +225,8 @@ class Daemon:
 
         # the largest thing the daemon accepts from the network is a map (when remote loads
         # are on); anything larger is dropped by zenoh's transport before it is buffered
-        biggest = self.cfg.map.max_bytes if self.cfg.map.allow_remote_load else 0
+        # (a map, or a teach stop's positions CSV: both up to map.max_bytes)
+        biggest = self.cfg.map.max_bytes if (self.cfg.map.allow_remote_load or self.cfg.map.allow_teach) else 0
         self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id, max_message_bytes=max(biggest, 1 << 20) + (1 << 16))
         b = self.bus
         self._refuse_a_taken_robot_id(b)

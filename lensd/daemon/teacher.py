@@ -27,6 +27,7 @@ the serving map alone.
 """
 from __future__ import annotations
 
+import math
 import os
 import queue
 import re
@@ -48,6 +49,44 @@ log = structlog.get_logger("lensd.teach")
 
 #: how long a start/stop/cancel query waits for the loop to take it (it does at each bin)
 REQUEST_TIMEOUT_S = 5.0
+"""How long a request waits for the loop when the asker gives no ``timeout`` parameter."""
+MAX_REQUEST_TIMEOUT_S = 600.0
+
+
+class _Ticket:
+    """One request between a query thread and the loop: taken by the loop or abandoned by
+    the asker, never both, so a request is either done (and reported) or refused (and not
+    done). Whoever moves it out of "pending" first wins."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.state = "pending"
+
+    def _move(self, to: str) -> bool:
+        with self._lock:
+            if self.state != "pending":
+                return False
+            self.state = to
+            return True
+
+    def take(self) -> bool:
+        return self._move("taken")
+
+    def abandon(self) -> bool:
+        return self._move("abandoned")
+
+
+def _budget(params: dict[str, str], started: float) -> float:
+    """Seconds left for a request: the asker's ``timeout`` (its query's), less what was
+    spent already and a margin for the reply to travel, so the answer arrives in time."""
+    try:
+        asked = float(params.get("timeout", REQUEST_TIMEOUT_S))
+    except ValueError:
+        asked = REQUEST_TIMEOUT_S
+    if not math.isfinite(asked) or asked <= 0:
+        asked = REQUEST_TIMEOUT_S
+    asked = min(asked, MAX_REQUEST_TIMEOUT_S)
+    return asked * 0.9 - 0.5 - (time.monotonic() - started)
 #: how long the builder waits for the map loader to try the new map
 INSTALL_TIMEOUT_S = 30.0
 #: at most one progress event per this many seconds
@@ -131,18 +170,52 @@ class Teacher(Output):
             return self.d.bus.encode(protocol.SCHEMA_TEACH, self.body())
         if action not in ("start", "stop", "cancel"):
             raise QueryError(f"unknown teach action {action!r} (start, stop, status, cancel)", error="bad_request")
+        started = time.monotonic()
+        params = dict(params)
+        body: Any = bytes(payload) if payload else None
+        if action == "stop" and body is not None:
+            # a positions CSV of tens of MB takes seconds to parse: here, on the query's thread,
+            # within the asker's time and without stalling the loop (places keep coming)
+            try:
+                body = self._parse_positions(params, body)
+            except ValueError as e:
+                raise QueryError(describe(e), error="bad_request") from None
+        budget = _budget(params, started)
+        if budget <= 0:  # the asker will have stopped listening: do nothing rather than unseen
+            raise QueryError(f"refused: no time left of the asker's timeout for the {action} request (nothing was done)",
+                             error="busy")
         reply: queue.Queue = queue.Queue(maxsize=1)
+        ticket = _Ticket()
         try:
-            self._requests.put_nowait((action, dict(params), bytes(payload) if payload else None, reply))
+            self._requests.put_nowait((action, params, body, reply, ticket))
         except queue.Full:
             raise QueryError("busy: teach requests are already pending", error="busy") from None
         try:
-            res = reply.get(timeout=REQUEST_TIMEOUT_S)
+            res = reply.get(timeout=budget)
         except queue.Empty:
-            raise QueryError(f"the daemon did not take the request within {REQUEST_TIMEOUT_S:g} s") from None
+            if ticket.abandon():  # the loop never took it: nothing was done
+                raise QueryError(f"refused: the daemon did not take the {action} request within {budget:.1f} s "
+                                 "(nothing was done; ask again, with a longer --timeout)", error="busy") from None
+            try:  # taken: it is being done; its outcome is what the asker must hear
+                res = reply.get(timeout=30.0)
+            except queue.Empty:
+                raise QueryError(f"the {action} request was taken but did not finish in time") from None
         if isinstance(res, str):
             raise QueryError(res)
         return self.d.bus.encode(protocol.SCHEMA_TEACH, res)
+
+    def _parse_positions(self, params: dict[str, str], payload: bytes):
+        """The positions CSV of a stop as a track (ValueError with the reason)."""
+        from lensd.teach import route
+
+        clock = params.get("positions_clock", "auto")
+        if clock not in route.CLOCKS:
+            raise ValueError(f"positions_clock must be one of {', '.join(route.CLOCKS)}, got {clock!r}")
+        try:
+            text = payload.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ValueError("the positions payload must be UTF-8 CSV text") from None
+        return route.parse_positions(text, origin=self._origin(), where="positions payload")
 
     # -- loop side -------------------------------------------------------------------------
 
@@ -171,9 +244,12 @@ class Teacher(Output):
                 self._stop_and_build({}, None)
         while True:
             try:
-                action, params, payload, reply = self._requests.get_nowait()
+                action, params, payload, reply, ticket = self._requests.get_nowait()
             except queue.Empty:
                 break
+            if not ticket.take():  # the asker gave up before the loop got to it: do nothing
+                log.info("teach request dropped: its asker had given up", action=action)
+                continue
             try:
                 res = getattr(self, f"_do_{action}")(params, payload)
             except (ValueError, LensdError) as e:
@@ -333,18 +409,13 @@ class Teacher(Output):
 
     def _stop_and_build(self, params, payload) -> dict:
         track = None
-        if payload:  # checked before the recording stops: a bad payload can be sent again
+        if payload is not None:  # checked before the recording stops: a bad payload can be sent again
             from lensd.teach import route
             from lensd.teach import build as teach
 
-            origin = self._origin()
+            # parsed on the query's thread (on_query); bytes only from a caller in this process
+            track = self._parse_positions(params, payload) if isinstance(payload, (bytes, bytearray)) else payload
             clock = params.get("positions_clock", "auto")
-            if clock not in route.CLOCKS:
-                raise ValueError(f"positions_clock must be one of {', '.join(route.CLOCKS)}, got {clock!r}")
-            try:
-                track = route.parse_positions(payload.decode("utf-8"), origin=origin, where="positions payload")
-            except UnicodeDecodeError:
-                raise ValueError("the positions payload must be UTF-8 CSV text") from None
             rec, anchor = self._recorder, self._clock.anchor()
             if route.track_clock(track, clock) == "wall" and anchor is None:
                 raise ValueError("wall-clock positions need the recording's clock anchor, and no bin has closed "
