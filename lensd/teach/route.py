@@ -124,7 +124,17 @@ def parse_positions(text: str, *, origin: tuple[float, float] | None = None, whe
         else:
             raise PositionsError(f"{where}: line {lines[0][0]}: header needs x,y or lat,lon columns: {lines[0][1]!r}")
         lines = lines[1:]
-    rows = []
+    a = _fast_rows(lines, cols)  # numpy's C parser for plain numeric rows (a 25 MB CSV in ~1 s)
+    if a is not None:
+        bad = ~np.isfinite(a).all(axis=1)
+        if geo:
+            bad |= ~((-90 <= a[:, 1]) & (a[:, 1] <= 90) & (-180 <= a[:, 2]) & (a[:, 2] <= 180))
+        bad |= a[:, 0] < 0
+        if bad.any():
+            lines = [lines[int(np.argmax(bad))]]  # the row-by-row check below names it
+        else:
+            lines = []
+    rows = [] if a is None else None
     for n, ln in lines:
         f = [c.strip() for c in next(csv.reader([ln]))]
         if len(f) <= max(cols):
@@ -139,10 +149,12 @@ def parse_positions(text: str, *, origin: tuple[float, float] | None = None, whe
             raise PositionsError(f"{where}: line {n}: latitude/longitude out of range in {ln!r}")
         if v[0] < 0:
             raise PositionsError(f"{where}: line {n}: negative time in {ln!r}")
-        rows.append(v)
-    if len(rows) < 2:
-        raise PositionsError(f"{where}: need at least 2 positions, got {len(rows)}")
-    a = np.asarray(rows, dtype=np.float64)
+        if rows is not None:
+            rows.append(v)
+    if rows is not None:
+        a = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+    if len(a) < 2:
+        raise PositionsError(f"{where}: need at least 2 positions, got {len(a)}")
     t = np.rint(a[:, 0] * t_scale).astype(np.int64)
     order = np.argsort(t, kind="stable")
     t, a = t[order], a[order]
@@ -154,6 +166,21 @@ def parse_positions(text: str, *, origin: tuple[float, float] | None = None, whe
         org = origin if origin is not None else (float(a[0, 1]), float(a[0, 2]))
         return Track(t, project(a[:, 1], a[:, 2], org), org)
     return Track(t, a[:, 1:3], None)
+
+
+def _fast_rows(lines: list[tuple[int, str]], cols: tuple[int, int, int]) -> np.ndarray | None:
+    """The (t, a, b) columns of plain comma-separated numeric rows, or None when a row is
+    anything else (quotes, too few columns, text): the row-by-row parser then says which."""
+    if len(lines) < 64 or any('"' in ln for _, ln in lines):
+        return None
+    import io
+
+    try:
+        a = np.loadtxt(io.StringIO("\n".join(ln for _, ln in lines)), delimiter=",", usecols=cols, ndmin=2,
+                       dtype=np.float64, comments=None)
+    except (ValueError, IndexError):
+        return None
+    return a if a.shape == (len(lines), 3) else None
 
 
 def _is_number(s: str) -> bool:
