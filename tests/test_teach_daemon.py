@@ -17,6 +17,7 @@ from lensd.io import synth
 from lensd.io.demo import train_route_map
 from lensd.io.events import write_events_npz
 from tests.test_daemon import Collector, connect_when_up, places, start_daemon, stop
+from conftest import free_port
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +88,8 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
             assert csv.stat().st_size > 12_000_000
             # ... and one the daemon cannot do in the asker's time is refused and not done later
             assert cli.main(["teach", "stop", "r1", "--connect", f"tcp/127.0.0.1:{port}", "--positions", str(csv),
-                             "--timeout", "1"]) != 0
-            time.sleep(8)  # past the daemon's parse of it
+                             "--timeout", "0.5"]) != 0
+            time.sleep(3)  # past the daemon's parse of it
             assert teach(bus, "status")["state"] == "recording"
             assert cli.main(["teach", "stop", "r1", "--connect", f"tcp/127.0.0.1:{port}", "--positions", str(csv),
                              "--json", "--timeout", "40"]) == 0  # --positions-clock auto: unix times are wall
@@ -219,3 +220,38 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
     assert e.map_id == done["map_id"] and e.kind == "template" and e.shape[2] >= served.shape[2] + 5
     assert pipeline.old_rows_unchanged(served, e)
     assert len(e.calibration["place_activity"]) == e.shape[2]
+
+
+def test_a_build_cut_short_by_a_stop_is_said_and_resumed_at_the_next_start(route, tmp_path):
+    """issue 19: Ctrl-C, systemctl stop or a restart during a teach build dropped it silently."""
+    d, map_a, _ = route
+    cfg = tmp_path / "teach.toml"
+    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
+    extra = ("--allow-teach", "--config", str(cfg))
+    p, port, maps = start_daemon(d, tmp_path, extra=extra)
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 1)
+            assert teach(bus, "start", name="cut")["state"] == "recording"
+            n0 = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n0 + 40)  # 40 device seconds: a build of some seconds
+            assert teach(bus, "stop")["state"] == "building"
+            rc, _, out = stop(p)  # at once: the build is under way
+            events = [m for m in map_events(c.got) if m["event"] == "teach_failed"]
+    finally:
+        if p.poll() is None:
+            stop(p)
+    assert rc == 0, out
+    assert "teach build interrupted" in out, out[-3000:]
+    assert any("build interrupted" in (m["reason"] or "") and "resumed at the next start" in m["reason"] for m in events)
+    assert not (maps / "cut.lensmap").exists() and list((tmp_path / "teach").glob("*.npy.build.json"))
+    p, port, _ = start_daemon(d, tmp_path, port=free_port(), extra=extra)
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: any(m["event"] == "teach_built" for m in map_events(g)), timeout=90)
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0 and "teach build resumed" in out, out[-3000:]
+    assert (maps / "cut.lensmap").exists() and not list((tmp_path / "teach").glob("*.npy.build.json"))

@@ -53,6 +53,11 @@ REQUEST_TIMEOUT_S = 5.0
 MAX_REQUEST_TIMEOUT_S = 600.0
 
 
+def pending_path(recording: Path, suffix: str) -> Path:
+    """``teach-X.npy`` -> ``teach-X.npy<suffix>``: the files of a build beside its recording."""
+    return recording.with_name(recording.name + suffix)
+
+
 class _Ticket:
     """One request between a query thread and the loop: taken by the loop or abandoned by
     the asker, never both, so a request is either done (and reported) or refused (and not
@@ -145,6 +150,8 @@ class Teacher(Output):
         self._t_progress = 0.0
         self._positions = None  # a rospositions.PositionsRecorder while recording with positions_topic
         self._pos_summary: dict[str, Any] | None = None
+        self._tried: set[Path] = set()  # interrupted builds looked at (resumed once per run)
+        self._closing = False
 
     # -- what it says ------------------------------------------------------------------
 
@@ -224,7 +231,10 @@ class Teacher(Output):
         bus.queryable(protocol.KEY_MAP_TEACH, self.on_query, max_payload=self.d.cfg.map.max_bytes)
 
     def on_estimate(self, est, loaded) -> None:
-        """Each closed bin: take pending requests, keep the recording's figures."""
+        """Each closed bin: take pending requests, keep the recording's figures; when no
+        teach is running, resume a build an earlier stop of the daemon interrupted."""
+        if self.state not in ("recording", "building") and not self._requests.qsize():
+            self._resume_pending()
         if self.state == "recording":
             from lensd.ros.positions import observe_device
 
@@ -430,11 +440,101 @@ class Teacher(Output):
         self.detail = {"file": str(self._recorder.path), "stage": "recorded",
                        "positions": None if self._pos_summary is None else self._pos_summary["rows"]}
         serving = self.d.loaded
-        args = (self._recorder.path, track, dict(self._params, **params), serving, self.d.cfg)
-        self._builder = threading.Thread(target=self._build, args=args, name="lensd-teach-build", daemon=True)
-        self._builder.start()
+        merged = dict(self._params, **params)
+        self._save_pending(self._recorder.path, track, merged, serving)
+        self._start_builder(self._recorder.path, track, merged, serving)
         log.info("teach stopped; building", seconds=self.seconds, events=self.events, extend=self.extend)
         return self.body()
+
+    # -- a build interrupted by a stop of the daemon is resumed at its next start ----------------
+
+    def _start_builder(self, path: Path, track, params: dict[str, str], serving) -> None:
+        args = (path, track, params, serving, self.d.cfg)
+        self._builder = threading.Thread(target=self._build, args=args, name="lensd-teach-build", daemon=True)
+        self._builder.start()
+
+    def _save_pending(self, path: Path, track, params: dict[str, str], serving) -> None:
+        """What a build needs besides the recording, beside it (``<recording>.build.json``,
+        and the stop's positions as ``.build-track.npz``): removed when the build has an
+        outcome, left for the next start when the daemon stops first."""
+        import json
+
+        from lensd.io.fileio import atomic_write
+
+        track_file = None
+        try:
+            if track is not None:
+                track_file = pending_path(path, ".build-track.npz")
+                with open(track_file, "wb") as f:
+                    np.savez(f, t=np.asarray(track.t), xy=np.asarray(track.xy),
+                             origin=np.asarray(track.origin if track.origin is not None else [], dtype=np.float64))
+            doc = {"version": 1, "recording": path.name, "params": params, "extend": bool(self.extend),
+                   "extends_map": serving.map.map_id if (self.extend and serving is not None) else None,
+                   "events": int(self.events), "seconds": float(self.seconds),
+                   "track": None if track_file is None else track_file.name}
+            atomic_write(pending_path(path, ".build.json"), json.dumps(doc).encode())
+        except OSError as e:  # the build still runs; only its resumption is lost
+            log.warning("cannot keep the teach build's parameters beside the recording; it cannot be resumed "
+                        "if the daemon stops during it", file=str(path), error=describe(e, 200))
+
+    @staticmethod
+    def _clear_pending(path: Path) -> None:
+        for suffix in (".build.json", ".build-track.npz"):
+            try:
+                os.unlink(pending_path(path, suffix))
+            except OSError:
+                pass
+
+    def _resume_pending(self) -> None:
+        """At the first bins after a start (loop thread): resume the oldest build a stop of
+        the daemon interrupted (``map.teach_dir/*.npy.build.json``), one at a time."""
+        import json
+
+        from lensd.teach import route
+
+        tdir = Path(self.d.cfg.map.teach_dir)
+        try:
+            pending = sorted(tdir.glob("*.npy.build.json"), key=lambda p: p.stat().st_mtime)
+        except OSError:
+            return
+        for doc_path in pending:
+            rec = doc_path.with_name(doc_path.name[: -len(".build.json")])
+            if rec in self._tried:
+                continue
+            self._tried.add(rec)
+            try:
+                doc = json.loads(doc_path.read_text(encoding="utf-8"))
+                params = {str(k): str(v) for k, v in dict(doc.get("params") or {}).items()}
+                track = None
+                if doc.get("track"):
+                    with np.load(tdir / Path(str(doc["track"])).name, allow_pickle=False) as z:
+                        o = z["origin"]
+                        track = route.Track(z["t"], z["xy"], tuple(map(float, o)) if len(o) == 2 else None)
+                if not rec.is_file():
+                    raise ValueError(f"its recording {rec} is gone")
+            except (OSError, ValueError, KeyError, TypeError, LensdError) as e:
+                log.error("teach build not resumed: its parameters cannot be read", file=str(doc_path),
+                          error=describe(e, 200))
+                self._event("teach_failed", f"build of {rec} not resumed: {describe(e, 200)} (the recording is kept)")
+                self._clear_pending(rec)
+                continue
+            serving = self.d.loaded
+            self.extend = bool(doc.get("extend"))
+            if self.extend and (serving is None or serving.map.map_id != doc.get("extends_map")):
+                reason = (f"the build of {rec} extended map {doc.get('extends_map')}, which is not serving now; "
+                          "the recording is kept (lensd map extend can build it)")
+                log.error("teach build not resumed", reason=reason)
+                self._event("teach_failed", reason)
+                self._clear_pending(rec)
+                continue
+            self.events, self.seconds = int(doc.get("events") or 0), float(doc.get("seconds") or 0.0)
+            self._params = params
+            self.state = "building"
+            self.detail = {"file": str(rec), "stage": "resumed"}
+            log.warning("teach build resumed: the daemon stopped during it", recording=str(rec), extend=self.extend)
+            self._event("teach_progress", f"build resumed after an interrupted one (recording {rec})")
+            self._start_builder(rec, track, params, serving)
+            return
 
     def _origin(self):
         """The local frame GPS positions are projected into: the serving map's when extending."""
@@ -529,6 +629,8 @@ class Teacher(Output):
         except Exception as e:
             log.exception("teach build failed unexpectedly")
             self._fail_build(f"internal error: {type(e).__name__}: {describe(e, 200)}")
+        if not self._closing:  # an outcome, reported: nothing to resume (unless the stop cut it short)
+            self._clear_pending(path)
 
     def _fail_build(self, reason: str) -> None:
         self._set(reason=reason, done=None, total=None)
@@ -541,5 +643,15 @@ class Teacher(Output):
             self._builder.join(timeout)
 
     def close(self) -> None:
+        self._closing = True
         if self.state == "recording":
             self._untap()
+        elif self.state == "building" and self._builder is not None and self._builder.is_alive():
+            path = self.detail.get("file")
+            reason = f"build interrupted by the daemon's stop, recording kept at {path}; it is resumed at the next start"
+            log.warning("teach build interrupted", recording=path, resumes="at the next start")
+            self._set(reason=reason)
+            try:
+                self._event("teach_failed", reason)
+            except Exception:  # noqa: BLE001 - the bus may be going: the log line is said
+                pass
