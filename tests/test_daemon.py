@@ -600,3 +600,92 @@ def test_ros_output_publishes_the_pose_a_track_hands_it(route, tmp_path):
         dmn.stop_requested.set()
         th.join(timeout=10)
     assert not th.is_alive()
+
+
+def test_a_foreground_daemon_exits_when_its_terminal_hangs_up_and_reloads_on_kill_hup(route, tmp_path):
+    """issue 19: a foreground `lensd run` whose terminal closed kept running (and its port):
+    the hangup's SIGHUP was taken as a reload. kill -HUP with the terminal there still reloads."""
+    import fcntl
+    import pty
+    import select
+    import termios
+
+    d, _, _ = route
+    port = free_port()
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    master, slave = pty.openpty()
+
+    def own_terminal():  # a session of its own, with the pty as its controlling terminal
+        os.setsid()
+        fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "lensd", "run", "--robot-id", "r1", "--listen", f"tcp/127.0.0.1:{port}", "--no-scouting",
+           "--map", str(d / "a.lensmap"), "--map-dir", str(maps), "--device", "sim", "--source", "events",
+           "--source-path", str(d / "query.npz"), "--speed", "10", "--loop"]
+    p = subprocess.Popen(cmd, env=env, stdin=slave, stdout=slave, stderr=slave, preexec_fn=own_terminal, close_fds=True)
+    os.close(slave)
+    said = b""
+
+    def read_until(text: bytes, timeout: float = 30.0) -> bool:
+        nonlocal said
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            r, _, _ = select.select([master], [], [], 0.2)
+            if r:
+                try:
+                    said += os.read(master, 65536)
+                except OSError:
+                    return False
+            if text in said:
+                return True
+        return False
+
+    try:
+        assert read_until(b"map loaded"), said[-2000:]
+        p.send_signal(signal.SIGHUP)  # kill -HUP: the terminal is there: a reload, the daemon stays
+        assert read_until(b"configuration reloaded"), said[-2000:]
+        assert p.poll() is None
+        t0 = time.monotonic()
+        os.close(master)  # the terminal goes away: the kernel hangs it up and sends SIGHUP
+        master = -1
+        rc = p.wait(timeout=15)
+        assert rc == 0 and time.monotonic() - t0 < 10
+        with socket.socket() as s:  # and its port is free again
+            s.bind(("127.0.0.1", port))
+    finally:
+        if master >= 0:
+            os.close(master)
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def test_ctrl_c_during_the_first_starts_demo_build_stops_within_a_second(tmp_path):
+    """issue 19: Ctrl-C during the demo build was deferred, silently, until the build ended."""
+    import select
+
+    env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    (tmp_path / "maps").mkdir()
+    p = subprocess.Popen([sys.executable, "-m", "lensd", "run", "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-scouting",
+                          "--map-dir", str(tmp_path / "maps")], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    said = b""
+    try:
+        t_end = time.monotonic() + 60
+        while b"building the demo route" not in said and time.monotonic() < t_end:
+            if select.select([p.stdout], [], [], 0.2)[0]:
+                said += os.read(p.stdout.fileno(), 65536)
+        assert b"building the demo route" in said, said[-2000:]
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    text = (said + out).decode(errors="replace")
+    assert p.returncode == 0 and took < 1.5, (p.returncode, took, text[-2000:])
+    assert "the demo build stops at its next step" in text and "stopped during the demo build" in text

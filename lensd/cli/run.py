@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import time
 from pathlib import Path
@@ -62,7 +63,7 @@ def _config_path(a) -> str | None:
     return None if p is None else str(p)
 
 
-def _demo_factory(progress: Progress):
+def _demo_factory(progress: Progress, stop=None):
     """The daemon's device factory, building the demo route where it will be needed and is
     not cached yet, with a log line saying so and a progress bar on a terminal (the daemon
     is on the bus, state ``starting``, meanwhile). Where only the demo map is needed, the
@@ -80,8 +81,18 @@ def _demo_factory(progress: Progress):
         log.info("building the demo route: first start only, then cached", seconds=demo.DEMO_SECONDS,
                  cache=str(demo.cache_dir()))
         t0 = time.monotonic()
-        demo.demo_assets(seed=cfg.device.sim.seed, progress=progress)
-        progress.done()
+
+        from lensd.daemon.service import StartCancelled
+
+        def step(done, total, what):  # every rendered block / epoch: a stop asked for ends the build here
+            if stop is not None and stop.is_set():
+                raise StartCancelled("stopped during the demo build (nothing cached; it is built at the next start)")
+            progress(done, total, what)
+
+        try:
+            demo.demo_assets(seed=cfg.device.sim.seed, progress=step)
+        finally:
+            progress.done()
         log.info("demo route ready", build_s=round(time.monotonic() - t0, 1))
 
     def demo_map_needed(cfg) -> bool:
@@ -104,6 +115,30 @@ def _demo_factory(progress: Progress):
     return factory
 
 
+def controlling_tty_fd() -> int | None:
+    """The first of stdin, stdout, stderr that is a terminal (a foreground ``lensd run``),
+    or None (systemd, a pipe): what :func:`terminal_hung_up` watches."""
+    for fd in (0, 1, 2):
+        try:
+            if os.isatty(fd):
+                return fd
+        except OSError:
+            continue
+    return None
+
+
+def terminal_hung_up(fd: int | None) -> bool:
+    """Whether the terminal on ``fd`` is gone: after a hangup (the window closed, ssh
+    dropped) the kernel answers its file descriptors' terminal ioctls with EIO, so
+    ``isatty`` turns false; for ``kill -HUP`` the terminal is still there."""
+    if fd is None:
+        return False
+    try:
+        return not os.isatty(fd)
+    except OSError:
+        return True
+
+
 def cmd_run(a) -> int:
     from lensd.config import load_config
     from lensd.daemon.service import Daemon
@@ -113,10 +148,29 @@ def cmd_run(a) -> int:
     path = _config_path(a)
     cfg = load_config(path, overrides)  # ConfigError -> 78 in main()
     configure_logging(cfg.log.level, cfg.log.format)
-    d = Daemon(cfg, path, overrides, device_factory=_demo_factory(Progress()))
-    signal.signal(signal.SIGTERM, lambda *_: d.stop_requested.set())
-    signal.signal(signal.SIGINT, lambda *_: d.stop_requested.set())
-    signal.signal(signal.SIGHUP, lambda *_: d.reload_requested.set())
+    d = Daemon(cfg, path, overrides)
+    d.device_factory = _demo_factory(Progress(), d.stop_requested)
+    import structlog
+
+    tty = controlling_tty_fd()
+    log = structlog.get_logger("lensd.daemon")
+
+    def on_stop(signum, _frame):
+        if not d.stop_requested.is_set() and d.state == "starting":  # said at once, not after the build
+            log.info("stopping: asked during the start; the demo build stops at its next step",
+                     signal=signal.Signals(signum).name)
+        d.stop_requested.set()
+
+    def on_hup(_signum, _frame):
+        if terminal_hung_up(tty):  # the terminal closed: a foreground daemon goes with it (frees its port)
+            log.info("the controlling terminal hung up: stopping")
+            d.stop_requested.set()
+        else:  # kill -HUP / systemctl reload
+            d.reload_requested.set()
+
+    signal.signal(signal.SIGTERM, on_stop)
+    signal.signal(signal.SIGINT, on_stop)
+    signal.signal(signal.SIGHUP, on_hup)
     return d.run()
 
 

@@ -62,6 +62,10 @@ def needs_restart(old: Config, new: Config) -> list[str]:
 
     return [k for k in RESTART_SETTINGS if get(old, k) != get(new, k)]
 
+class StartCancelled(Exception):
+    """Raised by a device factory that a stop request cut short (the first start's demo build)."""
+
+
 class Daemon:
     def __init__(self, cfg: Config, config_path: str | None = None, overrides: dict | None = None,
                  device_factory: Callable[[Config], Device] = open_device,
@@ -440,7 +444,12 @@ class Daemon:
                  connect=list(z.connect) or None, key_prefix=z.key_prefix, version=__version__)
         self._publish_status()
         try:
-            self.device = self.device_factory(cfg)
+            try:
+                self.device = self.device_factory(cfg)
+            except StartCancelled as e:  # Ctrl-C / SIGTERM while the device was being made (the demo build)
+                self._set_state("stopping")
+                log.info("stopped", reason=describe(e))
+                return 0
             self.device_state = "ok"
             log.info("device open", **self.device.info())
             self._initial_map()
