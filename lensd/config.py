@@ -16,9 +16,6 @@ documentation in ``config/lensd.toml`` cannot drift apart without a test failing
 """
 from __future__ import annotations
 
-from lensd.text import is_utf8
-from lensd.errors import EX_CONFIG, LensdError
-
 import difflib
 import math
 import os
@@ -29,6 +26,9 @@ import typing
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
+
+from lensd.errors import EX_CONFIG, LensdError
+from lensd.text import is_utf8
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -307,8 +307,8 @@ class MatcherConfig:
     min_spikes: int = field(default=1, metadata=_c(_int_range(0)))
     top_k: int = field(default=5, metadata=_c(_int_range(1, 50)))
     bin_s: float = field(default=1.0, metadata=_c(_positive))
-    # "auto": the map's own choice (template maps: flexible; the paper's STDP maps: diagonal)
-    kind: str = field(default="auto", metadata=_c(_choice("auto", "diagonal", "flexible")))
+    # "auto": the map's own choice (template maps: paced; the paper's STDP maps: diagonal)
+    kind: str = field(default="auto", metadata=_c(_choice("auto", "diagonal", "flexible", "paced")))
 
 
 @dataclass(frozen=True)

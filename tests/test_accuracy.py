@@ -3,15 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import live, places
 
-from lensd.core import chip
-from lensd.io import mapfile
-from lensd.core import matching
-from lensd.core import metrics
-from lensd.core import models
-from lensd.core import pipeline
 from lensd.config import MatcherConfig
+from lensd.core import chip, matching, metrics, models
 from lensd.errors import DataError
+from lensd.io import mapfile
+from lensd.maps import pipeline
 
 
 def _route(n=120, d=40, seed=0):
@@ -279,7 +277,8 @@ def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
     from lensd.daemon import localiser
 
     _, m = _template_map()
-    assert isinstance(localiser.new_matcher(m, MatcherConfig()), matching.FlexibleMatcher)
+    assert isinstance(localiser.new_matcher(m, MatcherConfig()), matching.PacedMatcher)
+    assert isinstance(localiser.new_matcher(m, MatcherConfig(kind="flexible")), matching.FlexibleMatcher)
     assert isinstance(localiser.new_matcher(m, MatcherConfig(kind="diagonal")), matching.OnlineMatcher)
     mt = localiser.new_matcher(m, MatcherConfig())
     gate, _ = matching.activity_gate(m.calibration["place_activity"])
@@ -295,8 +294,8 @@ def test_the_daemon_builds_the_maps_matcher_from_map_and_config():
 @pytest.fixture(scope="module")
 def template_route(tmp_path_factory):
     from lensd.io import synth
-    from lensd.io.demo import train_route_map
-    from lensd.io.events import write_events_npz
+    from lensd.io.eventfiles import write_events_npz
+    from lensd.maps.demo import train_route_map
 
     d = tmp_path_factory.mktemp("troute")
     pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=40.0))
@@ -308,18 +307,16 @@ def template_route(tmp_path_factory):
 
 def test_the_daemon_localises_with_a_template_map_on_the_software_speck(template_route, tmp_path):
     from lensd.devices.sim import SimDevice, source_from_events
-    from lensd.io.events import read_events
-    from test_daemon import places
-    from test_daemon_hardening import live
+    from lensd.io.eventfiles import read_events
 
     d, m, pair = template_route
-    assert m.kind == models.DEFAULT_KIND == "template" and m.matching["kind"] == "flexible"
+    assert m.kind == models.DEFAULT_KIND == "template" and m.matching["kind"] == "paced"
     n_q, n_r = pair.ground_truth.shape
     ev = read_events(d / "query.npz")
     factory = lambda cfg: SimDevice(source_from_events(ev, loop=False, description="template"), speed=20.0)  # noqa: E731
     with live((d, m), tmp_path, robot="t1", factory=factory) as (dmn, bus, c, maps):
         assert c.wait(lambda g: len(places(g)) >= n_q - 2, timeout=60)
-        assert isinstance(dmn.localiser.loaded.matcher, matching.FlexibleMatcher)
+        assert isinstance(dmn.localiser.loaded.matcher, matching.PacedMatcher)
     got = [p for p in places(c.got) if p["bin"] < n_q]
     assert {p["map_id"] for p in got} == {m.map_id}
     truth = metrics.tolerance_truth(pair.ground_truth, 2)
@@ -408,9 +405,9 @@ def test_eval_brings_demo_png_frames_back_to_the_maps_units(template_route, tmp_
     lensd eval divides them by the map's recorded frame scale, so a map that keeps the level
     sees its own units (without it the quick start's LENS fell below SAD: 0.564 vs 0.723)."""
     from lensd.cli import evaluate as cli_evaluate
-    from lensd.core.evaluate import frame_scale
+    from lensd.core.frontend import FrontEnd
     from lensd.io import synth
-    from lensd.io.events import FrontEnd
+    from lensd.maps.evaluate import frame_scale
 
     d, m, pair = template_route
     assert m.training["frame_scale"] == synth.FRAME_SCALE and frame_scale(m) == 8.0

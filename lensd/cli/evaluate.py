@@ -9,11 +9,9 @@ import numpy as np
 
 from lensd.cli import teach
 from lensd.cli.common import Progress, command, int_at_least, out_dir, out_prefix, save_output
-from lensd.core.evaluate import evaluate_all, frame_scale, matcher_kind
-from lensd.errors import OutputError, UsageError
 from lensd.cli.text import printable
-
-
+from lensd.errors import OutputError, UsageError
+from lensd.maps.evaluate import evaluate_all, frame_scale, matcher_kind
 
 # --- eval -------------------------------------------------------------------------------
 
@@ -27,8 +25,7 @@ def _input_counts(m, directory, csv_path):
 
 
 def cmd_eval(a) -> int:
-    from lensd.io import dataset
-    from lensd.io import mapfile
+    from lensd.io import dataset, mapfile
 
     if a.events:  # a query recording, ground truth from positions (lensd/teach_cli.py)
         if a.track:
@@ -90,9 +87,8 @@ def _eval_track(a, m, q_counts, gt, L, table=sys.stdout) -> dict:
     """``lensd eval --track``: the pose track over the query sequence, fed by the map's own
     online matcher as the daemon runs it (an offline ``--matcher`` is not causal: the
     diagonal one then), beside that matcher's raw answers; prints a table, returns the figures."""
-    from lensd.core import matching
-    from lensd.core import pipeline
-    from lensd.core import track
+    from lensd.core import matching, track
+    from lensd.maps import pipeline
 
     track.filterpy_factory()  # MissingPackageError (exit 69) with the install line, before the work
     resp = pipeline.responses(m, q_counts, a.numerics)
@@ -248,9 +244,10 @@ def add_arguments(sub) -> None:
                         "LENS code's 2-D dilation (also a neighbouring query's)")
     e.add_argument("--sequence-length", type=int_at_least(0), default=0, metavar="PLACES",
                    help="matcher sequence length in places (bins); 0 (default): the map's")
-    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "online", "offline"), default="auto",
-                   help="auto: the map's own (flexible for template maps, diagonal for STDP), the causal matcher "
-                        "the daemon runs; online = diagonal; offline: the paper's convolution")
+    e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "paced", "online", "offline"), default="auto",
+                   help="auto: the map's own (paced for template maps, diagonal for STDP), the causal matcher "
+                        "the daemon runs; paced: the teach pace unless the query earns the flexible one; "
+                        "online = diagonal; offline: the paper's convolution")
     e.add_argument("--numerics", choices=("float", "chip"), default="chip",
                    help="chip: Speck2f integer inference; float: the trained float network")
     e.add_argument("--json", action="store_true", help="print the figures as one JSON object on stdout (table to stderr)")

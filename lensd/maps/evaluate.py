@@ -23,9 +23,8 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
     """LENS (and SAD, given reference counts) figures: a dict of Evaluation and matrices.
     ``responses`` (Q, P) stands in for the map's responses to ``q_counts`` (e.g. the
     software Speck's counts on a query's events)."""
-    from lensd.core import matching
-    from lensd.core import metrics
-    from lensd.core import pipeline
+    from lensd.core import matching, metrics
+    from lensd.maps import pipeline
 
     truth = metrics.tolerance_truth(gt, tolerance, tolerance_mode)
     out = {}
@@ -45,9 +44,10 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
         if name == "lens":  # the map's own matcher, gated on place-layer spike totals
             mt = matching.matcher_for_map(m, kind=kind, length=length, numerics=numerics)
             act = resp.sum(axis=1)
-        elif kind == "flexible":  # SAD, same matcher, gated on the frames' event totals
+        elif kind in ("flexible", "paced"):  # SAD, same matcher, gated on the frames' event totals
             gate, usable = matching.activity_gate(np.asarray(r_counts, float).reshape(len(r_counts), -1).sum(axis=1))
-            mt = matching.FlexibleMatcher(single.shape[1], length, gate=gate, usable=usable)
+            cls = matching.FlexibleMatcher if kind == "flexible" else matching.PacedMatcher
+            mt = cls(single.shape[1], length, gate=gate, usable=usable)
             act = np.asarray(q_counts, float).reshape(len(q_counts), -1).sum(axis=1)
         else:
             mt, act = matching.OnlineMatcher(single.shape[1], length), None
@@ -56,7 +56,7 @@ def evaluate_all(m, q_counts, gt, *, r_counts=None, tolerance=3, length=10, matc
 
 
 def matcher_kind(m, matcher: str) -> str:
-    """``--matcher``: auto (the map's own), diagonal (= online), flexible, offline."""
+    """``--matcher``: auto (the map's own), diagonal (= online), flexible, paced, offline."""
     if matcher == "online":
         return "diagonal"
     if matcher == "auto":

@@ -13,13 +13,14 @@ from typing import Callable
 
 import numpy as np
 
-from lensd.io import mapfile
 from lensd.core import models
-from lensd.core import pipeline
-from lensd.io import synth
-from lensd.io.events import EventError, FrontEnd, open_events, write_events_npy
-from lensd.io.mapfile import Place, Preprocessing
+from lensd.core.events import EventError
+from lensd.core.frontend import FrontEnd
 from lensd.core.network import TrainConfig
+from lensd.io import mapfile, synth
+from lensd.io.eventfiles import open_events, write_events_npy
+from lensd.io.mapfile import Place, Preprocessing
+from lensd.maps import pipeline
 
 DEMO_SECONDS = 90.0
 DEMO_SEED = 0
@@ -124,7 +125,8 @@ def _give_memory_back() -> None:
 
 def asset_dir(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> Path:
     """The directory :func:`demo_assets` caches this route's assets in."""
-    return (directory or cache_dir()) / f"demo-v4-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
+    # v5: template maps store the paced matcher; a v4 demo map (flexible) is rebuilt once
+    return (directory or cache_dir()) / f"demo-v5-{models.DEFAULT_KIND}-{seed}-{int(seconds)}s"
 
 
 def is_cached(seconds: float = DEMO_SECONDS, seed: int = DEMO_SEED, directory: Path | None = None) -> bool:
