@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from lensd.errors import EX_CONFIG, LensdError
-from lensd.text import is_utf8
+from lensd.core.text import is_utf8
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -257,7 +257,7 @@ def _usb_address(v: str) -> str | None:
 
 
 def _usb_ids(v: tuple[str, ...]) -> str | None:
-    from lensd.devices.usbids import parse_id
+    from lensd.core.usbids import parse_id
 
     if v and all(parse_id(x) for x in v):
         return None
@@ -272,7 +272,7 @@ class SpeckConfig:
     # (recorded samna serial numbers are empty, so they cannot tell boards apart)
     index: int = field(default=0, metadata=_c(_int_range(0, 63)))
     usb: str = field(default="", metadata=_c(_usb_address))
-    # the devkits looked for: lensd.devices.usbids.DEVKIT_USB_IDS, the list the udev rule grants
+    # the devkits looked for: lensd.core.usbids.DEVKIT_USB_IDS, the list the udev rule grants
     vendor_ids: tuple[str, ...] = field(default=("337d", "04b4:00f3"), metadata=_c(_usb_ids))
     power_monitor: bool = field(default=True, metadata=_c())
     power_rate_hz: float = field(default=20.0, metadata=_c(_positive))

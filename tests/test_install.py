@@ -360,7 +360,7 @@ def test_install_under_root_refuses_a_symlink_that_leads_out_of_the_root(root: P
 def test_discovery_the_udev_rule_and_udevadm_trigger_use_one_list_of_ids() -> None:
     """issue 19: discovery looked for 337d, 04b4 (every Cypress device) and 152a; the rule
     granted 337d and 04b4:00f3."""
-    from lensd.devices.usbids import DEVKIT_USB_IDS, DEFAULT_ID_TEXTS, matches, udev_rule_ids
+    from lensd.core.usbids import DEVKIT_USB_IDS, DEFAULT_ID_TEXTS, matches, udev_rule_ids
 
     rule = (ROOT / "systemd/60-lensd-speck.rules").read_text()
     assert udev_rule_ids(rule) == set(DEVKIT_USB_IDS)

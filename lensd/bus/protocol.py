@@ -25,7 +25,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import msgpack
 
 from lensd.errors import DataError
-from lensd.text import bad_text_path
+from lensd.core.text import bad_text_path
 
 # --- names -----------------------------------------------------------------------------
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence, TextIO
 
-from lensd.devices.usbids import DEVKIT_USB_IDS, udev_rule_ids, udevadm_triggers
+from lensd.core.usbids import DEVKIT_USB_IDS, udev_rule_ids, udevadm_triggers
 from lensd.errors import LensdError, OutputError, UsageError
 
 UNIT_NAME = "lensd.service"

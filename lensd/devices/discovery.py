@@ -1,7 +1,7 @@
 """Finding a Speck2f devkit: USB by vendor id (pyusb), samna present and real, and the
 ``auto`` backend choice. ``lensd devices`` prints :func:`report`.
 
-Devkits are matched by the one list in :mod:`lensd.devices.usbids` (337d SynSense, any
+Devkits are matched by the one list in :mod:`lensd.core.usbids` (337d SynSense, any
 product; 04b4:00f3, the FX3 boot loader, only), the same the udev rule grants; the config
 key ``device.speck.vendor_ids`` defaults to it. The pyusb backend and the samna probe
 are handed in, so tests need neither libusb nor samna.
@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
 from lensd.devices.speck import SamnaStatus, samna_status
-from lensd.devices.usbids import matches, parse_id
+from lensd.core.usbids import matches, parse_id
 
 if TYPE_CHECKING:
     from lensd.config import Config

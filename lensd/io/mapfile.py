@@ -19,7 +19,7 @@ from lensd.core.frontend import Preprocessing
 from lensd.core.models import ChainNetwork, FloatLayer
 from lensd.core.network import LensNetwork
 from lensd.errors import DataError
-from lensd.text import bad_text_path
+from lensd.core.text import bad_text_path
 
 
 @dataclass(frozen=True)
