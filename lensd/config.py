@@ -422,6 +422,8 @@ class LogConfig:
 @dataclass(frozen=True)
 class PowerConfig:
     period_s: float = field(default=1.0, metadata=_c(_positive))
+    host: str = field(default="auto", metadata=_c(_choice("auto", "off")))
+    host_root: str = field(default="/sys")
 
 
 def _ros_namespace(v: str) -> str | None:
@@ -434,6 +436,10 @@ def _ros_topic(v: str) -> str | None:
     from lensd.ros.formats import topic_problem
 
     return topic_problem(v)
+
+
+def _ros_topic_or_off(v: str) -> str | None:
+    return None if v == "" else _ros_topic(v)
 
 
 def _ros_node(v: str) -> str | None:
@@ -460,6 +466,17 @@ class RosConfig:
     topic: str = field(default="lensd/pose", metadata=_c(_ros_topic))
     diagnostics_topic: str = field(default="/diagnostics", metadata=_c(_ros_topic))
     frame_id: str = field(default="map", metadata=_c(_ros_frame))
+    place_topic: str = field(default="lensd/place", metadata=_c(_ros_topic_or_off))
+    initialpose_topic: str = field(default="initialpose", metadata=_c(_ros_topic_or_off))
+    initialpose_max_m: float = field(default=10.0, metadata=_c(_positive))
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    """Event recordings (``lensd record`` and the daemon's teach)."""
+
+    min_free_mb: float = field(default=500.0, metadata=_c(_non_negative))
+    progress_period_s: float = field(default=1.0, metadata=_c(_positive))
 
 
 @dataclass(frozen=True)
@@ -475,6 +492,7 @@ class Config:
     log: LogConfig = field(default_factory=LogConfig)
     power: PowerConfig = field(default_factory=PowerConfig)
     ros: RosConfig = field(default_factory=RosConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists), e.g. for ``lensd config --dump``."""

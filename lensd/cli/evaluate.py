@@ -10,6 +10,7 @@ import numpy as np
 from lensd.cli import teach
 from lensd.cli.common import Progress, command, int_at_least, out_dir, out_prefix, save_output
 from lensd.cli.text import printable
+from lensd.core.experiences import n_places
 from lensd.errors import OutputError, UsageError
 from lensd.maps.evaluate import evaluate_all, frame_scale, matcher_kind
 
@@ -41,7 +42,7 @@ def cmd_eval(a) -> int:
     progress.stage(2, 4, f"loading query frames from {a.query}" + (f" and reference frames from {a.reference}" if a.reference else ""))
     q = _input_counts(m, a.query, a.csv)
     r = _input_counts(m, a.reference, a.reference_csv) if a.reference else None
-    gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
+    gt = dataset.load_ground_truth(a.ground_truth, len(q), n_places(m))
     L = a.sequence_length or m.sequence_length
     whose = "--sequence-length" if a.sequence_length else "the map's sequence length"
     if L > len(q):
@@ -49,12 +50,15 @@ def cmd_eval(a) -> int:
     if a.matcher == "offline" and L > m.shape[2]:
         raise UsageError(f"{whose} {L} is longer than the {m.shape[2]} reference places (offline matcher)")
     res = evaluate_all(m, q, gt, r_counts=r, tolerance=a.tolerance, length=L, matcher=a.matcher,
-                       numerics=a.numerics, tolerance_mode=a.tolerance_mode, progress=progress)
+                       numerics=a.numerics, tolerance_mode=a.tolerance_mode, progress=progress, gt_mode=a.gt_mode)
     progress.done()
+    if a.matches:
+        teach.save_matches(a, m, res, gt, a.tolerance, L)
     ns = (1, 5, 10, 15, 20, 25)
     table = sys.stderr if a.json else sys.stdout  # with --json, stdout is the JSON alone
     print(printable(f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} queries x {m.shape[2]} references, "
-                    f"L={L}, tolerance ±{a.tolerance} places ({a.tolerance_mode}), {a.matcher} matcher, {a.numerics} numerics"),
+                    f"L={L}, tolerance ±{a.tolerance} places ({a.tolerance_mode}"
+                    + (", paper ground truth" if a.gt_mode == "paper" else "") + f"), {a.matcher} matcher, {a.numerics} numerics"),
           file=table)
     print(f"{'':6s}" + "".join(f"{'R@' + str(n):>8s}" for n in ns) + f"{'PR-AUC':>8s}{'R@100P':>8s}", file=table)
     for name, (ev, _, _) in res.items():
@@ -74,8 +78,9 @@ def cmd_eval(a) -> int:
     trk = _eval_track(a, m, q, gt, L, table) if a.track else None
     if a.json:
         obj = {name: ev.as_json() for name, (ev, _, _) in res.items()}
-        obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, matcher=a.matcher,
-                   numerics=a.numerics, queries=len(q), references=m.shape[2])
+        obj.update(sequence_length=L, tolerance=a.tolerance, tolerance_mode=a.tolerance_mode, gt_mode=a.gt_mode,
+                   matcher=a.matcher,
+                   numerics=a.numerics, queries=len(q), references=n_places(m))
         if trk is not None:
             obj["lens"].update({k: v for k, v in trk["raw"].items() if k.startswith("error")})
             obj["track"] = trk["track"]
@@ -242,6 +247,13 @@ def add_arguments(sub) -> None:
     e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict",
                    help="strict: within the tolerance of the query's own true places; square: the original "
                         "LENS code's 2-D dilation (also a neighbouring query's)")
+    e.add_argument("--gt-mode", choices=("tolerance", "paper"), default="tolerance",
+                   help="tolerance: a best match within the tolerance is correct (lensd's reading); paper: the "
+                        "original LENS code's convention, to reproduce the paper's tables (the ground truth as given "
+                        "is the hard truth, the tolerance band the soft one, set to the matrix minimum before ranking)")
+    e.add_argument("--matches", metavar="FILE.csv", type=out_prefix,
+                   help="write one row per query and method: query, method, best_place, score, margin, correct, "
+                        "ground_truth (the query's own places, ';'-separated)")
     e.add_argument("--sequence-length", type=int_at_least(0), default=0, metavar="PLACES",
                    help="matcher sequence length in places (bins); 0 (default): the map's")
     e.add_argument("--matcher", choices=("auto", "diagonal", "flexible", "paced", "online", "offline"), default="auto",

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command, out_file, unavailable
+from lensd.core.experiences import n_places
 from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
 from lensd.ros import positions as rospositions
 from lensd.teach import route
@@ -23,6 +24,20 @@ def _track(a, events, origin=None):
     """``--positions`` on the device clock of the recording ``events`` (``--positions-clock``)."""
     from lensd.teach.build import read_positions
 
+    bag = getattr(a, "positions_bag", None)
+    if bag:
+        from lensd.ros.bag import read_positions_bag, summary_text
+
+        if a.positions:
+            raise UsageError("give --positions CSV or --positions-bag BAG, not both")
+        if not getattr(a, "positions_topic", None):
+            raise UsageError("--positions-bag needs --positions-topic TOPIC (e.g. /odom)")
+        track, summary = read_positions_bag(bag, a.positions_topic, origin=origin, recording=events,
+                                            stamp=a.positions_stamp)
+        print(summary_text(summary) + " (wall clock, converted with the recording's anchor)", file=sys.stderr)
+        return track
+    if getattr(a, "positions_topic", None):
+        raise UsageError("--positions-topic goes with --positions-bag BAG")
     if not a.positions:
         return None
     return read_positions(a.positions, origin=origin, recording=events, clock=a.positions_clock)
@@ -33,7 +48,8 @@ def _positions_beside(a) -> None:
     (``lensd record --positions-topic`` writes it, on the device clock), and say so."""
     from lensd.ros.positions import beside_path
 
-    if getattr(a, "positions", None) or not getattr(a, "events", None) or getattr(a, "ground_truth", None):
+    if (getattr(a, "positions", None) or getattr(a, "positions_bag", None) or not getattr(a, "events", None)
+            or getattr(a, "ground_truth", None)):
         return
     p = beside_path(a.events)
     if p.is_file():
@@ -68,10 +84,11 @@ def cmd_record(a) -> int:
     """Stream the device's sensor events to an appendable .npy until --seconds of device
     time have passed, the source ends, or Ctrl-C; with --positions-topic, the robot's ROS 2
     positions beside it on the device clock (lensd/rospositions.py)."""
+    from lensd.cli.common import Progress
     from lensd.config import load_config
     from lensd.devices import open_device
     from lensd.io import mapfile
-    from lensd.io.recording import EventRecorder, write_sidecar
+    from lensd.io.recording import EventRecorder, RecordingMonitor, write_sidecar
 
     overrides = {k: v for k, v in (("device.backend", a.device), ("device.sim.source", a.source),
                                    ("device.sim.path", a.source_path), ("device.sim.speed", a.speed)) if v is not None}
@@ -85,6 +102,7 @@ def cmd_record(a) -> int:
     pos = None
     bus = None
     summary = None
+    stopped = None
     try:
         if a.map:
             dev.load_map(mapfile.load(a.map))
@@ -104,6 +122,9 @@ def cmd_record(a) -> int:
         if getattr(a, "positions_topic", None):
             bus, pos = _positions_recorder(a, cfg, clock, beside)
         info = dev.info()
+        floor_mb = cfg.recording.min_free_mb if a.min_free_mb is None else a.min_free_mb
+        monitor = RecordingMonitor(rec, int(floor_mb * 1e6), every_s=cfg.recording.progress_period_s)
+        progress = Progress()
         try:
             dev.set_event_tap(rec if not shift else timed.tap(rec))
             start = None
@@ -117,11 +138,18 @@ def cmd_record(a) -> int:
                 if start is None:
                     start = mark
                     end = None if a.seconds is None else start + int(a.seconds * 1e6)
+                snap = monitor.check()
+                if snap is not None:
+                    progress.status(snap.text())
+                    if snap.stop:
+                        stopped = snap.stop
+                        break
                 if (end is not None and mark >= end) or dev.finished:
                     break
         finally:
             dev.set_event_tap(None)
             rec.close()
+            progress.done()
     finally:
         try:
             if pos is not None:
@@ -134,11 +162,15 @@ def cmd_record(a) -> int:
     # rate; none when no pair was read (the sidecar then has none rather than a made-up one)
     anchor = clock.anchor()
     extra = {"device": info} if summary is None else {"device": info, "positions": summary}
+    if stopped:
+        extra["stopped"] = stopped
     write_sidecar(a.out, events=rec.count, wall_time_s=None if anchor is None else anchor.wall_s,
                   device_t_us=None if anchor is None else anchor.device_us, rate=clock.rate, **extra)
     span = (rec.t_last or 0) / 1e6
-    print(f"recorded {rec.count - n0} events (to {span:.1f} s device time) -> {a.out} "
+    print(f"recorded {rec.count - n0} events (to {span:.1f} s device time, {rec.bytes / 1e6:.1f} MB) -> {a.out} "
           f"(appendable .npy; numpy.load and lensd read it)")
+    if stopped:
+        print(f"lensd: {stopped}", file=sys.stderr)
     if summary is not None:
         print(rospositions.summary_text(summary))
         if not summary["rows"]:
@@ -196,6 +228,22 @@ def _positions_recorder(a, cfg, clock, path):
     return bus, pos
 
 
+def save_matches(a, m, res, gt, tolerance: int, L: int) -> None:
+    """``--matches FILE.csv``: one row per query and method (see lensd.maps.evaluate.match_rows)."""
+    from lensd.cli.common import save_output
+    from lensd.cli.text import printable
+    from lensd.core import metrics
+    from lensd.maps.evaluate import match_rows, matcher_kind, write_matches
+
+    truth = metrics.tolerance_truth(gt, tolerance, a.tolerance_mode)
+    offline = matcher_kind(m, a.matcher) == "offline"
+    rows = [r for name, (_ev, seq, _al) in res.items()
+            for r in match_rows(name, seq, gt, truth, L, offline=offline, gt_mode=a.gt_mode)]
+    save_output("the matches", a.matches, lambda: write_matches(a.matches, rows))
+    print(printable(f"matches: {len(rows)} rows -> {a.matches}"), file=sys.stderr)
+
+
+
 # --- train --events -----------------------------------------------------------------------------
 
 def cmd_train_events(a) -> int:
@@ -241,7 +289,7 @@ def cmd_eval_events(a) -> int:
     track = _track(a, a.events, origin=teach.map_origin(m))
     drive, q, qpos = teach.query_bins(m, a.events, track)
     if a.ground_truth:
-        gt = dataset.load_ground_truth(a.ground_truth, len(q), m.shape[2])
+        gt = dataset.load_ground_truth(a.ground_truth, len(q), n_places(m))
         tol, tol_note = a.tolerance, {"tolerance": a.tolerance}
     elif qpos is not None:
         gt, tol_m = teach.truth_from_positions(m, qpos, a.tolerance_m)
@@ -260,13 +308,15 @@ def cmd_eval_events(a) -> int:
     resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
     L = a.sequence_length or m.sequence_length
     res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
-                       tolerance_mode=a.tolerance_mode, responses=resp)
+                       tolerance_mode=a.tolerance_mode, responses=resp, gt_mode=getattr(a, "gt_mode", "tolerance"))
+    if getattr(a, "matches", None):
+        save_matches(a, m, res, gt, tol, L)
     head = (f"map {m.map_id} ({m.shape[0]}-{m.shape[1]}-{m.shape[2]}), {len(q)} query bins x {m.shape[2]} places, L={L}, "
             + (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note else
                f"tolerance ±{a.tolerance} ({a.tolerance_mode})") + f", {a.matcher} matcher, {a.numerics} numerics"
             + (" (software Speck on the events)" if a.numerics == "chip" else ""))
     extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
-             "numerics": a.numerics, "queries": len(q), "references": m.shape[2]}
+             "numerics": a.numerics, "queries": len(q), "references": n_places(m)}
     if refs is None:
         known = teach.recording_names(m)
         extra["sad_absent"] = ("a map keeps no reference frames: SAD needs the drive(s) the map was made from, "
@@ -307,16 +357,21 @@ def cmd_map_extend(a) -> int:
     track = _track(a, a.events, origin=teach.map_origin(m))
     t0 = time.perf_counter()
     earlier = a.earlier_events or ("auto" if not a.no_earlier else None)
-    out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a), **_spacing(a))
+    out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a),
+                            experiences=a.experiences, revisit_m=a.revisit_m, **_spacing(a))
     dt = time.perf_counter() - t0
     mapfile.save(out, a.out)
-    n_old = m.shape[2]
+    from lensd.core import experiences
     from lensd.maps import pipeline
 
     same = pipeline.old_rows_unchanged(m, out)
-    print(f"extended map {m.map_id} ({n_old} places) with {rep['places']} new places -> {out.map_id} "
-          f"({out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old places' weights "
+    print(f"extended map {m.map_id} ({n_places(m)} places, {m.shape[2]} neurons) with {rep['bins'] if 'bins' in rep else rep['places']} "
+          f"bins of the new drive: {rep['experiences']} experiences of mapped places (by {rep['experiences_by']}), "
+          f"{rep['new_places']} new places -> {out.map_id} ({experiences.n_places(out)} places, "
+          f"{out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old neurons' weights "
           f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}; fits on Speck2f -> {a.out}")
+    if rep.get("experiences_note"):
+        print(f"lensd: warning: {rep['experiences_note']}", file=sys.stderr)
     return 0 if same else EX_FAILURE
 
 
@@ -369,9 +424,10 @@ def cmd_teach(a) -> int:
     if a.json:
         print(json.dumps(msg))
     else:
-        print(f"{a.robot_id}: teach {msg.get('state')}" + "".join(
-            f", {k} {msg[k]}" for k in ("seconds", "events", "positions", "places", "stage", "map_id", "file", "reason")
-            if msg.get(k) not in (None, "")))
+        from lensd.cli.watch import teach_text
+
+        print(f"{a.robot_id}: teach {teach_text(msg)}" + "".join(
+            f", {k} {msg[k]}" for k in ("positions", "places", "map_id", "file") if msg.get(k) not in (None, "")))
     return EX_FAILURE if msg.get("state") == "failed" else 0
 
 
@@ -400,11 +456,24 @@ def _add_clock(p) -> None:
     p.add_argument("--positions-clock", choices=route.CLOCKS, default="auto", help=_CLOCK_HELP)
 
 
+def _add_bag(p) -> None:
+    """``--positions-bag BAG --positions-topic TOPIC``: positions from a rosbag2 bag (lensd/ros/bag.py)."""
+    p.add_argument("--positions-bag", metavar="BAG",
+                   help="positions from a rosbag2 bag (directory or file; sqlite3 or mcap; needs lensd[ros]) instead "
+                        "of --positions: Odometry, PoseStamped, PoseWithCovarianceStamped or NavSatFix on "
+                        "--positions-topic, on the wall clock, converted with the recording's anchor")
+    p.add_argument("--positions-topic", metavar="TOPIC", help="with --positions-bag: the topic (e.g. /odom)")
+    p.add_argument("--positions-stamp", choices=("header", "bag"), default="header",
+                   help="with --positions-bag: each message's header.stamp (default) or the bag's receive time "
+                        "(for a bag recorded on sim time)")
+
+
 def add_train_arguments(t) -> None:
     """``train --events`` options (the train parser is lensd.cli's)."""
     t.add_argument("--events", metavar="FILE", help="train from an event recording instead of frames")
     t.add_argument("--positions", metavar="CSV", help="t,x,y (or t,lat,lon) of the recording; places carry positions")
     _add_clock(t)
+    _add_bag(t)
     t.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default 1 s)")
     t.add_argument("--place-every-m", type=float, metavar="METRES", help="one place every METRES of travel (needs --positions)")
     t.add_argument("--hot-pixel-hz", default="auto", metavar="HZ|auto|off",
@@ -415,6 +484,7 @@ def add_eval_arguments(e) -> None:
     e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
     e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
     _add_clock(e)
+    _add_bag(e)
     e.add_argument("--reference-events", action="append", metavar="FILE",
                    help="the drive(s) the map was made from, in order: their places' frames (the map's front end and "
                         "spacing) are the SAD baseline's references (a map keeps no frames of its own)")
@@ -438,6 +508,10 @@ def add_arguments(sub, map_sub) -> None:
                    help="the recording to write (its directory must exist)")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
     r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
+    r.add_argument("--min-free-mb", type=float, metavar="MB",
+                   help="end the recording cleanly when the disk's free space falls below this (default: "
+                        "recording.min_free_mb, 500); progress (events/s, bytes, free space, minutes left) is shown "
+                        "on a terminal")
     add_config_argument(r, "its [device] section is used")
     r.add_argument("--device", choices=("auto", "sim", "speck"), help="device backend (device.backend)")
     r.add_argument("--source", choices=("synthetic", "events"), help="sim: event source (device.sim.source)")
@@ -464,6 +538,7 @@ def add_arguments(sub, map_sub) -> None:
     x.add_argument("--events", required=True, metavar="NEW", help="the new drive's event recording")
     x.add_argument("--positions", metavar="CSV", help="the new drive's positions (t,x,y or t,lat,lon)")
     _add_clock(x)
+    _add_bag(x)
     x.add_argument("--place-every", type=float, metavar="SECONDS", help="time places (default: the map's spacing)")
     x.add_argument("--place-every-m", type=float, metavar="METRES", help="distance places (needs --positions)")
     x.add_argument("--out", required=True, metavar="MAP2", help="the extended map to write")
@@ -471,6 +546,13 @@ def add_arguments(sub, map_sub) -> None:
                    help="the drive(s) MAP was made from, for an exact recalibration (default: the recordings "
                         "the map names, if they are all still there)")
     x.add_argument("--no-earlier", action="store_true", help="estimate instead of reading earlier drives")
+    x.add_argument("--experiences", choices=("auto", "off"), default="auto",
+                   help="auto (default): bins that revisit mapped places (by position, else by localising with the "
+                        "map's own matcher) become further experiences of those places, ids unchanged; bins beyond "
+                        "the route new places. off: every bin a new place")
+    x.add_argument("--revisit-m", type=float, metavar="METRES",
+                   help="with positions: a bin within this distance of a mapped place revisits it "
+                        "(default: the map's median place spacing)")
     x.add_argument("--quiet", action="store_true", help="no progress bar")
     x.set_defaults(func=cmd_map_extend)
 

@@ -152,6 +152,7 @@ class Teacher(Output):
         self._pos_summary: dict[str, Any] | None = None
         self._tried: set[Path] = set()  # interrupted builds looked at (resumed once per run)
         self._closing = False
+        self._monitor = None  # recording.RecordingMonitor: progress and the free-space floor
 
     # -- what it says ------------------------------------------------------------------
 
@@ -230,6 +231,10 @@ class Teacher(Output):
         """Declare ``map/teach`` (a positions CSV may come as the payload of a stop)."""
         bus.queryable(protocol.KEY_MAP_TEACH, self.on_query, max_payload=self.d.cfg.map.max_bytes)
 
+    def status(self) -> dict[str, Any] | None:
+        """The status message's ``teach`` field while a teach is under way (not idle)."""
+        return None if self.state == "idle" else self.body()
+
     def on_estimate(self, est, loaded) -> None:
         """Each closed bin: take pending requests, keep the recording's figures; when no
         teach is running, resume a build an earlier stop of the daemon interrupted."""
@@ -245,8 +250,16 @@ class Teacher(Output):
             self.seconds = max(0.0, (est.bin_end_us - self._t_start_us) / 1e6)
             if self._positions is not None:
                 self._set(positions=self._positions.counters["written"])
+            snap = self._monitor.check() if self._monitor is not None else None
+            if snap is not None:
+                self._set(**snap.fields())
             if self._tap_error is not None:
                 self._abort(f"recording failed: {self._tap_error}")
+            elif snap is not None and snap.stop:
+                log.warning("teach recording ended: free-space floor", reason=snap.stop, bytes=snap.bytes)
+                self._stop_and_build({}, None)
+                self._set(stopped=snap.stop, **snap.fields())
+                self._event("teach_progress", snap.stop)
             elif self.d.device is not self._device:
                 self._abort("the device was lost and reopened during the recording; teach again")
             elif self.seconds >= self.d.cfg.map.teach_max_s:
@@ -337,6 +350,10 @@ class Teacher(Output):
             os.unlink(rec.path)
             raise ValueError(f"positions_topic: {describe(e, 300)}") from None
         self._pos_summary = None
+        from lensd.io.recording import RecordingMonitor
+
+        rc = self.d.cfg.recording
+        self._monitor = RecordingMonitor(rec, int(rc.min_free_mb * 1e6), every_s=rc.progress_period_s)
         self._recorder, self._device = rec, self.d.device
         self._params, self._tap_error, self._t_start_us, self._clock = params, None, None, clock
         self.state, self.extend, self.events, self.seconds = "recording", extend, 0, 0.0
@@ -437,7 +454,7 @@ class Teacher(Output):
         if track is None and self._pos_summary is not None:
             track = self._recorded_track()
         self.state = "building"
-        self.detail = {"file": str(self._recorder.path), "stage": "recorded",
+        self.detail = {"file": str(self._recorder.path), "stage": "recorded", "bytes": self._recorder.bytes,
                        "positions": None if self._pos_summary is None else self._pos_summary["rows"]}
         serving = self.d.loaded
         merged = dict(self._params, **params)

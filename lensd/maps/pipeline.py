@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from lensd.core import chip as chipmod
-from lensd.core import matching, models, network
+from lensd.core import experiences, matching, models, network
 from lensd.core.network import TrainConfig, infer, train
 from lensd.errors import DataError
 from lensd.io.mapfile import Place, PlaceMap, Preprocessing
@@ -72,12 +72,15 @@ def calibrate_events(m: PlaceMap, t: np.ndarray, idx: np.ndarray, n_bins: int, b
 
 
 def scores(m: PlaceMap, resp: np.ndarray, numerics: str = "chip") -> np.ndarray:
-    """Single-bin match scores from responses, with the map's calibration if present."""
+    """Single-bin match scores per place (Q, places) from responses per output neuron (Q,
+    neurons), with the map's calibration if present; a place with several experiences
+    scores its best one (:mod:`lensd.core.experiences`)."""
     prefix = "" if numerics == "chip" else "float_"
     off = m.calibration.get("place_offset")  # template maps with a level part: one offset per place
     if off is not None:
         resp = np.asarray(resp, dtype=np.float64) - np.asarray(off, dtype=np.float64)
-    return matching.place_scores(resp, m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std"))
+    single = matching.place_scores(resp, m.calibration.get(prefix + "place_mean"), m.calibration.get(prefix + "place_std"))
+    return experiences.merge(m, single)  # per place: the best of its experiences (a map without: as is)
 
 
 def make_map(
@@ -159,21 +162,24 @@ def sequence_scores(single: np.ndarray, length: int, matcher="online", activity=
 
 
 def evaluate_sequence(single: np.ndarray, truth: np.ndarray, length: int, matcher="online",
-                      ns=None, activity=None):
+                      ns=None, activity=None, hard: np.ndarray | None = None):
     """Sequence-match a (Q, R) single-bin score matrix and evaluate it against ``truth``.
 
     Online (diagonal, flexible or a matcher object): the warm-up rows (the first L-1 queries) are left out, every reference kept.
-    Offline: the valid region, queries and references from L-1 on. Returns
-    ``(evaluation, sequence scores, the truth rows/columns they stand for)``.
+    Offline: the valid region, queries and references from L-1 on. ``hard``: the paper's
+    convention (``truth`` is then the soft ground truth, see :func:`lensd.core.metrics.paper_scores`).
+    Returns ``(evaluation, sequence scores, the truth rows/columns they stand for)``.
     """
     from lensd.core import metrics
 
     seq = sequence_scores(single, length, matcher, activity)
+    cut = (slice(length - 1, None),) if matcher != "offline" else (slice(length - 1, None), slice(length - 1, None))
     if matcher != "offline":
-        seq, aligned = seq[length - 1 :], truth[length - 1 :]
-    else:
-        aligned = truth[length - 1 :, length - 1 :]
-    ev = metrics.evaluate(seq, aligned) if ns is None else metrics.evaluate(seq, aligned, ns=ns)
+        seq = seq[length - 1 :]
+    aligned = truth[cut]
+    h = None if hard is None else np.asarray(hard)[cut]
+    kw = {} if ns is None else {"ns": ns}
+    ev = metrics.evaluate(seq, aligned, hard=h, **kw)
     return ev, seq, aligned
 
 
