@@ -111,3 +111,80 @@ def teach_route(tmp_path_factory):
     mapfile.save(m, d / "a.lensmap")
     write_events_npz(d / "query.npz", pair.query.events)
     return d, m.map_id, pair
+
+
+# ----- the host guard: no test writes to /var/lib/lensd, /etc/lensd or the user's home -----
+#
+# An audit hook (tests/hostguard/guard.py) sees every open-for-writing, mkdir, rename,
+# remove, rmtree and chmod, in this process and -- through tests/hostguard/sitecustomize.py,
+# put on the children's PYTHONPATH -- in every Python child a test starts (the daemons under
+# test, the CLIs). A hit is appended to a log; the test that was running fails. Children also
+# get a throw-away HOME and XDG directories, so a default path lands in a temporary directory.
+# (Nothing is compared on disk: other users of the machine may touch those directories.)
+
+import os as _os
+import sys as _sys
+import tempfile as _tempfile
+from pathlib import Path as _Path
+
+_GUARD_DIR = _Path(__file__).resolve().parent / "hostguard"
+_sys.path.insert(0, str(_GUARD_DIR))
+import guard as _hostguard  # noqa: E402
+
+# (a pytest run inside a test -- the guard's own test -- inherits the throw-away HOME: it
+# is told the real one)
+_REAL_HOME = _os.path.realpath(_os.environ.get("LENSD_TEST_REAL_HOME") or _os.path.expanduser("~"))
+_os.environ["LENSD_TEST_REAL_HOME"] = _REAL_HOME
+_GUARD_LOG = _os.environ.get("LENSD_TEST_GUARD_LOG") or _os.path.join(
+    _tempfile.mkdtemp(prefix="lensd-hostguard-"), "hits.log")
+_os.environ.update(
+    LENSD_TEST_GUARD_LOG=_GUARD_LOG,
+    LENSD_TEST_PROTECTED=_os.pathsep.join(("/var/lib/lensd", "/etc/lensd", _REAL_HOME)),
+    LENSD_TEST_ALLOWED=_os.pathsep.join(sorted({_os.path.realpath(p) for p in (
+        str(_Path(__file__).resolve().parents[1]),  # this checkout (.pytest_cache, __pycache__)
+        _sys.prefix, _sys.base_prefix, _sys.exec_prefix, _tempfile.gettempdir(),
+        *(p for p in _sys.path if p and _os.path.isdir(p) and "site-packages" in p))})),
+    PYTHONPATH=_os.pathsep.join([str(_GUARD_DIR), *filter(None, [_os.environ.get("PYTHONPATH")])]),
+)
+_hostguard.install()
+
+
+def _log_size() -> int:
+    try:
+        return _os.path.getsize(_GUARD_LOG)
+    except OSError:
+        return 0
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _throwaway_home(tmp_path_factory):
+    """Children of the tests (daemons, CLIs) see a HOME and XDG directories of their own."""
+    home = tmp_path_factory.mktemp("home")
+    names = ("HOME", "XDG_CACHE_HOME", "XDG_CONFIG_HOME", "XDG_STATE_HOME", "XDG_DATA_HOME")
+    saved = {k: _os.environ.get(k) for k in names}
+    _os.environ["HOME"] = str(home)
+    for k, sub in zip(names[1:], (".cache", ".config", ".local/state", ".local/share")):
+        _os.environ[k] = str(home / sub)
+    yield home
+    for k, v in saved.items():
+        if v is None:
+            _os.environ.pop(k, None)
+        else:
+            _os.environ[k] = v
+
+
+@pytest.fixture(autouse=True)
+def _host_guard():
+    """Fail a test that wrote (itself or through a child) to /var/lib/lensd, /etc/lensd or ~."""
+    start = _log_size()
+    _hostguard.STATE["on"] = True
+    try:
+        yield
+    finally:
+        _hostguard.STATE["on"] = False
+    if _log_size() > start:
+        with open(_GUARD_LOG, encoding="utf-8", errors="replace") as f:
+            f.seek(start)
+            hits = list(dict.fromkeys(f.read().splitlines()))
+        pytest.fail("this test touched the host, outside its temporary directories: " + "; ".join(hits[:6]),
+                    pytrace=False)

@@ -388,8 +388,9 @@ def test_watch_json_streams_latest_then_live_messages(buses: Buses) -> None:
         t.join()
     assert rc == 0, err.getvalue()
     lines = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert len(lines) == 6  # issue 19: --count 6 printed 7 lines (the liveliness line was extra)
     msgs = [m for m in lines if "schema" in m]
-    assert len(msgs) == 6
+    assert len(msgs) == 5
     keys = {m["key"] for m in msgs}
     assert {"lensd/r1/place", "lensd/r1/status"} <= keys
     places = [m["seq"] for m in msgs if m["key"] == "lensd/r1/place"]
@@ -421,10 +422,24 @@ def test_status_once_and_no_reply_exit_code(buses: Buses) -> None:
     assert json.loads(out.getvalue())["schema"] == P.SCHEMA_STATUS
     args = _parse(["status", "r9", "--connect", ep, "--timeout", "0.5"])
     err = io.StringIO()
-    assert args.func(args, out=io.StringIO(), err=err) == 1
+    assert args.func(args, out=io.StringIO(), err=err) == 69  # issue 19: one rule, daemon not reachable = 69
     assert "no status from r9" in err.getvalue()
     dead = f"tcp/127.0.0.1:{_free_port()}"
     args = _parse(["status", "r1", "--connect", dead, "--timeout", "0.5"])
     err = io.StringIO()
-    assert args.func(args, out=io.StringIO(), err=err) == 1
+    assert args.func(args, out=io.StringIO(), err=err) == 69
     assert "cannot reach" in err.getvalue()
+    with pytest.raises(SystemExit) as e:  # a malformed endpoint: a usage error, 2, for every client
+        _parse(["status", "r1", "--connect", "127.0.0.1:7447"])
+    assert e.value.code == 2
+
+
+def test_a_message_that_cannot_be_encoded_leaves_a_seq_gap_and_is_counted(buses: Buses) -> None:
+    """issue 19: a publish that fails must show as a seq gap or a counted drop, never as silence."""
+    bus, _ = buses.listener("r1")
+    pub = bus.publisher(P.KEY_PLACE, P.SCHEMA_PLACE)
+    assert pub.put(place(0))["seq"] == 0
+    with pytest.raises(P.ProtocolError, match="UTF-8"):
+        pub.put(place(1, name="\ud800"))
+    assert pub.put(place(2))["seq"] == 2  # seq 1 was spent: a subscriber sees the gap
+    assert bus.stats.as_dict()["publish_errors"] == 1

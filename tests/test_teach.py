@@ -1,6 +1,7 @@
 """Teach and repeat: recording, positions, places from events, eval from positions, extend."""
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import tracemalloc
@@ -271,7 +272,7 @@ def test_train_and_eval_from_events(drive, tmp_path, capsys):
         assert res["tolerance_m"] == 8.0 and res["ground_truth"] == "positions"
         assert res["queries"] == pair.query.n_places
         assert res["lens"]["recall"]["1"] > 0.3  # chance is ~0.1 at +-8 m on a ~150 m route
-        assert "sad" not in res and "--reference-events" in res["sad_absent"] and str(ref) in res["sad_absent"]
+        assert "sad" not in res and "--reference-events" in res["sad_absent"] and ref.name in res["sad_absent"] and str(ref) not in res["sad_absent"]
     # SAD beside LENS: the map's places rebuilt from its own drive, through its front end
     for m_path, more in ((out_t, []), (out_d, ["--reference-positions", str(rp)])):
         assert cli.main(["eval", "--map", str(m_path), "--events", str(q), "--positions", str(qp), "--tolerance-m", "8",
@@ -370,7 +371,9 @@ def test_extend_keeps_old_places_bit_identical_and_adds_new_ones(drive, tmp_path
     with EventRecorder(head) as rec:
         rec.append(np.array(slice_time(ev, 0, half)))
     part, _ = teach.build_map(head, track=tr, sequence_length=3)
-    assert part.training["recordings"] == [str(head.resolve())]
+    # issue 19: a file name and a content hash, never the teaching machine's path
+    assert part.training["recordings"] == [{"name": "head.npy", "sha256": hashlib.sha256(head.read_bytes()).hexdigest()}]
+    assert str(tmp_path) not in json.dumps(part.training)
     first = tmp_path / "first.lensmap"
     mapfile.save(part, first)
     rest = tmp_path / "rest.npy"
@@ -382,7 +385,10 @@ def test_extend_keeps_old_places_bit_identical_and_adds_new_ones(drive, tmp_path
     said = capsys.readouterr().out
     assert "unchanged" in said and "recalibrated on all drives" in said  # the map names its recording
     ext = mapfile.load(out)
-    assert ext.training["recordings"] == [str(head.resolve()), str(rest.resolve())]
+    assert [r["name"] for r in ext.training["recordings"]] == ["head.npy", "rest.npy"]
+    assert str(tmp_path) not in json.dumps(ext.training)
+    head.write_bytes(head.read_bytes()[:-8] + b"\0" * 8)  # same name, other content: not the drive the map names
+    assert teach.earlier_recordings(part, [tmp_path]) is None
     assert ext.training["calibration_bins"] == 20
     est, rep = teach.extend(part, rest, earlier=None)  # without the earlier drive: estimated
     assert rep["recalibrated_on"].startswith("the new drive") and np.array_equal(est.chip.w_out, ext.chip.w_out)
@@ -430,9 +436,21 @@ def test_lensd_record_from_the_sim_device(tmp_path, capsys):
     assert np.array_equal(np.load(out), ev)
     meta = json.loads((tmp_path / "rec.npy.json").read_text())
     assert meta["events"] == len(ev) and meta["device"]["backend"] == "sim"
-    assert cli.main(args + ["--append"]) == 65  # the device clock restarted: refused, says why
-    assert "same device clock" in capsys.readouterr().err
-    assert np.array_equal(np.load(out), ev)  # and the recording is intact
+    # issue 19: appending to a software-Speck recording failed ("events out of time order": its
+    # clock restarts at 0); it continues the device time from the next whole second instead
+    assert cli.main(args + ["--append"]) == 0
+    assert "device clock restarted" in capsys.readouterr().err
+    both = np.load(out)
+    assert len(both) == 2 * len(ev) and np.array_equal(both[: len(ev)], ev)
+    shift = (int(ev["t"][-1]) // 1_000_000 + 1) * 1_000_000
+    assert np.array_equal(both["t"][len(ev):], ev["t"] + shift) and np.all(np.diff(both["t"]) >= 0)
+    assert np.array_equal(both[["x", "y", "p"]][len(ev):], ev[["x", "y", "p"]])
+    meta = json.loads((tmp_path / "rec.npy.json").read_text())
+    assert meta["events"] == 2 * len(ev)
+    # issue 19: into a directory that does not exist: refused like train (2), nothing created
+    missing = tmp_path / "no" / "such" / "dir" / "x.npy"
+    assert cli.main(args[:-1] + [str(missing)]) == 2
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "no").exists()
 
 
 # --- extend a template map ---------------------------------------------------------------------

@@ -2,13 +2,16 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import KEY, Collector, connect_when_up, map_events, places, start_daemon, stop, teach
+from helpers import KEY, Collector, connect_when_up, free_port, map_events, places, start_daemon, stop, teach
 
+from lensd.bus import protocol
 from lensd.cli import main as cli
 from lensd.io import mapfile, synth
 from lensd.io.eventfiles import write_events_npz
@@ -21,10 +24,10 @@ def route(teach_route):
     return d, map_id, None
 
 
-def wall_positions(now: float) -> str:
+def wall_positions(now: float, step: float = 0.5) -> str:
     """Unix-time positions from a minute before ``now`` to a minute after, 10 m per wall
     second: at the daemon's 10x sim speed, 1 m per device second."""
-    t = now + np.arange(-60.0, 60.0, 0.5)
+    t = now + np.arange(-60.0, 60.0, step)
     return "t,x,y\n" + "".join(f"{ti:.6f},{10 * (ti - now):.3f},0\n" for ti in t)
 
 
@@ -58,10 +61,18 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
             said = teach(bus, "stop", payload=old.encode(), positions_clock="wall")
             assert isinstance(said, str) and "do not overlap the recording" in said and "converted from wall time" in said
             assert teach(bus, "status")["state"] == "recording"
+            # issue 19: a positions CSV of many MB (under the payload limit) goes through within the
+            # --timeout given: it was "refused: Timeout" after 5 s, then carried out anyway
             csv = tmp_path / "wall.csv"
-            csv.write_text(wall_positions(time.time()))
+            csv.write_text(wall_positions(time.time(), step=0.0002))
+            assert csv.stat().st_size > 12_000_000
+            # ... and one the daemon cannot do in the asker's time is refused and not done later
             assert cli.main(["teach", "stop", "r1", "--connect", f"tcp/127.0.0.1:{port}", "--positions", str(csv),
-                             "--json"]) == 0  # --positions-clock auto: unix times are wall
+                             "--timeout", "0.5"]) != 0
+            time.sleep(3)  # past the daemon's parse of it
+            assert teach(bus, "status")["state"] == "recording"
+            assert cli.main(["teach", "stop", "r1", "--connect", f"tcp/127.0.0.1:{port}", "--positions", str(csv),
+                             "--json", "--timeout", "40"]) == 0  # --positions-clock auto: unix times are wall
             stopped = teach(bus, "status")
             assert stopped["state"] in ("building", "done") and stopped["events"] > 0
             assert c.wait(lambda g: any(m["event"] == "teach_built" for m in map_events(g)), timeout=60)
@@ -94,7 +105,7 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
     assert m.map_id == new_id and m.shape[2] >= 11
     x = np.array([p.position[0] for p in m.places])  # places every device second: 1 m apart
     assert np.median(np.diff(x)) == pytest.approx(1.0, abs=0.05)
-    rec = Path(m.training["recordings"][0])
+    rec = tmp_path / "teach" / m.training["recordings"][0]["name"]
     assert json.loads(Path(str(rec) + ".json").read_text())["device_rate"] == 10.0  # the anchor is kept beside
     e = mapfile.load(maps / "route-b2.lensmap")
     n = m.shape[2]
@@ -113,6 +124,14 @@ def test_teach_is_off_unless_allowed(route, tmp_path):
             c = Collector(bus, "lensd/r1/**")
             assert c.wait(lambda g: len(places(g)) >= 1)
             assert bus.get(KEY, params={"action": "status"}, timeout=2) == []
+            assert bus.get("lensd/r1/status", timeout=5)[0].decode()["features"]["teach"] is False
+            # issue 19: the CLI tells "teach is off" from "daemon down" (both exit 69)
+            r = subprocess.run([sys.executable, "-m", "lensd", "teach", "start", "r1", "--connect",
+                                f"tcp/127.0.0.1:{port}", "--timeout", "2"], capture_output=True, text=True, timeout=60)
+            assert r.returncode == 69 and "teach is off on r1" in r.stderr, (r.returncode, r.stderr)
+            r = subprocess.run([sys.executable, "-m", "lensd", "status", "r1", "--connect", f"tcp/127.0.0.1:{port}"],
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0 and "teach off" in r.stdout and "remote map loading off" in r.stdout, r.stdout
     finally:
         stop(p)
 
@@ -142,23 +161,77 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
     from lensd.maps import pipeline
 
     d, served = template_route
-    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach",))
+    cfg = tmp_path / "teach.toml"  # issue 19: no teach_dir wrote into the host's /var/lib/lensd/teach
+    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
+    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
     try:
         with connect_when_up(port) as bus:
             c = Collector(bus, "lensd/r1/**")
             assert c.wait(lambda g: len(places(g)) >= 1)
+            # issue 19: the teacher is a real output (no "'Teacher' object has no attribute 'on_bus'"),
+            # and the status says teach is on
+            st = bus.get("lensd/r1/status", timeout=5)[0].decode(protocol.SCHEMA_STATUS)
+            assert st["counters"]["errors"] == 0 and st["last_error"] is None, st
+            assert st["features"] == {"teach": True, "remote_load": False}
+            # issue 19: a spacing that cannot make a map is refused at start, not after the drive
+            for bad in ("1e-9", "1e308"):
+                said = teach(bus, "start", place_every=bad)
+                assert isinstance(said, str) and "place spacing must be" in said, said
+            assert teach(bus, "status")["state"] == "idle"
+            assert "place spacing" in teach(bus, "start", place_every_m="0.0000001")
+            assert teach(bus, "start")["state"] == "recording"
+            assert teach(bus, "cancel")["state"] == "idle"  # and says so in the log (below)
             assert teach(bus, "start", extend="1", name="grown")["extend"] is True
             n0 = len(places(c.got))
             assert c.wait(lambda g: len(places(g)) >= n0 + 6)
             teach(bus, "stop")
-            assert c.wait(lambda g: any(m["event"] in ("teach_built", "teach_failed") for m in map_events(g)), timeout=60)
-            done = next(m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed"))
+            def ended(g):
+                return [m for m in map_events(g) if m["event"] in ("teach_built", "teach_failed") and m["reason"] != "cancelled"]
+
+            assert c.wait(ended, timeout=60)
+            done = ended(c.got)[0]
             assert done["event"] == "teach_built", done
             assert c.wait(lambda g: any(m["map_id"] == done["map_id"] for m in places(g)))
     finally:
         rc, _, out = stop(p)
     assert rc == 0, out
+    assert "teach cancelled" in out, out[-3000:]
     e = mapfile.load(maps / "grown.lensmap")
     assert e.map_id == done["map_id"] and e.kind == "template" and e.shape[2] >= served.shape[2] + 5
     assert pipeline.old_rows_unchanged(served, e)
     assert len(e.calibration["place_activity"]) == e.shape[2]
+
+
+def test_a_build_cut_short_by_a_stop_is_said_and_resumed_at_the_next_start(route, tmp_path):
+    """issue 19: Ctrl-C, systemctl stop or a restart during a teach build dropped it silently."""
+    d, map_a, _ = route
+    cfg = tmp_path / "teach.toml"
+    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
+    extra = ("--allow-teach", "--config", str(cfg))
+    p, port, maps = start_daemon(d, tmp_path, extra=extra)
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 1)
+            assert teach(bus, "start", name="cut")["state"] == "recording"
+            n0 = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n0 + 40)  # 40 device seconds: a build of some seconds
+            assert teach(bus, "stop")["state"] == "building"
+            rc, _, out = stop(p)  # at once: the build is under way
+            events = [m for m in map_events(c.got) if m["event"] == "teach_failed"]
+    finally:
+        if p.poll() is None:
+            stop(p)
+    assert rc == 0, out
+    assert "teach build interrupted" in out, out[-3000:]
+    assert any("build interrupted" in (m["reason"] or "") and "resumed at the next start" in m["reason"] for m in events)
+    assert not (maps / "cut.lensmap").exists() and list((tmp_path / "teach").glob("*.npy.build.json"))
+    p, port, _ = start_daemon(d, tmp_path, port=free_port(), extra=extra)
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: any(m["event"] == "teach_built" for m in map_events(g)), timeout=90)
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0 and "teach build resumed" in out, out[-3000:]
+    assert (maps / "cut.lensmap").exists() and not list((tmp_path / "teach").glob("*.npy.build.json"))

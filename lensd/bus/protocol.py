@@ -24,6 +24,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import msgpack
 
+from lensd.core.text import bad_text_path
 from lensd.errors import DataError
 
 # --- names -----------------------------------------------------------------------------
@@ -400,6 +401,8 @@ BODIES: dict[str, Fields] = {
         "uptime_s": (_float, R),
         "version": (_str, R),
         "bus": (_dict_of(_uint), O),
+        # what this daemon allows over the bus: map/teach, map/load (absent from older daemons)
+        "features": (_map({"teach": (_bool, R), "remote_load": (_bool, R)}), O),
         "track": (_map({"enabled": (_bool, R), "status": (_opt(_str), R), "reason": (_opt(_str), R)}), O),
         "teach": (_map(TEACH_FIELDS), O),
     },
@@ -459,6 +462,9 @@ def validate(msg: Mapping[str, Any], expected_schema: str | None = None) -> None
     if expected_schema is not None and schema != expected_schema:
         raise ProtocolError(SCHEMA_MISMATCH, f"expected {expected_schema!r}, got {schema!r}", "schema")
     _check_fields(msg, BODIES[schema])
+    where = bad_text_path(dict(msg))
+    if where is not None:  # msgpack would refuse it at encode: a message half-sent is worse than none
+        raise ProtocolError(BAD_VALUE, "not valid UTF-8 text (it holds a lone surrogate)", where)
 
 
 def stamp(

@@ -9,7 +9,15 @@ from pathlib import Path
 
 import numpy as np
 
-from lensd.cli.common import Progress, add_client_arguments, add_config_argument, add_connect_argument, command
+from lensd.cli.common import (
+    Progress,
+    add_client_arguments,
+    add_config_argument,
+    add_connect_argument,
+    command,
+    out_file,
+    unavailable,
+)
 from lensd.core.experiences import n_places
 from lensd.errors import EX_FAILURE, EX_USAGE, UsageError
 from lensd.ros import positions as rospositions
@@ -60,9 +68,12 @@ def _positions_beside(a) -> None:
 def _spacing(a) -> dict:
     if a.place_every is not None and a.place_every_m is not None:
         raise UsageError("give --place-every SECONDS or --place-every-m METRES, not both")
-    for name, v in (("--place-every", a.place_every), ("--place-every-m", a.place_every_m)):
-        if v is not None and not v > 0:
-            raise UsageError(f"{name} must be > 0, got {v}")
+    from lensd.teach.route import spacing_problem
+
+    for name, v, kw in (("--place-every", a.place_every, "every_s"), ("--place-every-m", a.place_every_m, "every_m")):
+        problem = spacing_problem(**{kw: v}) if v is not None else None
+        if problem:
+            raise UsageError(f"{name}: {problem}")
     return {"every_s": a.place_every, "every_m": a.place_every_m}
 
 
@@ -101,20 +112,29 @@ def cmd_record(a) -> int:
     summary = None
     stopped = None
     try:
-        clock = rospositions.LiveClock(dev.clock_rate)
-        rospositions.observe_device(clock, dev)
-        if getattr(a, "positions_topic", None):
-            bus, pos = _positions_recorder(a, cfg, clock, beside)
         if a.map:
             dev.load_map(mapfile.load(a.map))
         rec = EventRecorder(a.out, append=a.append)
         n0 = rec.count
+        # --append to a recording whose device clock has since restarted (the software Speck's
+        # starts at 0 each time): device time continues from the next whole second after the
+        # recording's end, for the events, the sidecar's anchor and the positions alike
+        now = getattr(dev, "now_us", None)
+        shift = _append_shift(rec.t_last, int(now())) if a.append and callable(now) else 0
+        if shift:
+            print(f"appending: the device clock restarted, so its time continues at {(rec.t_last + 1) / 1e6:.1f} s "
+                  f"of the recording (+{shift / 1e6:g} s)", file=sys.stderr)
+        timed = _Shifted(dev, shift)
+        clock = rospositions.LiveClock(dev.clock_rate)
+        rospositions.observe_device(clock, timed)
+        if getattr(a, "positions_topic", None):
+            bus, pos = _positions_recorder(a, cfg, clock, beside)
         info = dev.info()
         floor_mb = cfg.recording.min_free_mb if a.min_free_mb is None else a.min_free_mb
         monitor = RecordingMonitor(rec, int(floor_mb * 1e6), every_s=cfg.recording.progress_period_s)
         progress = Progress()
         try:
-            dev.set_event_tap(rec)
+            dev.set_event_tap(rec if not shift else timed.tap(rec))
             start = None
             end = None
             while True:
@@ -122,7 +142,7 @@ def cmd_record(a) -> int:
                     _, mark = dev.read(0.2)
                 except KeyboardInterrupt:
                     break
-                rospositions.observe_device(clock, dev, mark=mark)
+                rospositions.observe_device(clock, timed, mark=mark + shift)
                 if start is None:
                     start = mark
                     end = None if a.seconds is None else start + int(a.seconds * 1e6)
@@ -165,6 +185,32 @@ def cmd_record(a) -> int:
             print(f"lensd: no positions received on {summary['topic']} ({summary['key']}): check the topic, "
                   "[ros] flavour/distro/domain and --connect (lensd ros-echo uses the same settings)", file=sys.stderr)
     return 0
+
+
+def _append_shift(t_last: int | None, now_us: int) -> int:
+    """How far to move a device's times so they continue a recording that ends at
+    ``t_last``: 0 when the device's clock is already past it, else from the device's
+    current second to the next whole second after the recording (bins stay on seconds)."""
+    if t_last is None or now_us > t_last:
+        return 0
+    return ((t_last // 1_000_000) + 1) * 1_000_000 - (now_us // 1_000_000) * 1_000_000
+
+
+class _Shifted:
+    """A device's clock moved by ``shift`` µs (``now_us``), and a tap that moves events so."""
+
+    def __init__(self, dev, shift: int) -> None:
+        self.dev, self.shift = dev, int(shift)
+
+    def now_us(self) -> int:
+        return int(self.dev.now_us()) + self.shift
+
+    def tap(self, rec):
+        def put(ev):
+            moved = ev.copy()
+            moved["t"] += self.shift
+            rec(moved)
+        return put
 
 
 def _positions_recorder(a, cfg, clock, path):
@@ -268,7 +314,7 @@ def cmd_eval_events(a) -> int:
     elif a.reference_positions:
         raise UsageError("--reference-positions goes with --reference-events")
     resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
-    L = a.sequence_length or int(m.matching.get("sequence_length", 10))
+    L = a.sequence_length or m.sequence_length
     res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
                        tolerance_mode=a.tolerance_mode, responses=resp, gt_mode=getattr(a, "gt_mode", "tolerance"))
     if getattr(a, "matches", None):
@@ -280,7 +326,7 @@ def cmd_eval_events(a) -> int:
     extra = {**tol_note, "tolerance_mode": a.tolerance_mode, "sequence_length": L, "matcher": a.matcher,
              "numerics": a.numerics, "queries": len(q), "references": n_places(m)}
     if refs is None:
-        known = teach.earlier_recordings(m)
+        known = teach.recording_names(m)
         extra["sad_absent"] = ("a map keeps no reference frames: SAD needs the drive(s) the map was made from, "
                                "--reference-events FILE" + (f" (this map names {', '.join(known)})" if known else ""))
     _print_evaluation(a, head, res, extra)
@@ -345,7 +391,8 @@ def cmd_teach(a) -> int:
     from lensd.bus.session import Bus
     from lensd.config import client_zenoh_from_file
 
-    params = {"action": a.action}
+    # the daemon answers within the time this command waits (its query's), or does nothing
+    params = {"action": a.action, "timeout": f"{a.timeout:g}"}
     if a.action == "start":
         if a.extend:
             params["extend"] = "1"
@@ -373,8 +420,7 @@ def cmd_teach(a) -> int:
     with Bus.open(zc) as bus:
         replies = bus.get(key, payload=payload, timeout=a.timeout, params=params)
         if not replies:
-            print(f"lensd: no reply from {a.robot_id} (is it up, and is map.allow_teach on?)", file=sys.stderr)
-            return EX_FAILURE
+            return unavailable(bus, zc.key_prefix, a.robot_id, "teach", ", ".join(zc.connect) or "scouting")
         msg = _teach_reply(a, replies[0])
         t_end = time.monotonic() + a.wait
         while msg is not None and msg.get("state") == "building" and time.monotonic() < t_end:
@@ -466,7 +512,8 @@ def add_arguments(sub, map_sub) -> None:
                 "config's [ros] flavour, distro, domain and namespace) is written beside it as FILE.npy.positions.csv: "
                 "t,x,y (or t,lat,lon) with t on the device clock, which train, eval and map extend --events FILE "
                 "then use when --positions is not given.")
-    r.add_argument("--out", required=True, metavar="FILE.npy", help="the recording to write")
+    r.add_argument("--out", required=True, metavar="FILE.npy", type=out_file,
+                   help="the recording to write (its directory must exist)")
     r.add_argument("--seconds", type=float, help="device seconds to record (default: until the source ends or Ctrl-C)")
     r.add_argument("--append", action="store_true", help="continue an existing recording (same device clock)")
     r.add_argument("--min-free-mb", type=float, metavar="MB",

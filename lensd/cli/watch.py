@@ -348,6 +348,10 @@ def render_status(msg: Mapping[str, Any]) -> list[str]:
     )
     c = msg.get("counters") or {}
     lines.append("counters   " + ", ".join(f"{k} {v}" for k, v in c.items()))
+    feats = msg.get("features")
+    if isinstance(feats, Mapping):  # what the daemon allows over the bus (lensd >= 0.x: always sent)
+        lines.append(f"features   teach {'on' if feats.get('teach') else 'off'}, "
+                     f"remote map loading {'on' if feats.get('remote_load') else 'off'}")
     trk = msg.get("track")
     if isinstance(trk, Mapping):  # only with track.enabled
         lines.append(f"pose track {trk.get('reason') or trk.get('status') or 'no bins yet'}")
@@ -488,8 +492,11 @@ def handle_event(ev: tuple[Any, ...], state: WatchState, *, as_json: bool, count
     if ev[0] == "alive":
         _, key, alive = ev
         state.on_liveliness(key, alive, now)
-        if as_json:
+        if as_json:  # a line of the stream like any other: --count counts it
+            if count is not None and state.messages >= count:
+                return
             print(json.dumps({"key": key, "alive": alive}, separators=(",", ":")), file=out, flush=True)
+            state.messages += 1
         return
     item = ev[1]
     if getattr(item, "kind", "put") == "delete":

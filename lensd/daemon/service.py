@@ -64,6 +64,11 @@ def needs_restart(old: Config, new: Config) -> list[str]:
 
     return [k for k in RESTART_SETTINGS if get(old, k) != get(new, k)]
 
+
+class StartCancelled(Exception):
+    """Raised by a device factory that a stop request cut short (the first start's demo build)."""
+
+
 #: what :meth:`Daemon._read_device` returns when the loop is to stop
 _STOP = object()
 
@@ -108,6 +113,9 @@ class Daemon:
         self.overrides = overrides or {}
         self.device_factory = device_factory
         self.outputs: list[Output] = list(outputs or [])
+        for o in self.outputs:  # the loop calls every hook of the interface on each of them
+            if not isinstance(o, Output):
+                raise TypeError(f"daemon output {o!r} is not a lensd.daemon.output.Output")
         if cfg.track.enabled and not any(o.name == "track" for o in self.outputs):
             from lensd.daemon.pose import PoseOutput
 
@@ -234,6 +242,7 @@ class Daemon:
             version=__version__,
             cpu={"total_s": time.process_time(), "device_s": self.cpu_device_s},
             bus=self.bus.stats.as_dict() if self.bus is not None else {},
+            features={"teach": bool(self.cfg.map.allow_teach), "remote_load": bool(self.cfg.map.allow_remote_load)},
             **({"relocalisation": self.relocaliser.status()} if lm is not None and lm.atlas is not None else {}),
             **self._output_status(),
         )
@@ -285,7 +294,8 @@ class Daemon:
 
         # the largest thing the daemon accepts from the network is a map (when remote loads
         # are on); anything larger is dropped by zenoh's transport before it is buffered
-        biggest = self.cfg.map.max_bytes if self.cfg.map.allow_remote_load else 0
+        # (a map, or a teach stop's positions CSV: both up to map.max_bytes)
+        biggest = self.cfg.map.max_bytes if (self.cfg.map.allow_remote_load or self.cfg.map.allow_teach) else 0
         self.bus = Bus.open(self.cfg.zenoh, self.cfg.robot_id, max_message_bytes=max(biggest, 1 << 20) + (1 << 16))
         b = self.bus
         self._refuse_a_taken_robot_id(b)
@@ -337,8 +347,6 @@ class Daemon:
         b.queryable(protocol.KEY_MAP, on_map)
         if self.cfg.map.allow_remote_load:
             b.queryable(protocol.KEY_MAP_LOAD, on_map_load, max_payload=self.cfg.map.max_bytes)
-        if self.teacher is not None:  # positions CSV as the payload of a stop
-            b.queryable(protocol.KEY_MAP_TEACH, self.teacher.on_query, max_payload=self.cfg.map.max_bytes)
         self.token = b.liveliness_token()
 
     # -- maps ------------------------------------------------------------------------------
@@ -705,7 +713,12 @@ class Daemon:
                  connect=list(z.connect) or None, key_prefix=z.key_prefix, version=__version__)
         self._publish_status()
         try:
-            self.device = self.device_factory(cfg)
+            try:
+                self.device = self.device_factory(cfg)
+            except StartCancelled as e:  # Ctrl-C / SIGTERM while the device was being made (the demo build)
+                self._set_state("stopping")
+                log.info("stopped", reason=describe(e))
+                return 0
             self.device_state = "ok"
             log.info("device open", **self.device.info())
             self._initial_map()

@@ -27,6 +27,7 @@ the serving map alone.
 """
 from __future__ import annotations
 
+import math
 import os
 import queue
 import re
@@ -40,12 +41,57 @@ import numpy as np
 import structlog
 
 from lensd.bus import protocol
+from lensd.core.matching import DEFAULT_SEQUENCE_LENGTH
+from lensd.daemon.output import Output
 from lensd.errors import LensdError, describe
 
 log = structlog.get_logger("lensd.teach")
 
 #: how long a start/stop/cancel query waits for the loop to take it (it does at each bin)
 REQUEST_TIMEOUT_S = 5.0
+"""How long a request waits for the loop when the asker gives no ``timeout`` parameter."""
+MAX_REQUEST_TIMEOUT_S = 600.0
+
+
+def pending_path(recording: Path, suffix: str) -> Path:
+    """``teach-X.npy`` -> ``teach-X.npy<suffix>``: the files of a build beside its recording."""
+    return recording.with_name(recording.name + suffix)
+
+
+class _Ticket:
+    """One request between a query thread and the loop: taken by the loop or abandoned by
+    the asker, never both, so a request is either done (and reported) or refused (and not
+    done). Whoever moves it out of "pending" first wins."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.state = "pending"
+
+    def _move(self, to: str) -> bool:
+        with self._lock:
+            if self.state != "pending":
+                return False
+            self.state = to
+            return True
+
+    def take(self) -> bool:
+        return self._move("taken")
+
+    def abandon(self) -> bool:
+        return self._move("abandoned")
+
+
+def _budget(params: dict[str, str], started: float) -> float:
+    """Seconds left for a request: the asker's ``timeout`` (its query's), less what was
+    spent already and a margin for the reply to travel, so the answer arrives in time."""
+    try:
+        asked = float(params.get("timeout", REQUEST_TIMEOUT_S))
+    except ValueError:
+        asked = REQUEST_TIMEOUT_S
+    if not math.isfinite(asked) or asked <= 0:
+        asked = REQUEST_TIMEOUT_S
+    asked = min(asked, MAX_REQUEST_TIMEOUT_S)
+    return asked * 0.9 - 0.5 - (time.monotonic() - started)
 #: how long the builder waits for the map loader to try the new map
 INSTALL_TIMEOUT_S = 30.0
 #: at most one progress event per this many seconds
@@ -77,8 +123,9 @@ def _positive(params: dict[str, str], key: str) -> float | None:
     return x
 
 
-class Teacher:
-    """See the module docstring. Thread use: ``on_query`` on zenoh's threads (hands
+class Teacher(Output):
+    """An :class:`~lensd.daemon.output.Output` of the daemon (see the module docstring):
+    ``on_bus`` declares ``map/teach``, ``on_estimate`` runs the requests. Thread use: ``on_query`` on zenoh's threads (hands
     requests to the loop and waits), ``on_estimate`` on the loop thread (owns the device
     and the recorder), the builder on its own thread (publishes progress, talks to the
     map loader through its queue)."""
@@ -103,6 +150,8 @@ class Teacher:
         self._t_progress = 0.0
         self._positions = None  # a rospositions.PositionsRecorder while recording with positions_topic
         self._pos_summary: dict[str, Any] | None = None
+        self._tried: set[Path] = set()  # interrupted builds looked at (resumed once per run)
+        self._closing = False
         self._monitor = None  # recording.RecordingMonitor: progress and the free-space floor
 
     # -- what it says ------------------------------------------------------------------
@@ -129,36 +178,68 @@ class Teacher:
             return self.d.bus.encode(protocol.SCHEMA_TEACH, self.body())
         if action not in ("start", "stop", "cancel"):
             raise QueryError(f"unknown teach action {action!r} (start, stop, status, cancel)", error="bad_request")
+        started = time.monotonic()
+        params = dict(params)
+        body: Any = bytes(payload) if payload else None
+        if action == "stop" and body is not None:
+            # a positions CSV of tens of MB takes seconds to parse: here, on the query's thread,
+            # within the asker's time and without stalling the loop (places keep coming)
+            try:
+                body = self._parse_positions(params, body)
+            except ValueError as e:
+                raise QueryError(describe(e), error="bad_request") from None
+        budget = _budget(params, started)
+        if budget <= 0:  # the asker will have stopped listening: do nothing rather than unseen
+            raise QueryError(f"refused: no time left of the asker's timeout for the {action} request (nothing was done)",
+                             error="busy")
         reply: queue.Queue = queue.Queue(maxsize=1)
+        ticket = _Ticket()
         try:
-            self._requests.put_nowait((action, dict(params), bytes(payload) if payload else None, reply))
+            self._requests.put_nowait((action, params, body, reply, ticket))
         except queue.Full:
             raise QueryError("busy: teach requests are already pending", error="busy") from None
         try:
-            res = reply.get(timeout=REQUEST_TIMEOUT_S)
+            res = reply.get(timeout=budget)
         except queue.Empty:
-            raise QueryError(f"the daemon did not take the request within {REQUEST_TIMEOUT_S:g} s") from None
+            if ticket.abandon():  # the loop never took it: nothing was done
+                raise QueryError(f"refused: the daemon did not take the {action} request within {budget:.1f} s "
+                                 "(nothing was done; ask again, with a longer --timeout)", error="busy") from None
+            try:  # taken: it is being done; its outcome is what the asker must hear
+                res = reply.get(timeout=30.0)
+            except queue.Empty:
+                raise QueryError(f"the {action} request was taken but did not finish in time") from None
         if isinstance(res, str):
             raise QueryError(res)
         return self.d.bus.encode(protocol.SCHEMA_TEACH, res)
 
+    def _parse_positions(self, params: dict[str, str], payload: bytes):
+        """The positions CSV of a stop as a track (ValueError with the reason)."""
+        from lensd.teach import route
+
+        clock = params.get("positions_clock", "auto")
+        if clock not in route.CLOCKS:
+            raise ValueError(f"positions_clock must be one of {', '.join(route.CLOCKS)}, got {clock!r}")
+        try:
+            text = payload.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ValueError("the positions payload must be UTF-8 CSV text") from None
+        return route.parse_positions(text, origin=self._origin(), where="positions payload")
+
     # -- loop side -------------------------------------------------------------------------
 
-    def on_map(self, loaded) -> None:
-        pass
-
-    def on_status(self, status) -> None:
-        pass
+    def on_bus(self, bus) -> None:
+        """Declare ``map/teach`` (a positions CSV may come as the payload of a stop)."""
+        bus.queryable(protocol.KEY_MAP_TEACH, self.on_query, max_payload=self.d.cfg.map.max_bytes)
 
     def status(self) -> dict[str, Any] | None:
         """The status message's ``teach`` field while a teach is under way (not idle)."""
         return None if self.state == "idle" else self.body()
 
-    def on_config(self, cfg) -> None:
-        pass
-
     def on_estimate(self, est, loaded) -> None:
-        """Each closed bin: take pending requests, keep the recording's figures."""
+        """Each closed bin: take pending requests, keep the recording's figures; when no
+        teach is running, resume a build an earlier stop of the daemon interrupted."""
+        if self.state not in ("recording", "building") and not self._requests.qsize():
+            self._resume_pending()
         if self.state == "recording":
             from lensd.ros.positions import observe_device
 
@@ -186,9 +267,12 @@ class Teacher:
                 self._stop_and_build({}, None)
         while True:
             try:
-                action, params, payload, reply = self._requests.get_nowait()
+                action, params, payload, reply, ticket = self._requests.get_nowait()
             except queue.Empty:
                 break
+            if not ticket.take():  # the asker gave up before the loop got to it: do nothing
+                log.info("teach request dropped: its asker had given up", action=action)
+                continue
             try:
                 res = getattr(self, f"_do_{action}")(params, payload)
             except (ValueError, LensdError) as e:
@@ -228,9 +312,15 @@ class Teacher:
         extend = _flag(params, "extend", False)
         if extend and self.d.loaded is None:
             raise ValueError("extend needs a serving map")
-        _positive(params, "place_every"), _positive(params, "place_every_m"), _flag(params, "load", True)
-        if "place_every" in params and "place_every_m" in params:
+        every_s, every_m = _positive(params, "place_every"), _positive(params, "place_every_m")
+        _flag(params, "load", True)
+        if every_s is not None and every_m is not None:
             raise ValueError("give place_every (seconds) or place_every_m (metres), not both")
+        from lensd.teach.route import spacing_problem
+
+        problem = spacing_problem(every_s, every_m)  # at start: not after a drive was recorded
+        if problem:
+            raise ValueError(f"place_every{'_m' if every_m is not None else ''}: {problem}")
         name = params.get("name")
         if name is not None and (not _NAME_RE.match(name) or name.startswith(".")):
             raise ValueError("name: 1-64 characters from A-Z a-z 0-9 _ . - (not starting with '.')")
@@ -336,6 +426,8 @@ class Teacher:
                 pass
         self.state = "idle"
         self.detail = {"reason": "cancelled"}
+        log.info("teach cancelled; the recording is deleted", seconds=self.seconds, events=self.events,
+                 recording=str(self._recorder.path))
         self._event("teach_failed", "cancelled")
         return self.body()
 
@@ -346,18 +438,13 @@ class Teacher:
 
     def _stop_and_build(self, params, payload) -> dict:
         track = None
-        if payload:  # checked before the recording stops: a bad payload can be sent again
+        if payload is not None:  # checked before the recording stops: a bad payload can be sent again
             from lensd.teach import build as teach
             from lensd.teach import route
 
-            origin = self._origin()
+            # parsed on the query's thread (on_query); bytes only from a caller in this process
+            track = self._parse_positions(params, payload) if isinstance(payload, (bytes, bytearray)) else payload
             clock = params.get("positions_clock", "auto")
-            if clock not in route.CLOCKS:
-                raise ValueError(f"positions_clock must be one of {', '.join(route.CLOCKS)}, got {clock!r}")
-            try:
-                track = route.parse_positions(payload.decode("utf-8"), origin=origin, where="positions payload")
-            except UnicodeDecodeError:
-                raise ValueError("the positions payload must be UTF-8 CSV text") from None
             rec, anchor = self._recorder, self._clock.anchor()
             if route.track_clock(track, clock) == "wall" and anchor is None:
                 raise ValueError("wall-clock positions need the recording's clock anchor, and no bin has closed "
@@ -372,11 +459,101 @@ class Teacher:
         self.detail = {"file": str(self._recorder.path), "stage": "recorded", "bytes": self._recorder.bytes,
                        "positions": None if self._pos_summary is None else self._pos_summary["rows"]}
         serving = self.d.loaded
-        args = (self._recorder.path, track, dict(self._params, **params), serving, self.d.cfg)
-        self._builder = threading.Thread(target=self._build, args=args, name="lensd-teach-build", daemon=True)
-        self._builder.start()
+        merged = dict(self._params, **params)
+        self._save_pending(self._recorder.path, track, merged, serving)
+        self._start_builder(self._recorder.path, track, merged, serving)
         log.info("teach stopped; building", seconds=self.seconds, events=self.events, extend=self.extend)
         return self.body()
+
+    # -- a build interrupted by a stop of the daemon is resumed at its next start ----------------
+
+    def _start_builder(self, path: Path, track, params: dict[str, str], serving) -> None:
+        args = (path, track, params, serving, self.d.cfg)
+        self._builder = threading.Thread(target=self._build, args=args, name="lensd-teach-build", daemon=True)
+        self._builder.start()
+
+    def _save_pending(self, path: Path, track, params: dict[str, str], serving) -> None:
+        """What a build needs besides the recording, beside it (``<recording>.build.json``,
+        and the stop's positions as ``.build-track.npz``): removed when the build has an
+        outcome, left for the next start when the daemon stops first."""
+        import json
+
+        from lensd.io.fileio import atomic_write
+
+        track_file = None
+        try:
+            if track is not None:
+                track_file = pending_path(path, ".build-track.npz")
+                with open(track_file, "wb") as f:
+                    np.savez(f, t=np.asarray(track.t), xy=np.asarray(track.xy),
+                             origin=np.asarray(track.origin if track.origin is not None else [], dtype=np.float64))
+            doc = {"version": 1, "recording": path.name, "params": params, "extend": bool(self.extend),
+                   "extends_map": serving.map.map_id if (self.extend and serving is not None) else None,
+                   "events": int(self.events), "seconds": float(self.seconds),
+                   "track": None if track_file is None else track_file.name}
+            atomic_write(pending_path(path, ".build.json"), json.dumps(doc).encode())
+        except OSError as e:  # the build still runs; only its resumption is lost
+            log.warning("cannot keep the teach build's parameters beside the recording; it cannot be resumed "
+                        "if the daemon stops during it", file=str(path), error=describe(e, 200))
+
+    @staticmethod
+    def _clear_pending(path: Path) -> None:
+        for suffix in (".build.json", ".build-track.npz"):
+            try:
+                os.unlink(pending_path(path, suffix))
+            except OSError:
+                pass
+
+    def _resume_pending(self) -> None:
+        """At the first bins after a start (loop thread): resume the oldest build a stop of
+        the daemon interrupted (``map.teach_dir/*.npy.build.json``), one at a time."""
+        import json
+
+        from lensd.teach import route
+
+        tdir = Path(self.d.cfg.map.teach_dir)
+        try:
+            pending = sorted(tdir.glob("*.npy.build.json"), key=lambda p: p.stat().st_mtime)
+        except OSError:
+            return
+        for doc_path in pending:
+            rec = doc_path.with_name(doc_path.name[: -len(".build.json")])
+            if rec in self._tried:
+                continue
+            self._tried.add(rec)
+            try:
+                doc = json.loads(doc_path.read_text(encoding="utf-8"))
+                params = {str(k): str(v) for k, v in dict(doc.get("params") or {}).items()}
+                track = None
+                if doc.get("track"):
+                    with np.load(tdir / Path(str(doc["track"])).name, allow_pickle=False) as z:
+                        o = z["origin"]
+                        track = route.Track(z["t"], z["xy"], tuple(map(float, o)) if len(o) == 2 else None)
+                if not rec.is_file():
+                    raise ValueError(f"its recording {rec} is gone")
+            except (OSError, ValueError, KeyError, TypeError, LensdError) as e:
+                log.error("teach build not resumed: its parameters cannot be read", file=str(doc_path),
+                          error=describe(e, 200))
+                self._event("teach_failed", f"build of {rec} not resumed: {describe(e, 200)} (the recording is kept)")
+                self._clear_pending(rec)
+                continue
+            serving = self.d.loaded
+            self.extend = bool(doc.get("extend"))
+            if self.extend and (serving is None or serving.map.map_id != doc.get("extends_map")):
+                reason = (f"the build of {rec} extended map {doc.get('extends_map')}, which is not serving now; "
+                          "the recording is kept (lensd map extend can build it)")
+                log.error("teach build not resumed", reason=reason)
+                self._event("teach_failed", reason)
+                self._clear_pending(rec)
+                continue
+            self.events, self.seconds = int(doc.get("events") or 0), float(doc.get("seconds") or 0.0)
+            self._params = params
+            self.state = "building"
+            self.detail = {"file": str(rec), "stage": "resumed"}
+            log.warning("teach build resumed: the daemon stopped during it", recording=str(rec), extend=self.extend)
+            self._event("teach_progress", f"build resumed after an interrupted one (recording {rec})")
+            self._start_builder(rec, track, params, serving)
+            return
 
     def _origin(self):
         """The local frame GPS positions are projected into: the serving map's when extending."""
@@ -430,7 +607,7 @@ class Teacher:
                                       progress=self._progress)
             else:
                 pre = serving.map.preprocessing if serving is not None else Preprocessing()
-                length = sequence_length(serving.map, cfg.matcher) if serving is not None else 10
+                length = sequence_length(serving.map, cfg.matcher) if serving is not None else DEFAULT_SEQUENCE_LENGTH
                 kind = serving.map.kind if serving is not None else "stdp"  # a map like the serving one
                 m, rep = teach.build_map(path, pre=pre, track=track, every_s=every_s, every_m=every_m,
                                          sequence_length=length, source_note=note, model=kind,
@@ -471,6 +648,8 @@ class Teacher:
         except Exception as e:
             log.exception("teach build failed unexpectedly")
             self._fail_build(f"internal error: {type(e).__name__}: {describe(e, 200)}")
+        if not self._closing:  # an outcome, reported: nothing to resume (unless the stop cut it short)
+            self._clear_pending(path)
 
     def _fail_build(self, reason: str) -> None:
         self._set(reason=reason, done=None, total=None)
@@ -483,5 +662,15 @@ class Teacher:
             self._builder.join(timeout)
 
     def close(self) -> None:
+        self._closing = True
         if self.state == "recording":
             self._untap()
+        elif self.state == "building" and self._builder is not None and self._builder.is_alive():
+            path = self.detail.get("file")
+            reason = f"build interrupted by the daemon's stop, recording kept at {path}; it is resumed at the next start"
+            log.warning("teach build interrupted", recording=path, resumes="at the next start")
+            self._set(reason=reason)
+            try:
+                self._event("teach_failed", reason)
+            except Exception:  # noqa: BLE001 - the bus may be going: the log line is said
+                pass

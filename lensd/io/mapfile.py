@@ -18,6 +18,7 @@ from lensd.core.chip import ChipLayer, ChipNetwork
 from lensd.core.frontend import Preprocessing
 from lensd.core.models import ChainNetwork, FloatLayer
 from lensd.core.network import LensNetwork
+from lensd.core.text import bad_text_path
 from lensd.errors import DataError
 
 
@@ -125,6 +126,17 @@ class PlaceMap:
     def kind(self) -> str:
         """The map kind: ``stdp`` (the paper's network) or a chain kind (:mod:`lensd.core.models`)."""
         return self.network.kind if isinstance(self.network, ChainNetwork) else "stdp"
+
+    @property
+    def sequence_length(self) -> int:
+        """The matcher sequence length the map stores, else the one default
+        (:data:`lensd.core.matching.DEFAULT_SEQUENCE_LENGTH`). MapError for a bad one."""
+        from lensd.core.matching import stored_sequence_length
+
+        try:
+            return stored_sequence_length(self.matching)
+        except ValueError as e:
+            raise MapError(str(e)) from None
 
     @property
     def map_id(self) -> str:
@@ -352,6 +364,7 @@ def _canonical(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "source": m.source,
         "created": _check_created(m.created),
     }
+    _check_text(header)
     return header, arrays
 
 
@@ -438,15 +451,25 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return d
 
 
+def _check_text(header: Any) -> None:
+    """Every string of a map (names, metadata, calibration names) is valid UTF-8: a lone
+    surrogate (JSON ``"\\ud800"``) would pass as a ``str`` and fail when published."""
+    where = bad_text_path(header)
+    if where is not None:
+        raise MapError(f"{where} is not valid UTF-8 text (it holds a lone surrogate)")
+
+
 def _parse_json(raw: bytes) -> Any:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise MapError(f"header is not valid UTF-8: {e}") from None
     try:
-        return json.loads(
+        obj = json.loads(
             text, parse_float=_finite_float, parse_constant=_no_constants, object_pairs_hook=_unique_keys
         )
+        _check_text(obj)
+        return obj
     except RecursionError:
         raise MapError("header is not valid JSON: nested too deeply") from None
     except ValueError as e:
@@ -803,6 +826,7 @@ def _canonical_chain(m: PlaceMap) -> tuple[dict[str, Any], dict[str, np.ndarray]
         "source": m.source,
         "created": _check_created(m.created),
     }
+    _check_text(header)
     return header, arrays
 
 

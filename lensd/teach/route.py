@@ -128,7 +128,17 @@ def parse_positions(text: str, *, origin: tuple[float, float] | None = None, whe
         else:
             raise PositionsError(f"{where}: line {lines[0][0]}: header needs x,y or lat,lon columns: {lines[0][1]!r}")
         lines = lines[1:]
-    rows = []
+    a = _fast_rows(lines, cols)  # numpy's C parser for plain numeric rows (a 25 MB CSV in ~1 s)
+    if a is not None:
+        bad = ~np.isfinite(a).all(axis=1)
+        if geo:
+            bad |= ~((-90 <= a[:, 1]) & (a[:, 1] <= 90) & (-180 <= a[:, 2]) & (a[:, 2] <= 180))
+        bad |= a[:, 0] < 0
+        if bad.any():
+            lines = [lines[int(np.argmax(bad))]]  # the row-by-row check below names it
+        else:
+            lines = []
+    rows = [] if a is None else None
     for n, ln in lines:
         f = [c.strip() for c in next(csv.reader([ln]))]
         if len(f) <= max(cols):
@@ -143,10 +153,12 @@ def parse_positions(text: str, *, origin: tuple[float, float] | None = None, whe
             raise PositionsError(f"{where}: line {n}: latitude/longitude out of range in {ln!r}")
         if v[0] < 0:
             raise PositionsError(f"{where}: line {n}: negative time in {ln!r}")
-        rows.append(v)
-    if len(rows) < 2:
-        raise PositionsError(f"{where}: need at least 2 positions, got {len(rows)}")
-    a = np.asarray(rows, dtype=np.float64)
+        if rows is not None:
+            rows.append(v)
+    if rows is not None:
+        a = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+    if len(a) < 2:
+        raise PositionsError(f"{where}: need at least 2 positions, got {len(a)}")
     t = np.rint(a[:, 0] * t_scale).astype(np.int64)
     order = np.argsort(t, kind="stable")
     t, a = t[order], a[order]
@@ -158,6 +170,21 @@ def parse_positions(text: str, *, origin: tuple[float, float] | None = None, whe
         org = origin if origin is not None else (float(a[0, 1]), float(a[0, 2]))
         return Track(t, project(a[:, 1], a[:, 2], org), org)
     return Track(t, a[:, 1:3], None)
+
+
+def _fast_rows(lines: list[tuple[int, str]], cols: tuple[int, int, int]) -> np.ndarray | None:
+    """The (t, a, b) columns of plain comma-separated numeric rows, or None when a row is
+    anything else (quotes, too few columns, text): the row-by-row parser then says which."""
+    if len(lines) < 64 or any('"' in ln for _, ln in lines):
+        return None
+    import io
+
+    try:
+        a = np.loadtxt(io.StringIO("\n".join(ln for _, ln in lines)), delimiter=",", usecols=cols, ndmin=2,
+                       dtype=np.float64, comments=None)
+    except (ValueError, IndexError):
+        return None
+    return a if a.shape == (len(lines), 3) else None
 
 
 def _is_number(s: str) -> bool:
@@ -288,12 +315,30 @@ class PlaceBins:
         return np.diff(self.edges)
 
 
+PLACE_EVERY_S = (0.02, 3600.0)
+"""Time place spacing bounds, seconds: one 20 ms chip step to an hour."""
+PLACE_EVERY_M = (0.01, 100_000.0)
+"""Distance place spacing bounds, metres."""
+
+
+def spacing_problem(every_s: float | None = None, every_m: float | None = None) -> str | None:
+    """Why a place spacing cannot make a map (checked when a teach starts, not when it
+    ends), or None: both given, or one outside :data:`PLACE_EVERY_S` / :data:`PLACE_EVERY_M`."""
+    if every_s is not None and every_m is not None:
+        return "give a time spacing (seconds) or a distance spacing (metres), not both"
+    for v, (lo, hi), unit in ((every_s, PLACE_EVERY_S, "seconds"), (every_m, PLACE_EVERY_M, "metres")):
+        if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+            return f"place spacing must be {lo:g} to {hi:g} {unit}, got {v:g}"
+    return None
+
+
 def time_places(t_first: int, t_end: int, every_s: float = 1.0, track: Track | None = None,
                 align_us: int = 1_000_000) -> PlaceBins:
     """Fixed time bins of ``every_s`` from ``t_first`` (floored to ``align_us``, as the
     device's bins are) to ``t_end``; a last bin less than half covered is dropped."""
-    if not (every_s > 0 and math.isfinite(every_s)):
-        raise ValueError(f"place spacing must be > 0 seconds, got {every_s}")
+    problem = spacing_problem(every_s=every_s)
+    if problem:
+        raise ValueError(problem)
     every = int(round(every_s * 1e6))
     t0 = (int(t_first) // align_us) * align_us
     span = max(int(t_end) - t0, 0)
@@ -308,8 +353,9 @@ def distance_places(track: Track, every_m: float, t_first: int | None = None, t_
     span ``[t_first, t_end)`` when given): place k covers the time the robot took from
     ``k * every_m`` to ``(k + 1) * every_m``; its position is the track's at the middle
     distance. A partial last stretch (under half of ``every_m``) is dropped."""
-    if not (every_m > 0 and math.isfinite(every_m)):
-        raise ValueError(f"place spacing must be > 0 metres, got {every_m}")
+    problem = spacing_problem(every_m=every_m)
+    if problem:
+        raise ValueError(problem)
     lo = int(track.t[0]) if t_first is None else max(int(track.t[0]), int(t_first))
     hi = int(track.t[-1]) if t_end is None else min(int(track.t[-1]), int(t_end))
     if hi <= lo:
