@@ -1,7 +1,11 @@
 """Shared fixtures. Keep this small: each fixture here is reused across test modules."""
 from __future__ import annotations
 
+import os as _os
+import sys as _sys
+import tempfile as _tempfile
 from collections.abc import Callable
+from pathlib import Path as _Path
 
 import numpy as np
 import pytest
@@ -121,11 +125,6 @@ def teach_route(tmp_path_factory):
 # test, the CLIs). A hit is appended to a log; the test that was running fails. Children also
 # get a throw-away HOME and XDG directories, so a default path lands in a temporary directory.
 # (Nothing is compared on disk: other users of the machine may touch those directories.)
-
-import os as _os
-import sys as _sys
-import tempfile as _tempfile
-from pathlib import Path as _Path
 
 _GUARD_DIR = _Path(__file__).resolve().parent / "hostguard"
 _sys.path.insert(0, str(_GUARD_DIR))
