@@ -509,3 +509,13 @@ def test_a_defect_deep_in_a_file_names_the_record(tmp_path):
     f = open_events(tmp_path / "deep.npy", chunk_events=256)  # the header is fine
     with pytest.raises(EventError, match=r"records from 512\): negative x"):
         f.scan()
+
+
+def test_a_float_time_too_large_to_scale_is_refused_without_a_numpy_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a RuntimeWarning (overflow) would fail the test
+        with pytest.raises(EventError, match="time out of range"):
+            make_events(np.array([0.0, 1e305]), [0, 1], [0, 0], [1, 1])
+

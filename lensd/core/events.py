@@ -66,7 +66,8 @@ def _time_to_us(t: np.ndarray, where: str) -> np.ndarray:
     if t.dtype.kind == "f":
         if not np.all(np.isfinite(t)):
             raise EventError(f"{where}: time contains NaN or infinity")
-        us = np.rint(t.astype(np.float64) * 1e6)
+        with np.errstate(over="ignore"):  # past ~1.8e302 s it is inf: refused as out of range below
+            us = np.rint(t.astype(np.float64) * 1e6)
         if us.size and (us.min() < 0):
             raise EventError(f"{where}: negative time ({float(t.min())} s)")
         if us.size and us.max() >= 2.0**63:
