@@ -187,3 +187,25 @@ def _host_guard():
             hits = list(dict.fromkeys(f.read().splitlines()))
         pytest.fail("this test touched the host, outside its temporary directories: " + "; ".join(hits[:6]),
                     pytrace=False)
+
+
+@pytest.fixture
+def pair():
+    """``(robot, other, endpoint)``: a listening peer (the robot's bus) and a client connected
+    to it, on loopback with scouting and gossip off."""
+    from helpers import listening_peer
+
+    from lensd.bus.session import Bus
+    from lensd.config import ZenohConfig
+
+    opened = []
+    try:
+        robot, ep = listening_peer("r1")
+        opened.append(robot)
+        other = Bus.open(ZenohConfig(mode="client", listen=(), connect=(ep,), scouting=False, gossip=False))
+        opened.append(other)
+        yield robot, other, ep
+    finally:
+        for b in reversed(opened):
+            b.close()
+

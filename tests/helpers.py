@@ -231,3 +231,14 @@ def events_for(counts_per_bin: np.ndarray, pre: Preprocessing, seed=0) -> np.nda
         out.append(ev)
     ev = np.concatenate(out)
     return ev[np.argsort(ev["t"], kind="stable")]
+
+
+def wait_until(cond, timeout: float = 5.0) -> bool:
+    """Poll ``cond()`` every 10 ms for ``timeout`` seconds; its last value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return bool(cond())
+

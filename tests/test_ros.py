@@ -13,17 +13,16 @@ import io
 import json
 import math
 import time
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
 import zenoh
-from helpers import listening_peer
+from helpers import wait_until
 from zenoh.ext import Int64, UInt8, z_deserialize
 
 from lensd.bus import protocol as P
-from lensd.bus.session import Bus
-from lensd.config import ConfigError, RosConfig, ZenohConfig, load_config
+from lensd.config import ConfigError, RosConfig, load_config
 from lensd.errors import missing_package
 from lensd.ros import formats as ros
 
@@ -286,30 +285,6 @@ def test_without_rosbags_the_output_is_off_and_says_why():
 # --- live, on loopback zenoh ---------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def pair() -> Iterator[tuple[Bus, Bus, str]]:
-    """A listening peer (the robot's bus) and a client connected to it."""
-    opened: list[Bus] = []
-    try:
-        robot, ep = listening_peer("r1")
-        opened.append(robot)
-        other = Bus.open(ZenohConfig(mode="client", listen=(), connect=(ep,), scouting=False, gossip=False))
-        opened.append(other)
-        yield robot, other, ep
-    finally:
-        for b in reversed(opened):
-            b.close()
-
-
-def _wait(cond, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
-
-
 def test_live_rmw_zenoh_samples_carry_attachments_and_decode(pair, codecs):
     robot, other, _ep = pair
     cfg = RosConfig(enabled=True, distro="jazzy", domain_id=4, namespace="/bot1")
@@ -324,7 +299,7 @@ def test_live_rmw_zenoh_samples_carry_attachments_and_decode(pair, codecs):
     subs = [other.session.declare_subscriber(key, on_sample),
             other.session.declare_subscriber(pub.plan.diagnostics.key, on_sample)]
     try:
-        assert _wait(lambda: pub._pub_pose.matching_status.matching)
+        assert wait_until(lambda: pub._pub_pose.matching_status.matching)
         # the graph sees the node and both publishers
         tokens = {str(r.ok.key_expr) for r in other.session.liveliness().get("@ros2_lv/4/**", timeout=2.0) if r.ok}
         assert {pub.plan.node_token, pub.plan.pose.token, pub.plan.diagnostics.token} <= tokens
@@ -333,7 +308,7 @@ def test_live_rmw_zenoh_samples_carry_attachments_and_decode(pair, codecs):
         for i in range(3):
             assert pub.publish_pose(ros.PoseInput("tracking", t0 + i, x=float(i), y=1.0, cov_xy=[1, 0, 0, 1], heading=0.1))
         assert pub.publish_diagnostics(status())
-        assert _wait(lambda: len(got) >= 4)
+        assert wait_until(lambda: len(got) >= 4)
     finally:
         for s in subs:
             s.undeclare()
@@ -351,7 +326,7 @@ def test_live_rmw_zenoh_samples_carry_attachments_and_decode(pair, codecs):
         {"pose": 3, "pose_skipped": 1, "diagnostics": 1, "errors": 0}
     # closing the bus withdraws the tokens
     pub.undeclare()
-    assert _wait(lambda: not [r for r in other.session.liveliness().get("@ros2_lv/4/**", timeout=1.0) if r.ok])
+    assert wait_until(lambda: not [r for r in other.session.liveliness().get("@ros2_lv/4/**", timeout=1.0) if r.ok])
 
 
 def test_live_bridge_keys_have_no_attachment_and_ros_echo_decodes(pair, codecs):
@@ -363,9 +338,9 @@ def test_live_bridge_keys_have_no_attachment_and_ros_echo_decodes(pair, codecs):
     got: list = []
     sub = other.session.declare_subscriber("bot1/lensd/pose", lambda s: got.append(s.attachment))
     try:
-        assert _wait(lambda: pub._pub_pose.matching_status.matching)
+        assert wait_until(lambda: pub._pub_pose.matching_status.matching)
         pub.publish_pose(ros.PoseInput("tracking", time.time_ns(), x=1.0, y=2.0))
-        assert _wait(lambda: got) and got[0] is None
+        assert wait_until(lambda: got) and got[0] is None
     finally:
         sub.undeclare()
     # lensd ros-echo, in-process, against the same publisher

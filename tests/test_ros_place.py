@@ -13,15 +13,13 @@ import io
 import json
 import threading
 import time
-from typing import Iterator
 
 import numpy as np
 import pytest
-from helpers import listening_peer
+from helpers import wait_until
 
 from lensd.bus import protocol as P
-from lensd.bus.session import Bus
-from lensd.config import ConfigError, RosConfig, ZenohConfig, load_config
+from lensd.config import ConfigError, RosConfig, load_config
 from lensd.ros import formats as ros
 
 POSE_HASH = "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e"
@@ -147,29 +145,6 @@ def test_status_text_names_place_and_initialpose():
 # --- live ---------------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def pair() -> Iterator[tuple[Bus, Bus, str]]:
-    opened: list[Bus] = []
-    try:
-        robot, ep = listening_peer("r1")
-        opened.append(robot)
-        other = Bus.open(ZenohConfig(mode="client", listen=(), connect=(ep,), scouting=False, gossip=False))
-        opened.append(other)
-        yield robot, other, ep
-    finally:
-        for b in reversed(opened):
-            b.close()
-
-
-def _wait(cond, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
-
-
 def test_live_place_topic_with_attachment_token_and_ros_echo(pair, codecs):
     from lensd.cli import ros_echo as rosecho
 
@@ -231,10 +206,10 @@ def test_live_initialpose_on_the_rmw_zenoh_key(pair, codecs):
         assert pub.plan.initialpose.token in tokens
         gid = bytes(range(16))
         zpub = other.session.declare_publisher(key)
-        assert _wait(lambda: zpub.matching_status.matching)
+        assert wait_until(lambda: zpub.matching_status.matching)
         zpub.put(initialpose_cdr(c, 5.0, 1.0, 0.2), attachment=ros.attachment(1, time.time_ns(), gid))
         zpub.put(b"\x00\x01\x00\x00garbage", attachment=ros.attachment(2, time.time_ns(), gid))
-        assert _wait(lambda: got and bad)
+        assert wait_until(lambda: got and bad)
         zpub.undeclare()
     finally:
         pub.undeclare()
@@ -292,7 +267,7 @@ def test_daemon_publishes_places_takes_initialpose_and_host_power(tmp_path):
             def ros_status():
                 return bus.get("lensd/rosbot/status", timeout=3)[0].decode()["ros"]
 
-            assert _wait(lambda: (ros_status().get("initialpose_last") or "").startswith("seeded"), 10)
+            assert wait_until(lambda: (ros_status().get("initialpose_last") or "").startswith("seeded"), 10)
             zpub.put(initialpose_cdr(codec, 1000.0, 1000.0, 0.0), attachment=ros.attachment(2, time.time_ns(), gid))
             assert raw.wait(lambda g: any(k == diag_key and "initial pose refused" in
                                           codec.decode(pl, ros.DIAGNOSTICS_TYPE).status[0].message for k, pl, _a in g))
