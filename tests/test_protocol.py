@@ -292,6 +292,27 @@ def test_state_ignores_duplicates_and_ages_query_replies_by_their_stamp() -> Non
     assert s.messages == 1
 
 
+def test_state_drops_the_older_copy_where_the_query_and_the_subscription_overlap() -> None:
+    """On a slow client the reply to the initial query can arrive after newer live samples
+    (seen on aarch64 under emulation: watch --json printed seq 14, 15, 14, 16), or a live
+    sample after a newer reply; a restarted daemon (seq from 0, newer stamps) still shows."""
+    def msg(seq: int, stamp: float) -> dict:
+        return dict(stamped(place_body(), P.SCHEMA_PLACE), seq=seq, stamp=stamp)
+
+    s = W.WatchState()
+    assert s.on_message("lensd/r1/place", msg(14, 100.0), now=1.0)
+    assert s.on_message("lensd/r1/place", msg(15, 100.1), now=1.1)
+    assert not s.on_message("lensd/r1/place", msg(14, 100.0), now=1.2, from_query=True)  # the late reply
+    assert s.robots["r1"].place["seq"] == 15
+    assert s.on_message("lensd/r1/place", msg(16, 100.2), now=1.3)
+    assert s.on_message("lensd/r1/place", msg(0, 300.0), now=1.4)  # restarted
+    t = W.WatchState()
+    assert t.on_message("lensd/r1/place", msg(16, 100.2), now=1.0, from_query=True)
+    assert not t.on_message("lensd/r1/place", msg(15, 100.1), now=1.1)  # older than the reply shown
+    assert t.on_message("lensd/r1/place", msg(17, 100.3), now=1.2)
+    assert s.messages == 4 and t.messages == 2
+
+
 def test_cell_texts() -> None:
     assert W.place_text(place_body(status="no_estimate", place=None, name=None, position=None, score=None, margin=None, top_k=[], spikes=3)) == "none (3 spikes)"
     assert W.place_text(place_body(name=None)) == "42"

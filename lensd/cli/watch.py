@@ -79,7 +79,7 @@ class WatchState:
     robots: dict[str, RobotView] = field(default_factory=dict)
     messages: int = 0
     bad: int = 0
-    _last_ids: dict[str, tuple[Any, Any]] = field(default_factory=dict)
+    _last_ids: dict[str, tuple[Any, Any, bool]] = field(default_factory=dict)  # (seq, stamp, from_query)
 
     def robot(self, robot_id: str) -> RobotView:
         view = self.robots.get(robot_id)
@@ -91,15 +91,22 @@ class WatchState:
         self, key: str, msg: Mapping[str, Any], now: float, *, wall_now: float | None = None, from_query: bool = False
     ) -> bool:
         """Record a decoded message; False if it is a duplicate of the last one on its
-        key (the same message arriving both as a live sample and as a query reply).
+        key (the same message arriving both as a live sample and as a query reply), or,
+        where the initial query and the subscription overlap, an older copy: a reply that
+        arrives after newer live samples (a slow client or host), or a live sample older
+        than the reply shown before it.
 
         For query replies the message may be old: its age is taken from its own
         ``stamp`` against ``wall_now`` (never negative), live samples are "now".
         """
         ident = (msg.get("seq"), msg.get("stamp"))
-        if self._last_ids.get(key) == ident:
-            return False
-        self._last_ids[key] = ident
+        last = self._last_ids.get(key)
+        if last is not None:
+            if last[:2] == ident:
+                return False
+            if (from_query or last[2]) and _not_newer(ident, last[:2]):
+                return False
+        self._last_ids[key] = (*ident, from_query)
         parsed = protocol.parse_key(self.prefix, key)
         robot_id = str(msg.get("robot_id") or (parsed[0] if parsed else "?"))
         view = self.robot(robot_id)
@@ -128,6 +135,14 @@ class WatchState:
         view = self.robot(parsed[0])
         view.alive = alive
         view.gone_at = None if alive else now
+
+
+def _not_newer(ident: tuple[Any, Any], last: tuple[Any, Any]) -> bool:
+    """Neither ``seq`` nor ``stamp`` is past the last one's (both numbers): an older copy.
+    A daemon that restarted counts ``seq`` from 0 again, but its stamps are newer."""
+    if not all(protocol.is_finite_number(v) for v in (*ident, *last)):
+        return False
+    return ident[0] <= last[0] and ident[1] <= last[1]
 
 
 # --- rendering ------------------------------------------------------------------------
