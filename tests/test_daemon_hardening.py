@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -86,7 +87,11 @@ def test_a_map_for_another_sensor_is_rejected_before_the_swap(route, tmp_path, s
     assert gap_free(c.got)
 
 
-def test_a_map_that_fails_in_use_is_rolled_back(route, tmp_path):
+@pytest.mark.parametrize("behind", [False, True], ids=["keeping-up", "behind"])
+def test_a_map_that_fails_in_use_is_rolled_back(route, tmp_path, behind):
+    """``behind``: the device reads 2 bins at a time, as one that fell behind does (a slow
+    CPU: seen on aarch64 under emulation). The bin after the swap that the device had
+    already run on the old map must not count as the new map working."""
     d, m = route
     bad_id = mapfile.load(d / "b.lensmap").map_id
 
@@ -99,6 +104,8 @@ def test_a_map_that_fails_in_use_is_rolled_back(route, tmp_path):
             self.garble = mp.map_id == bad_id
 
         def read(self, timeout_s):
+            if behind:  # more than 2 bins (0.1 s each at speed 10) are due; max_read_us caps it at 2
+                time.sleep(0.25)
             sp, wm = super().read(timeout_s)
             if getattr(self, "garble", False) and len(sp):
                 sp = np.zeros(len(sp), dtype=[("t", "<i8"), ("neuron", "<u2")])

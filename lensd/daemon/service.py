@@ -142,6 +142,7 @@ class Daemon:
         self.cpu_device_s = 0.0  # CPU spent inside device.read (the software chip, for sim)
         self.bin_index = 0
         self._rollback: LoadedMap | None = None  # the map before the last swap, until a bin succeeds
+        self._swap_wm = -1  # device watermark at the last swap: bins ending by it ran on the old map
         self._pilot = None  # (atlas_id, SeamPilot) of the atlas in use
         self._pending_segment: LoadedMap | None = None  # the segment to swap in before the next bin
         self._pending_warm = None  # (scores, activity) to fill the pending segment's matcher with
@@ -493,7 +494,11 @@ class Daemon:
         est = self.localiser.close_bin(spikes, t0, bin_us, bin_index=self.bin_index, input_events=bin_inputs)
         self.counters["bins"] += 1
         self.counters["no_estimates" if est.status == "no_estimate" else "estimates"] += 1
-        self._rollback = None  # the map works: no way back needed
+        if t0 + bin_us > self._swap_wm:
+            # the map works: no way back needed. Not for a bin the device had already run on
+            # the old map when the swap came (a device behind, e.g. a slow CPU, hands out
+            # several bins per read): its spikes were dropped, so it says nothing of this map.
+            self._rollback = None
         self._safe_put(self.pub_place, est.body(closed_mono=closed, latency_ms=(time.monotonic() - closed) * 1000.0))
         self._each_output("on_estimate", est, lm)
         if lm is not None and lm.atlas is not None:
@@ -760,6 +765,7 @@ class Daemon:
             if not self._recover_device(e):
                 return _STOP
             bins.restart()
+            self._swap_wm = -1
             return None
         self.cpu_device_s += time.thread_time() - c0
         if len(spikes):
@@ -787,6 +793,7 @@ class Daemon:
                 continue
             if self._apply(out):
                 bins.buf = []  # spikes of the old network past the bin: not the new map's
+                self._swap_wm = wm
         return False
 
     def _stop_now(self, bins: _Bins) -> bool:
