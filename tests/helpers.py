@@ -62,13 +62,22 @@ def client(port: int) -> Bus:
     return Bus.open(ZenohConfig(mode="client", listen=(), connect=(f"tcp/127.0.0.1:{port}",), scouting=False))
 
 
-def connect_when_up(port: int, timeout: float = 30.0) -> Bus:
+def connect_when_up(port: int, timeout: float = 30.0, hang_s: float = 600.0) -> Bus:
+    """A client of the daemon on ``port`` once it listens. For a daemon from start_daemon
+    the wait is for its start, however slow the host (a start imports numpy, zenoh and, with
+    the pose track, scipy: over 30 s on aarch64 under emulation): while it runs, up to
+    ``hang_s`` (a hung start); it fails at once, with the daemon's output, if it exited.
+    For any other port, ``timeout`` seconds."""
     t0 = time.monotonic()
+    p = _STARTED.get(port)
     while True:
         try:
             return client(port)
         except Exception:
-            if time.monotonic() - t0 > timeout:
+            if p is not None and p.poll() is not None:
+                out = p.stdout.read().decode(errors="replace") if p.stdout else ""
+                raise AssertionError(f"the daemon exited ({p.returncode}) before it listened:\n{out}") from None
+            if time.monotonic() - t0 > (hang_s if p is not None else timeout):
                 raise
             time.sleep(0.2)
 
@@ -82,7 +91,11 @@ def start_daemon(route_dir: Path, tmp: Path, robot="r1", port=None, extra=(), sp
            "--no-scouting", "--map", str(route_dir / "a.lensmap"), "--map-dir", str(maps), "--device", "sim",
            "--source", "events", "--source-path", str(route_dir / "query.npz"), "--speed", str(speed), "--loop", *extra]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    _STARTED[port] = p
     return p, port, maps
+
+
+_STARTED: dict[int, subprocess.Popen] = {}  # port -> the daemon start_daemon started on it
 
 
 def stop(p: subprocess.Popen) -> tuple[int, float, str]:

@@ -36,9 +36,11 @@ def route(tmp_path_factory):
 
 def test_places_arrive_with_increasing_seq_and_sigterm_exits_cleanly(route, tmp_path):
     d, map_a, _ = route
+    t0 = time.monotonic()
     p, port, _ = start_daemon(d, tmp_path)
     try:
         with connect_when_up(port) as bus:
+            t_up = time.monotonic() - t0  # this host's speed, as the daemon's own start measures it
             got = collect(bus, "lensd/r1/**", lambda g: len(places(g)) >= 8 and any(k.endswith("/power") for k, _ in g))
             status = [r.decode(protocol.SCHEMA_STATUS) for r in bus.get("lensd/r1/status", timeout=3)]
     finally:
@@ -56,7 +58,10 @@ def test_places_arrive_with_increasing_seq_and_sigterm_exits_cleanly(route, tmp_
     assert status and status[0]["state"] == "running" and status[0]["map"]["map_id"] == map_a
     assert any(k.endswith("/power") for k, _ in got)
     assert rc == 0, out
-    assert dt < 2.0, f"SIGTERM took {dt:.2f} s"
+    # prompt: the current bin and goodbye, within 2 s, or on a slower host (aarch64 under
+    # emulation: 5.9 s) within what starting took there (the same kind of work: the
+    # interpreter, zenoh, the software chip)
+    assert dt < max(2.0, t_up), f"SIGTERM took {dt:.2f} s (the start {t_up:.2f} s)"
 
 
 def test_dropped_map_swaps_without_gap_and_corrupt_map_is_rejected(route, tmp_path):
