@@ -17,7 +17,7 @@ from typing import Any, Iterator
 
 import numpy as np
 import pytest
-from helpers import Collector, connect_when_up, listening_peer, map_events, start_daemon, stop, teach
+from helpers import Collector, connect_when_up, listening_peer, map_events, places, start_daemon, stop, teach
 
 from lensd.bus.session import Bus, Received
 from lensd.cli import main as cli
@@ -348,12 +348,34 @@ def test_train_and_eval_events_pick_up_the_positions_beside_the_recording(tmp_pa
 # --- the daemon's teach records positions too -------------------------------------------------
 
 
+def processing_rate(pl: list[dict]) -> float:
+    """Device seconds of bins the daemon closed per wall second, from its place messages
+    (each published as its bin closes): ``--speed`` when the host keeps up, less if not."""
+    dev = (pl[-1]["bin_end_us"] - pl[0]["bin_end_us"]) / 1e6
+    wall = pl[-1]["stamp"] - pl[0]["stamp"]
+    return dev / wall if wall > 0 else float("inf")
+
+
 def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, teach_route):
     shutil.copy(teach_route[0] / "a.lensmap", tmp_path / "a.lensmap")
     shutil.copy(teach_route[0] / "query.npz", tmp_path / "query.npz")
     cfg = tmp_path / "teach.toml"
     cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n[ros]\ndomain_id = 5\n')
-    p, port, maps = start_daemon(tmp_path, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
+    # The software chip at --speed 10 needs a host that runs it 10x faster than real time.
+    # One that cannot (aarch64 under emulation: ~1-3x) falls behind its own clock, so the
+    # teach records events from seconds before the positions stamped now: they would not
+    # overlap. The speed is what this host sustains, measured from the first places.
+    speed = 10.0
+    while True:
+        p, port, maps = start_daemon(tmp_path, tmp_path, extra=("--allow-teach", "--config", str(cfg)), speed=speed)
+        with connect_when_up(port) as probe:
+            c = Collector(probe, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 6, timeout=120)
+        rate = processing_rate(places(c.got))
+        if rate >= 0.8 * speed or speed == 1.0:
+            break
+        stop(p)
+        speed = max(1.0, round(rate / 2, 1))
     stop_pub = threading.Event()
     try:
         with connect_when_up(port) as bus:
@@ -390,6 +412,6 @@ def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, 
     assert all(pl.position is not None for pl in m.places)  # built with the recorded positions
     (csv,) = (tmp_path / "teach").glob("*.npy.positions.csv")
     track = route.parse_positions(csv.read_text())
-    # on the device clock (the sim runs at 10x): x grows by ~1 m per 10 device seconds
+    # on the device clock (the sim runs at ``speed``): x grows by 1 m per ``speed`` device seconds
     slope = np.polyfit(track.t / 1e6, track.xy[:, 0], 1)[0]
-    assert abs(slope - 0.1) < 0.01
+    assert abs(slope - 1.0 / speed) < 0.1 / speed
