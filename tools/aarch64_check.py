@@ -1,59 +1,68 @@
 #!/usr/bin/env python3
 """Run lensd's test suite on aarch64: a Debian 12 arm64 userspace under qemu-user emulation.
 
-lensd is meant for Jetsons and Raspberry Pis (aarch64). This runs the tests there, on an x86-64
-Debian or Ubuntu host, as root (it needs chroot and mount):
+lensd is meant for Jetsons and Raspberry Pis (aarch64). This runs its tests in an arm64
+userspace on an x86-64 Debian or Ubuntu host, as root (it needs chroot and mount):
 
 1. Host tools. If mmdebstrap, qemu-user-static, binfmt-support or arch-test (mmdebstrap
-   needs it for a foreign architecture) is missing, it runs
-   ``apt-get update`` and ``apt-get install`` for them and says so. That, and step 2, are the
-   only changes it makes to the host outside its own directories.
+   needs it for a foreign architecture) is missing, it runs ``apt-get update`` and
+   ``apt-get install`` for them and says so. That and step 2 are the only changes it makes
+   to the host outside its own directories.
 2. binfmt. It mounts binfmt_misc at /proc/sys/fs/binfmt_misc if that is not mounted and runs
    ``update-binfmts --enable qemu-aarch64`` if that is not enabled; at the end it undoes
    whichever of the two this run did (``--keep-binfmt`` leaves them).
-3. The root. Once, it builds an arm64 Debian 12 root (about 4 minutes here)::
+3. The root. Once, it builds an arm64 Debian 12 root (5 minutes here)::
 
        mmdebstrap --arch=arm64 --variant=apt \\
-           --include=python3,python3-venv,python3-pip,ca-certificates bookworm ROOT
+           --include=python3,python3-venv,python3-pip,ca-certificates,libusb-1.0-0 bookworm ROOT
 
-   ROOT is ``build/aarch64-root`` in the checkout (``build/`` is gitignored) unless ``--root``
-   names another. Later runs reuse it; ``--fresh`` rebuilds it; ``--clean`` deletes it at the end.
-4. pip. The host's pip configuration (the values ``pip config list`` shows: pip.conf files and
-   PIP_* variables) goes to ROOT/etc/pip.conf, and the files it names (CA bundle, constraints)
-   are copied beside it, so that pip in the root reaches the same index. Host-local entries
-   (find-links directories, file:// indexes) are left out: they hold host wheels and are not
-   visible in the root; the script prints which.
-5. The checkout. The files ``git ls-files`` lists (tracked, plus untracked ones that are not
-   ignored; working-tree contents) are copied to the same absolute path inside the root, so the
-   tests' ``../shared/data`` resolves the same. A venv at /opt/lensd-venv in the root gets
-   ``pip install '.[test,track,ros]'`` (about 4 minutes the first time: aarch64 wheels of
-   numpy, zenoh, scipy and the rest; under a minute later).
-6. The run. It mounts proc, sysfs (read-only), devpts and a tmpfs /dev/shm in the root, and the
-   project's ``../shared/data`` read-only at the same path if the host has it (so the tests on
-   real data run instead of skipping), chroots, checks that ``uname -m`` says aarch64 and runs
-   ``python -m pytest -q`` there (the whole suite unless ``--tests`` says otherwise), with the
-   output in ``build/aarch64-check.log``.
-7. Cleanup. Everything it mounted is unmounted again, also on Ctrl-C, SIGTERM or failure
-   (try/finally); it then checks /proc/mounts and exits 3 if anything is left under ROOT.
-   Temporary files go to ``build/tmp``.
+   (libusb-1.0-0, pyusb's backend, so the device test against a real libusb runs.) ROOT is
+   ``build/aarch64-root`` in the checkout (``build/`` is gitignored) unless ``--root`` names
+   another. Later runs reuse it; ``--fresh`` rebuilds it; ``--clean`` deletes it at the end.
+4. pip. The host's pip configuration (the values ``pip config list`` shows: pip.conf files
+   and PIP_* variables) goes to ROOT/etc/pip.conf and the files it names (CA bundle,
+   constraints) beside it, so that pip in the root reaches the same index. Host-local
+   entries (find-links directories, file:// indexes) are left out, and named: they hold
+   host wheels and are not visible in the root.
+5. The checkout. The files ``git ls-files`` lists (tracked ones and untracked ones that are
+   not ignored, as they are in the working tree) are copied to the same absolute path inside
+   the root, so the tests' ``../shared/data`` resolves the same. A venv at /opt/lensd-venv
+   in the root gets ``pip install '.[test,track,ros]'``: 5 to 15 minutes the first time
+   (aarch64 wheels of numpy, scipy, zenoh and the rest, installed by an emulated pip);
+   later runs reinstall only lensd (``--no-deps``, seconds) unless pyproject.toml changed.
+6. The run. It mounts proc, sysfs (read-only), devpts and a tmpfs /dev/shm in the root (its
+   /dev nodes are mmdebstrap's; the host's /dev is not mounted: no device is passed in), and
+   the project's ``../shared/data`` read-only at the same path if the host has it, so the
+   tests on real data run instead of skipping. It chroots, checks that ``uname -m`` says
+   aarch64 and runs ``python -m pytest -q`` there: the whole suite, or what ``--tests`` says
+   (``--tests numerics``: the chip, map file, .pth, network, matching, events, bus,
+   protocol, device, metrics, Speck, localiser and track tests that exist). The output
+   goes to the terminal and to ``build/aarch64-check.log``. The systemd tests skip (no
+   systemd in the root; the unit file they check is the same on every architecture).
+7. Cleanup. Everything it mounted is unmounted again, also on Ctrl-C, SIGTERM or a failure
+   (try/finally; processes left inside the root are ended first); then /proc/mounts is
+   checked and it exits 3 if anything is left under ROOT. Temporary files go to
+   ``build/tmp-PID``, removed at the end.
 
 It prints one result line, pytest's summary, and the wall time, e.g.::
 
-    aarch64: 1010 passed, 12 skipped in 2481.07s (0:41:21)
-    wall time: 2563 s (root reused, install 41 s, pytest 2490 s)
+    aarch64: 773 passed, 7 skipped, 1 warning in 2473.71s (0:41:13)
+    wall time: 2505 s (root reused, install 14 s, pytest 2488 s)
 
-Time on a 2-core x86-64 host: the whole suite takes about 7 times as long as natively
-(see docs/platforms.md for the last figures); ``--tests numerics`` runs the chip numerics,
-map file, network, bus and device tests in a fraction of that.
+Time on this project's 2-core x86-64 host: the whole suite took 41 to 53 minutes under
+emulation (the host's load varies), against about 5 natively; ``--tests numerics`` takes
+a few minutes. Not part of .ci/run: run it before closing an issue that touches numerics,
+the bus, devices or install.
 
-Command (from the checkout)::
+Command (from the checkout, as root)::
 
     nice -n 10 python3 tools/aarch64_check.py                    # the whole suite
     nice -n 10 python3 tools/aarch64_check.py --tests numerics   # the numerics subset
     nice -n 10 python3 tools/aarch64_check.py --tests "tests/test_chip.py -k overflow"
+    nice -n 10 python3 tools/aarch64_check.py --command "python -c 'import lensd'"
 
-Exit status: pytest's (0 all passed, 1 failures, ...), 2 setup failed, 3 a mount was left
-behind, 130 interrupted. Standard library only.
+Exit status: pytest's (0 all passed, 1 failures, ...) or the command's, 2 setup failed,
+3 a mount was left behind, 130 interrupted. Standard library only.
 """
 from __future__ import annotations
 
@@ -75,7 +84,9 @@ from pathlib import Path
 CHECKOUT = Path(__file__).resolve().parents[1]
 VENV = "/opt/lensd-venv"  # inside the root
 PIP_DIR = "/etc/lensd-host-pip"  # inside the root: files the host's pip configuration names
-INCLUDE = "python3,python3-venv,python3-pip,ca-certificates"
+# libusb-1.0-0 beyond the issue's list: pyusb's backend, so that the device tests against a
+# real libusb run (a robot needs it for the Speck2f too); apt packages only, no -dev.
+INCLUDE = "python3,python3-venv,python3-pip,ca-certificates,libusb-1.0-0"
 MARKER = ".lensd-aarch64-root"  # written into the root once mmdebstrap succeeded
 BINFMT = Path("/proc/sys/fs/binfmt_misc")
 QEMU_BINFMT_INTERP = Path("/usr/libexec/qemu-binfmt/aarch64-binfmt-P")
@@ -230,10 +241,12 @@ def apt_proxy_options() -> list[str]:
 
 
 def build_root(root: Path, tmp: Path, env: dict, mirror: list[str]) -> float:
+    """mmdebstrap into ``ROOT.partial``, renamed to ``root`` once complete (with the marker
+    file), so an interrupted build never leaves a root that looks usable."""
     t0 = time.monotonic()
     partial = root.with_name(root.name + ".partial")
     safe_rmtree(partial, partial)
-    say(f"building the arm64 Debian 12 root in {root} (mmdebstrap, a few minutes)")
+    say(f"building the arm64 Debian 12 root in {root} (mmdebstrap, about 5 minutes)")
     cmd = ["mmdebstrap", "--arch=arm64", "--variant=apt", f"--include={INCLUDE}",
            *apt_proxy_options(), "bookworm", partial, *mirror]
     say("  " + shlex.join(map(str, cmd)))
@@ -245,6 +258,29 @@ def build_root(root: Path, tmp: Path, env: dict, mirror: list[str]) -> float:
         if partial.exists() and not mounts_under(partial):
             shutil.rmtree(partial, ignore_errors=True)
     return time.monotonic() - t0
+
+
+def missing_packages(root: Path) -> list[str]:
+    """INCLUDE packages not installed in the root (one built before INCLUDE grew)."""
+    status = root / "var" / "lib" / "dpkg" / "status"
+    installed, pkg = set(), None
+    for line in status.read_text(errors="replace").splitlines():
+        if line.startswith("Package: "):
+            pkg = line.split(None, 1)[1]
+        elif line.startswith("Status: ") and line.endswith(" installed") and pkg:
+            installed.add(pkg)
+    return [p for p in INCLUDE.split(",") if p not in installed]
+
+
+def top_up_root(root: Path) -> None:
+    missing = missing_packages(root)
+    if missing:
+        say(f"installing {' '.join(missing)} in the root (apt-get)")
+        env = dict(host_proxy_env(), DEBIAN_FRONTEND="noninteractive")
+        in_root(root, ["apt-get", "update", "-qq"], env=env, stdout=subprocess.DEVNULL)
+        in_root(root, ["apt-get", "install", "-y", "-qq", "--no-install-recommends", *missing], env=env,
+                stdout=subprocess.DEVNULL)
+        in_root(root, ["apt-get", "clean"], env=env)
 
 
 # ----- pip configuration ---------------------------------------------------------------------
@@ -532,7 +568,7 @@ def run_pytest(root: Path, args: list[str], log: Path, timeout: float | None,
         argv = ["/bin/sh", "-c", command]
     script = f"cd {shlex.quote(str(CHECKOUT))} && exec " + shlex.join(argv)
     cmd = ["chroot", str(root), "/usr/bin/env", "-i",
-           *[f"{k}={v}" for k, v in chroot_env().items()], "/bin/sh", "-c", script]
+           *[f"{k}={v}" for k, v in chroot_env({"PYTHONUNBUFFERED": "1"}).items()], "/bin/sh", "-c", script]
     say(f"running in the root: {shlex.join(argv)}  (output: {log})")
     summary = ""
     with open(log, "w") as out:
@@ -603,7 +639,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     root = a.root.resolve()
     build = CHECKOUT / "build"
-    tmp = build / "tmp"
+    tmp = build / f"tmp-{os.getpid()}"
     tmp.mkdir(parents=True, exist_ok=True)
     log = build / "aarch64-check.log"
     env = dict(os.environ, TMPDIR=str(tmp))
@@ -616,18 +652,21 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGHUP, on_signal)
 
     rc, summary, notes = 2, "", []
-    lockf = None
+    lockf, locked = None, False
     try:
         ensure_host_tools(env)
         if root.exists() and mounts_under(root):
-            raise SetupError(f"something is mounted under {root} already (another run?): {', '.join(mounts_under(root))}")
+            raise SetupError(f"something is mounted under {root} already (another run, or one that was killed: "
+                             f"umount them): {', '.join(mounts_under(root))}")
         with Binfmt(a.keep_binfmt):
             root.parent.mkdir(parents=True, exist_ok=True)
-            lockf = open(root.with_name(root.name + ".lock"), "w")
+            # one run per root; the lock lives in build/ (nothing beside a --root elsewhere)
+            lockf = open(build / f"aarch64-check-{hashlib.sha256(str(root).encode()).hexdigest()[:12]}.lock", "w")
             try:
                 fcntl.flock(lockf, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
                 raise SetupError(f"another aarch64_check run uses {root}") from None
+            locked = True
             if a.fresh and root.exists():
                 say(f"--fresh: deleting {root}")
                 safe_rmtree(root, root)
@@ -649,6 +688,7 @@ def main(argv: list[str] | None = None) -> int:
             data = None if a.no_data else find_shared_data()
             with Mounts(root) as m:
                 mount_all(m, data)
+                top_up_root(root)
                 notes.append(f"install {install(root, a.extras):.0f} s")
                 info = in_root(root, ["python3", "-c", "import platform, sys; print(platform.machine(), sys.byteorder, platform.python_version())"],
                                capture_output=True, text=True).stdout.split()
@@ -662,18 +702,17 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, Terminated) as e:
         rc, summary = 130, f"interrupted ({e.__class__.__name__} {e})".replace(" )", ")")
     finally:
+        left = mounts_under(root) if locked else []  # without the lock, the mounts are another run's
+        if left:
+            print(f"aarch64_check: MOUNTS LEFT under {root}: {', '.join(left)} (umount them)", file=sys.stderr)
+            rc = 3
+        elif locked:
+            say(f"no mounts left under {root} (/proc/mounts checked)")
+        if a.clean and locked and not left and root.exists():
+            safe_rmtree(root, root)
+            say(f"--clean: deleted {root}")
         if lockf is not None:
             lockf.close()
-        left = mounts_under(root)
-        if left:
-            print(f"aarch64_check: MOUNTS LEFT under {root}: {', '.join(left)}", file=sys.stderr)
-            rc = 3
-        else:
-            say(f"no mounts left under {root} (/proc/mounts checked)")
-        if a.clean and not left and root.exists():
-            safe_rmtree(root, root)
-            safe_rmtree(root.with_name(root.name + ".lock"), root)
-            say(f"--clean: deleted {root}")
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"aarch64: {summary}" + ("" if rc in (0, 1) else f" [exit {rc}]"))
     print(f"wall time: {time.monotonic() - t_start:.0f} s ({', '.join(notes)})", flush=True)
