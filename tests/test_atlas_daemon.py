@@ -55,7 +55,9 @@ def run_daemon(path, pair, tmp_path, *, robot, bins, track=True, events=None, ex
 def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atlas_route, tmp_path):
     d, at, pair = atlas_route
     assert len(at.segments) >= 3
-    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl1", bins=26)
+    # 5x: a bin every 200 ms, time for the Warmer's thread to finish within the bin it starts
+    # in even on a loaded host (at 20x the swap can slip into the route's quiet last bins)
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl1", bins=26, speed=5.0)
     places = [m for k, m in got if k.endswith("/place")]
     poses = [m for k, m in got if k.endswith("/pose")]
     events = [m for k, m in got if k.endswith("/map/event")]
@@ -75,7 +77,9 @@ def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atl
     first_on_new = [places[j] for j in range(1, len(places)) if segs[j] != segs[j - 1]]
     # warmed on the host with the kept bins: the new segment answers from its first bin
     assert all(m["bins_seen"] >= m["sequence_length"] and not m["warmup"] for m in first_on_new)
-    assert dmn.counters.get("handover_cpu_ms", 0) >= 0
+    # the warming ran on the Warmer's thread, one job per seam swap, none on the loop thread
+    assert dmn.warmer.jobs >= len(swaps) and dmn.counters.get("warm_on_loop", 0) == 0
+    assert dmn.counters.get("warm_thread_cpu_ms", 0) >= 0 and dmn.counters.get("handover_cpu_ms", 0) >= 0
     ok = [m for m in places if m["status"] == "ok"]
     assert all(m["atlas_place"] == m["place"] + at.segments[m["segment"]].first for m in ok)
     # the pose track was not reset at a seam: no "initialising" after it first tracked

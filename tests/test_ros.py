@@ -255,6 +255,22 @@ def test_diagnostics_cdr_round_trip(codecs, distro):
         c.decode(data[:20], ros.DIAGNOSTICS_TYPE)
 
 
+@pytest.mark.parametrize("distro", ros.DISTROS)
+def test_diagnostics_name_the_atlas_segment_in_use(codecs, distro):
+    """The pose message has no field for it: on an atlas the diagnostics say which segment the
+    chip holds (published at each status, and the daemon sends one at each swap)."""
+    c = codecs[distro]
+    atlas_map = P.map_summary(map_id="seg2", places=200, shape=(100, 400, 200), source="demo", atlas_id="a1",
+                              segment=2, segments=5, segment_first=356, atlas_places=980)
+    st = status(map=atlas_map)
+    data = c.diagnostics_cdr((1, 0), ros.LEVEL_OK, "lensd", "ok", "r1/sim", ros.diagnostic_values(st))
+    kv = {v.key: v.value for v in c.decode(data, ros.DIAGNOSTICS_TYPE).status[0].values}
+    assert (kv["atlas_id"], kv["segment"], kv["segments"], kv["segment_first"], kv["atlas_places"]) == (
+        "a1", "2", "5", "356", "980")
+    assert kv["map_id"] == "seg2"
+    assert "segment" not in dict(ros.diagnostic_values(status()))  # a plain map: no atlas keys
+
+
 def test_diagnostic_levels_from_the_state():
     assert ros.diagnostic_level(status())[0] == ros.LEVEL_OK
     for state in ("starting", "reloading", "stopping"):

@@ -6,7 +6,8 @@ on them for a segment that is not on the chip, and relocalisation from anywhere.
 - :func:`host_scores` runs a segment map's front end and software Speck over kept bins:
   the single-bin scores and place-layer totals the segment would have given on the chip.
   A seam's swap uses it to *warm* the incoming segment's matcher with the last L bins, so
-  the new segment answers from its first bin on the chip.
+  the new segment answers from its first bin on the chip; :class:`Warmer` does that on a
+  thread of its own, so that the loop only catches up the bins closed meanwhile.
 - :class:`Relocaliser` searches every segment of the atlas with those bins (lensd.maps.atlas
   .relocalise) on a thread of its own at a lowered priority, within a CPU budget
   (``atlas.cpu_budget_s``), and hands the loop the best segment; its state and progress go
@@ -79,12 +80,96 @@ def host_scores(m, ev: np.ndarray, end_us: int, n_bins: int) -> tuple[np.ndarray
     return pipeline.scores(m, counts, "chip"), counts.sum(axis=1)
 
 
+class Warmer:
+    """The incoming segment's host scores over the last L bins, computed off the loop thread.
+
+    Warming is the software Speck over L bins of kept events for a whole segment (252 ms at
+    L = 10 with 200 places, docs/long-routes.md): on the loop it would hold up the bin it
+    runs in. :meth:`start` snapshots the kept events up to the bin just closed and runs
+    :func:`host_scores` on a thread at a lowered priority; :meth:`take` hands the loop
+    ``(end_us, scores, activity)`` once done, for the segment it was started for. The loop
+    then swaps and fills the new matcher, catching up on its own thread only the bins that
+    closed while the warming ran (:func:`catch_up`: usually none at one bin a second). One
+    job at a time: starting another forgets the one before.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._key: Any = None
+        self._result: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._thread: threading.Thread | None = None
+        self.cpu_s = 0.0
+        self.jobs = 0
+
+    def pending(self, key: Any) -> bool:
+        """A job for ``key`` was started and not yet taken."""
+        with self._lock:
+            return self._key == key
+
+    def start(self, key: Any, m, history: EventHistory, end_us: int, n_bins: int) -> None:
+        ev = history.recent(end_us, n_bins)
+        with self._lock:
+            self._key, self._result = key, None
+        self.jobs += 1
+        self._thread = threading.Thread(target=self._run, args=(key, m, ev, end_us, n_bins),
+                                        name="lensd-warm", daemon=True)
+        self._thread.start()
+
+    def _run(self, key, m, ev, end_us, n_bins) -> None:
+        try:  # below the loop (Linux: per thread)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        except (AttributeError, OSError):
+            pass
+        c0 = time.thread_time()
+        try:
+            scores, act = host_scores(m, ev, end_us, n_bins)
+        except Exception as e:  # noqa: BLE001 - a cold segment still localises, after L bins
+            log.warning("warming the next segment failed: it warms up on the chip", error=f"{type(e).__name__}: {e}")
+            scores = act = None
+        with self._lock:
+            self.cpu_s += time.thread_time() - c0
+            if self._key == key:
+                self._result = (end_us, scores, act)
+
+    def take(self, key: Any) -> tuple[int, np.ndarray | None, np.ndarray | None] | None:
+        """The finished job for ``key`` (once), or None while it runs or for another key."""
+        with self._lock:
+            if self._key != key or self._result is None:
+                return None
+            out, self._result, self._key = self._result, None, None
+            return out
+
+    def cancel(self) -> None:
+        with self._lock:
+            self._key, self._result = None, None
+
+
+def catch_up(m, history: EventHistory, warm: tuple[int, np.ndarray, np.ndarray], end_us: int,
+             length: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The last ``length`` bins' scores up to ``end_us`` from a warming that ended at
+    ``warm[0]``: its rows, then the bins closed since (run here, fresh membrane state at
+    the first of them). None when the warming is of no use (failed, or older than the
+    window: then the caller warms afresh or not at all)."""
+    w_end, scores, act = warm
+    if scores is None:
+        return None
+    bin_us = m.preprocessing.bin_us
+    k = (end_us - w_end) // bin_us
+    if k < 0 or k >= length:
+        return None
+    if k == 0:
+        return scores, act
+    s2, a2 = host_scores(m, history.recent(end_us, k), end_us, k)
+    return np.vstack([scores, s2])[-length:], np.concatenate([act, a2])[-length:]
+
+
 class Relocaliser:
     """One search at a time, on its own thread (lowered priority), within a CPU budget.
 
     :meth:`start` snapshots the kept bins and searches every segment; :meth:`take` hands
     the loop the outcome once (a :class:`~lensd.maps.atlas.Relocalisation` with the winning
-    segment's host scores for warming its matcher). :meth:`status` is the status field.
+    segment's host scores for warming its matcher, and the end of their bins). :meth:`status`
+    is the status field.
     """
 
     def __init__(self, on_progress: Callable[[dict[str, Any]], None] | None = None):
@@ -93,7 +178,7 @@ class Relocaliser:
         self.progress: dict[str, Any] = {}
         self.searches = 0
         self.cpu_s = 0.0
-        self._result: tuple[Relocalisation, Any, tuple] | None = None
+        self._result: tuple[Relocalisation, Any, tuple | None, int] | None = None
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._on_progress = on_progress
@@ -146,7 +231,7 @@ class Relocaliser:
         with self._lock:
             self.state = "found" if got.segment is not None else "not_found"
             if got.segment is not None:
-                self._result = (got, atlas, cache.get(got.segment))
+                self._result = (got, atlas, cache.get(got.segment), end_us)
         log.info("relocalisation done", segment=got.segment, place=got.place, tried=got.tried, of=got.of,
                  cpu_s=round(got.cpu_s, 3), budget_spent=not got.done)
 

@@ -145,12 +145,14 @@ class Daemon:
         self._swap_wm = -1  # device watermark at the last swap: bins ending by it ran on the old map
         self._pilot = None  # (atlas_id, SeamPilot) of the atlas in use
         self._pending_segment: LoadedMap | None = None  # the segment to swap in before the next bin
-        self._pending_warm = None  # (scores, activity) to fill the pending segment's matcher with
+        self._pending_warm = None  # (end_us, scores, activity) to fill the pending segment's matcher with
+        self._warming: LoadedMap | None = None  # the next segment, held while the Warmer runs
         self._pending_jump = False  # the pending segment comes from a relocalisation, not a seam
-        from lensd.daemon.atlas import Relocaliser
+        from lensd.daemon.atlas import Relocaliser, Warmer
 
         self._taps: dict[str, Callable] = {}  # the device's event tap, shared: the teacher, the history
         self.history = None  # lensd.daemon.atlas.EventHistory while an atlas is in use
+        self.warmer = Warmer()  # warms the next segment's matcher off the loop thread
         self.relocaliser = Relocaliser(on_progress=lambda st: setattr(self, "_status_dirty", True))
         self._reloc_wanted: str | None = None  # why a relocalisation is due ("start", "lost")
         self._lost_handled = False
@@ -537,14 +539,42 @@ class Daemon:
         if nb is not None:
             self.loader.offer_segment(atlas, nb, lm.origin)
         target = pilot.target(lm.segment, pos)
+        w, self._warming = self._warming, None
         if target == lm.segment:
+            self.warmer.cancel()  # turned back before the seam: the warming is of no use
             return
-        ready = self.loader.take_segment(atlas.atlas_id, target)
+        if w is not None and w.atlas.atlas_id == atlas.atlas_id and w.segment == target:
+            ready = w
+        else:
+            self.warmer.cancel()
+            ready = self.loader.take_segment(atlas.atlas_id, target)
         if ready is None:  # not prepared yet: ask, and try again next bin (still inside the overlap)
             self.loader.offer_segment(atlas, target, lm.origin)
             self.counters["segment_waits"] = self.counters.get("segment_waits", 0) + 1
             return
+        if not self._warmed(ready):  # warming off the loop: swap at a later bin, still inside the overlap
+            self._warming = ready
+            return
         self._pending_segment = ready
+
+    def _warmed(self, ready: LoadedMap) -> bool:
+        """Whether ``ready`` may be swapped in now: its warming (``atlas.warm_swaps``) ran on
+        the Warmer's thread and is done, or there is nothing to warm it with. Starts the
+        warming the first time it is asked."""
+        hist, L = self.history, ready.matcher.length
+        if not self.cfg.atlas.warm_swaps or hist is None:
+            return True
+        key = (ready.atlas.atlas_id, ready.segment)
+        got = self.warmer.take(key)
+        if got is not None:
+            self._pending_warm = got
+            return True
+        if not self.warmer.pending(key):
+            if not hist.covers(self._bin_end_us, L):
+                return True  # too few kept bins yet: the segment warms up on the chip
+            self.warmer.start(key, ready.map, hist, self._bin_end_us, L)
+        self.counters["warm_waits"] = self.counters.get("warm_waits", 0) + 1
+        return False
 
     def _track_lost_s(self) -> float | None:
         for o in self.outputs:
@@ -574,7 +604,7 @@ class Daemon:
         got = rl.take()
         if got is None:
             return False
-        res, atlas, scores = got
+        res, atlas, scores, end_us = got
         self._status_dirty = True
         self._publish_map_event("relocalised", lm.origin, lm.map_id, None, None, lm.summary,
                                 relocalisation=rl.status())
@@ -585,28 +615,41 @@ class Daemon:
         cfg = self.cfg
         new = self.loader.take_segment(atlas.atlas_id, res.segment) or prepare_segment(
             atlas, res.segment, lm.origin, cfg.matcher, max_bytes=cfg.map.max_bytes)
-        self._pending_segment, self._pending_warm, self._pending_jump = new, scores, True
+        self.warmer.cancel()
+        self._warming = None
+        self._pending_segment, self._pending_jump = new, True
+        self._pending_warm = None if scores is None else (end_us, *scores)
         return True
 
     def _warm(self, new: LoadedMap) -> None:
-        """Fill the new segment's matcher with the last bins run on the host, so it answers
-        from its first bin on the chip (``atlas.warm_swaps``)."""
-        warm, self._pending_warm = self._pending_warm, None  # a relocalisation's (older) bins
+        """Fill the new segment's matcher with the last L bins run on the host, so it answers
+        from its first bin on the chip (``atlas.warm_swaps``): the Warmer's (or a
+        relocalisation's) scores, caught up here with the bins closed since; when those are
+        older than the window, or there are none, the L bins are run here, on the loop."""
+        from lensd.daemon.atlas import catch_up, host_scores
+
+        warm, self._pending_warm = self._pending_warm, None
         hist = self.history
         L = new.matcher.length
-        fresh = hist is not None and hist.covers(self._bin_end_us, L)
-        if not fresh and warm is None or not (self.cfg.atlas.warm_swaps or warm is not None):
+        if not (self.cfg.atlas.warm_swaps or warm is not None):
             return
         c0 = time.thread_time()
-        if fresh:  # the last L bins, up to the bin just closed: the matcher goes on from them
-            from lensd.daemon.atlas import host_scores
-
-            warm = host_scores(new.map, hist.recent(self._bin_end_us, L), self._bin_end_us, L)
-        scores, act = warm
+        got = None
+        if warm is not None and hist is not None:
+            got = catch_up(new.map, hist, warm, self._bin_end_us, L)
+        if got is None and hist is not None and hist.covers(self._bin_end_us, L):
+            got = host_scores(new.map, hist.recent(self._bin_end_us, L), self._bin_end_us, L)
+            self.counters["warm_on_loop"] = self.counters.get("warm_on_loop", 0) + 1
+        if got is None and warm is not None and warm[1] is not None:
+            got = warm[1], warm[2]  # a relocalisation's bins, older than the kept ones
+        if got is None:
+            return
+        scores, act = got
         for row, x in zip(scores[-L:], act[-L:]):
             new.matcher.push(row, activity=float(x))
         self.counters["handover_cpu_ms"] = self.counters.get("handover_cpu_ms", 0) + int(round(
             (time.thread_time() - c0) * 1000))
+        self.counters["warm_thread_cpu_ms"] = int(round(self.warmer.cpu_s * 1000))
 
     def _swap_segment(self, new: LoadedMap) -> bool:
         """Put another segment of the atlas in use between two bins; the track goes on."""

@@ -534,7 +534,10 @@ def diagnostic_level(status: Mapping[str, Any], previous_errors: int | None = No
 
 
 def diagnostic_values(status: Mapping[str, Any]) -> list[tuple[str, str]]:
-    """The key/value pairs of the diagnostic status: state, map, device, bins, errors, rates."""
+    """The key/value pairs of the diagnostic status: state, map, device, bins, errors, rates;
+    on an atlas also the segment in use (``atlas_id``, ``segment``, ``segments``,
+    ``segment_first``, ``atlas_places``): a PoseWithCovarianceStamped has no field for it,
+    and the pose itself is atlas-wide, continuous across a seam."""
     m = status.get("map") or {}
     dev = status.get("device") or {}
     c = status.get("counters") or {}
@@ -553,6 +556,10 @@ def diagnostic_values(status: Mapping[str, Any]) -> list[tuple[str, str]]:
         ("uptime_s", _fmt(status.get("uptime_s"))),
         ("version", status.get("version", "")),
     ]
+    if m.get("atlas_id") is not None:  # an atlas: which segment the chip holds (docs/ros2.md)
+        pairs += [("atlas_id", m.get("atlas_id")), ("segment", m.get("segment")),
+                  ("segments", m.get("segments")), ("segment_first", m.get("segment_first")),
+                  ("atlas_places", m.get("atlas_places"))]
     return [(k, "" if v is None else str(v)) for k, v in pairs]
 
 
