@@ -157,6 +157,14 @@ def out_prefix(text: str) -> str:
     return text
 
 
+def atlas_path(out: str) -> str:
+    """Where an atlas goes when --out names a map: the same name with .lensatlas."""
+    from lensd.io.atlas import SUFFIX
+
+    p = Path(out)
+    return str(p if p.suffix == SUFFIX else p.with_suffix(SUFFIX))
+
+
 def save_output(what: str, path, write) -> None:
     try:
         write()

@@ -9,6 +9,7 @@ from pathlib import Path
 from lensd.cli import teach
 from lensd.cli.common import (
     Progress,
+    atlas_path,
     command,
     feature_count,
     int_at_least,
@@ -87,14 +88,6 @@ def cmd_train(a) -> int:
         if not fit.fits:
             print(fit.describe())
     return 0
-
-
-def atlas_path(out: str) -> str:
-    """Where an atlas goes when --out names a map: the same name with .lensatlas."""
-    from lensd.io.atlas import SUFFIX
-
-    p = Path(out)
-    return str(p if p.suffix == SUFFIX else p.with_suffix(SUFFIX))
 
 
 def _train_atlas(a, counts, cfg, pre, scale, source: str, segment_places: int) -> int:
@@ -289,7 +282,8 @@ def add_arguments(sub) -> argparse._SubParsersAction:
                    help="the .lensmap to write (its directory must exist)")
     t.add_argument("--quiet", action="store_true", help="print nothing: no progress bar, no summary line")
     t.add_argument("--segment-places", type=int_at_least(2), default=None, metavar="N",
-                   help="write an atlas of segment maps of at most N places (FILE.lensatlas); without it, an atlas "
+                   help="write an atlas of segment maps of at most N places (FILE.lensatlas), from frames or "
+                        "--events (each segment calibrated on its own stretch of the drive); without it, an atlas "
                         "only when the route does not fit one chip (segments as large as fit)")
     t.add_argument("--overlap", type=int_at_least(1), default=None, metavar="PLACES",
                    help="places consecutive atlas segments share (default: 2 x sequence length + 2)")

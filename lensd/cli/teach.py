@@ -14,8 +14,10 @@ from lensd.cli.common import (
     add_client_arguments,
     add_config_argument,
     add_connect_argument,
+    atlas_path,
     command,
     out_file,
+    save_output,
     unavailable,
 )
 from lensd.core.experiences import n_places
@@ -258,6 +260,7 @@ def cmd_train_events(a) -> int:
     _positions_beside(a)
     from lensd.core.chip import check_network_fit
     from lensd.core.network import TrainConfig
+    from lensd.io import atlas as atlasfile
     from lensd.io import mapfile
     from lensd.teach import build as teach
 
@@ -269,15 +272,28 @@ def cmd_train_events(a) -> int:
             raise UsageError(f"--features must be 'auto' or an integer >= 1, got {a.features!r}") from None
     track = _track(a, a.events)
     cfg = TrainConfig(seed=a.seed, epochs_feat=a.epochs_feat, epochs_out=a.epochs_out)
-    m, rep = teach.build_map(
+    got, rep = teach.build_route(
         a.events, track=track, hot_pixel_hz=_hot(a.hot_pixel_hz), features=a.features, cfg=cfg,
         sequence_length=a.sequence_length, source_note=f"lensd train --events {Path(a.events).name}",
-        model=getattr(a, "model", "stdp"), progress=_progress(a), **_spacing(a))
+        model=getattr(a, "model", "stdp"), progress=_progress(a), segment_places=getattr(a, "segment_places", None),
+        overlap=getattr(a, "overlap", None), **_spacing(a))
+    what = f"every {rep['spacing']:g} {'m' if rep['place_kind'] == 'distance' else 's'}"
+    drive = (f"{rep['seconds']:.1f} s of events ({rep['places']} places, one {what}"
+             f"{', with positions' if track is not None else ''})")
+    if isinstance(got, atlasfile.Atlas):
+        out = atlas_path(a.out)
+        if not getattr(a, "segment_places", None):
+            print(f"{rep['places']} places do not fit on one Speck2f (at most {rep['segment_places']} for this map "
+                  "kind): writing an atlas of segments", file=sys.stderr)
+        save_output("the atlas", out, lambda: atlasfile.save(got, out))
+        print(f"trained an atlas from {drive}: atlas {got.atlas_id}, {got.places} places in {len(got.segments)} "
+              f"segments of at most {rep['segment_places']} (overlap {rep['overlap']}) -> {out}; every segment fits "
+              "on Speck2f")
+        return 0
+    m = got
     mapfile.save(m, a.out)
     fit = check_network_fit(*m.shape, preprocessing=m.preprocessing)
-    what = f"every {rep['spacing']:g} {'m' if rep['place_kind'] == 'distance' else 's'}"
-    print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} from {rep['seconds']:.1f} s of events ({rep['places']} places, "
-          f"one {what}{', with positions' if track is not None else ''}) in {m.training['train_seconds']:.2f} s; "
+    print(f"trained {m.shape[0]}-{m.shape[1]}-{m.shape[2]} from {drive} in {m.training['train_seconds']:.2f} s; "
           f"map {m.map_id} -> {a.out}; {'fits' if fit.fits else 'does NOT fit'} on Speck2f")
     return 0
 

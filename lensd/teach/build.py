@@ -139,13 +139,23 @@ def _origin_note(track: route.Track | None) -> dict:
     return {} if track is None or track.origin is None else {"positions_origin": list(track.origin)}
 
 
-def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
-              every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
-              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
-              min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
-              model: str = "stdp", progress: Callable | None = None) -> tuple[PlaceMap, dict]:
-    """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
-    fit or the drive is too short) and a report dict (places, spacing, events, seconds)."""
+@dataclass
+class Taught:
+    """The front half of a build: one drive through its front end, cut into places, and each
+    place's input counts (what :func:`build_map` and :func:`build_route` train on)."""
+
+    pre: Preprocessing
+    drive: Drive
+    bins: route.PlaceBins
+    counts: np.ndarray
+    track: route.Track | None
+
+
+def read_taught(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+                every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+                sequence_length: int = DEFAULT_SEQUENCE_LENGTH, min_places: int | None = None) -> Taught:
+    """A drive's events through the front end (hot-pixel limit resolved), its places and
+    their counts; TeachError when it is too short or nothing reaches the network."""
     pre = resolve_hot_pixels(source, pre, hot_pixel_hz)
     drive = read_drive(source, pre)
     bins = drive_places(drive, track, every_s, every_m)
@@ -156,25 +166,153 @@ def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Trac
     counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, pre.bin_us)
     if not counts.any():
         raise TeachError("no events reach the network input (wrong sensor size, ROI, or everything muted as hot?)")
+    return Taught(pre, drive, bins, counts, track)
+
+
+def _train_places(tau: Taught, a: int, b: int, places: list[Place], *, features, cfg: TrainConfig,
+                  sequence_length: int, source_note: str, model: str, source, progress=None,
+                  whole: bool = False) -> PlaceMap:
+    """A map of places ``a..b-1`` of the drive: trained, fit-checked (TeachError), calibrated
+    on the drive's own events of those places through the chip's event path, with where its
+    places came from. ``whole``: the map of the whole drive, calibrated on all its bins."""
+    pre, drive, bins = tau.pre, tau.drive, tau.bins
+    n = b - a
     if model == "stdp":
         if features == "auto":
             try:
-                features = chipmod.max_features(drive.n_inputs, bins.n, pre)
+                features = chipmod.max_features(drive.n_inputs, n, pre)
             except ValueError:
                 most = pipeline.max_places(drive.n_inputs, 1, pre)
-                raise TeachError(f"{bins.n} places do not fit on Speck2f with any feature layer: at most {most} places "
+                raise TeachError(f"{n} places do not fit on Speck2f with any feature layer: at most {most} places "
                                  "fit; use a larger place spacing or a shorter drive") from None
         cfg = replace(cfg, features=int(features))
-    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=_places(bins, 0, name),
+    m = pipeline.make_map(tau.counts[a:b], cfg, preprocessing=pre, places=places,
                           sequence_length=sequence_length, source=source_note, progress=progress, model=model)
     fit = chipmod.check_chip_fit(m.chip, pre)
     if not fit.fits:
-        raise TeachError(f"a {'-'.join(map(str, m.shape))} map of this drive does not fit on Speck2f: "
-                         + "; ".join(fit.problems))
-    pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
-    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(track),
+        raise TeachError(f"a {'-'.join(map(str, m.shape))} map of {'this drive' if whole else f'{n} places'} does "
+                         "not fit on Speck2f: " + "; ".join(fit.problems))
+    if whole:
+        pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
+    else:  # its own stretch: the events of its places, the first device bin its first place's
+        lo, hi = int(bins.edges[a]), int(bins.edges[b])
+        t_first = drive.t0 + ((lo - drive.t0) // drive.bin_us) * drive.bin_us
+        sel = (drive.t >= lo) & (drive.t < hi)
+        n_bins = max(1, -(-(hi - t_first) // drive.bin_us))
+        pipeline.calibrate_events(m, drive.t[sel] - t_first, drive.idx[sel], n_bins, drive.bin_us)
+    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(tau.track),
                        **_recordings([], source)})
-    return m, _report(drive, bins, m)
+    return m
+
+
+def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+              every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
+              min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
+              model: str = "stdp", progress: Callable | None = None) -> tuple[PlaceMap, dict]:
+    """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
+    fit or the drive is too short) and a report dict (places, spacing, events, seconds)."""
+    tau = read_taught(source, pre=pre, track=track, every_s=every_s, every_m=every_m, hot_pixel_hz=hot_pixel_hz,
+                      sequence_length=sequence_length, min_places=min_places)
+    m = _train_places(tau, 0, tau.bins.n, _places(tau.bins, 0, name), features=features, cfg=cfg,
+                      sequence_length=sequence_length, source_note=source_note, model=model, source=source,
+                      progress=progress, whole=True)
+    return m, _report(tau.drive, tau.bins, m)
+
+
+#: the STDP kind's feature layer an atlas's segment size is set by when ``features="auto"``
+#: (the paper's 63; each segment then gets as many features as fit its own places)
+ATLAS_STDP_FEATURES = 63
+
+
+def _probe(tau: Taught, model: str) -> PlaceMap:
+    """A map of the drive's first places, to read the kind's layers off (their sizes do not
+    depend on the places)."""
+    return pipeline.make_map(tau.counts[: min(len(tau.counts), 4)], preprocessing=tau.pre, model=model)
+
+
+def segment_capacity(tau: Taught, model: str, features="auto") -> int:
+    """The most places one segment map of this drive can hold on Speck2f: the STDP kind with
+    its feature count (``auto``: :data:`ATLAS_STDP_FEATURES`), the template kind with its
+    fixed feature chain."""
+    n_in = tau.drive.n_inputs
+    if model == "stdp":
+        f = ATLAS_STDP_FEATURES if features == "auto" else int(features)
+        return pipeline.max_places(n_in, f, tau.pre)
+    probe = _probe(tau, model)
+    return pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(probe, p).fits)
+
+
+def whole_fits(tau: Taught, model: str, features="auto") -> bool:
+    """Whether one map of all the drive's places fits one Speck2f (what :func:`build_map`
+    makes: the STDP kind's automatic feature count shrinks its feature layer to fit)."""
+    n = tau.bins.n
+    if model == "stdp":
+        return chipmod.check_network_fit(tau.drive.n_inputs, 1 if features == "auto" else int(features), n,
+                                         tau.pre).fits
+    return pipeline.place_fit(_probe(tau, model), n).fits
+
+
+def _atlas_overlap(segment_places: int, overlap: int | None, sequence_length: int) -> int:
+    from lensd.maps.atlas import default_overlap
+
+    ov = default_overlap(sequence_length) if overlap is None else int(overlap)
+    if ov < 2 * int(sequence_length):
+        raise TeachError(f"an atlas overlap of {ov} places is less than two sequence windows "
+                         f"({2 * int(sequence_length)}): no full window on both sides of a seam")
+    if segment_places <= ov:
+        raise TeachError(f"segments of {segment_places} places cannot overlap by {ov} (two sequence windows and a "
+                         "margin): give more places per segment or a smaller overlap")
+    return ov
+
+
+def build_route(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+                every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+                features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
+                min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
+                model: str = "stdp", progress: Callable | None = None, segment_places: int | None = None,
+                overlap: int | None = None):
+    """One drive as a map, or as an atlas (:class:`lensd.io.atlas.Atlas`) of segment maps.
+
+    An atlas when ``segment_places`` is given (segments of at most that many places,
+    consecutive ones sharing ``overlap``, default 2 L + 2), or by itself when the drive's
+    places do not fit one chip (:func:`whole_fits`): segments as large as fit
+    (:func:`segment_capacity`). Every segment is trained on its own places (names and
+    positions kept, numbered from 0 in the segment; :func:`lensd.maps.atlas.build_atlas`),
+    fit-checked and calibrated on its own stretch of the drive's events, its first device
+    bin its first place's. Returns ``(map or atlas, report)``; the report of an atlas says
+    ``segments``, ``segment_places`` and ``overlap``."""
+    from lensd.maps import atlas as core_atlas
+
+    tau = read_taught(source, pre=pre, track=track, every_s=every_s, every_m=every_m, hot_pixel_hz=hot_pixel_hz,
+                      sequence_length=sequence_length, min_places=min_places)
+    kw = dict(features=features, cfg=cfg, sequence_length=sequence_length, source_note=source_note, model=model,
+              source=source)
+    if segment_places is None:
+        if whole_fits(tau, model, features):
+            m = _train_places(tau, 0, tau.bins.n, _places(tau.bins, 0, name), progress=progress, whole=True, **kw)
+            return m, _report(tau.drive, tau.bins, m)
+        segment_places = segment_capacity(tau, model, features)
+        if segment_places <= 2 * int(sequence_length):
+            raise TeachError(f"{tau.bins.n} places do not fit on Speck2f, and a segment holds at most "
+                             f"{segment_places}: too few for an atlas; use a larger place spacing")
+        if overlap is None:
+            from lensd.maps.atlas import default_overlap
+
+            overlap = min(default_overlap(sequence_length), segment_places - 1)
+    ov = _atlas_overlap(int(segment_places), overlap, sequence_length)
+    rows = np.arange(tau.bins.n)[:, None]  # build_atlas hands each segment its rows: here, their indices
+
+    def make(r, places):
+        a, b = int(r[0, 0]), int(r[-1, 0]) + 1
+        return _train_places(tau, a, b, places, **kw)
+
+    at = core_atlas.build_atlas(rows, make, segment_places=int(segment_places), overlap=ov,
+                                places=_places(tau.bins, 0, name), source=source_note,
+                                progress=(lambda i, n: progress(i, n, "segments")) if progress else None)
+    rep = _report(tau.drive, tau.bins, at.segments[0].map)
+    rep.update(segments=len(at.segments), segment_places=int(segment_places), overlap=ov)
+    return at, rep
 
 
 def file_sha256(path: str | Path) -> str:

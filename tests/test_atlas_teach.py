@@ -1,0 +1,116 @@
+"""Atlases from events: ``train --events``, ``map extend`` and the daemon's teach make one
+when the route does not fit one chip (or on request); every atlas loads and passes
+``lensd map check``, each segment trained and calibrated on its own stretch of the drive."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lensd.cli import main as cli
+from lensd.io import atlas as atlasfile
+from lensd.io import mapfile, synth
+from lensd.io.recording import EventRecorder
+from lensd.teach import build as teach
+
+
+def _record(path, events):
+    with EventRecorder(path) as rec:
+        for i in range(0, len(events), 200_000):
+            rec.append(events[i : i + 200_000])
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    """A 20 s synthetic route: its reference drive (20 places a second apart) with positions."""
+    d = tmp_path_factory.mktemp("atlasdrive")
+    pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=20.0))
+    _record(d / "reference.npy", pair.reference.events)
+    (d / "reference_positions.csv").write_text(synth.positions_csv(pair.reference))
+    return d, pair
+
+
+def _check_passes(path, capsys) -> str:
+    capsys.readouterr()
+    assert cli.main(["map", "check", str(path)]) == 0
+    return capsys.readouterr().out
+
+
+# --- train --events ---------------------------------------------------------------------------
+
+def test_train_events_writes_an_atlas_on_request(drive, tmp_path, capsys):
+    d, pair = drive
+    ref, rp = d / "reference.npy", d / "reference_positions.csv"
+    single = tmp_path / "single.lensmap"
+    assert cli.main(["train", "--events", str(ref), "--positions", str(rp), "--sequence-length", "3",
+                     "--out", str(single), "--quiet"]) == 0
+    out = tmp_path / "route.lensmap"
+    assert cli.main(["train", "--events", str(ref), "--positions", str(rp), "--sequence-length", "3",
+                     "--segment-places", "12", "--overlap", "6", "--out", str(out), "--quiet"]) == 0
+    said = capsys.readouterr().out
+    assert not out.exists() and "atlas" in said and "3 segments" in said and "route.lensatlas" in said
+    at = atlasfile.load(tmp_path / "route.lensatlas")
+    assert at.places == 20 and at.overlap == 6 and [(s.first, s.places) for s in at.segments] == [(0, 12), (6, 12), (8, 12)]
+    whole = mapfile.load(single)
+    for k, s in enumerate(at.segments):
+        m = s.map
+        # the places keep their names and positions, numbered from 0 in the segment
+        assert [p.index for p in m.places] == list(range(s.places))
+        assert [p.name for p in m.places] == [p.name for p in whole.places[s.first : s.stop]]
+        assert [p.position for p in m.places] == [p.position for p in whole.places[s.first : s.stop]]
+        assert m.training["atlas_segment"] == k and m.training["atlas_first"] == s.first
+        assert m.training["places_from"] == {"kind": "time", "spacing": 1.0}
+        assert [r["name"] for r in m.training["recordings"]] == ["reference.npy"]
+        # calibrated on its own stretch: one device bin per place of the segment
+        assert len(m.calibration["place_activity"]) == s.places
+    # the calibration is the chip's on the segment's own events, its first bin its first place's
+    s1 = at.segments[1]
+    drv = teach.read_drive(str(ref), s1.map.preprocessing)
+    lo, hi = drv.t0 + s1.first * 1_000_000, drv.t0 + s1.stop * 1_000_000
+    sel = (drv.t >= lo) & (drv.t < hi)
+    from lensd.core.chip import run_events
+
+    r = run_events(s1.map.chip, drv.t[sel] - lo, drv.idx[sel], s1.places, drv.bin_us)
+    assert np.allclose(s1.map.calibration["place_activity"], r.sum(axis=1))
+    assert "segment 2 (atlas places 8..19)" in _check_passes(tmp_path / "route.lensatlas", capsys)
+
+
+def test_train_events_makes_an_atlas_by_itself_when_the_route_does_not_fit(drive, tmp_path, capsys, monkeypatch):
+    d, _ = drive
+    ref = d / "reference.npy"
+    # 1000 places (one every 20 ms) do not fit one chip with the template kind's 100 inputs
+    tau = teach.read_taught(str(ref), every_s=0.02, sequence_length=3)
+    assert tau.bins.n == 1000 and not teach.whole_fits(tau, "template")
+    assert teach.whole_fits(teach.read_taught(str(ref), sequence_length=3), "template")
+    # the whole path, with a chip that holds 12 places (a real one holds 768: slow to calibrate)
+    monkeypatch.setattr(teach, "whole_fits", lambda tau, model, features="auto": tau.bins.n <= 12)
+    monkeypatch.setattr(teach, "segment_capacity", lambda tau, model, features="auto": 12)
+    out = tmp_path / "auto.lensmap"
+    assert cli.main(["train", "--events", str(ref), "--sequence-length", "3", "--out", str(out), "--quiet"]) == 0
+    cap = capsys.readouterr()
+    assert "20 places do not fit on one Speck2f (at most 12" in cap.err and "writing an atlas" in cap.err
+    at = atlasfile.load(tmp_path / "auto.lensatlas")
+    assert at.places == 20 and at.overlap == 8 and max(s.places for s in at.segments) == 12
+    assert all(s.map.kind == "template" for s in at.segments)
+    _check_passes(tmp_path / "auto.lensatlas", capsys)
+
+
+def test_an_stdp_atlas_sizes_each_segments_features_for_its_places(drive):
+    d, _ = drive
+    from lensd.core import chip as chipmod
+    from lensd.core.network import TrainConfig
+
+    at, rep = teach.build_route(str(d / "reference.npy"), model="stdp", sequence_length=3, segment_places=14,
+                                cfg=TrainConfig(seed=0, epochs_feat=2, epochs_out=4))
+    assert isinstance(at, atlasfile.Atlas) and rep["segments"] == len(at.segments) == 2
+    for s in at.segments:
+        assert s.map.shape[1] == chipmod.max_features(s.map.shape[0], s.places, s.map.preprocessing)
+        assert chipmod.check_chip_fit(s.map.chip, s.map.preprocessing).fits
+    atlasfile.loads(atlasfile.dumps(at))
+
+
+def test_atlas_requests_that_cannot_work_are_refused(drive):
+    d, _ = drive
+    with pytest.raises(teach.TeachError, match="cannot overlap by 8"):
+        teach.build_route(str(d / "reference.npy"), model="template", sequence_length=3, segment_places=8)
+    with pytest.raises(teach.TeachError, match="less than two sequence windows"):
+        teach.build_route(str(d / "reference.npy"), model="template", sequence_length=3, segment_places=12, overlap=5)
