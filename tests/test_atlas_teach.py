@@ -114,3 +114,54 @@ def test_atlas_requests_that_cannot_work_are_refused(drive):
         teach.build_route(str(d / "reference.npy"), model="template", sequence_length=3, segment_places=8)
     with pytest.raises(teach.TeachError, match="less than two sequence windows"):
         teach.build_route(str(d / "reference.npy"), model="template", sequence_length=3, segment_places=12, overlap=5)
+
+
+# --- the daemon's teach -------------------------------------------------------------------------
+
+def test_a_teach_too_long_for_one_segment_builds_validates_and_loads_an_atlas(teach_route, tmp_path, capsys):
+    """A short drive forced into segments of 10 places (``segment_places``): the daemon
+    writes NAME.lensatlas into map.dir, loads it (segment 0 on the chip) and says so."""
+    from helpers import Collector, connect_when_up, map_events, places, start_daemon, stop, teach
+
+    d, map_a, _ = teach_route
+    cfg = tmp_path / "teach.toml"
+    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
+    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
+    try:
+        with connect_when_up(port) as bus:
+            c = Collector(bus, "lensd/r1/**")
+            assert c.wait(lambda g: len(places(g)) >= 1)
+            for bad in ("1", "x", "100001"):
+                said = teach(bus, "start", segment_places=bad)
+                assert isinstance(said, str) and "segment_places must be" in said, said
+            assert "does not go with extend" in teach(bus, "start", segment_places="10", extend="1")
+            assert teach(bus, "status")["state"] == "idle"
+            assert teach(bus, "start", name="long", segment_places="10")["state"] == "recording"
+            n0 = len(places(c.got))
+            assert c.wait(lambda g: len(places(g)) >= n0 + 16)
+            teach(bus, "stop")
+
+            def ended(g):
+                return [m for m in map_events(g) if m["event"] in ("teach_built", "teach_failed")]
+
+            assert c.wait(ended, timeout=60)
+            done = ended(c.got)[0]
+            assert done["event"] == "teach_built", done
+            t = done["teach"]
+            assert t["segments"] >= 2 and t["atlas_id"] and t["file"].endswith("long.lensatlas")
+            assert c.wait(lambda g: any(m.get("atlas_id") == t["atlas_id"] for m in places(g)), timeout=30)
+            st = teach(bus, "status")
+            assert st["state"] == "done" and st["loaded"] is True and st["segments"] == t["segments"]
+            loaded = [m for m in map_events(c.got) if m["event"] == "loaded"]
+            assert loaded[-1]["map"]["atlas_id"] == t["atlas_id"] and loaded[-1]["map_id"] == done["map_id"]
+            # an atlas serving: extend has nothing to grow
+            assert "an atlas is serving" in teach(bus, "start", extend="1")
+    finally:
+        rc, _, out = stop(p)
+    assert rc == 0, out[-3000:]
+    at = atlasfile.load(maps / "long.lensatlas")
+    assert at.atlas_id == t["atlas_id"] and len(at.segments) == t["segments"] and at.places == t["places"]
+    assert max(s.places for s in at.segments) <= 10 and at.overlap == 8  # the serving map's L = 3: 2 L + 2
+    assert at.segments[0].map.kind == mapfile.load(d / "a.lensmap").kind
+    assert sorted(x.name for x in maps.iterdir()) == ["long.lensatlas"]  # no temporary left
+    _check_passes(maps / "long.lensatlas", capsys)

@@ -276,7 +276,9 @@ TEACH_FIELDS: Fields = {
     "stage": (_opt(_str), O),  # building: "features", "places", "calibration", ...
     "done": (_opt(_uint), O),  # building: progress within the stage
     "total": (_opt(_uint), O),
-    "map_id": (_opt(_str), O),
+    "map_id": (_opt(_str), O),  # an atlas: its first segment's map
+    "segments": (_opt(_uint), O),  # the teach made an atlas of this many segment maps
+    "atlas_id": (_opt(_str), O),
     "file": (_opt(_str), O),
     "loaded": (_opt(_bool), O),
     "reason": (_opt(_str), O),

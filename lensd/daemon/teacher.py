@@ -110,6 +110,24 @@ def _flag(params: dict[str, str], key: str, default: bool) -> bool:
     raise ValueError(f"{key} must be 1 or 0, got {v!r}")
 
 
+#: the most places a teach's ``segment_places`` may ask for (a Speck2f holds a few thousand)
+MAX_SEGMENT_PLACES = 100_000
+
+
+def _segment_places(params: dict[str, str]) -> int | None:
+    """``segment_places``: a new map as an atlas of segments of at most that many places."""
+    v = params.get("segment_places")
+    if v is None:
+        return None
+    try:
+        n = int(v)
+    except ValueError:
+        raise ValueError(f"segment_places must be an integer, got {v!r}") from None
+    if not 2 <= n <= MAX_SEGMENT_PLACES:
+        raise ValueError(f"segment_places must be 2..{MAX_SEGMENT_PLACES}, got {v!r}")
+    return n
+
+
 def _positive(params: dict[str, str], key: str) -> float | None:
     v = params.get(key)
     if v is None:
@@ -312,8 +330,13 @@ class Teacher(Output):
         extend = _flag(params, "extend", False)
         if extend and self.d.loaded is None:
             raise ValueError("extend needs a serving map")
+        if extend and self.d.loaded.atlas is not None:
+            raise ValueError("extend extends a map, and an atlas is serving: teach a new route (without extend)")
+        if _segment_places(params) is not None and extend:
+            raise ValueError("segment_places makes a new route an atlas; it does not go with extend")
         every_s, every_m = _positive(params, "place_every"), _positive(params, "place_every_m")
         _flag(params, "load", True)
+        _segment_places(params)
         if every_s is not None and every_m is not None:
             raise ValueError("give place_every (seconds) or place_every_m (metres), not both")
         from lensd.teach.route import spacing_problem
@@ -586,7 +609,8 @@ class Teacher(Output):
             self._event("teach_progress")
 
     def _build(self, path: Path, track, params: dict[str, str], serving, cfg) -> None:
-        from lensd.daemon.localiser import prepare_map, sequence_length
+        from lensd.daemon.localiser import prepare_map, prepare_segment, sequence_length
+        from lensd.io import atlas as atlasfile
         from lensd.io import mapfile
         from lensd.io.fileio import atomic_write
         from lensd.io.mapfile import Preprocessing
@@ -603,20 +627,32 @@ class Teacher(Output):
                 raise ValueError("the recording holds no events (was the device seeing anything?)")
             note = f"teach on {cfg.robot_id}"
             if self.extend:
-                m, rep = teach.extend(serving.map, path, track=track, every_s=every_s, every_m=every_m,
-                                      progress=self._progress)
+                got, rep = teach.extend(serving.map, path, track=track, every_s=every_s, every_m=every_m,
+                                        progress=self._progress)
             else:
                 pre = serving.map.preprocessing if serving is not None else Preprocessing()
                 length = sequence_length(serving.map, cfg.matcher) if serving is not None else DEFAULT_SEQUENCE_LENGTH
                 kind = serving.map.kind if serving is not None else "stdp"  # a map like the serving one
-                m, rep = teach.build_map(path, pre=pre, track=track, every_s=every_s, every_m=every_m,
-                                         sequence_length=length, source_note=note, model=kind,
-                                         progress=self._progress)
-            self._set(places=int(m.shape[2]), stage="validating", done=None, total=None)
-            data = mapfile.dumps(m)
-            prepare_map(data, "teach", cfg.matcher, max_bytes=cfg.map.max_bytes)  # what the loader will check
+                # an atlas when the drive does not fit one chip (or with segment_places)
+                got, rep = teach.build_route(path, pre=pre, track=track, every_s=every_s, every_m=every_m,
+                                             sequence_length=length, source_note=note, model=kind,
+                                             progress=self._progress, segment_places=_segment_places(params))
+            if isinstance(got, atlasfile.Atlas):
+                data = atlasfile.dumps(got)
+                self._set(places=int(got.places), segments=len(got.segments), atlas_id=got.atlas_id,
+                          stage="validating", done=None, total=None)
+                back = atlasfile.loads(data, max_bytes=cfg.map.max_bytes)  # what the loader will check
+                for k in range(len(back.segments)):  # every segment: each goes on the chip at its seam
+                    prepare_segment(back, k, "teach", cfg.matcher, max_bytes=cfg.map.max_bytes)
+                map_id, suffix = back.segments[0].map_id, atlasfile.SUFFIX
+            else:
+                m = got
+                self._set(places=int(m.shape[2]), stage="validating", done=None, total=None)
+                data = mapfile.dumps(m)
+                prepare_map(data, "teach", cfg.matcher, max_bytes=cfg.map.max_bytes)  # what the loader will check
+                map_id, suffix = m.map_id, ".lensmap"
             name = params.get("name") or f"{path.stem}{'-extended' if self.extend else ''}"
-            final = Path(cfg.map.dir) / f"{name}.lensmap"
+            final = Path(cfg.map.dir) / f"{name}{suffix}"
             tmp = final.with_name(f".{final.name}.teach")
             try:
                 Path(cfg.map.dir).mkdir(parents=True, exist_ok=True)
@@ -624,7 +660,7 @@ class Teacher(Output):
             except OSError as e:
                 raise ValueError(f"cannot write into map.dir {cfg.map.dir}: {describe(e, 200)}") from None
             load = _flag(params, "load", True)
-            self._set(map_id=m.map_id, file=str(final), build_s=round(time.monotonic() - t0, 3),
+            self._set(map_id=map_id, file=str(final), build_s=round(time.monotonic() - t0, 3),
                       stage="loading" if load else "written")
             reply: queue.Queue = queue.Queue(maxsize=1)
             self.d.loader.offer_install(tmp, final, load, reply)
@@ -641,8 +677,8 @@ class Teacher(Output):
                     raise ValueError(f"the new map could not be written: {outcome.get('reason')}")
             self._set(loaded=load, stage="done")
             self.state = "done"
-            log.info("teach built", map_id=m.map_id, file=str(final), loaded=load, **rep)
-            self._event("teach_built", map_id=m.map_id)
+            log.info("teach built", map_id=map_id, file=str(final), loaded=load, **rep)
+            self._event("teach_built", map_id=map_id)
         except (ValueError, LensdError) as e:
             self._fail_build(describe(e))
         except Exception as e:
