@@ -10,6 +10,7 @@ from lensd.cli import main as cli
 from lensd.io import atlas as atlasfile
 from lensd.io import mapfile, synth
 from lensd.io.recording import EventRecorder
+from lensd.maps import pipeline
 from lensd.teach import build as teach
 
 
@@ -165,3 +166,76 @@ def test_a_teach_too_long_for_one_segment_builds_validates_and_loads_an_atlas(te
     assert at.segments[0].map.kind == mapfile.load(d / "a.lensmap").kind
     assert sorted(x.name for x in maps.iterdir()) == ["long.lensatlas"]  # no temporary left
     _check_passes(maps / "long.lensatlas", capsys)
+
+
+# --- map extend ---------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def halves(drive):
+    """The reference drive as two recordings: its first 12 s and the 8 s after them."""
+    d, pair = drive
+    ev = pair.reference.events
+    t = ev["t"] - (int(ev["t"][0]) // 1_000_000) * 1_000_000
+    _record(d / "first.npy", ev[t < 12_000_000])
+    _record(d / "rest.npy", ev[t >= 12_000_000])
+    return d / "first.npy", d / "rest.npy"
+
+
+def test_map_extend_cuts_the_extended_map_into_segments_calibrated_exactly(halves):
+    from lensd.core.network import TrainConfig
+
+    first, rest = halves
+    m, _ = teach.build_map(str(first), model="stdp", sequence_length=3, cfg=TrainConfig(seed=0, epochs_feat=2, epochs_out=4))
+    kw = dict(experiences="off", earlier=[str(first)])
+    full, _ = teach.extend(m, str(rest), **kw)  # fits: one map, the reference for the cut
+    at, rep = teach.extend(m, str(rest), segment_places=12, overlap=8, **kw)
+    assert isinstance(at, atlasfile.Atlas) and rep["segments"] == len(at.segments) >= 2
+    assert rep["segments_activity"] == "measured" and rep["old_rows_unchanged"] is True
+    assert at.places == full.shape[2] == 20 and rep["recalibrated_on"] == "all drives"
+    drives = [teach.read_drive(str(f), m.preprocessing) for f in (first, rest)]
+    resp = np.vstack([dr.chip_responses(full) for dr in drives])  # one device bin per place, both drives
+    assert len(resp) == 20
+    for s in at.segments:
+        a, b = s.first, s.stop
+        # the place layer's rows of the segment's places, every other layer as it is
+        assert np.array_equal(s.map.chip.w_out, full.chip.w_out[a:b]) and np.array_equal(s.map.chip.w_feat, full.chip.w_feat)
+        for key in ("place_mean", "place_std", "float_place_mean", "float_place_std"):
+            assert np.array_equal(s.map.calibration[key], full.calibration[key][a:b])
+        # the place-layer totals the segment has on the chip: its own neurons' at its own places
+        assert np.allclose(s.map.calibration["place_activity"], resp[a:b, a:b].sum(axis=1))
+        assert [p.name for p in s.map.places] == [p.name for p in full.places[a:b]]
+    atlasfile.loads(atlasfile.dumps(at))
+    # without the earlier drive: the old places' totals are estimated, and the report says so
+    est, rep2 = teach.extend(m, str(rest), segment_places=12, overlap=8, experiences="off", earlier=None)
+    assert rep2["segments_activity"] == "estimated"
+    # a drive that adds experiences cannot be cut: refused saying why
+    with pytest.raises(teach.TeachError, match="cannot be cut into atlas segments"):
+        teach.extend(full, str(first), segment_places=12, overlap=8, earlier=[str(first), str(rest)])
+
+
+def test_lensd_map_extend_writes_an_atlas_when_the_result_does_not_fit(halves, tmp_path, capsys, monkeypatch):
+    first, rest = halves
+    mp = tmp_path / "first.lensmap"
+    assert cli.main(["train", "--events", str(first), "--sequence-length", "3", "--out", str(mp), "--quiet"]) == 0
+    # a chip that holds 14 places of this map's layers (a real one holds 768)
+    real = pipeline.place_fit
+
+    class Full:
+        fits, problems = False, ["too many places"]
+
+    monkeypatch.setattr(pipeline, "place_fit", lambda m, p: real(m, p) if p <= 14 else Full())
+    out = tmp_path / "grown.lensmap"
+    assert cli.main(["map", "extend", str(mp), "--events", str(rest), "--experiences", "off", "--out", str(out),
+                     "--quiet"]) == 0
+    cap = capsys.readouterr()
+    assert "12 + 8 places do not fit on one Speck2f" in cap.err and "writing an atlas" in cap.err
+    assert "old neurons' weights unchanged" in cap.out and "grown.lensatlas" in cap.out and not out.exists()
+    at = atlasfile.load(tmp_path / "grown.lensatlas")
+    assert at.places == 20 and max(s.places for s in at.segments) == 14 and at.overlap == 8
+    assert all(s.map.kind == "template" for s in at.segments)
+    monkeypatch.setattr(pipeline, "place_fit", real)
+    _check_passes(tmp_path / "grown.lensatlas", capsys)
+    # an atlas is not extended: said, nothing written
+    assert cli.main(["map", "extend", str(tmp_path / "grown.lensatlas"), "--events", str(rest),
+                     "--out", str(tmp_path / "again.lensmap")]) == 2
+    assert "is an atlas" in capsys.readouterr().err and not (tmp_path / "again.lensmap").exists()

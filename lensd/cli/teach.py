@@ -16,6 +16,7 @@ from lensd.cli.common import (
     add_connect_argument,
     atlas_path,
     command,
+    int_at_least,
     out_file,
     save_output,
     unavailable,
@@ -374,20 +375,46 @@ def _print_evaluation(a, head, res, extra) -> None:
 
 def cmd_map_extend(a) -> int:
     _positions_beside(a)
+    from lensd.io import atlas as atlasfile
     from lensd.io import mapfile
     from lensd.teach import build as teach
 
+    try:
+        with open(a.map, "rb") as f:
+            is_atlas = atlasfile.is_atlas(f.read(8))
+    except OSError:
+        is_atlas = False  # mapfile.load says why it cannot be read
+    if is_atlas:
+        raise UsageError(f"{a.map} is an atlas: map extend extends a map (.lensmap); an atlas cannot be extended "
+                         "yet (train the whole route anew: lensd train --events ... --segment-places N)")
     m = mapfile.load(a.map)
     track = _track(a, a.events, origin=teach.map_origin(m))
     t0 = time.perf_counter()
     earlier = a.earlier_events or ("auto" if not a.no_earlier else None)
     out, rep = teach.extend(m, a.events, track=track, earlier=earlier, progress=_progress(a),
-                            experiences=a.experiences, revisit_m=a.revisit_m, **_spacing(a))
+                            experiences=a.experiences, revisit_m=a.revisit_m,
+                            segment_places=getattr(a, "segment_places", None), overlap=getattr(a, "overlap", None),
+                            atlas_when_full=True, **_spacing(a))
     dt = time.perf_counter() - t0
-    mapfile.save(out, a.out)
     from lensd.core import experiences
     from lensd.maps import pipeline
 
+    if isinstance(out, atlasfile.Atlas):
+        path = atlas_path(a.out)
+        if not getattr(a, "segment_places", None):
+            print(f"{n_places(m)} + {rep['new_places']} places do not fit on one Speck2f: writing an atlas of segments "
+                  f"(at most {rep['segment_places']} places each)", file=sys.stderr)
+        save_output("the atlas", path, lambda: atlasfile.save(out, path))
+        same = rep["old_rows_unchanged"]
+        print(f"extended map {m.map_id} ({n_places(m)} places) with {rep['new_places']} new places of the new drive "
+              f"-> atlas {out.atlas_id}: {out.places} places in {len(out.segments)} segments of at most "
+              f"{rep['segment_places']} (overlap {rep['overlap']}) in {dt:.2f} s; old neurons' weights "
+              f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}, the segments' "
+              f"place-layer totals {rep['segments_activity']}; every segment fits on Speck2f -> {path}")
+        if rep.get("experiences_note"):
+            print(f"lensd: warning: {rep['experiences_note']}", file=sys.stderr)
+        return 0 if same else EX_FAILURE
+    mapfile.save(out, a.out)
     same = pipeline.old_rows_unchanged(m, out)
     print(f"extended map {m.map_id} ({n_places(m)} places, {m.shape[2]} neurons) with {rep['bins'] if 'bins' in rep else rep['places']} "
           f"bins of the new drive: {rep['experiences']} experiences of mapped places (by {rep['experiences_by']}), "
@@ -420,6 +447,8 @@ def cmd_teach(a) -> int:
             params["load"] = "0"
         if a.name:
             params["name"] = a.name
+        if getattr(a, "segment_places", None):
+            params["segment_places"] = str(a.segment_places)
         if a.positions_topic:
             params.update(positions_topic=a.positions_topic, positions_type=a.positions_type,
                           positions_stamp=a.positions_stamp)
@@ -451,7 +480,8 @@ def cmd_teach(a) -> int:
         from lensd.cli.watch import teach_text
 
         print(f"{a.robot_id}: teach {teach_text(msg)}" + "".join(
-            f", {k} {msg[k]}" for k in ("positions", "places", "map_id", "file") if msg.get(k) not in (None, "")))
+            f", {k} {msg[k]}" for k in ("positions", "places", "segments", "atlas_id", "map_id", "file")
+            if msg.get(k) not in (None, "")))
     return EX_FAILURE if msg.get("state") == "failed" else 0
 
 
@@ -557,7 +587,9 @@ def add_arguments(sub, map_sub) -> None:
     x = command(map_sub, "extend", "add the places of a new drive to a map (old places kept bit-identical)",
                 "Train output neurons for the places of a new drive and append them to MAP: the feature layer and "
                 "every old place stay bit-identical; recalibrated (exactly when the drives MAP was made from are "
-                "at hand); refused, saying how many places would fit, when the result does not fit on Speck2f.")
+                "at hand). When the result does not fit on Speck2f (or with --segment-places) it is written as an "
+                "atlas, MAP2.lensatlas: the extended map cut into overlapping segments that fit (a map with "
+                "experiences is refused for that). An atlas cannot be extended.")
     x.add_argument("map", help="the map to extend")
     x.add_argument("--events", required=True, metavar="NEW", help="the new drive's event recording")
     x.add_argument("--positions", metavar="CSV", help="the new drive's positions (t,x,y or t,lat,lon)")
@@ -577,12 +609,18 @@ def add_arguments(sub, map_sub) -> None:
     x.add_argument("--revisit-m", type=float, metavar="METRES",
                    help="with positions: a bin within this distance of a mapped place revisits it "
                         "(default: the map's median place spacing)")
+    x.add_argument("--segment-places", type=int_at_least(2), metavar="N",
+                   help="write an atlas of segments of at most N places (MAP2.lensatlas); without it, an atlas only "
+                        "when the extended map does not fit one chip (segments as large as fit)")
+    x.add_argument("--overlap", type=int_at_least(1), metavar="PLACES",
+                   help="places consecutive atlas segments share (default: 2 x sequence length + 2)")
     x.add_argument("--quiet", action="store_true", help="no progress bar")
     x.set_defaults(func=cmd_map_extend)
 
     c = command(sub, "teach", "teach a running daemon a route: start, stop (build and load), status, cancel",
                 "A daemon's map/teach (map.allow_teach): start records what the device sees, stop builds the map in "
-                "the background (the daemon keeps localising), writes it into map.dir and loads it; status says "
+                "the background (the daemon keeps localising; a drive too long for one chip becomes an atlas, "
+                "NAME.lensatlas), writes it into map.dir and loads it; status says "
                 "where it is; cancel drops the recording. Exit 1 when the daemon refused or the teach failed.")
     c.add_argument("action", choices=("start", "stop", "status", "cancel"), help="what to do")
     c.add_argument("robot_id", help="the daemon's robot id")
@@ -600,6 +638,9 @@ def add_arguments(sub, map_sub) -> None:
     _add_clock(c)
     c.add_argument("--no-load", action="store_true", help="start: write the map but do not load it")
     c.add_argument("--name", help="start: file name of the new map in the map directory")
+    c.add_argument("--segment-places", type=int_at_least(2), metavar="N",
+                   help="start: build the new route as an atlas of segment maps of at most N places "
+                        "(NAME.lensatlas); without it, an atlas only when the drive does not fit one chip")
     add_client_arguments(c, scout=False)
     c.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the reply")
     c.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",

@@ -627,8 +627,9 @@ class Teacher(Output):
                 raise ValueError("the recording holds no events (was the device seeing anything?)")
             note = f"teach on {cfg.robot_id}"
             if self.extend:
+                # an atlas when the extended map does not fit one chip
                 got, rep = teach.extend(serving.map, path, track=track, every_s=every_s, every_m=every_m,
-                                        progress=self._progress)
+                                        progress=self._progress, atlas_when_full=True)
             else:
                 pre = serving.map.preprocessing if serving is not None else Preprocessing()
                 length = sequence_length(serving.map, cfg.matcher) if serving is not None else DEFAULT_SEQUENCE_LENGTH

@@ -443,17 +443,38 @@ def extended_calibration(mean0: np.ndarray, std0: np.ndarray, n0: int, r: np.nda
     return np.concatenate([mu_old, mu_new]), np.concatenate([sd_old, sd_new])
 
 
-def _only_places(m: PlaceMap, lo: int, places: list[Place]) -> PlaceMap:
-    """A map holding only place neurons ``lo:`` of chain map ``m`` (the place layer's
-    neurons are independent and the chain feed-forward, so their responses are exactly
-    their part of the whole map's)."""
+#: calibration arrays with one entry per output neuron (sliced with the neurons); the
+#: ``place_activity`` ones are per map bin and are the caller's to recompute
+PER_NEURON_CALIBRATION = ("place_mean", "place_std", "float_place_mean", "float_place_std", "place_offset")
+
+
+def place_subset(m: PlaceMap, neurons, places: list[Place] | None = None) -> PlaceMap:
+    """A map holding only the place neurons ``neurons`` (a slice or index array) of ``m``:
+    every other layer as it is, the place layer's rows of those neurons. The place layer's
+    neurons are independent and the network feed-forward, so their responses are exactly
+    their part of the whole map's. The per-neuron calibration (:data:`PER_NEURON_CALIBRATION`)
+    goes with them; matching, training and source are ``m``'s."""
     net, ch = m.network, m.chip
-    fl = net.layers[-1]
-    cl = ch.layers[-1]
-    net2 = models.ChainNetwork(net.kind, list(net.layers[:-1]) + [models.FloatLayer(fl.name, fl.w[lo:], fl.thr[lo:])],
-                               net.input_scale, dict(net.params))
-    ch2 = chipmod.ChipNetwork.from_layers(list(ch.layers[:-1]) + [dataclasses.replace(cl, w=cl.w[lo:], thr=cl.thr[lo:])])
-    return PlaceMap(network=net2, chip=ch2, preprocessing=m.preprocessing, places=list(places))
+    if isinstance(net, models.ChainNetwork):
+        fl = net.layers[-1]
+        net2 = models.ChainNetwork(net.kind, list(net.layers[:-1]) + [models.FloatLayer(fl.name, fl.w[neurons], fl.thr[neurons])],
+                                   net.input_scale, dict(net.params))
+        cl = ch.layers[-1]
+        ch2 = chipmod.ChipNetwork.from_layers(list(ch.layers[:-1]) + [dataclasses.replace(cl, w=cl.w[neurons], thr=cl.thr[neurons])])
+    else:
+        net2 = dataclasses.replace(net, w_out=net.w_out[neurons], thr_out=net.thr_out[neurons])
+        ch2 = dataclasses.replace(ch, w_out=ch.w_out[neurons], thr_out=ch.thr_out[neurons])
+    n = m.shape[2]
+    cal = {k: np.asarray(v)[neurons] for k, v in m.calibration.items()
+           if k in PER_NEURON_CALIBRATION and np.ndim(v) == 1 and len(v) == n}
+    return PlaceMap(network=net2, chip=ch2, preprocessing=m.preprocessing,
+                    places=list(places) if places is not None else [m.places[i] for i in np.arange(n)[neurons]],
+                    matching=dict(m.matching), calibration=cal, training=dict(m.training), source=m.source)
+
+
+def _only_places(m: PlaceMap, lo: int, places: list[Place]) -> PlaceMap:
+    """A map holding only place neurons ``lo:`` of ``m`` (:func:`place_subset`)."""
+    return place_subset(m, slice(lo, None), places)
 
 
 def _extend_template(m: PlaceMap, new_counts: np.ndarray, places: list[Place], calibration, earlier, progress):
@@ -546,7 +567,7 @@ EXTENDERS = {"stdp": _extend_stdp, "template": _extend_template}
 
 
 def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | None = None,
-               calibration=None, earlier=None, progress=None) -> PlaceMap:
+               calibration=None, earlier=None, progress=None, check_fit: bool = True) -> PlaceMap:
     """A new map: ``m``'s places (their weights bit-identical) followed by one new place per
     row of ``new_counts`` (event counts per input per bin, as the map's front end makes
     them). Only the new places' output neurons are trained; the feature layer, the chip's
@@ -566,7 +587,8 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     exactly on the old and the new traverse together (the old ones always are, from their
     stored statistics), instead of estimating their statistics over the old one. Only the
     new neurons run over the earlier traverse, so this costs a fraction of a calibration
-    of the whole map. Dispatches on
+    of the whole map. ``check_fit=False``: no fit check (a map to be cut into atlas segments,
+    each checked then, :func:`place_subset`). Dispatches on
     :func:`map_kind` through :data:`EXTENDERS`.
     """
     c = np.asarray(new_counts, dtype=np.float64)
@@ -578,7 +600,7 @@ def extend_map(m: PlaceMap, new_counts: np.ndarray, *, places: list[Place] | Non
     if not np.isfinite(c).all() or (c < 0).any():
         raise ExtendError("new counts must be finite and non-negative")
     total = n_old + len(c)
-    if not place_fit(m, total).fits:
+    if check_fit and not place_fit(m, total).fits:
         most = max_places(n_inputs, n_feat, m.preprocessing, fits=lambda p: place_fit(m, p).fits)
         feat = f"{n_feat} features" if map_kind(m) == "stdp" else f"this {map_kind(m)} map's {n_feat}-input place layer"
         raise ExtendError(

@@ -466,7 +466,8 @@ def revisits_by_localisation(m: PlaceMap, drive: Drive, bins: route.PlaceBins, t
 def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: float | None = None,
            every_m: float | None = None, name: str = "place", min_places: int = 1, earlier="auto",
            progress: Callable | None = None, experiences: str = "auto",
-           revisit_m: float | None = None) -> tuple[PlaceMap, dict]:
+           revisit_m: float | None = None, segment_places: int | None = None, overlap: int | None = None,
+           atlas_when_full: bool = False):
     """``m`` with a new drive added (see :func:`lensd.maps.pipeline.extend_map`): bins that
     revisit mapped places become further *experiences* of those places (new output neurons
     standing for existing place ids, :mod:`lensd.core.experiences`), bins beyond the mapped
@@ -481,7 +482,14 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
     the map's front end, hot-pixel limit included. ``earlier``: the drives ``m`` was made
     from (a list of sources), ``"auto"`` (its recorded recordings, when all are still on
     disk) or None: with them every place is recalibrated exactly on all drives; without,
-    the new places' statistics over the earlier drives are estimated."""
+    the new places' statistics over the earlier drives are estimated.
+
+    An atlas instead of a map (:func:`cut_atlas`; the report says ``segments``) with
+    ``segment_places``, or with ``atlas_when_full`` when the extended map does not fit one
+    chip (else TeachError saying how many places fit). The design: the map is extended on
+    the host as one map without the fit check, then cut into segments by slicing its place
+    layer. A map with experiences (several neurons for a place), or a drive that adds
+    some, is refused for an atlas: a segment is a run of places of one neuron each."""
     from lensd.core import experiences as exps
 
     if experiences not in EXPERIENCE_MODES:
@@ -544,10 +552,20 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
         return {"chip": np.vstack([d.chip_responses(new) for d in old_drives]),
                 "float": np.vstack([pipeline.responses(new, d.bin_counts(), "float") for d in old_drives])}
 
+    total = n_old_neurons + bins.n  # one neuron per bin: a new place or an experience
+    want_atlas = segment_places is not None or (atlas_when_full and not pipeline.place_fit(m, total).fits)
+    if want_atlas and (any(of[i] != i for i in range(len(of)))):
+        n_exp = int((rev >= 0).sum())
+        raise TeachError(
+            f"the extended map cannot be cut into atlas segments: its {nxt} places have {total} neurons "
+            f"({'the map has experiences' if n_old_neurons != n_old_places else f'{n_exp} bins of the drive revisit mapped places'}), "
+            "and an atlas segment is a run of places of one neuron each; extend with --experiences off, or train "
+            "the route anew as an atlas (lensd train --events ... --segment-places N)")
     try:
         out = pipeline.extend_map(m, counts, places=places,
                                   calibration=lambda new: (drive.chip_responses(new), drive.bin_places(bins)),
-                                  earlier=earlier_responses if old_drives else None, progress=progress)
+                                  earlier=earlier_responses if old_drives else None, progress=progress,
+                                  check_fit=not want_atlas)
     except pipeline.ExtendError as e:
         raise TeachError(str(e)) from None
     n_exp = int((rev >= 0).sum())
@@ -562,7 +580,95 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
     rep["recalibrated_on"] = "all drives" if old_drives else "the new drive (earlier drives estimated)"
     rep.update(experiences=n_exp, new_places=int(bins.n - n_exp), experiences_by=decided,
                experiences_note=note, **{"map_" + k: v for k, v in exps.summary(out).items()})
-    return out, rep
+    if not want_atlas:
+        return out, rep
+    rows = {}  # per numerics, each map bin's responses of every neuron where a drive shows them
+    for numerics in ("chip", "float"):
+        new_rows = drive.chip_responses(out) if numerics == "chip" else pipeline.responses(out, counts, "float")
+        old_rows = None
+        if old_drives:
+            old_rows = np.vstack([d.chip_responses(out) if numerics == "chip" else
+                                  pipeline.responses(out, d.bin_counts(), "float") for d in old_drives])
+        rows[numerics] = (old_rows if old_rows is not None and len(old_rows) == n_old_neurons else None,
+                          new_rows if len(new_rows) == bins.n else None)
+    at, how = cut_atlas(out, segment_places=segment_places, overlap=overlap, rows=rows, n_old=n_old_neurons,
+                        source=f"{m.source} extended".strip())
+    rep.update(segments=len(at.segments), segment_places=max(s.places for s in at.segments), overlap=at.overlap,
+               segments_activity=how, old_rows_unchanged=pipeline.old_rows_unchanged(m, out),
+               shape=list(at.segments[0].map.shape))
+    return at, rep
+
+
+def cut_atlas(full: PlaceMap, *, segment_places: int | None = None, overlap: int | None = None,
+              rows: dict | None = None, n_old: int = 0, source: str = ""):
+    """``full`` (a map of one neuron per place, perhaps too big for one chip) as an atlas of
+    segment maps of at most ``segment_places`` places (default: as many as fit, the map's
+    own layers), consecutive ones sharing ``overlap`` (default 2 L + 2); each segment the
+    place layer's rows of its places (:func:`lensd.maps.pipeline.place_subset`), fit-checked.
+
+    Calibration: the per-neuron statistics (the STDP kind's place mean and spread, the
+    template kind's offsets) are sliced (exact: a neuron's responses do not depend on the
+    others). ``place_activity`` — the place layer's total in each map bin, which on the
+    chip is the segment's own neurons' — is summed over the segment's neurons from
+    ``rows[numerics] = (old, new)``: each map bin's responses of every neuron (old: bins
+    0..n_old-1, new: the rest; None where no drive shows them one bin per place); where
+    missing it is estimated as the whole map's total times the segment's share of the
+    neurons. Returns ``(atlas, "measured" | "estimated")``."""
+    from lensd.core import experiences as exps
+    from lensd.maps import atlas as core_atlas
+
+    if exps.experience_of(full) is not None:
+        raise TeachError("a map with experiences cannot be cut into atlas segments (a segment is a run of places "
+                         "of one neuron each)")
+    n = full.shape[2]
+    L = full.sequence_length
+    if segment_places is None:
+        segment_places = pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(full, p).fits)
+        if segment_places <= 2 * L:
+            raise TeachError(f"{n} places do not fit on Speck2f, and a segment holds at most {segment_places}: too "
+                             "few for an atlas")
+        if overlap is None:
+            from lensd.maps.atlas import default_overlap
+
+            overlap = min(default_overlap(L), segment_places - 1)
+    ov = _atlas_overlap(int(segment_places), overlap, L)
+    rows = rows or {}
+    estimated = []
+
+    def activity(prefix: str, numerics: str, a: int, b: int) -> np.ndarray | None:
+        whole = full.calibration.get(prefix + "place_activity")
+        old, new = rows.get(numerics, (None, None))
+        out = np.full(b - a, np.nan)
+        for i in range(a, b):
+            src = (old, i) if i < n_old else (new, i - n_old)
+            if src[0] is not None:
+                out[i - a] = float(np.asarray(src[0])[src[1], a:b].sum())
+        if np.isnan(out).any():
+            if whole is None or len(whole) != n:
+                return None
+            estimated.append(prefix + "place_activity")
+            out = np.where(np.isnan(out), np.asarray(whole, np.float64)[a:b] * (b - a) / n, out)
+        return out.astype(np.float32)
+
+    def make(r, places):
+        a, b = int(r[0, 0]), int(r[-1, 0]) + 1
+        seg = pipeline.place_subset(full, slice(a, b), places)
+        for prefix, numerics in (("", "chip"), ("float_", "float")):
+            if full.calibration.get(prefix + "place_activity") is None and not rows.get(numerics):
+                continue
+            act = activity(prefix, numerics, a, b)
+            if act is not None:
+                seg.calibration[prefix + "place_activity"] = act
+        seg.training["calibration_bins"] = int(full.training.get("calibration_bins") or n)
+        fit = chipmod.check_chip_fit(seg.chip, seg.preprocessing)
+        if not fit.fits:
+            raise TeachError(f"a segment of {b - a} places does not fit on Speck2f: " + "; ".join(fit.problems)
+                             + " (fewer places per segment)")
+        return seg
+
+    at = core_atlas.build_atlas(np.arange(n)[:, None], make, segment_places=int(segment_places), overlap=ov,
+                                places=list(full.places), source=source)
+    return at, "estimated" if estimated else "measured"
 
 
 def query_bins(m: PlaceMap, source, track: route.Track | None = None) -> tuple[Drive, np.ndarray, np.ndarray | None]:
