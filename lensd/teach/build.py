@@ -139,13 +139,23 @@ def _origin_note(track: route.Track | None) -> dict:
     return {} if track is None or track.origin is None else {"positions_origin": list(track.origin)}
 
 
-def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
-              every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
-              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
-              min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
-              model: str = "stdp", progress: Callable | None = None) -> tuple[PlaceMap, dict]:
-    """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
-    fit or the drive is too short) and a report dict (places, spacing, events, seconds)."""
+@dataclass
+class Taught:
+    """The front half of a build: one drive through its front end, cut into places, and each
+    place's input counts (what :func:`build_map` and :func:`build_route` train on)."""
+
+    pre: Preprocessing
+    drive: Drive
+    bins: route.PlaceBins
+    counts: np.ndarray
+    track: route.Track | None
+
+
+def read_taught(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+                every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+                sequence_length: int = DEFAULT_SEQUENCE_LENGTH, min_places: int | None = None) -> Taught:
+    """A drive's events through the front end (hot-pixel limit resolved), its places and
+    their counts; TeachError when it is too short or nothing reaches the network."""
     pre = resolve_hot_pixels(source, pre, hot_pixel_hz)
     drive = read_drive(source, pre)
     bins = drive_places(drive, track, every_s, every_m)
@@ -156,25 +166,153 @@ def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Trac
     counts = route.place_counts(drive.t, drive.idx, drive.n_inputs, bins, pre.bin_us)
     if not counts.any():
         raise TeachError("no events reach the network input (wrong sensor size, ROI, or everything muted as hot?)")
+    return Taught(pre, drive, bins, counts, track)
+
+
+def _train_places(tau: Taught, a: int, b: int, places: list[Place], *, features, cfg: TrainConfig,
+                  sequence_length: int, source_note: str, model: str, source, progress=None,
+                  whole: bool = False) -> PlaceMap:
+    """A map of places ``a..b-1`` of the drive: trained, fit-checked (TeachError), calibrated
+    on the drive's own events of those places through the chip's event path, with where its
+    places came from. ``whole``: the map of the whole drive, calibrated on all its bins."""
+    pre, drive, bins = tau.pre, tau.drive, tau.bins
+    n = b - a
     if model == "stdp":
         if features == "auto":
             try:
-                features = chipmod.max_features(drive.n_inputs, bins.n, pre)
+                features = chipmod.max_features(drive.n_inputs, n, pre)
             except ValueError:
                 most = pipeline.max_places(drive.n_inputs, 1, pre)
-                raise TeachError(f"{bins.n} places do not fit on Speck2f with any feature layer: at most {most} places "
+                raise TeachError(f"{n} places do not fit on Speck2f with any feature layer: at most {most} places "
                                  "fit; use a larger place spacing or a shorter drive") from None
         cfg = replace(cfg, features=int(features))
-    m = pipeline.make_map(counts, cfg, preprocessing=pre, places=_places(bins, 0, name),
+    m = pipeline.make_map(tau.counts[a:b], cfg, preprocessing=pre, places=places,
                           sequence_length=sequence_length, source=source_note, progress=progress, model=model)
     fit = chipmod.check_chip_fit(m.chip, pre)
     if not fit.fits:
-        raise TeachError(f"a {'-'.join(map(str, m.shape))} map of this drive does not fit on Speck2f: "
-                         + "; ".join(fit.problems))
-    pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
-    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(track),
+        raise TeachError(f"a {'-'.join(map(str, m.shape))} map of {'this drive' if whole else f'{n} places'} does "
+                         "not fit on Speck2f: " + "; ".join(fit.problems))
+    if whole:
+        pipeline.calibrate_events(m, drive.t - drive.t0, drive.idx, drive.n_bins, drive.bin_us)
+    else:  # its own stretch: the events of its places, the first device bin its first place's
+        lo, hi = int(bins.edges[a]), int(bins.edges[b])
+        t_first = drive.t0 + ((lo - drive.t0) // drive.bin_us) * drive.bin_us
+        sel = (drive.t >= lo) & (drive.t < hi)
+        n_bins = max(1, -(-(hi - t_first) // drive.bin_us))
+        pipeline.calibrate_events(m, drive.t[sel] - t_first, drive.idx[sel], n_bins, drive.bin_us)
+    m.training.update({"places_from": {"kind": bins.kind, "spacing": bins.spacing}, **_origin_note(tau.track),
                        **_recordings([], source)})
-    return m, _report(drive, bins, m)
+    return m
+
+
+def build_map(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+              every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+              features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
+              min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
+              model: str = "stdp", progress: Callable | None = None) -> tuple[PlaceMap, dict]:
+    """Train a map on one drive. Returns the map (fit-checked; TeachError if it would not
+    fit or the drive is too short) and a report dict (places, spacing, events, seconds)."""
+    tau = read_taught(source, pre=pre, track=track, every_s=every_s, every_m=every_m, hot_pixel_hz=hot_pixel_hz,
+                      sequence_length=sequence_length, min_places=min_places)
+    m = _train_places(tau, 0, tau.bins.n, _places(tau.bins, 0, name), features=features, cfg=cfg,
+                      sequence_length=sequence_length, source_note=source_note, model=model, source=source,
+                      progress=progress, whole=True)
+    return m, _report(tau.drive, tau.bins, m)
+
+
+#: the STDP kind's feature layer an atlas's segment size is set by when ``features="auto"``
+#: (the paper's 63; each segment then gets as many features as fit its own places)
+ATLAS_STDP_FEATURES = 63
+
+
+def _probe(tau: Taught, model: str) -> PlaceMap:
+    """A map of the drive's first places, to read the kind's layers off (their sizes do not
+    depend on the places)."""
+    return pipeline.make_map(tau.counts[: min(len(tau.counts), 4)], preprocessing=tau.pre, model=model)
+
+
+def segment_capacity(tau: Taught, model: str, features="auto") -> int:
+    """The most places one segment map of this drive can hold on Speck2f: the STDP kind with
+    its feature count (``auto``: :data:`ATLAS_STDP_FEATURES`), the template kind with its
+    fixed feature chain."""
+    n_in = tau.drive.n_inputs
+    if model == "stdp":
+        f = ATLAS_STDP_FEATURES if features == "auto" else int(features)
+        return pipeline.max_places(n_in, f, tau.pre)
+    probe = _probe(tau, model)
+    return pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(probe, p).fits)
+
+
+def whole_fits(tau: Taught, model: str, features="auto") -> bool:
+    """Whether one map of all the drive's places fits one Speck2f (what :func:`build_map`
+    makes: the STDP kind's automatic feature count shrinks its feature layer to fit)."""
+    n = tau.bins.n
+    if model == "stdp":
+        return chipmod.check_network_fit(tau.drive.n_inputs, 1 if features == "auto" else int(features), n,
+                                         tau.pre).fits
+    return pipeline.place_fit(_probe(tau, model), n).fits
+
+
+def _atlas_overlap(segment_places: int, overlap: int | None, sequence_length: int) -> int:
+    from lensd.maps.atlas import default_overlap
+
+    ov = default_overlap(sequence_length) if overlap is None else int(overlap)
+    if ov < 2 * int(sequence_length):
+        raise TeachError(f"an atlas overlap of {ov} places is less than two sequence windows "
+                         f"({2 * int(sequence_length)}): no full window on both sides of a seam")
+    if segment_places <= ov:
+        raise TeachError(f"segments of {segment_places} places cannot overlap by {ov} (two sequence windows and a "
+                         "margin): give more places per segment or a smaller overlap")
+    return ov
+
+
+def build_route(source, *, pre: Preprocessing = Preprocessing(), track: route.Track | None = None,
+                every_s: float | None = None, every_m: float | None = None, hot_pixel_hz="auto",
+                features="auto", cfg: TrainConfig = TrainConfig(), sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
+                min_places: int | None = None, name: str = "place", source_note: str = "lensd teach",
+                model: str = "stdp", progress: Callable | None = None, segment_places: int | None = None,
+                overlap: int | None = None):
+    """One drive as a map, or as an atlas (:class:`lensd.io.atlas.Atlas`) of segment maps.
+
+    An atlas when ``segment_places`` is given (segments of at most that many places,
+    consecutive ones sharing ``overlap``, default 2 L + 2), or by itself when the drive's
+    places do not fit one chip (:func:`whole_fits`): segments as large as fit
+    (:func:`segment_capacity`). Every segment is trained on its own places (names and
+    positions kept, numbered from 0 in the segment; :func:`lensd.maps.atlas.build_atlas`),
+    fit-checked and calibrated on its own stretch of the drive's events, its first device
+    bin its first place's. Returns ``(map or atlas, report)``; the report of an atlas says
+    ``segments``, ``segment_places`` and ``overlap``."""
+    from lensd.maps import atlas as core_atlas
+
+    tau = read_taught(source, pre=pre, track=track, every_s=every_s, every_m=every_m, hot_pixel_hz=hot_pixel_hz,
+                      sequence_length=sequence_length, min_places=min_places)
+    kw = dict(features=features, cfg=cfg, sequence_length=sequence_length, source_note=source_note, model=model,
+              source=source)
+    if segment_places is None:
+        if whole_fits(tau, model, features):
+            m = _train_places(tau, 0, tau.bins.n, _places(tau.bins, 0, name), progress=progress, whole=True, **kw)
+            return m, _report(tau.drive, tau.bins, m)
+        segment_places = segment_capacity(tau, model, features)
+        if segment_places <= 2 * int(sequence_length):
+            raise TeachError(f"{tau.bins.n} places do not fit on Speck2f, and a segment holds at most "
+                             f"{segment_places}: too few for an atlas; use a larger place spacing")
+        if overlap is None:
+            from lensd.maps.atlas import default_overlap
+
+            overlap = min(default_overlap(sequence_length), segment_places - 1)
+    ov = _atlas_overlap(int(segment_places), overlap, sequence_length)
+    rows = np.arange(tau.bins.n)[:, None]  # build_atlas hands each segment its rows: here, their indices
+
+    def make(r, places):
+        a, b = int(r[0, 0]), int(r[-1, 0]) + 1
+        return _train_places(tau, a, b, places, **kw)
+
+    at = core_atlas.build_atlas(rows, make, segment_places=int(segment_places), overlap=ov,
+                                places=_places(tau.bins, 0, name), source=source_note,
+                                progress=(lambda i, n: progress(i, n, "segments")) if progress else None)
+    rep = _report(tau.drive, tau.bins, at.segments[0].map)
+    rep.update(segments=len(at.segments), segment_places=int(segment_places), overlap=ov)
+    return at, rep
 
 
 def file_sha256(path: str | Path) -> str:
@@ -328,7 +466,8 @@ def revisits_by_localisation(m: PlaceMap, drive: Drive, bins: route.PlaceBins, t
 def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: float | None = None,
            every_m: float | None = None, name: str = "place", min_places: int = 1, earlier="auto",
            progress: Callable | None = None, experiences: str = "auto",
-           revisit_m: float | None = None) -> tuple[PlaceMap, dict]:
+           revisit_m: float | None = None, segment_places: int | None = None, overlap: int | None = None,
+           atlas_when_full: bool = False):
     """``m`` with a new drive added (see :func:`lensd.maps.pipeline.extend_map`): bins that
     revisit mapped places become further *experiences* of those places (new output neurons
     standing for existing place ids, :mod:`lensd.core.experiences`), bins beyond the mapped
@@ -343,7 +482,14 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
     the map's front end, hot-pixel limit included. ``earlier``: the drives ``m`` was made
     from (a list of sources), ``"auto"`` (its recorded recordings, when all are still on
     disk) or None: with them every place is recalibrated exactly on all drives; without,
-    the new places' statistics over the earlier drives are estimated."""
+    the new places' statistics over the earlier drives are estimated.
+
+    An atlas instead of a map (:func:`cut_atlas`; the report says ``segments``) with
+    ``segment_places``, or with ``atlas_when_full`` when the extended map does not fit one
+    chip (else TeachError saying how many places fit). The design: the map is extended on
+    the host as one map without the fit check, then cut into segments by slicing its place
+    layer. A map with experiences (several neurons for a place), or a drive that adds
+    some, is refused for an atlas: a segment is a run of places of one neuron each."""
     from lensd.core import experiences as exps
 
     if experiences not in EXPERIENCE_MODES:
@@ -406,10 +552,20 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
         return {"chip": np.vstack([d.chip_responses(new) for d in old_drives]),
                 "float": np.vstack([pipeline.responses(new, d.bin_counts(), "float") for d in old_drives])}
 
+    total = n_old_neurons + bins.n  # one neuron per bin: a new place or an experience
+    want_atlas = segment_places is not None or (atlas_when_full and not pipeline.place_fit(m, total).fits)
+    if want_atlas and (any(of[i] != i for i in range(len(of)))):
+        n_exp = int((rev >= 0).sum())
+        raise TeachError(
+            f"the extended map cannot be cut into atlas segments: its {nxt} places have {total} neurons "
+            f"({'the map has experiences' if n_old_neurons != n_old_places else f'{n_exp} bins of the drive revisit mapped places'}), "
+            "and an atlas segment is a run of places of one neuron each; extend with --experiences off, or train "
+            "the route anew as an atlas (lensd train --events ... --segment-places N)")
     try:
         out = pipeline.extend_map(m, counts, places=places,
                                   calibration=lambda new: (drive.chip_responses(new), drive.bin_places(bins)),
-                                  earlier=earlier_responses if old_drives else None, progress=progress)
+                                  earlier=earlier_responses if old_drives else None, progress=progress,
+                                  check_fit=not want_atlas)
     except pipeline.ExtendError as e:
         raise TeachError(str(e)) from None
     n_exp = int((rev >= 0).sum())
@@ -424,7 +580,95 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
     rep["recalibrated_on"] = "all drives" if old_drives else "the new drive (earlier drives estimated)"
     rep.update(experiences=n_exp, new_places=int(bins.n - n_exp), experiences_by=decided,
                experiences_note=note, **{"map_" + k: v for k, v in exps.summary(out).items()})
-    return out, rep
+    if not want_atlas:
+        return out, rep
+    rows = {}  # per numerics, each map bin's responses of every neuron where a drive shows them
+    for numerics in ("chip", "float"):
+        new_rows = drive.chip_responses(out) if numerics == "chip" else pipeline.responses(out, counts, "float")
+        old_rows = None
+        if old_drives:
+            old_rows = np.vstack([d.chip_responses(out) if numerics == "chip" else
+                                  pipeline.responses(out, d.bin_counts(), "float") for d in old_drives])
+        rows[numerics] = (old_rows if old_rows is not None and len(old_rows) == n_old_neurons else None,
+                          new_rows if len(new_rows) == bins.n else None)
+    at, how = cut_atlas(out, segment_places=segment_places, overlap=overlap, rows=rows, n_old=n_old_neurons,
+                        source=f"{m.source} extended".strip())
+    rep.update(segments=len(at.segments), segment_places=max(s.places for s in at.segments), overlap=at.overlap,
+               segments_activity=how, old_rows_unchanged=pipeline.old_rows_unchanged(m, out),
+               shape=list(at.segments[0].map.shape))
+    return at, rep
+
+
+def cut_atlas(full: PlaceMap, *, segment_places: int | None = None, overlap: int | None = None,
+              rows: dict | None = None, n_old: int = 0, source: str = ""):
+    """``full`` (a map of one neuron per place, perhaps too big for one chip) as an atlas of
+    segment maps of at most ``segment_places`` places (default: as many as fit, the map's
+    own layers), consecutive ones sharing ``overlap`` (default 2 L + 2); each segment the
+    place layer's rows of its places (:func:`lensd.maps.pipeline.place_subset`), fit-checked.
+
+    Calibration: the per-neuron statistics (the STDP kind's place mean and spread, the
+    template kind's offsets) are sliced (exact: a neuron's responses do not depend on the
+    others). ``place_activity`` — the place layer's total in each map bin, which on the
+    chip is the segment's own neurons' — is summed over the segment's neurons from
+    ``rows[numerics] = (old, new)``: each map bin's responses of every neuron (old: bins
+    0..n_old-1, new: the rest; None where no drive shows them one bin per place); where
+    missing it is estimated as the whole map's total times the segment's share of the
+    neurons. Returns ``(atlas, "measured" | "estimated")``."""
+    from lensd.core import experiences as exps
+    from lensd.maps import atlas as core_atlas
+
+    if exps.experience_of(full) is not None:
+        raise TeachError("a map with experiences cannot be cut into atlas segments (a segment is a run of places "
+                         "of one neuron each)")
+    n = full.shape[2]
+    L = full.sequence_length
+    if segment_places is None:
+        segment_places = pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(full, p).fits)
+        if segment_places <= 2 * L:
+            raise TeachError(f"{n} places do not fit on Speck2f, and a segment holds at most {segment_places}: too "
+                             "few for an atlas")
+        if overlap is None:
+            from lensd.maps.atlas import default_overlap
+
+            overlap = min(default_overlap(L), segment_places - 1)
+    ov = _atlas_overlap(int(segment_places), overlap, L)
+    rows = rows or {}
+    estimated = []
+
+    def activity(prefix: str, numerics: str, a: int, b: int) -> np.ndarray | None:
+        whole = full.calibration.get(prefix + "place_activity")
+        old, new = rows.get(numerics, (None, None))
+        out = np.full(b - a, np.nan)
+        for i in range(a, b):
+            src = (old, i) if i < n_old else (new, i - n_old)
+            if src[0] is not None:
+                out[i - a] = float(np.asarray(src[0])[src[1], a:b].sum())
+        if np.isnan(out).any():
+            if whole is None or len(whole) != n:
+                return None
+            estimated.append(prefix + "place_activity")
+            out = np.where(np.isnan(out), np.asarray(whole, np.float64)[a:b] * (b - a) / n, out)
+        return out.astype(np.float32)
+
+    def make(r, places):
+        a, b = int(r[0, 0]), int(r[-1, 0]) + 1
+        seg = pipeline.place_subset(full, slice(a, b), places)
+        for prefix, numerics in (("", "chip"), ("float_", "float")):
+            if full.calibration.get(prefix + "place_activity") is None and not rows.get(numerics):
+                continue
+            act = activity(prefix, numerics, a, b)
+            if act is not None:
+                seg.calibration[prefix + "place_activity"] = act
+        seg.training["calibration_bins"] = int(full.training.get("calibration_bins") or n)
+        fit = chipmod.check_chip_fit(seg.chip, seg.preprocessing)
+        if not fit.fits:
+            raise TeachError(f"a segment of {b - a} places does not fit on Speck2f: " + "; ".join(fit.problems)
+                             + " (fewer places per segment)")
+        return seg
+
+    at = core_atlas.build_atlas(np.arange(n)[:, None], make, segment_places=int(segment_places), overlap=ov,
+                                places=list(full.places), source=source)
+    return at, "estimated" if estimated else "measured"
 
 
 def query_bins(m: PlaceMap, source, track: route.Track | None = None) -> tuple[Drive, np.ndarray, np.ndarray | None]:
