@@ -137,7 +137,7 @@ def test_a_robot_woken_up_mid_route_is_relocalised_onto_its_segment(atlas_route,
     t0 = 19_000_000  # wake up 19 s into the drive: past segment 0 (places 0..15)
     ev = ev[ev["t"] >= t0].copy()
     ev["t"] -= t0
-    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl2", bins=10, events=ev, speed=4.0)
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl2", bins=14, events=ev, speed=4.0)
     places = [m for k, m in got if k.endswith("/place")]
     events = [m for k, m in got if k.endswith("/map/event")]
     reloc = [m for m in events if m["event"] == "relocalised"]
@@ -148,4 +148,9 @@ def test_a_robot_woken_up_mid_route_is_relocalised_onto_its_segment(atlas_route,
     assert later and all(m["atlas_place"] >= at.segments[1].first for m in later)
     assert [m["bin"] for m in places] == list(range(places[0]["bin"], places[0]["bin"] + len(places)))
     st = dmn.status_body(rates={"bins_per_s": 0.0, "input_events_per_s": 0.0, "output_spikes_per_s": 0.0})
-    assert st["relocalisation"]["searches"] >= 1 and st["relocalisation"]["cpu_s"] > 0
+    assert st["relocalisation"]["searches"] >= 2 and st["relocalisation"]["cpu_s"] > 0
+    # the first search answers from one sequence window (3 bins), a second over the two kept
+    # windows (6 bins) confirms it; the robot stays on the segment both found
+    assert [(r["relocalisation"]["reason"], r["relocalisation"]["bins"]) for r in reloc[:2]] == [("start", 3), ("confirm", 6)]
+    assert reloc[1]["relocalisation"]["best_segment"] == reloc[0]["relocalisation"]["best_segment"]
+    assert sum(m["event"] == "segment" for m in events) == 1  # the confirmation moved nothing

@@ -65,8 +65,11 @@ def responses(at, query):
     return out
 
 
-def run_atlas(at, per_seg, L: int, *, warm: bool = True, start: int = 0, first_segment: int = 0, use_track=True):
-    """The daemon's loop over the query bins from ``start``: (atlas place or -1 per bin, swaps)."""
+def run_atlas(at, per_seg, L: int, *, warm: bool = True, start: int = 0, first_segment: int = 0, use_track=True,
+              jump: tuple[int, int, int] | None = None):
+    """The daemon's loop over the query bins from ``start``: (atlas place or -1 per bin, swaps).
+    ``jump`` (bin, segment, atlas place): a confirming relocalisation's outcome at that bin;
+    as in the daemon, the robot moves there unless the segment in use holds the place."""
     from lensd.core import matching, track
     from lensd.io.atlas import route_places
     from lensd.maps.atlas import SeamPilot
@@ -82,6 +85,16 @@ def run_atlas(at, per_seg, L: int, *, warm: bool = True, start: int = 0, first_s
     est = np.full(n_q, -1)
     swaps = 0
     for q in range(start, n_q):
+        if jump is not None and q == jump[0] and jump[1] != cur:
+            s0 = at.segments[cur]
+            if not (s0.first <= jump[2] < s0.stop):
+                cur, swaps = jump[1], swaps + 1
+                m = matching.matcher_for_map(at.segments[cur].map, kind="flexible", length=L)
+                single, act = per_seg[cur]
+                for b in range(max(start, q - L), q):
+                    m.push(single[b], activity=float(act[b]))
+                if tracker is not None:
+                    tracker = track.Tracker(route, track.TrackSettings(), kalman_factory=track.filterpy_factory())
         single, act = per_seg[cur]
         r = m.push(single[q], activity=float(act[q]))
         first = at.segments[cur].first
@@ -117,9 +130,11 @@ def recall(est, gt_wide, rows):
     return float(np.mean(ok)) if ok else float("nan"), len(rows)
 
 
-def relocalise_runs(at, per_seg, query, L: int, starts: int, seed: int, gt_wide, bins: int):
-    """Relocalisation from random start bins: score the last ``bins`` bins against every
-    segment on the host, load the best, run on; first correct place, CPU."""
+def relocalise_runs(at, per_seg, query, L: int, starts: int, seed: int, gt_wide, bins: int, confirm: bool = True):
+    """Relocalisation from random start bins, the daemon's way: score the last ``bins`` bins
+    against every segment on the host, load the best, run on; ``bins`` bins later a second
+    search over all ``2 * bins`` kept bins confirms it or moves the robot (``confirm``).
+    First correct place, CPU of both searches."""
     from lensd.maps.atlas import relocalise
 
     rng = np.random.default_rng(seed)
@@ -129,8 +144,14 @@ def relocalise_runs(at, per_seg, query, L: int, starts: int, seed: int, gt_wide,
         c0 = time.process_time()
         best = relocalise([x[0][s - bins:s] for x in per_seg], [x[1][s - bins:s] for x in per_seg],
                           [seg.map for seg in at.segments], L)
+        jump = None
+        if confirm and s + bins < n_q:
+            conf = relocalise([x[0][s - bins:s + bins] for x in per_seg], [x[1][s - bins:s + bins] for x in per_seg],
+                              [seg.map for seg in at.segments], 2 * bins)
+            if conf.segment is not None:
+                jump = (int(s + bins), conf.segment, at.segments[conf.segment].first + conf.place)
         cpu = time.process_time() - c0
-        est, _ = run_atlas(at, per_seg, L, start=int(s - bins), first_segment=best.segment)
+        est, _ = run_atlas(at, per_seg, L, start=int(s - bins), first_segment=best.segment, jump=jump)
         later = [q for q in range(s, n_q) if est[q] >= 0]
         first_ok = next((q for q in later if gt_wide[q, est[q]]), None)
         out.append({"start": int(s), "segment": best.segment, "first_correct_after_bins":

@@ -430,7 +430,9 @@ class Daemon:
         from lensd.daemon.atlas import EventHistory
 
         a = self.cfg.atlas
-        n = a.history_bins or max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
+        # two sequence windows by default: the first search answers from one, a second one
+        # confirms (or corrects) it from both (_relocalisation_step)
+        n = a.history_bins or 2 * max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
         if self.history is None or self.history.bins != n + 1:
             self.history = EventHistory(n + 1, int(round(self.cfg.matcher.bin_s * 1e6)))
             try:
@@ -530,7 +532,8 @@ class Daemon:
         pilot = self._pilot[1]
         if self._relocalisation_step(lm):
             return
-        if self._reloc_wanted or self.relocaliser.busy:
+        rl = self.relocaliser
+        if self._reloc_wanted not in (None, "confirm") or (rl.busy and rl.reason != "confirm"):
             return  # where the robot is comes from the search: no seam is followed meanwhile
         pos = self.along_route(est)
         if pos is None:
@@ -594,10 +597,14 @@ class Daemon:
             self._lost_handled = False
         elif lost >= a.relocalise_after_s and not self._lost_handled and self._reloc_wanted is None:
             self._reloc_wanted, self._lost_handled = "lost", True
-        n = hist.bins - 1
+        full = hist.bins - 1
+        L = max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
+        # a search answers from one sequence window as soon as the kept bins hold it; a
+        # second search over every kept bin (a longer sequence, more evidence against a
+        # look-alike segment) confirms it or moves the robot to the segment it finds
+        n, length = (full, full) if self._reloc_wanted == "confirm" else (min(L, full), min(L, full))
         if self._reloc_wanted and not rl.busy and hist.covers(self._bin_end_us, n):
-            L = max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
-            rl.start(lm.atlas, hist, self._bin_end_us, n, min(L, n), a.cpu_budget_s, self._reloc_wanted)
+            rl.start(lm.atlas, hist, self._bin_end_us, n, length, a.cpu_budget_s, self._reloc_wanted)
             log.info("relocalising", why=self._reloc_wanted, bins=n, segments=len(lm.atlas.segments))
             self._reloc_wanted = None
             self._status_dirty = True
@@ -606,10 +613,16 @@ class Daemon:
             return False
         res, atlas, scores, end_us = got
         self._status_dirty = True
+        if rl.reason != "confirm" and full > n:
+            self._reloc_wanted = "confirm"
         self._publish_map_event("relocalised", lm.origin, lm.map_id, None, None, lm.summary,
                                 relocalisation=rl.status())
         if atlas.atlas_id != lm.atlas.atlas_id or res.segment == lm.segment:
             return False
+        if rl.reason == "confirm" and res.segment is not None:
+            seg, wide = lm.atlas.segments[lm.segment], atlas.segments[res.segment].first + (res.place or 0)
+            if seg.first <= wide < seg.stop:
+                return False  # confirmed: the segment in use holds the place found (the seams went on meanwhile)
         from lensd.daemon.localiser import prepare_segment
 
         cfg = self.cfg
