@@ -58,6 +58,28 @@ def listening_peer(robot_id: str | None = None, attempts: int = 10):
     raise RuntimeError(f"no loopback port to listen on after {attempts} tries")
 
 
+def _host_slowness() -> float:
+    """How many times longer than on the machines the suite's waits were set on this host
+    takes a fixed CPU workload (Python bytecode and numpy; the best of three), at least 1:
+    about 1 on an idle 2-core x86-64 (0.021 s against the 0.025 s reference), more on a
+    loaded one, about 10 under qemu-user emulation (tools/aarch64_check.py). Waits and
+    bounds that are about the host's speed, not the behaviour under test, scale with it."""
+    def work() -> float:
+        t0 = time.perf_counter()
+        x = 0
+        for i in range(100_000):
+            x += i * i % 7
+        a = np.arange(40_000, dtype=np.float64)
+        for _ in range(200):
+            a = np.sqrt(a * a + 1.0)
+        return time.perf_counter() - t0
+
+    return max(1.0, min(work() for _ in range(3)) / 0.025)
+
+
+HOST_SLOWNESS = _host_slowness()
+
+
 def client(port: int) -> Bus:
     return Bus.open(ZenohConfig(mode="client", listen=(), connect=(f"tcp/127.0.0.1:{port}",), scouting=False))
 
@@ -102,7 +124,7 @@ def stop(p: subprocess.Popen) -> tuple[int, float, str]:
     t0 = time.monotonic()
     p.send_signal(signal.SIGTERM)
     try:
-        out, _ = p.communicate(timeout=10)
+        out, _ = p.communicate(timeout=10 * HOST_SLOWNESS)
     except subprocess.TimeoutExpired:
         p.kill()
         out, _ = p.communicate()
@@ -117,6 +139,9 @@ class Collector:
         bus.subscribe(key, lambda r: self.got.append((r.key, r.decode())))
 
     def wait(self, until, timeout: float = 30.0) -> bool:
+        """Poll the messages until ``until(messages)``; ``timeout`` seconds on a host of
+        the reference speed (scaled by :data:`HOST_SLOWNESS`)."""
+        timeout *= HOST_SLOWNESS
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             if until(list(self.got)):
@@ -247,8 +272,9 @@ def events_for(counts_per_bin: np.ndarray, pre: Preprocessing, seed=0) -> np.nda
 
 
 def wait_until(cond, timeout: float = 5.0) -> bool:
-    """Poll ``cond()`` every 10 ms for ``timeout`` seconds; its last value."""
-    end = time.monotonic() + timeout
+    """Poll ``cond()`` every 10 ms for ``timeout`` seconds (scaled by :data:`HOST_SLOWNESS`);
+    its last value."""
+    end = time.monotonic() + timeout * HOST_SLOWNESS
     while time.monotonic() < end:
         if cond():
             return True

@@ -7,7 +7,7 @@ import threading
 
 import numpy as np
 import pytest
-from helpers import Collector, free_port
+from helpers import HOST_SLOWNESS, Collector, free_port
 
 from lensd.bus import protocol
 from lensd.bus.session import Bus
@@ -55,9 +55,10 @@ def run_daemon(path, pair, tmp_path, *, robot, bins, track=True, events=None, ex
 def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atlas_route, tmp_path):
     d, at, pair = atlas_route
     assert len(at.segments) >= 3
-    # 5x: a bin every 200 ms, time for the Warmer's thread to finish within the bin it starts
-    # in even on a loaded host (at 20x the swap can slip into the route's quiet last bins)
-    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl1", bins=26, speed=5.0)
+    # 5x on a host of the reference speed: a bin every 200 ms, time for the Warmer's thread
+    # to finish within the bin it starts in (at 20x the swap can slip into the route's
+    # quiet last bins)
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl1", bins=26, speed=5.0 / HOST_SLOWNESS)
     places = [m for k, m in got if k.endswith("/place")]
     poses = [m for k, m in got if k.endswith("/pose")]
     events = [m for k, m in got if k.endswith("/map/event")]
@@ -137,7 +138,8 @@ def test_a_robot_woken_up_mid_route_is_relocalised_onto_its_segment(atlas_route,
     t0 = 19_000_000  # wake up 19 s into the drive: past segment 0 (places 0..15)
     ev = ev[ev["t"] >= t0].copy()
     ev["t"] -= t0
-    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl2", bins=14, events=ev, speed=4.0)
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl2", bins=14, events=ev,
+                          speed=4.0 / HOST_SLOWNESS)  # the search's time in bins as on a host of the reference speed
     places = [m for k, m in got if k.endswith("/place")]
     events = [m for k, m in got if k.endswith("/map/event")]
     reloc = [m for m in events if m["event"] == "relocalised"]

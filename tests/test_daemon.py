@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from helpers import Collector, collect, connect_when_up, free_port, places, start_daemon, stop
+from helpers import HOST_SLOWNESS, Collector, collect, connect_when_up, free_port, places, start_daemon, stop
 
 from lensd.bus import protocol
 from lensd.bus.session import Bus
@@ -124,7 +124,7 @@ def test_fleet_through_a_router_seen_by_watch_all(route, tmp_path):
             procs.append(start_daemon(d, tmp_path, robot=robot, extra=("--connect", f"tcp/127.0.0.1:{rport}"))[0])
         env = dict(os.environ, LENSD_CACHE_DIR=str(tmp_path / "cache"))
         watch = subprocess.Popen([sys.executable, "-m", "lensd", "watch", "all", "--connect", f"tcp/127.0.0.1:{rport}",
-                                  "--json", "--duration", "25"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                                  "--json", "--duration", str(25 * HOST_SLOWNESS)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         lines: list[dict] = []
         import threading
 
@@ -142,13 +142,13 @@ def test_fleet_through_a_router_seen_by_watch_all(route, tmp_path):
             return any(x.get("key", "").startswith(f"lensd/{robot}/place") for x in lines)
 
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 20 and not (seen("alpha") and seen("beta")):
+        while time.monotonic() - t0 < 20 * HOST_SLOWNESS and not (seen("alpha") and seen("beta")):
             time.sleep(0.1)
         assert seen("alpha") and seen("beta"), lines[-5:]
         rc, _, out = stop(procs[1])  # beta stops
         assert rc == 0, out
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 10 and not any(
+        while time.monotonic() - t0 < 10 * HOST_SLOWNESS and not any(
                 x.get("key") == "lensd/beta/alive" and x.get("alive") is False for x in lines):
             time.sleep(0.1)
         assert any(x.get("key") == "lensd/beta/alive" and x.get("alive") is False for x in lines)
@@ -598,7 +598,7 @@ def test_ctrl_c_during_the_first_starts_demo_build_stops_within_a_second(tmp_pat
                           "--map-dir", str(tmp_path / "maps")], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     said = b""
     try:
-        t_end = time.monotonic() + 60
+        t_end = time.monotonic() + 60 * HOST_SLOWNESS
         while b"building the demo route" not in said and time.monotonic() < t_end:
             if select.select([p.stdout], [], [], 0.2)[0]:
                 said += os.read(p.stdout.fileno(), 65536)
@@ -613,5 +613,6 @@ def test_ctrl_c_during_the_first_starts_demo_build_stops_within_a_second(tmp_pat
             p.kill()
             p.wait()
     text = (said + out).decode(errors="replace")
-    assert p.returncode == 0 and took < 1.5, (p.returncode, took, text[-2000:])
+    # within a second on a host of the reference speed: the build looks at the stop between steps
+    assert p.returncode == 0 and took < 1.5 * HOST_SLOWNESS, (p.returncode, took, HOST_SLOWNESS, text[-2000:])
     assert "the demo build stops at its next step" in text and "stopped during the demo build" in text

@@ -190,7 +190,7 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
 
             assert c.wait(ended, timeout=60)
             done = ended(c.got)[0]
-            assert done["event"] == "teach_built", done
+            assert done["event"] == "teach_built", done.get("reason")
             assert c.wait(lambda g: any(m["map_id"] == done["map_id"] for m in places(g)))
     finally:
         rc, _, out = stop(p)

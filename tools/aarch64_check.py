@@ -17,8 +17,12 @@ userspace on an x86-64 Debian or Ubuntu host, as root (it needs chroot and mount
            --include=python3,python3-venv,python3-pip,ca-certificates,libusb-1.0-0 bookworm ROOT
 
    (libusb-1.0-0, pyusb's backend, so the device test against a real libusb runs.) ROOT is
-   ``build/aarch64-root`` in the checkout (``build/`` is gitignored) unless ``--root`` names
-   another. Later runs reuse it; ``--fresh`` rebuilds it; ``--clean`` deletes it at the end.
+   ``$XDG_CACHE_HOME/lensd/aarch64-root`` (``~/.cache/lensd/aarch64-root``) unless ``--root``
+   names another. Not inside the checkout: setuptools walks the project tree (following
+   symbolic links) when ``pip install -e .`` builds, and a whole Debian root there, its
+   /proc mounted during a run, makes that walk endless. Later runs reuse it; ``--fresh``
+   rebuilds it; ``--clean`` deletes it at the end. The log and temporary files go to the
+   checkout's ``build/`` (gitignored).
 4. pip. The host's pip configuration (the values ``pip config list`` shows: pip.conf files
    and PIP_* variables) goes to ROOT/etc/pip.conf and the files it names (CA bundle,
    constraints) beside it, so that pip in the root reaches the same index. Host-local
@@ -615,11 +619,18 @@ def run_pytest(root: Path, args: list[str], log: Path, timeout: float | None,
 
 # ----- main ----------------------------------------------------------------------------------
 
+def default_root() -> Path:
+    """``$XDG_CACHE_HOME/lensd/aarch64-root`` (``~/.cache`` without it): a cache that
+    outlives checkouts, and outside the project tree (see step 3 above)."""
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "lensd" / "aarch64-root"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--root", type=Path, default=CHECKOUT / "build" / "aarch64-root",
-                    help="the arm64 root (default: build/aarch64-root; reused between runs)")
+    ap.add_argument("--root", type=Path, default=default_root(),
+                    help="the arm64 root (default: $XDG_CACHE_HOME/lensd/aarch64-root; reused between runs)")
     ap.add_argument("--fresh", action="store_true", help="delete and rebuild the root first")
     ap.add_argument("--clean", action="store_true", help="delete the root at the end (default: keep it for the next run)")
     ap.add_argument("--tests", metavar="ARGS",
