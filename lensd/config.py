@@ -309,6 +309,7 @@ class AtlasConfig:
     warm_swaps: bool = field(default=True, metadata=_c())
     relocalise: bool = field(default=True, metadata=_c())
     relocalise_after_s: float = field(default=10.0, metadata=_c(_positive))
+    verify: bool = field(default=True, metadata=_c())
     cpu_budget_s: float = field(default=5.0, metadata=_c(_positive))
 
 

@@ -114,6 +114,28 @@ def test_a_robot_turning_back_across_a_seam_gets_the_earlier_segment_back(atlas_
         assert s.first + 3 <= p <= s.stop - 3
 
 
+def test_a_track_carried_off_its_segment_is_moved_by_the_periodic_check(atlas_route, tmp_path):
+    """The robot drives 9 s of segment 0's stretch, then the sensor sees the end of the route
+    (a closed route run past the atlas's end: the track is not lost, it is on the wrong
+    segment); the check over every kept bin (atlas.verify) moves it to the last segment."""
+    d, at, pair = atlas_route
+    ev = pair.query.events
+    head = ev[ev["t"] < 9_000_000]
+    tail = ev[(ev["t"] >= 21_000_000)].copy()
+    tail["t"] -= 12_000_000  # the end of the drive right after its first 9 s
+    jumped = np.concatenate([head, tail])
+    dmn, got = run_daemon(d / "route.lensatlas", pair, tmp_path, robot="atl3", bins=20, events=jumped,
+                          speed=4.0 / HOST_SLOWNESS, extra={"atlas.relocalise_after_s": 1000.0})
+    events = [m for k, m in got if k.endswith("/map/event")]
+    checks = [m for m in events if m["event"] == "relocalised" and m["relocalisation"]["reason"] == "verify"]
+    assert checks and checks[0]["relocalisation"]["best_segment"] == len(at.segments) - 1
+    assert any(m["event"] == "segment" and m["map"]["segment"] == len(at.segments) - 1 for m in events)
+    places = [m for k, m in got if k.endswith("/place")]
+    late = [m for m in places if m["bin"] >= 16 and m["status"] == "ok"]
+    assert late and all(m["atlas_place"] >= at.segments[-1].first for m in late)  # on the route's end stretch
+    assert [m["bin"] for m in places] == list(range(places[0]["bin"], places[0]["bin"] + len(places)))
+
+
 def test_an_atlas_refused_at_load_names_the_segment_and_why(atlas_route, tmp_path):
     from lensd.daemon.maps import MapCandidate, MapLoader, MapWatcher
 

@@ -18,6 +18,13 @@ segment), RSS over the run; then relocalisation: ``--starts`` daemons woken at r
 points of the route: fraction relocalised correctly, seconds to the first correct place
 (median, worst; device seconds = bins, at ``--wake-speed`` x real time so that the search's
 own wall time counts about as on the robot), host CPU of the searches.
+
+``--brisbane DATA`` runs the same on Brisbane instead (sunset2 as the map, sunset1's frames
+as the query's sensor events, strict +-3 ground truth): 641 places as segments of
+``--segment-places``, each calibrated on its own stretch of sunset2's events (the event
+path: a frame-calibrated map misreads the chip's place-layer totals there); Brisbane's
+frames are the paper's 7 x 7 selected pixels, each value the events of that pixel in that
+second.
 """
 from __future__ import annotations
 
@@ -124,6 +131,8 @@ def main(argv=None) -> int:
     p.add_argument("--wake-speed", type=float, default=5.0,
                    help="speed of the wake-up runs: the search's wall time counts in device seconds")
     p.add_argument("--out", type=Path, default=Path("/tmp/lensd-bench-atlas"))
+    p.add_argument("--brisbane", type=Path, default=None, metavar="DATA",
+                   help="Brisbane from DATA (../shared/data) instead of the synthetic route")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     from lensd.io import atlas as atlasfile
@@ -134,19 +143,48 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     pre = Preprocessing(sensor_size=(128, 128), roi_origin=(0, 0), roi_cut=(55, 55), stride=8, pixel=(3, 3))
-    mean = route_counts(a.places)
-    rng = np.random.default_rng(3)
-    ref = rng.poisson(mean).astype(np.float64)
-    sq = query_positions(a.places)
-    lo = np.floor(sq).astype(int)
-    fr = (sq - lo)[:, None]
-    qmean = mean[lo] * (1 - fr) + mean[np.minimum(lo + 1, a.places - 1)] * fr
-    qry = rng.poisson(qmean)
-    truth = np.rint(sq).astype(int)
+    if a.brisbane is not None:
+        sys.path.insert(0, str(ROOT / "tools"))
+        from bench_brisbane import load_brisbane
+
+        from lensd.core.metrics import tolerance_truth
+
+        data = load_brisbane(a.brisbane)
+        ref, qry = data.reference.astype(np.float64), np.rint(data.query).astype(np.int64)
+        a.places = len(ref)
+        wide = tolerance_truth(data.gt, TOL, "strict")
+
+        def right(b: int, place: int) -> bool:
+            return b < len(wide) and bool(wide[b, place])
+
+        def has_truth(b: int) -> bool:  # sunset1 drives past the end of sunset2: those bins have no place
+            return b < len(wide) and bool(wide[b].any())
+    else:
+        mean = route_counts(a.places)
+        rng = np.random.default_rng(3)
+        ref = rng.poisson(mean).astype(np.float64)
+        sq = query_positions(a.places)
+        lo = np.floor(sq).astype(int)
+        fr = (sq - lo)[:, None]
+        qmean = mean[lo] * (1 - fr) + mean[np.minimum(lo + 1, a.places - 1)] * fr
+        qry = rng.poisson(qmean)
+        truth = np.rint(sq).astype(int)
+
+        def right(b: int, place: int) -> bool:
+            return b < len(truth) and abs(place - truth[b]) <= TOL
+
+        def has_truth(b: int) -> bool:
+            return b < len(truth)
     L = 10
 
     def make(c, places):
-        return pipeline.make_map(c, places=places, model="template", sequence_length=L, preprocessing=pre)
+        m = pipeline.make_map(c, places=places, model="template", sequence_length=L, preprocessing=pre)
+        if a.brisbane is not None:  # calibrated on the map traverse's events, as train --events does
+            from lensd.core.frontend import FrontEnd
+
+            t, idx = FrontEnd.from_preprocessing(pre)(events_from_counts(np.rint(c).astype(np.int64), pre))
+            pipeline.calibrate_events(m, t, idx, len(c))
+        return m
 
     at = core_atlas.build_atlas(ref, make, segment_places=a.segment_places, overlap=core_atlas.default_overlap(L),
                                 places=[Place(i) for i in range(a.places)])
@@ -164,9 +202,9 @@ def main(argv=None) -> int:
         places = [m for k, m in got if k.endswith("/place")]
         seq = [m["seq"] for m in places]
         bins = [m["bin"] for m in places]
-        ok = [m for m in places if m["status"] == "ok" and m["bin"] < len(truth)]
-        correct = [abs(m["atlas_place"] - truth[m["bin"]]) <= TOL for m in ok]
-        rows = [m for m in places if m["bin"] >= length - 1 and m["bin"] < len(truth)]
+        ok = [m for m in places if m["status"] == "ok" and has_truth(m["bin"])]
+        correct = [right(m["bin"], m["atlas_place"]) for m in ok]
+        rows = [m for m in places if m["bin"] >= length - 1 and has_truth(m["bin"])]
         r1 = sum(correct) / max(len(rows), 1)
         swaps = [m for k, m in got if k.endswith("/map/event") and m["event"] == "segment"]
         res = {"bins": len(places), "recall1": round(r1, 4),
@@ -184,14 +222,14 @@ def main(argv=None) -> int:
               f"{res['rss_mb_first_last_max']} MB, process CPU {res['process_cpu_s']} s", flush=True)
     # relocalisation: daemons woken at random points
     rr = []
-    starts = np.random.default_rng(7).integers(30, len(qry) - 80, a.starts)
+    starts = np.random.default_rng(7).integers(30, min(len(qry), len(ref)) - 80, a.starts)
     for j, s0 in enumerate(starts):
         sub = ev[ev["t"] >= int(s0) * 1_000_000].copy()
         sub["t"] -= int(s0) * 1_000_000
         dmn, got, _, _ = run(path, sub, robot=f"wake{j}", bins=40, speed=a.wake_speed)
         places = [m for k, m in got if k.endswith("/place")]
-        hit = next((m["bin"] + 1 for m in places if m["status"] == "ok" and m["bin"] + s0 < len(truth)
-                    and abs(m["atlas_place"] - truth[m["bin"] + s0]) <= TOL), None)
+        hit = next((m["bin"] + 1 for m in places if m["status"] == "ok" and right(m["bin"] + s0, m["atlas_place"])),
+                   None)
         st = dmn.relocaliser.status()
         rr.append({"start": int(s0), "first_correct_s": hit, "found": st.get("best_segment"),
                    "cpu_s": st.get("cpu_s"), "tried": st.get("tried"), "of": st.get("of")})

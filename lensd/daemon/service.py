@@ -39,6 +39,11 @@ from lensd.errors import DataError, LensdError, describe
 
 log = structlog.get_logger("lensd.daemon")
 
+#: searches that check the segment in use (over every kept bin) rather than find one: the
+#: seams are followed meanwhile, and the robot moves only if the place found lies outside
+#: the segment in use ("confirm": after each start or lost search; "verify": periodically)
+CHECKS = ("confirm", "verify")
+
 #: how long a map/load query waits for the loop to try the map
 REMOTE_LOAD_TIMEOUT_S = 10.0
 
@@ -154,8 +159,9 @@ class Daemon:
         self.history = None  # lensd.daemon.atlas.EventHistory while an atlas is in use
         self.warmer = Warmer()  # warms the next segment's matcher off the loop thread
         self.relocaliser = Relocaliser(on_progress=lambda st: setattr(self, "_status_dirty", True))
-        self._reloc_wanted: str | None = None  # why a relocalisation is due ("start", "lost")
+        self._reloc_wanted: str | None = None  # why a relocalisation is due ("start", "lost", CHECKS)
         self._lost_handled = False
+        self._last_search_bin = 0  # bin_index when the last search started
         self._bin_end_us = 0
         self._status_dirty = True
         self._t_status = 0.0
@@ -444,6 +450,7 @@ class Daemon:
                             reason=describe(e))
         self._reloc_wanted = "start" if a.relocalise and self.history is not None else None
         self._lost_handled = False
+        self._last_search_bin = self.bin_index
 
     def _roll_back(self, err: BaseException) -> bool:
         """The first bin after a swap failed: put the previous map back. True if done."""
@@ -533,7 +540,7 @@ class Daemon:
         if self._relocalisation_step(lm):
             return
         rl = self.relocaliser
-        if self._reloc_wanted not in (None, "confirm") or (rl.busy and rl.reason != "confirm"):
+        if self._reloc_wanted not in (None, *CHECKS) or (rl.busy and rl.reason not in CHECKS):
             return  # where the robot is comes from the search: no seam is followed meanwhile
         pos = self.along_route(est)
         if pos is None:
@@ -588,7 +595,8 @@ class Daemon:
 
     def _relocalisation_step(self, lm: LoadedMap) -> bool:
         """Start a search when one is due (at start: no position known; the track lost for
-        ``atlas.relocalise_after_s``), take its outcome when done. True: a swap is pending."""
+        ``atlas.relocalise_after_s``; a check of the segment in use, :data:`CHECKS`), take
+        its outcome when done. True: a swap is pending."""
         a, rl, hist = self.cfg.atlas, self.relocaliser, self.history
         if not a.relocalise or hist is None:
             return False
@@ -599,30 +607,39 @@ class Daemon:
             self._reloc_wanted, self._lost_handled = "lost", True
         full = hist.bins - 1
         L = max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
+        if (a.verify and self._reloc_wanted is None and not rl.busy and lost is None
+                and self.bin_index - self._last_search_bin >= full):
+            # every span of the kept bins without another search: is the segment in use
+            # still the one the bins come from? (a track can follow a look-alike segment
+            # without ever being lost, e.g. where a closed route runs past the atlas's end)
+            self._reloc_wanted = "verify"
         # a search answers from one sequence window as soon as the kept bins hold it; a
         # second search over every kept bin (a longer sequence, more evidence against a
         # look-alike segment) confirms it or moves the robot to the segment it finds
-        n, length = (full, full) if self._reloc_wanted == "confirm" else (min(L, full), min(L, full))
+        n, length = (full, full) if self._reloc_wanted in CHECKS else (min(L, full), min(L, full))
         if self._reloc_wanted and not rl.busy and hist.covers(self._bin_end_us, n):
             rl.start(lm.atlas, hist, self._bin_end_us, n, length, a.cpu_budget_s, self._reloc_wanted)
-            log.info("relocalising", why=self._reloc_wanted, bins=n, segments=len(lm.atlas.segments))
+            (log.debug if self._reloc_wanted == "verify" else log.info)(
+                "relocalising", why=self._reloc_wanted, bins=n, segments=len(lm.atlas.segments))
             self._reloc_wanted = None
+            self._last_search_bin = self.bin_index
             self._status_dirty = True
         got = rl.take()
         if got is None:
             return False
         res, atlas, scores, end_us = got
         self._status_dirty = True
-        if rl.reason != "confirm" and full > n:
+        if rl.reason not in CHECKS and full > n:
             self._reloc_wanted = "confirm"
-        self._publish_map_event("relocalised", lm.origin, lm.map_id, None, None, lm.summary,
-                                relocalisation=rl.status())
-        if atlas.atlas_id != lm.atlas.atlas_id or res.segment == lm.segment:
-            return False
-        if rl.reason == "confirm" and res.segment is not None:
+        moves = atlas.atlas_id == lm.atlas.atlas_id and res.segment is not None and res.segment != lm.segment
+        if moves and rl.reason in CHECKS:
             seg, wide = lm.atlas.segments[lm.segment], atlas.segments[res.segment].first + (res.place or 0)
-            if seg.first <= wide < seg.stop:
-                return False  # confirmed: the segment in use holds the place found (the seams went on meanwhile)
+            moves = not (seg.first <= wide < seg.stop)  # else: the segment in use holds the place found
+        if rl.reason != "verify" or moves:  # a check that changes nothing is in the status only
+            self._publish_map_event("relocalised", lm.origin, lm.map_id, None, None, lm.summary,
+                                    relocalisation=rl.status())
+        if not moves:
+            return False
         from lensd.daemon.localiser import prepare_segment
 
         cfg = self.cfg
