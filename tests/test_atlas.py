@@ -142,6 +142,8 @@ def test_relocalisation_finds_the_right_segment_and_stops_when_its_budget_is_spe
     maps = [s.map for s in small_atlas.segments]
     got = core_atlas.relocalise(singles, acts, maps, 4)
     assert got.done and got.segment == 2 and abs(seg.first + got.place - (lo + 5)) <= 2
+    # every segment's score is kept (the daemon's checks weigh the winner against the segment in use)
+    assert sorted(got.scores) == list(range(len(maps))) and got.scores[2] == got.score == max(got.scores.values())
     ticks = iter(range(100))
     cut = core_atlas.relocalise(singles, acts, maps, 4, budget_s=2.5, clock=lambda: float(next(ticks)))
     assert not cut.done and cut.tried == 2 and cut.of == len(maps)

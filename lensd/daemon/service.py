@@ -635,6 +635,13 @@ class Daemon:
         if moves and rl.reason in CHECKS:
             seg, wide = lm.atlas.segments[lm.segment], atlas.segments[res.segment].first + (res.place or 0)
             moves = not (seg.first <= wide < seg.stop)  # else: the segment in use holds the place found
+            here = res.scores.get(lm.segment)
+            if moves and here is not None:
+                # the sequence scores are means over the searched bins of single-bin scores
+                # standardised per bin: one standard error of such a mean, 1 / sqrt(bins), is
+                # the least lead that is not the noise of one window (a window where every
+                # segment explains the bins about as well moves nothing)
+                moves = res.score - here >= 1.0 / max(int(rl.progress.get("bins", 1)), 1) ** 0.5
         if rl.reason != "verify" or moves:  # a check that changes nothing is in the status only
             self._publish_map_event("relocalised", lm.origin, lm.map_id, None, None, lm.summary,
                                     relocalisation=rl.status())

@@ -11,7 +11,7 @@ back and forth), and which neighbour to prepare ahead.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -111,6 +111,8 @@ class Relocalisation:
     of: int
     done: bool
     cpu_s: float = 0.0
+    #: every tried segment's last sequence score (None: no answer), by segment
+    scores: dict = field(default_factory=dict)
 
 
 def relocalise(singles, activities, maps, length: int, *, budget_s: float | None = None,
@@ -127,7 +129,7 @@ def relocalise(singles, activities, maps, length: int, *, budget_s: float | None
 
     t0 = clock()
     best = Relocalisation(None, None, -np.inf, 0, len(maps), False)
-    tried = 0
+    tried, found = 0, {}
     for k, m in enumerate(maps):
         if budget_s is not None and clock() - t0 >= budget_s:
             break
@@ -139,7 +141,8 @@ def relocalise(singles, activities, maps, length: int, *, budget_s: float | None
         for row, act in zip(np.asarray(s), np.asarray(a)):
             r = matcher.push(row, activity=float(act))
         tried += 1
+        found[k] = None if r is None else float(r.score)
         if r is not None and r.score > best.score:
             best = Relocalisation(k, int(r.place), float(r.score), 0, len(maps), False)
-    best.tried, best.done, best.cpu_s = tried, tried == len(maps), clock() - t0
+    best.tried, best.done, best.cpu_s, best.scores = tried, tried == len(maps), clock() - t0, found
     return best
