@@ -162,6 +162,7 @@ class Daemon:
         self._reloc_wanted: str | None = None  # why a relocalisation is due ("start", "lost", CHECKS)
         self._lost_handled = False
         self._last_search_bin = 0  # bin_index when the last search started
+        self._search_segment: int | None = None  # the segment in use then
         self._bin_end_us = 0
         self._status_dirty = True
         self._t_status = 0.0
@@ -623,6 +624,7 @@ class Daemon:
                 "relocalising", why=self._reloc_wanted, bins=n, segments=len(lm.atlas.segments))
             self._reloc_wanted = None
             self._last_search_bin = self.bin_index
+            self._search_segment = lm.segment
             self._status_dirty = True
         got = rl.take()
         if got is None:
@@ -632,6 +634,9 @@ class Daemon:
         if rl.reason not in CHECKS and full > n:
             self._reloc_wanted = "confirm"
         moves = atlas.atlas_id == lm.atlas.atlas_id and res.segment is not None and res.segment != lm.segment
+        if moves and rl.reason in CHECKS and (self._search_segment != lm.segment
+                                               or self.bin_index - self._last_search_bin > full):
+            moves = False  # stale: the seams went on, or the robot is more than the kept bins further on
         if moves and rl.reason in CHECKS:
             seg, wide = lm.atlas.segments[lm.segment], atlas.segments[res.segment].first + (res.place or 0)
             moves = not (seg.first <= wide < seg.stop)  # else: the segment in use holds the place found
