@@ -172,6 +172,10 @@ def _positive(v: float) -> str | None:
     return None if math.isfinite(v) and v > 0 else "must be a number > 0"
 
 
+def _share(v: float) -> str | None:
+    return None if math.isfinite(v) and 0 < v <= 1 else "must be a number > 0 and <= 1"
+
+
 def _non_negative(v: float) -> str | None:
     return None if math.isfinite(v) and v >= 0 else "must be a number >= 0"
 
@@ -310,6 +314,7 @@ class AtlasConfig:
     relocalise: bool = field(default=True, metadata=_c())
     relocalise_after_s: float = field(default=10.0, metadata=_c(_positive))
     verify: bool = field(default=True, metadata=_c())
+    verify_cpu_share: float = field(default=0.1, metadata=_c(_share))
     cpu_budget_s: float = field(default=5.0, metadata=_c(_positive))
 
 

@@ -178,6 +178,8 @@ class Relocaliser:
         self.progress: dict[str, Any] = {}
         self.searches = 0
         self.cpu_s = 0.0
+        self.last_cpu_s = 0.0  # the last search's host CPU seconds
+        self.t_done = -float("inf")  # time.monotonic() when it ended
         self._result: tuple[Relocalisation, Any, tuple | None, int] | None = None
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -225,6 +227,7 @@ class Relocaliser:
             self.state, self.reason = "not_found", f"{type(e).__name__}: {e}"
             return
         self.cpu_s += got.cpu_s
+        self.last_cpu_s, self.t_done = got.cpu_s, time.monotonic()
         self.progress = dict(self.progress, tried=got.tried, cpu_s=round(got.cpu_s, 4), done=got.done,
                              best_segment=got.segment, best_place=got.place,
                              best_score=None if got.segment is None else round(got.score, 4))

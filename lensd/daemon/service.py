@@ -609,7 +609,8 @@ class Daemon:
         full = hist.bins - 1
         L = max(int(s.map.matching.get("sequence_length", 4)) for s in lm.atlas.segments)
         if (a.verify and self._reloc_wanted is None and not rl.busy and lost is None
-                and self.bin_index - self._last_search_bin >= full):
+                and self.bin_index - self._last_search_bin >= full
+                and time.monotonic() - rl.t_done >= rl.last_cpu_s / a.verify_cpu_share):
             # every span of the kept bins without another search: is the segment in use
             # still the one the bins come from? (a track can follow a look-alike segment
             # without ever being lost, e.g. where a closed route runs past the atlas's end)
