@@ -400,7 +400,7 @@ def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, 
             assert stopped["state"] == "building" and stopped["positions"] >= 10
             assert c.wait(lambda g: any(m["event"] in ("teach_built", "teach_failed") for m in map_events(g)), timeout=60)
             done = [m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed")][0]
-            assert done["event"] == "teach_built", done
+            assert done["event"] == "teach_built", done.get("reason")
             stop_pub.set()
             th.join()
             pub.undeclare()

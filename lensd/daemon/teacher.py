@@ -491,6 +491,10 @@ class Teacher(Output):
     # -- a build interrupted by a stop of the daemon is resumed at its next start ----------------
 
     def _start_builder(self, path: Path, track, params: dict[str, str], serving) -> None:
+        # never resumed by this run: its pending marker lives until the build's end, and the
+        # loop looks for markers as soon as the state leaves "building" (a slow host showed it
+        # rebuilding a recording it had just built)
+        self._tried.add(path)
         args = (path, track, params, serving, self.d.cfg)
         self._builder = threading.Thread(target=self._build, args=args, name="lensd-teach-build", daemon=True)
         self._builder.start()
