@@ -655,6 +655,8 @@ def main(argv: list[str] | None = None) -> int:
     log = build / "aarch64-check.log"
     env = dict(os.environ, TMPDIR=str(tmp))
     args, what = pytest_args(a.tests)
+    if a.command:
+        what = f"command: {a.command}"
 
     def on_signal(signum, frame):
         raise Terminated(signal.Signals(signum).name)
