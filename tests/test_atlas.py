@@ -147,3 +147,7 @@ def test_relocalisation_finds_the_right_segment_and_stops_when_its_budget_is_spe
     ticks = iter(range(100))
     cut = core_atlas.relocalise(singles, acts, maps, 4, budget_s=2.5, clock=lambda: float(next(ticks)))
     assert not cut.done and cut.tried == 2 and cut.of == len(maps)
+    # a stopping daemon ends the search between two segments (its thread is joined at close)
+    calls = iter([False, True])
+    halt = core_atlas.relocalise(singles, acts, maps, 4, stop=lambda: next(calls, True))
+    assert not halt.done and halt.tried == 1

@@ -143,6 +143,12 @@ class Warmer:
         with self._lock:
             self._key, self._result = None, None
 
+    def close(self, timeout: float = 10.0) -> None:
+        """Forget the job and wait for its thread (one segment's warming: well under a second)."""
+        self.cancel()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
 
 def catch_up(m, history: EventHistory, warm: tuple[int, np.ndarray, np.ndarray], end_us: int,
              length: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -184,6 +190,7 @@ class Relocaliser:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._on_progress = on_progress
+        self._stopping = threading.Event()
 
     @property
     def busy(self) -> bool:
@@ -221,7 +228,8 @@ class Relocaliser:
 
         try:
             got = relocalise([lazy(k) for k in range(len(atlas.segments))], None,
-                             [s.map for s in atlas.segments], length, budget_s=budget_s, clock=time.thread_time)
+                             [s.map for s in atlas.segments], length, budget_s=budget_s, clock=time.thread_time,
+                             stop=self._stopping.is_set)
         except Exception as e:  # noqa: BLE001 - a failed search must not stop the daemon
             log.exception("relocalisation failed")
             self.state, self.reason = "not_found", f"{type(e).__name__}: {e}"
@@ -242,6 +250,13 @@ class Relocaliser:
         with self._lock:
             out, self._result = self._result, None
         return out
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop a search between two segments and wait for its thread: a process that exits
+        with it inside native code (numpy, the software Speck) can abort instead of ending."""
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
 
     def status(self) -> dict[str, Any]:
         return {"state": self.state, "reason": self.reason, "searches": self.searches,

@@ -942,3 +942,5 @@ class Daemon:
             for out in reversed(self.outputs):
                 stack.callback(_quietly, f"output {out.name}", out.close)
             stack.callback(_quietly, "map loader", self.loader.stop)
+            stack.callback(_quietly, "warming thread", self.warmer.close)
+            stack.callback(_quietly, "relocalisation thread", self.relocaliser.close)

@@ -116,14 +116,16 @@ class Relocalisation:
 
 
 def relocalise(singles, activities, maps, length: int, *, budget_s: float | None = None,
-               clock: Callable[[], float] = time.process_time, kind: str = "auto") -> Relocalisation:
+               clock: Callable[[], float] = time.process_time, kind: str = "auto",
+               stop: Callable[[], bool] | None = None) -> Relocalisation:
     """Which segment the last bins come from: each segment's own matcher (fresh) fed those
     bins' single-bin scores, the segment whose last sequence score is highest wins.
 
     ``singles[k]`` / ``activities[k]``: segment k's single-bin scores (B, places) and
     place-layer totals (B,) for the last B bins, or a callable returning both (computed
     lazily, e.g. the software Speck on the kept events: that is where the CPU goes).
-    Stops when ``budget_s`` CPU seconds (``clock``) are spent, with the best so far.
+    Stops when ``budget_s`` CPU seconds (``clock``) are spent, or ``stop()`` says so (the
+    daemon is stopping), with the best so far.
     """
     from lensd.core.matching import matcher_for_map
 
@@ -131,7 +133,7 @@ def relocalise(singles, activities, maps, length: int, *, budget_s: float | None
     best = Relocalisation(None, None, -np.inf, 0, len(maps), False)
     tried, found = 0, {}
     for k, m in enumerate(maps):
-        if budget_s is not None and clock() - t0 >= budget_s:
+        if budget_s is not None and clock() - t0 >= budget_s or stop is not None and stop():
             break
         s, a = (singles[k](), None) if callable(singles[k]) else (singles[k], activities[k])
         if isinstance(s, tuple):
