@@ -120,6 +120,20 @@ def start_daemon(route_dir: Path, tmp: Path, robot="r1", port=None, extra=(), sp
 _STARTED: dict[int, subprocess.Popen] = {}  # port -> the daemon start_daemon started on it
 
 
+def teach_extra(tmp: Path, toml: str = "") -> tuple[str, ...]:
+    """``lensd run`` arguments for a daemon that teaches into ``tmp/teach`` (never the host's
+    /var/lib/lensd/teach): ``--allow-teach`` and a config file with ``teach_dir`` and
+    ``toml``'s further sections."""
+    cfg = tmp / "teach.toml"
+    cfg.write_text(f'[map]\nteach_dir = "{tmp / "teach"}"\n{toml}')
+    return ("--allow-teach", "--config", str(cfg))
+
+
+def start_teaching_daemon(route_dir: Path, tmp: Path, toml: str = "", **kw):
+    """:func:`start_daemon` with :func:`teach_extra`."""
+    return start_daemon(route_dir, tmp, extra=teach_extra(tmp, toml), **kw)
+
+
 def stop(p: subprocess.Popen) -> tuple[int, float, str]:
     t0 = time.monotonic()
     p.send_signal(signal.SIGTERM)

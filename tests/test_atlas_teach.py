@@ -122,12 +122,10 @@ def test_atlas_requests_that_cannot_work_are_refused(drive):
 def test_a_teach_too_long_for_one_segment_builds_validates_and_loads_an_atlas(teach_route, tmp_path, capsys):
     """A short drive forced into segments of 10 places (``segment_places``): the daemon
     writes NAME.lensatlas into map.dir, loads it (segment 0 on the chip) and says so."""
-    from helpers import Collector, connect_when_up, map_events, places, start_daemon, stop, teach
+    from helpers import Collector, connect_when_up, map_events, places, start_teaching_daemon, stop, teach
 
     d, map_a, _ = teach_route
-    cfg = tmp_path / "teach.toml"
-    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
-    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
+    p, port, maps = start_teaching_daemon(d, tmp_path)
     try:
         with connect_when_up(port) as bus:
             c = Collector(bus, "lensd/r1/**")

@@ -80,7 +80,7 @@ def test_status_shows_a_teach_recordings_bytes():
 
 
 def test_daemon_teach_stops_at_the_floor_with_the_reason_on_the_bus(tmp_path):
-    from helpers import Collector, connect_when_up, map_events, places, start_daemon, stop, teach
+    from helpers import Collector, connect_when_up, map_events, places, start_teaching_daemon, stop, teach
 
     from lensd.io import mapfile, synth
     from lensd.maps.demo import train_route_map
@@ -90,10 +90,7 @@ def test_daemon_teach_stops_at_the_floor_with_the_reason_on_the_bus(tmp_path):
     pair = synth.generate_route(synth.RouteConfig(seed=4, duration_s=8.0))
     mapfile.save(train_route_map(pair, sequence_length=3), d / "a.lensmap")
     write_events_npz(d / "query.npz", pair.query.events)
-    cfg = tmp_path / "teach.toml"
-    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n[recording]\nmin_free_mb = 1e15\n'
-                   'progress_period_s = 0.2\n')
-    p, port, _maps = start_daemon(d, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
+    p, port, _maps = start_teaching_daemon(d, tmp_path, "[recording]\nmin_free_mb = 1e15\nprogress_period_s = 0.2\n")
     try:
         with connect_when_up(port) as bus:
             c = Collector(bus, "lensd/r1/**")

@@ -17,7 +17,17 @@ from typing import Any, Iterator
 
 import numpy as np
 import pytest
-from helpers import Collector, connect_when_up, listening_peer, map_events, places, start_daemon, stop, teach
+from helpers import (
+    Collector,
+    connect_when_up,
+    listening_peer,
+    map_events,
+    places,
+    start_daemon,
+    stop,
+    teach,
+    teach_extra,
+)
 
 from lensd.bus.session import Bus, Received
 from lensd.cli import main as cli
@@ -359,15 +369,14 @@ def processing_rate(pl: list[dict]) -> float:
 def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, teach_route):
     shutil.copy(teach_route[0] / "a.lensmap", tmp_path / "a.lensmap")
     shutil.copy(teach_route[0] / "query.npz", tmp_path / "query.npz")
-    cfg = tmp_path / "teach.toml"
-    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n[ros]\ndomain_id = 5\n')
+    extra = teach_extra(tmp_path, "[ros]\ndomain_id = 5\n")
     # The software chip at --speed 10 needs a host that runs it 10x faster than real time.
     # One that cannot (aarch64 under emulation: ~1-3x) falls behind its own clock, so the
     # teach records events from seconds before the positions stamped now: they would not
     # overlap. The speed is what this host sustains, measured from the first places.
     speed = 10.0
     while True:
-        p, port, maps = start_daemon(tmp_path, tmp_path, extra=("--allow-teach", "--config", str(cfg)), speed=speed)
+        p, port, maps = start_daemon(tmp_path, tmp_path, extra=extra, speed=speed)
         with connect_when_up(port) as probe:
             c = Collector(probe, "lensd/r1/**")
             assert c.wait(lambda g: len(places(g)) >= 6, timeout=120)

@@ -9,7 +9,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import KEY, Collector, connect_when_up, free_port, map_events, places, start_daemon, stop, teach
+from helpers import (
+    KEY,
+    Collector,
+    connect_when_up,
+    free_port,
+    map_events,
+    places,
+    start_daemon,
+    start_teaching_daemon,
+    stop,
+    teach,
+    teach_extra,
+)
 
 from lensd.bus import protocol
 from lensd.cli import main as cli
@@ -33,9 +45,7 @@ def wall_positions(now: float, step: float = 0.5) -> str:
 
 def test_teach_round_on_a_live_daemon(route, tmp_path):
     d, map_a, _ = route
-    cfg = tmp_path / "teach.toml"
-    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
-    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
+    p, port, maps = start_teaching_daemon(d, tmp_path)
     try:
         with connect_when_up(port) as bus:
             c = Collector(bus, "lensd/r1/**")
@@ -161,9 +171,7 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
     from lensd.maps import pipeline
 
     d, served = template_route
-    cfg = tmp_path / "teach.toml"  # issue 19: no teach_dir wrote into the host's /var/lib/lensd/teach
-    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
-    p, port, maps = start_daemon(d, tmp_path, extra=("--allow-teach", "--config", str(cfg)))
+    p, port, maps = start_teaching_daemon(d, tmp_path)  # teach_dir in tmp_path, never the host's /var/lib/lensd
     try:
         with connect_when_up(port) as bus:
             c = Collector(bus, "lensd/r1/**")
@@ -205,9 +213,7 @@ def test_a_teach_that_extends_a_template_map_keeps_its_kind(template_route, tmp_
 def test_a_build_cut_short_by_a_stop_is_said_and_resumed_at_the_next_start(route, tmp_path):
     """issue 19: Ctrl-C, systemctl stop or a restart during a teach build dropped it silently."""
     d, map_a, _ = route
-    cfg = tmp_path / "teach.toml"
-    cfg.write_text(f'[map]\nteach_dir = "{tmp_path / "teach"}"\n')
-    extra = ("--allow-teach", "--config", str(cfg))
+    extra = teach_extra(tmp_path)
     p, port, maps = start_daemon(d, tmp_path, extra=extra)
     try:
         with connect_when_up(port) as bus:

@@ -411,16 +411,15 @@ def cmd_map_extend(a) -> int:
               f"{rep['segment_places']} (overlap {rep['overlap']}) in {dt:.2f} s; old neurons' weights "
               f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}, the segments' "
               f"place-layer totals {rep['segments_activity']}; every segment fits on Speck2f -> {path}")
-        if rep.get("experiences_note"):
-            print(f"lensd: warning: {rep['experiences_note']}", file=sys.stderr)
-        return 0 if same else EX_FAILURE
-    mapfile.save(out, a.out)
-    same = pipeline.old_rows_unchanged(m, out)
-    print(f"extended map {m.map_id} ({n_places(m)} places, {m.shape[2]} neurons) with {rep['bins'] if 'bins' in rep else rep['places']} "
-          f"bins of the new drive: {rep['experiences']} experiences of mapped places (by {rep['experiences_by']}), "
-          f"{rep['new_places']} new places -> {out.map_id} ({experiences.n_places(out)} places, "
-          f"{out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; old neurons' weights "
-          f"{'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}; fits on Speck2f -> {a.out}")
+    else:
+        mapfile.save(out, a.out)
+        same = pipeline.old_rows_unchanged(m, out)
+        print(f"extended map {m.map_id} ({n_places(m)} places, {m.shape[2]} neurons) with "
+              f"{rep['bins'] if 'bins' in rep else rep['places']} bins of the new drive: {rep['experiences']} experiences "
+              f"of mapped places (by {rep['experiences_by']}), {rep['new_places']} new places -> {out.map_id} "
+              f"({experiences.n_places(out)} places, {out.shape[0]}-{out.shape[1]}-{out.shape[2]}) in {dt:.2f} s; "
+              f"old neurons' weights {'unchanged' if same else 'CHANGED'}; recalibrated on {rep['recalibrated_on']}; "
+              f"fits on Speck2f -> {a.out}")
     if rep.get("experiences_note"):
         print(f"lensd: warning: {rep['experiences_note']}", file=sys.stderr)
     return 0 if same else EX_FAILURE

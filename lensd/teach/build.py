@@ -253,6 +253,21 @@ def whole_fits(tau: Taught, model: str, features="auto") -> bool:
     return pipeline.place_fit(_probe(tau, model), n).fits
 
 
+def _auto_segments(n_places: int, capacity: int, overlap: int | None, sequence_length: int,
+                   hint: str = "") -> tuple[int, int | None]:
+    """Segments as large as fit (``capacity`` places) for ``n_places`` that do not fit one
+    chip, and the overlap (default 2 L + 2, at most a segment less one); TeachError when a
+    segment cannot hold two sequence windows."""
+    from lensd.maps.atlas import default_overlap
+
+    if capacity <= 2 * int(sequence_length):
+        raise TeachError(f"{n_places} places do not fit on Speck2f, and a segment holds at most {capacity}: "
+                         f"too few for an atlas{hint}")
+    if overlap is None:
+        overlap = min(default_overlap(sequence_length), capacity - 1)
+    return capacity, overlap
+
+
 def _atlas_overlap(segment_places: int, overlap: int | None, sequence_length: int) -> int:
     from lensd.maps.atlas import default_overlap
 
@@ -292,14 +307,8 @@ def build_route(source, *, pre: Preprocessing = Preprocessing(), track: route.Tr
         if whole_fits(tau, model, features):
             m = _train_places(tau, 0, tau.bins.n, _places(tau.bins, 0, name), progress=progress, whole=True, **kw)
             return m, _report(tau.drive, tau.bins, m)
-        segment_places = segment_capacity(tau, model, features)
-        if segment_places <= 2 * int(sequence_length):
-            raise TeachError(f"{tau.bins.n} places do not fit on Speck2f, and a segment holds at most "
-                             f"{segment_places}: too few for an atlas; use a larger place spacing")
-        if overlap is None:
-            from lensd.maps.atlas import default_overlap
-
-            overlap = min(default_overlap(sequence_length), segment_places - 1)
+        segment_places, overlap = _auto_segments(tau.bins.n, segment_capacity(tau, model, features), overlap,
+                                                 sequence_length, "; use a larger place spacing")
     ov = _atlas_overlap(int(segment_places), overlap, sequence_length)
     rows = np.arange(tau.bins.n)[:, None]  # build_atlas hands each segment its rows: here, their indices
 
@@ -561,9 +570,16 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
             f"({'the map has experiences' if n_old_neurons != n_old_places else f'{n_exp} bins of the drive revisit mapped places'}), "
             "and an atlas segment is a run of places of one neuron each; extend with --experiences off, or train "
             "the route anew as an atlas (lensd train --events ... --segment-places N)")
+    seen: list = []  # (map, its chip responses on the new drive): the atlas cut below needs them again
+
+    def chip_on_drive(new: PlaceMap) -> np.ndarray:
+        if not seen or seen[0][0] is not new:
+            seen[:] = [(new, drive.chip_responses(new))]
+        return seen[0][1]
+
     try:
         out = pipeline.extend_map(m, counts, places=places,
-                                  calibration=lambda new: (drive.chip_responses(new), drive.bin_places(bins)),
+                                  calibration=lambda new: (chip_on_drive(new), drive.bin_places(bins)),
                                   earlier=earlier_responses if old_drives else None, progress=progress,
                                   check_fit=not want_atlas)
     except pipeline.ExtendError as e:
@@ -584,7 +600,7 @@ def extend(m: PlaceMap, source, *, track: route.Track | None = None, every_s: fl
         return out, rep
     rows = {}  # per numerics, each map bin's responses of every neuron where a drive shows them
     for numerics in ("chip", "float"):
-        new_rows = drive.chip_responses(out) if numerics == "chip" else pipeline.responses(out, counts, "float")
+        new_rows = chip_on_drive(out) if numerics == "chip" else pipeline.responses(out, counts, "float")
         old_rows = None
         if old_drives:
             old_rows = np.vstack([d.chip_responses(out) if numerics == "chip" else
@@ -623,14 +639,8 @@ def cut_atlas(full: PlaceMap, *, segment_places: int | None = None, overlap: int
     n = full.shape[2]
     L = full.sequence_length
     if segment_places is None:
-        segment_places = pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(full, p).fits)
-        if segment_places <= 2 * L:
-            raise TeachError(f"{n} places do not fit on Speck2f, and a segment holds at most {segment_places}: too "
-                             "few for an atlas")
-        if overlap is None:
-            from lensd.maps.atlas import default_overlap
-
-            overlap = min(default_overlap(L), segment_places - 1)
+        segment_places, overlap = _auto_segments(
+            n, pipeline.max_places(0, 0, fits=lambda p: pipeline.place_fit(full, p).fits), overlap, L)
     ov = _atlas_overlap(int(segment_places), overlap, L)
     rows = rows or {}
     estimated = []
