@@ -98,6 +98,20 @@ def test_clock_anchor_maps_wall_time_to_device_time_at_the_device_rate():
     assert a.device_us(w0 - 250_000_000) == 0
     a.observe(w0 + 10_000_000_000, 20_600_000)  # the latest pair wins (a slewed host clock)
     assert a.device_us(w0 + 10_000_000_000) == 20_600_000 and a.first == (w0, 500_000)
+    assert a.observed_rate() == pytest.approx(2.01)  # and past it, the rate the pairs show
+
+
+def test_a_clock_running_slower_than_nominal_is_followed_between_pairs():
+    # a software Speck at --speed 4 on a host that sustains 1.5x: its clock (held to what it
+    # replayed) gains 1.5 s per wall second; stamps between two pairs must not run at 4x
+    a = rospositions.LiveClock(rate=4.0)
+    w0 = 1_700_000_000_000_000_000
+    for k in range(30):
+        a.observe(w0 + k * 1_000_000_000, 3_000_000 + k * 1_500_000)
+    last_w, last_d = w0 + 29 * 1_000_000_000, 3_000_000 + 29 * 1_500_000
+    assert a.observed_rate() == pytest.approx(1.5)
+    assert a.device_us(last_w + 500_000_000) == last_d + 750_000
+    assert a.anchor().rate == 4.0 and a.anchor().device_us == 3_000_000  # the sidecar's anchor: the first pair
 
 
 def test_keys_for_rmw_zenoh_and_the_bridge():
@@ -358,33 +372,15 @@ def test_train_and_eval_events_pick_up_the_positions_beside_the_recording(tmp_pa
 # --- the daemon's teach records positions too -------------------------------------------------
 
 
-def processing_rate(pl: list[dict]) -> float:
-    """Device seconds of bins the daemon closed per wall second, from its place messages
-    (each published as its bin closes): ``--speed`` when the host keeps up, less if not."""
-    dev = (pl[-1]["bin_end_us"] - pl[0]["bin_end_us"]) / 1e6
-    wall = pl[-1]["stamp"] - pl[0]["stamp"]
-    return dev / wall if wall > 0 else float("inf")
-
-
 def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, teach_route):
     shutil.copy(teach_route[0] / "a.lensmap", tmp_path / "a.lensmap")
     shutil.copy(teach_route[0] / "query.npz", tmp_path / "query.npz")
     extra = teach_extra(tmp_path, "[ros]\ndomain_id = 5\n")
-    # The software chip at --speed 10 needs a host that runs it 10x faster than real time.
-    # One that cannot (aarch64 under emulation: ~1-3x) falls behind its own clock, so the
-    # teach records events from seconds before the positions stamped now: they would not
-    # overlap. The speed is what this host sustains, measured from the first places.
+    # The software chip at --speed 10 needs a host that runs it 10x faster than real time;
+    # one that cannot (aarch64 under emulation: ~1-4x) holds the device clock back to what
+    # it has replayed, and the positions must follow that clock, not the nominal one.
     speed = 10.0
-    while True:
-        p, port, maps = start_daemon(tmp_path, tmp_path, extra=extra, speed=speed)
-        with connect_when_up(port) as probe:
-            c = Collector(probe, "lensd/r1/**")
-            assert c.wait(lambda g: len(places(g)) >= 6, timeout=120)
-        rate = processing_rate(places(c.got))
-        if rate >= 0.8 * speed or speed == 1.0:
-            break
-        stop(p)
-        speed = max(1.0, round(rate / 2, 1))
+    p, port, maps = start_daemon(tmp_path, tmp_path, extra=extra, speed=speed)
     stop_pub = threading.Event()
     try:
         with connect_when_up(port) as bus:
@@ -393,8 +389,9 @@ def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, 
             assert "positions_type" in teach(bus, "start", positions_topic="/odom", positions_type="gps")
             pub = bus.session.declare_publisher(f"5/odom/{ODOM_DDS}/{codec.type_hash('nav_msgs/msg/Odometry')}")
 
-            def publish() -> None:  # 1 m/s of wall time, 20 Hz
-                t0 = time.time_ns()
+            t0 = time.time_ns()
+
+            def publish() -> None:  # x: the wall seconds since t0, 20 Hz
                 while not stop_pub.is_set():
                     now = time.time_ns()
                     pub.put(odometry_cdr(codec, now, (now - t0) / 1e9, 0.0))
@@ -402,10 +399,12 @@ def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, 
 
             th = threading.Thread(target=publish, daemon=True)
             th.start()
+            started_us = places(c.got)[-1]["bin_end_us"]
             started = teach(bus, "start", positions_topic="/odom", name="with-pos")
             assert started["state"] == "recording" and started["positions"] == 0
             assert c.wait(lambda g: teach(bus, "status")["seconds"] >= 12.0, timeout=30)
             stopped = teach(bus, "stop")
+            taught = [m for m in places(c.got) if m["bin_end_us"] > started_us]
             assert stopped["state"] == "building" and stopped["positions"] >= 10
             assert c.wait(lambda g: any(m["event"] in ("teach_built", "teach_failed") for m in map_events(g)), timeout=60)
             done = [m for m in map_events(c.got) if m["event"] in ("teach_built", "teach_failed")][0]
@@ -421,6 +420,16 @@ def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, 
     assert all(pl.position is not None for pl in m.places)  # built with the recorded positions
     (csv,) = (tmp_path / "teach").glob("*.npy.positions.csv")
     track = route.parse_positions(csv.read_text())
-    # on the device clock (the sim runs at ``speed``): x grows by 1 m per ``speed`` device seconds
-    slope = np.polyfit(track.t / 1e6, track.xy[:, 0], 1)[0]
-    assert abs(slope - 1.0 / speed) < 0.1 / speed
+    # on the device clock: each position's device time is where the replay was at its wall
+    # stamp (the place messages' bin ends against their publication), to within a bin and
+    # the software Speck's bursts of replay (the median: a stall of the daemon's loop between
+    # two clock pairs puts a few positions further out); on a host too slow for --speed the
+    # nominal clock drifted seconds further every second (31 s to 87 s at --speed 150 here)
+    wall = t0 / 1e9 + track.xy[:, 0]
+    stamps, ends = [m["stamp"] for m in taught], [m["bin_end_us"] for m in taught]
+    inside = (wall >= stamps[0]) & (wall <= stamps[-1])
+    assert inside.sum() >= 10
+    lead_s = (track.t[inside] - np.interp(wall[inside], stamps, ends)) / 1e6
+    assert np.median(np.abs(lead_s)) < 2.0, lead_s
+    slope = np.polyfit(track.t / 1e6, track.xy[:, 0], 1)[0]  # wall s per device s: 1 / the rate sustained
+    assert slope > 0.95 / speed  # never faster than --speed

@@ -56,7 +56,8 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
             assert teach(bus, "start")["state"] == "recording"
             assert "already recording" in teach(bus, "start")
             teach(bus, "stop")
-            assert c.wait(lambda g: any(m["event"] == "teach_failed" for m in map_events(g)))
+            assert c.wait(lambda g: any(m["event"] == "teach_failed" for m in map_events(g))), \
+                (teach(bus, "status"), map_events(c.got))
             failed = [m for m in map_events(c.got) if m["event"] == "teach_failed"][0]
             assert "too short" in failed["reason"] and failed["teach"]["state"] == "failed"
             assert bus.get("lensd/r1/status", timeout=3)[0].decode()["map"]["map_id"] == map_a

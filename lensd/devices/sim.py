@@ -439,8 +439,19 @@ class SimDevice(Device):
         hz = m.preprocessing.hot_pixel_hz
         self._hot = HotPixelTracker(tuple(m.preprocessing.sensor_size), hz) if (front is not None and hz) else None
 
-    def now_us(self) -> int:
+    def _due_us(self) -> int:
+        """Device time the pacing asks for: ``speed`` x the wall time since opening."""
         return int((self._clock() - self._t_wall0) * self.speed * 1e6)
+
+    def now_us(self) -> int:
+        """The device clock: ``speed`` x wall time, held back to at most one chunk past what
+        has been replayed. Why: the software camera's scene at a wall instant is the one it
+        is replaying then, and what a wall-clock pairing needs (positions stamped on the
+        wall clock, the teach's anchor) is that scene's device time. A host that keeps up
+        reads every chunk, so the two agree; one that cannot sustain ``speed`` (an emulated
+        aarch64, a loaded machine) falls behind, and the nominal clock would put wall
+        instants seconds past the replayed events, further every second."""
+        return min(self._due_us(), self._t_dev + self.chunk_us)
 
     @property
     def clock_rate(self) -> float:
@@ -451,13 +462,13 @@ class SimDevice(Device):
             raise DeviceLostError("device closed")
         if self._chip is None and self._tap is None:
             raise DeviceError("no map loaded")
-        target = self.now_us()
+        target = self._due_us()
         if target < self._t_dev + self.chunk_us:
             # less than a chunk is due: wait for one (or the timeout) instead of spinning on
             # slivers of device time
             wait = (self._t_dev + self.chunk_us - target) / (self.speed * 1e6)
             time.sleep(max(0.0, min(timeout_s, wait)))
-            target = self.now_us()
+            target = self._due_us()
         if not self.source.loop and self._t_dev >= self.source.duration_us:
             target = self._t_dev  # a finished recording: time stops
         # at most ``max_read_us`` of device time per call: a device that fell behind (a busy

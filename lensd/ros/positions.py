@@ -9,10 +9,10 @@ odometry, pose or GPS topic (``--positions-topic``) and write ``FILE.positions.c
 
 The clock: a message's ``header.stamp`` is ROS time (the robot's wall clock). The recorder
 keeps a :class:`LiveClock`, a (wall ns, device µs) pair read back to back and refreshed
-after every device read, and maps a stamp ``w`` to ``d0 + rate * (w - w0)`` (``rate`` is
-device µs per wall µs: 1 on a chip, ``speed`` on the software Speck). Refreshing per read
-keeps the host's clock slews out of it; the same pair (the first one) is the recording's
-own anchor in ``FILE.npy.json``.
+after every device read, and maps a stamp ``w`` to ``d0 + rate * (w - w0)`` from the latest
+pair (``rate``: device µs per wall µs over the recent pairs — 1 on a chip, ``speed`` on a
+software Speck that keeps up, less on one that does not). Refreshing per read keeps the
+host's clock slews out of it; the first pair is the recording's own anchor in ``FILE.npy.json``.
 
 Bounded and robust by construction: one row is appended (and flushed) per message, nothing
 is held; samples wait in the bus's bounded queue (the oldest dropped and counted when the
@@ -31,6 +31,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -65,38 +66,63 @@ def beside_path(events: str | os.PathLike[str]) -> Path:
 
 
 class LiveClock:
-    """Wall-clock ns -> device µs through the latest (wall, device) pair, while recording.
-    Thread-safe: the recording loop observes, the subscriber's thread converts. (The
-    recording's fixed anchor, as its sidecar keeps it, is :class:`lensd.teach.route.ClockAnchor`;
-    this clock's ``first`` pair is what is written there.)"""
+    """Wall-clock ns -> device µs from the latest (wall, device) pair, at the rate the pairs
+    kept show. Thread-safe: the recording loop observes, the subscriber's thread converts.
+    (The recording's fixed anchor, as its sidecar keeps it, is
+    :class:`lensd.teach.route.ClockAnchor`; this clock's ``first`` pair is what is written there.)
+
+    Why the observed rate and not the nominal one (``rate``: 1 on a chip, ``speed`` on the
+    software Speck): a software Speck on a host too slow for its speed holds its clock back
+    to what it has replayed (:meth:`lensd.devices.sim.SimDevice.now_us`), so its clock runs
+    slower than nominal, and a stamp between two pairs extrapolated at the nominal rate would
+    run ahead of the events. The rate is the slope over the pairs of the last ``KEEP`` observations
+    (pairs come once per bin); until two pairs are apart, the nominal rate. On a chip the two
+    agree to the pairs' jitter over that span.
+    """
+
+    KEEP = 16
 
     def __init__(self, rate: float = 1.0) -> None:
         if not rate > 0:
             raise ValueError(f"clock rate must be > 0, got {rate}")
         self.rate = float(rate)
         self._lock = threading.Lock()
-        self._pair: tuple[int, int] | None = None
+        self._pairs: deque[tuple[int, int]] = deque(maxlen=self.KEEP)
         self.first: tuple[int, int] | None = None
 
     def observe(self, wall_ns: int, device_us: int) -> None:
         with self._lock:
-            self._pair = (int(wall_ns), int(device_us))
+            pair = (int(wall_ns), int(device_us))
+            self._pairs.append(pair)
             if self.first is None:
-                self.first = self._pair
+                self.first = pair
 
-    def _anchor_of(self, pair: tuple[int, int] | None) -> ClockAnchor | None:
-        return None if pair is None else ClockAnchor(pair[0] / 1e9, pair[1], self.rate)
+    def observed_rate(self) -> float:
+        """Device µs per wall µs over the pairs kept (the nominal rate until two are apart)."""
+        with self._lock:
+            return self._rate()
+
+    def _rate(self) -> float:
+        if len(self._pairs) < 2:
+            return self.rate
+        (w0, d0), (w1, d1) = self._pairs[0], self._pairs[-1]
+        if w1 - w0 <= 0 or d1 < d0:
+            return self.rate
+        return max((d1 - d0) / ((w1 - w0) / 1000.0), 1e-9)
 
     def anchor(self) -> ClockAnchor | None:
         """The first pair as the recording's anchor (what its sidecar keeps), or None."""
         with self._lock:
-            return self._anchor_of(self.first)
+            return None if self.first is None else ClockAnchor(self.first[0] / 1e9, self.first[1], self.rate)
 
     def device_us(self, wall_ns: int) -> int | None:
         """The device time of a wall-clock instant, or None before any pair was observed."""
         with self._lock:
-            anchor = self._anchor_of(self._pair)
-        return None if anchor is None else int(anchor.device_us_at(int(wall_ns) // 1000))
+            if not self._pairs:
+                return None
+            w, d = self._pairs[-1]
+            rate = self._rate()
+        return int(d + round((int(wall_ns) - w) / 1000.0 * rate))
 
 
 def observe_device(anchor: LiveClock, dev: Any, wall_ns: Callable[[], int] = time.time_ns,
