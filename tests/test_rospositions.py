@@ -112,6 +112,7 @@ def test_a_clock_running_slower_than_nominal_is_followed_between_pairs():
     assert a.observed_rate() == pytest.approx(1.5)
     assert a.device_us(last_w + 500_000_000) == last_d + 750_000
     assert a.anchor().rate == 4.0 and a.anchor().device_us == 3_000_000  # the sidecar's anchor: the first pair
+    assert a.anchor(observed=True).rate == pytest.approx(1.5)  # ... and a finished recording's, at its rate
 
 
 def test_keys_for_rmw_zenoh_and_the_bridge():

@@ -38,7 +38,7 @@ def route(teach_route):
 
 def wall_positions(now: float, step: float = 0.5) -> str:
     """Unix-time positions from a minute before ``now`` to a minute after, 10 m per wall
-    second: at the daemon's 10x sim speed, 1 m per device second."""
+    second: at the daemon's 10x sim speed, 1 m per device second (on a host that keeps up)."""
     t = now + np.arange(-60.0, 60.0, step)
     return "t,x,y\n" + "".join(f"{ti:.6f},{10 * (ti - now):.3f},0\n" for ti in t)
 
@@ -114,10 +114,14 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
     assert np.all(np.diff([m["bin"] for m in pl]) == 1), "a bin was lost while teaching"
     m = mapfile.load(maps / "route-b.lensmap")
     assert m.map_id == new_id and m.shape[2] >= 11
-    x = np.array([p.position[0] for p in m.places])  # places every device second: 1 m apart
-    assert np.median(np.diff(x)) == pytest.approx(1.0, abs=0.05)
     rec = tmp_path / "teach" / m.training["recordings"][0]["name"]
-    assert json.loads(Path(str(rec) + ".json").read_text())["device_rate"] == 10.0  # the anchor is kept beside
+    # the anchor is kept beside, at the rate the device's clock kept: --speed 10 on a host that
+    # keeps up, less on one that does not (the software Speck's clock follows its replay)
+    rate = json.loads(Path(str(rec) + ".json").read_text())["device_rate"]
+    assert 0.0 < rate <= 10.0 * 1.01
+    # places every device second, the positions 10 m per wall second: 10 / rate m apart
+    x = np.array([p.position[0] for p in m.places])
+    assert np.median(np.diff(x)) == pytest.approx(10.0 / rate, rel=0.05)
     e = mapfile.load(maps / "route-b2.lensmap")
     n = m.shape[2]
     assert e.map_id == ext_id and e.shape[2] >= n + 5

@@ -303,10 +303,10 @@ class Teacher(Output):
             except queue.Full:
                 pass
 
-    def _write_sidecar(self) -> None:
+    def _write_sidecar(self, *, finished: bool = False) -> None:
         from lensd.io.recording import write_sidecar
 
-        a = self._clock.anchor()
+        a = self._clock.anchor(observed=finished)
         try:
             write_sidecar(self._recorder.path, events=self._recorder.count, wall_time_s=None if a is None else a.wall_s,
                           device_t_us=None if a is None else a.device_us, rate=1.0 if a is None else a.rate,
@@ -419,7 +419,7 @@ class Teacher(Output):
             pass
         if self._recorder is not None and not self._recorder.closed:
             self._recorder.close()
-            self._write_sidecar()
+            self._write_sidecar(finished=True)  # at the rate the recording's clock kept
         if self._positions is not None:
             pos, self._positions = self._positions, None
             try:
@@ -468,7 +468,7 @@ class Teacher(Output):
             # parsed on the query's thread (on_query); bytes only from a caller in this process
             track = self._parse_positions(params, payload) if isinstance(payload, (bytes, bytearray)) else payload
             clock = params.get("positions_clock", "auto")
-            rec, anchor = self._recorder, self._clock.anchor()
+            rec, anchor = self._recorder, self._clock.anchor(observed=True)
             if route.track_clock(track, clock) == "wall" and anchor is None:
                 raise ValueError("wall-clock positions need the recording's clock anchor, and no bin has closed "
                                  "since the teach started; stop again after a bin")

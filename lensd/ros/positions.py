@@ -110,10 +110,19 @@ class LiveClock:
             return self.rate
         return max((d1 - d0) / ((w1 - w0) / 1000.0), 1e-9)
 
-    def anchor(self) -> ClockAnchor | None:
-        """The first pair as the recording's anchor (what its sidecar keeps), or None."""
+    def anchor(self, *, observed: bool = False) -> ClockAnchor | None:
+        """The first pair as the recording's anchor (what its sidecar keeps), or None; at
+        the nominal rate, or with ``observed`` (a finished recording) at the rate from the
+        first pair to the latest: the one a software Speck slower than its speed kept."""
         with self._lock:
-            return None if self.first is None else ClockAnchor(self.first[0] / 1e9, self.first[1], self.rate)
+            if self.first is None:
+                return None
+            rate = self.rate
+            if observed and self._pairs:
+                (w0, d0), (w1, d1) = self.first, self._pairs[-1]
+                if w1 > w0 and d1 > d0:
+                    rate = (d1 - d0) / ((w1 - w0) / 1000.0)
+            return ClockAnchor(self.first[0] / 1e9, self.first[1], rate)
 
     def device_us(self, wall_ns: int) -> int | None:
         """The device time of a wall-clock instant, or None before any pair was observed."""
