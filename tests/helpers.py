@@ -183,7 +183,14 @@ KEY = "lensd/r1/" + protocol.KEY_MAP_TEACH
 
 
 def teach(bus, action, payload=None, **params):
-    replies = bus.get(KEY, params={"action": action, **params}, payload=payload, timeout=10)
+    """One teach request and its decoded reply (or the error reason). The asker's timeout
+    the daemon keeps to (default 5 s) scales with :data:`HOST_SLOWNESS`: on a slow host a
+    request the loop reaches later was dropped, and the test then waited for its outcome."""
+    wait = 5.0 * HOST_SLOWNESS
+    if action != "status":
+        params.setdefault("timeout", f"{wait:.1f}")
+        wait = float(params["timeout"])
+    replies = bus.get(KEY, params={"action": action, **params}, payload=payload, timeout=wait + 5.0)
     assert replies, f"no reply to teach {action}"
     r = replies[0]
     return r.decode(protocol.SCHEMA_TEACH) if r.ok else r.error_reason()

@@ -275,13 +275,17 @@ def _record_while_publishing(bus: Bus, ep: str, tmp_path: Path, key: str, make, 
     return out, meta, sent, ev, t_start
 
 
-def _check_anchor(meta: dict, t_start: int) -> tuple[int, int]:
-    """The sidecar's anchor: rate 2, and the device's time 0 lies after the command started."""
-    w0, d0 = int(round(meta["wall_time_s"] * 1e9)), meta["device_t_us_at_wall_time"]
-    assert meta["device_rate"] == 2.0
-    zero_wall = w0 - d0 * 1000 / 2.0
+def _check_anchor(meta: dict, t_start: int) -> tuple[int, int, float, float]:
+    """The sidecar's anchor: the rate the clock kept (2, --speed, on a host that keeps up;
+    less on one that does not: the software Speck's clock follows its replay), and the
+    device's time 0 lies after the command started. Returns it and the tolerance, µs, of a
+    position against it: 5 ms, plus how far the live clock's pairs can part from one rate
+    over the 3 s recording when the host did not keep up."""
+    w0, d0, rate = int(round(meta["wall_time_s"] * 1e9)), meta["device_t_us_at_wall_time"], meta["device_rate"]
+    assert 0.0 < rate <= 2.0 * 1.01
+    zero_wall = w0 - d0 * 1000 / rate
     assert t_start <= zero_wall <= w0
-    return w0, d0
+    return w0, d0, rate, 5000.0 + abs(rate / 2.0 - 1.0) * 3.0e6
 
 
 def test_record_writes_odometry_beside_the_events_on_the_device_clock(robot, codec, tmp_path, capsys):
@@ -296,14 +300,14 @@ def test_record_writes_odometry_beside_the_events_on_the_device_clock(robot, cod
     assert p["key"] == f"7/bot1/odom/{ODOM_DDS}/*" and p["file"] == "rec.npy.positions.csv"
     assert p["undecodable"] >= 1 and p["rows"] == p["written"] >= 10
     assert "positions: " in said.out and f"{p['undecodable']} undecodable" in said.out
-    w0, d0 = _check_anchor(meta, t_start)
+    w0, d0, rate, tol = _check_anchor(meta, t_start)
     rows = np.loadtxt(tmp_path / "rec.npy.positions.csv", delimiter=",", skiprows=1)
     stamps = dict(sent)
     for t_s, x, y in rows:
         i = int(x)
         assert x == i and y == -0.5 * i
-        expected_us = d0 + 2.0 * (stamps[i] - w0) / 1000
-        assert abs(t_s * 1e6 - expected_us) < 5000  # within 5 ms of device time (anchor refreshed per read)
+        expected_us = d0 + rate * (stamps[i] - w0) / 1000
+        assert abs(t_s * 1e6 - expected_us) < tol  # within 5 ms of device time (anchor refreshed per read)
     assert rows[-1, 0] <= 3.0 + 0.5  # on the device clock: within the 3 s recording
     assert np.all(np.diff(rows[:, 0]) > 0)
 
@@ -316,7 +320,7 @@ def test_record_writes_gps_fixes_and_skips_those_without_a_fix(robot, codec, tmp
     p = meta["positions"]
     assert p["types"] == ["sensor_msgs/msg/NavSatFix"] and p["header"] == "t,lat,lon"  # type from the key
     assert p["no_fix"] >= 1 and p["rows"] >= 10
-    w0, d0 = _check_anchor(meta, t_start)
+    w0, d0, rate, tol = _check_anchor(meta, t_start)
     text = (tmp_path / "rec.npy.positions.csv").read_text()
     assert text.startswith("t,lat,lon\n")
     stamps = dict(sent)
@@ -324,7 +328,7 @@ def test_record_writes_gps_fixes_and_skips_those_without_a_fix(robot, codec, tmp
         t_s, lat, lon = map(float, line.split(","))
         i = round((lat + 27.0) / 1e-5)
         assert i % 5 != 4 and abs(lat - (-27.0 + 1e-5 * i)) < 1e-9 and lon == 153.0
-        assert abs(t_s * 1e6 - (d0 + 2.0 * (stamps[i] - w0) / 1000)) < 5000
+        assert abs(t_s * 1e6 - (d0 + rate * (stamps[i] - w0) / 1000)) < tol
     track = route.parse_positions(text)  # projected to metres about the first fix
     assert track.xy[0].tolist() == [0.0, 0.0] and track.xy[-1, 1] > 0
 

@@ -52,12 +52,13 @@ def test_teach_round_on_a_live_daemon(route, tmp_path):
             assert c.wait(lambda g: len(places(g)) >= 2)
             assert teach(bus, "status")["state"] == "idle"
             assert "no teach is recording" in teach(bus, "stop")
-            # too short: fails with the reason, the serving map stays
-            assert teach(bus, "start")["state"] == "recording"
+            # too short: fails with the reason, the serving map stays (one place an hour: too
+            # short however long a slow host takes between the start and the stop)
+            assert teach(bus, "start", place_every="3600")["state"] == "recording"
             assert "already recording" in teach(bus, "start")
-            teach(bus, "stop")
+            assert teach(bus, "stop")["state"] == "building"
             assert c.wait(lambda g: any(m["event"] == "teach_failed" for m in map_events(g))), \
-                (teach(bus, "status"), map_events(c.got))
+                (teach(bus, "status")["state"], [m["event"] for m in map_events(c.got)])
             failed = [m for m in map_events(c.got) if m["event"] == "teach_failed"][0]
             assert "too short" in failed["reason"] and failed["teach"]["state"] == "failed"
             assert bus.get("lensd/r1/status", timeout=3)[0].decode()["map"]["map_id"] == map_a

@@ -170,13 +170,16 @@ def cmd_record(a) -> int:
                 bus.close()
             dev.close()
     # the recording's anchor: one (wall, device) pair read back to back (the first), and the
-    # rate; none when no pair was read (the sidecar then has none rather than a made-up one)
-    anchor = clock.anchor()
+    # rate its clock kept to the last pair (the device's rate, unless a software Speck fell
+    # behind its speed); none when no pair was read (the sidecar then has none rather than a
+    # made-up one)
+    anchor = clock.anchor(observed=True)
     extra = {"device": info} if summary is None else {"device": info, "positions": summary}
     if stopped:
         extra["stopped"] = stopped
     write_sidecar(a.out, events=rec.count, wall_time_s=None if anchor is None else anchor.wall_s,
-                  device_t_us=None if anchor is None else anchor.device_us, rate=clock.rate, **extra)
+                  device_t_us=None if anchor is None else anchor.device_us,
+                  rate=clock.rate if anchor is None else anchor.rate, **extra)
     span = (rec.t_last or 0) / 1e6
     print(f"recorded {rec.count - n0} events (to {span:.1f} s device time, {rec.bytes / 1e6:.1f} MB) -> {a.out} "
           f"(appendable .npy; numpy.load and lensd read it)")
