@@ -248,18 +248,19 @@ def test_a_device_that_fell_behind_catches_up_in_bounded_reads():
     clock.t += 60.0  # a minute of device time is due at once
     marks = [dev.read(0.0)[1] for _ in range(4)]
     assert marks == [500_000, 1_000_000, 1_500_000, 2_000_000]  # never more than max_read_us per call
-    # its clock is held at one chunk past what it has replayed, not the minute due: wall
-    # instants paired with it (positions, the teach's anchor) land where the events are
-    assert dev.now_us() == 2_000_000 + dev.chunk_us
+    # its clock is held at one bin (the map's, 1 s) past what it has replayed, not the minute
+    # due: wall instants paired with it (positions, the teach's anchor) land where the events are
+    assert m.preprocessing.bin_us == 1_000_000
+    assert dev.now_us() == 2_000_000 + 1_000_000
     for _ in range(200):
         dev.read(0.0)
     assert dev.now_us() == 60_000_000  # caught up: speed x wall time again
-    clock.t += 0.05
-    assert dev.now_us() == 60_050_000
+    clock.t += 0.5
+    assert dev.now_us() == 60_500_000  # a backlog under a bin: delivery latency, the clock runs on
     clock.t += 1.0
-    assert dev.now_us() == 60_000_000 + dev.chunk_us  # until the next read
+    assert dev.now_us() == 61_000_000  # until the next read
     dev.read(0.0)
-    assert dev.now_us() == 60_500_000 + dev.chunk_us  # one bounded read (max_read_us) later
+    assert dev.now_us() == 60_500_000 + 1_000_000  # one bounded read (max_read_us) later
 
 
 def test_the_configured_event_file_is_streamed_by_the_opened_device(tmp_path):

@@ -426,10 +426,11 @@ def test_a_daemon_teach_records_positions_and_builds_with_them(codec, tmp_path, 
     (csv,) = (tmp_path / "teach").glob("*.npy.positions.csv")
     track = route.parse_positions(csv.read_text())
     # on the device clock: each position's device time is where the replay was at its wall
-    # stamp (the place messages' bin ends against their publication), to within a bin and
-    # the software Speck's bursts of replay (the median: a stall of the daemon's loop between
-    # two clock pairs puts a few positions further out); on a host too slow for --speed the
-    # nominal clock drifted seconds further every second (31 s to 87 s at --speed 150 here)
+    # stamp (the place messages' bin ends against their publication), to within the bin the
+    # software Speck's clock may lead its replay by and one bin of publication (the median: a
+    # stall of the daemon's loop between two clock pairs puts a few positions further out; 1.3 s
+    # at --speed 150 on x86); on a host too slow for --speed the nominal clock drifted seconds
+    # further every second (31 s to 87 s at --speed 150 there)
     wall = t0 / 1e9 + track.xy[:, 0]
     stamps, ends = [m["stamp"] for m in taught], [m["bin_end_us"] for m in taught]
     inside = (wall >= stamps[0]) & (wall <= stamps[-1])

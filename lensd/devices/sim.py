@@ -393,6 +393,7 @@ class SimDevice(Device):
         self._outputs = 0
         self._closed = False
         self._tap: Callable[[np.ndarray], None] | None = None
+        self._lead_us = max(self.chunk_us, 1_000_000)  # how far the clock may lead the replay: a bin
 
     @classmethod
     def open(cls, cfg: "Config") -> "SimDevice":
@@ -434,6 +435,7 @@ class SimDevice(Device):
         if not fit.fits:
             raise DeviceMapError("map does not fit on Speck2f: " + "; ".join(fit.problems))
         self._front, self._chip = front, SoftSpeck(m.chip)
+        self._lead_us = max(self.chunk_us, int(m.preprocessing.bin_us))
         # hot pixels are judged on a running rate across chunks, not per 50 ms chunk (in
         # which any busy edge would look hot)
         hz = m.preprocessing.hot_pixel_hz
@@ -444,14 +446,17 @@ class SimDevice(Device):
         return int((self._clock() - self._t_wall0) * self.speed * 1e6)
 
     def now_us(self) -> int:
-        """The device clock: ``speed`` x wall time, held back to at most one chunk past what
-        has been replayed. Why: the software camera's scene at a wall instant is the one it
-        is replaying then, and what a wall-clock pairing needs (positions stamped on the
-        wall clock, the teach's anchor) is that scene's device time. A host that keeps up
-        reads every chunk, so the two agree; one that cannot sustain ``speed`` (an emulated
-        aarch64, a loaded machine) falls behind, and the nominal clock would put wall
-        instants seconds past the replayed events, further every second."""
-        return min(self._due_us(), self._t_dev + self.chunk_us)
+        """The device clock: ``speed`` x wall time, held back to at most one bin (the loaded
+        map's, 1 s without one) past what has been replayed. Why: the software camera's
+        scene at a wall instant is the one it is replaying then, and what a wall-clock
+        pairing needs (positions stamped on the wall clock, the teach's anchor) is that
+        scene's device time. A backlog under a bin is delivery latency, caught up by the next
+        reads (a chip's events are stamped when they happen and arrive later too); a host
+        that cannot sustain ``speed`` (an emulated aarch64, a loaded machine) falls further
+        behind, and the nominal clock would then put wall instants seconds past the
+        replayed events, further every second. Held so, a position is at most a bin (one
+        place) ahead of its scene."""
+        return min(self._due_us(), self._t_dev + self._lead_us)
 
     @property
     def clock_rate(self) -> float:
