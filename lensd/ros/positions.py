@@ -103,12 +103,7 @@ class LiveClock:
             return self._rate()
 
     def _rate(self) -> float:
-        if len(self._pairs) < 2:
-            return self.rate
-        (w0, d0), (w1, d1) = self._pairs[0], self._pairs[-1]
-        if w1 - w0 <= 0 or d1 < d0:
-            return self.rate
-        return max((d1 - d0) / ((w1 - w0) / 1000.0), 1e-9)
+        return _slope(self._pairs[0], self._pairs[-1], self.rate) if self._pairs else self.rate
 
     def anchor(self, *, observed: bool = False) -> ClockAnchor | None:
         """The first pair as the recording's anchor (what its sidecar keeps), or None; at
@@ -117,11 +112,7 @@ class LiveClock:
         with self._lock:
             if self.first is None:
                 return None
-            rate = self.rate
-            if observed and self._pairs:
-                (w0, d0), (w1, d1) = self.first, self._pairs[-1]
-                if w1 > w0 and d1 > d0:
-                    rate = (d1 - d0) / ((w1 - w0) / 1000.0)
+            rate = _slope(self.first, self._pairs[-1], self.rate) if observed else self.rate
             return ClockAnchor(self.first[0] / 1e9, self.first[1], rate)
 
     def device_us(self, wall_ns: int) -> int | None:
@@ -132,6 +123,13 @@ class LiveClock:
             w, d = self._pairs[-1]
             rate = self._rate()
         return int(d + round((int(wall_ns) - w) / 1000.0 * rate))
+
+
+def _slope(a: tuple[int, int], b: tuple[int, int], default: float) -> float:
+    """Device µs per wall µs from pair ``a`` to pair ``b`` (wall ns, device µs); ``default``
+    when they are not apart on both clocks (one pair, or a device clock that restarted)."""
+    (w0, d0), (w1, d1) = a, b
+    return (d1 - d0) / ((w1 - w0) / 1000.0) if w1 > w0 and d1 > d0 else float(default)
 
 
 def observe_device(anchor: LiveClock, dev: Any, wall_ns: Callable[[], int] = time.time_ns,
