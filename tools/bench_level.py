@@ -133,7 +133,8 @@ def main(argv=None) -> int:
         corr = np.nanmean([gain_pace_correlation(d) for d in parts])
         print(f"{profile}: correlation of log true gain with log true pace {corr:+.2f}")
         for name in VARIANTS:
-            r = [np.mean([recall(d, variant_rows(d, name), L) for d in parts]) for L in LENGTHS]
+            rows = [variant_rows(d, name) for d in parts]  # once per route, every L reads them
+            r = [np.mean([recall(d, f, L) for d, f in zip(parts, rows)]) for L in LENGTHS]
             print(f"  {name:13s} " + " ".join(f"{v:.3f}" for v in r), flush=True)
     return 0
 
