@@ -13,7 +13,7 @@ chain (``lensd.core.models``), for:
 - ``knee-L1``: an L1-like distance the chip could compute from the knee layer it already
   has: the squared distance between the ramps ``min(x, 0.5m)``, ``[0.5m, m]``, ``[m, 2m]``,
   ``> 2m`` of each pixel (``m``: the frame mean; the differences of the knee neurons), each
-  ramp divided by its width, so the sum approximates ``|q - r|`` — SAD relative to the mean;
+  ramp over its width, so the sum approximates ``|q - r|`` — SAD relative to the mean;
 - ``gain-true``: the level part with the host's per-place offset ``lambda k ||r||^2`` scaled by
   the query's true gain ``k`` (its level over the true place's, from the ground truth), which
   turns the level part into ``-lambda k ||q / k - r||^2``: what the level could add if the
@@ -63,13 +63,19 @@ def route_parts(profile: str, seed: int, seconds: float) -> dict:
 
 
 def knee_ramps(x: np.ndarray) -> np.ndarray:
-    """Each pixel's ramps between 0, 0.5, 1 and 2 frame means, each over the square root of
-    its width (the last over 2 means), so squared distances approximate the L1 distance."""
-    m = np.maximum(x.mean(axis=1, keepdims=True), 1e-9)
-    edges = (0.0, 0.5, 1.0, 2.0)
-    out = [np.clip(x - a * m, 0.0, (b - a) * m) / np.sqrt((b - a) * m) for a, b in zip(edges, edges[1:])]
-    out.append(np.maximum(x - 2.0 * m, 0.0) / np.sqrt(2.0 * m))
-    return np.concatenate(out, axis=1)
+    """Each pixel's ramps between the template chain's knees (0 and ``models.KNEE_CS`` frame
+    means): the differences of its knee-layer neurons (``models.knee_weights``), each over the
+    square root of its width (the last over the top knee's), so that squared distances
+    approximate the L1 distance."""
+    from lensd.core import models
+
+    n = x.shape[1]
+    k = np.maximum(x @ models.knee_weights(n).T, 0.0).reshape(len(x), len(models.KNEE_CS) + 1, n)
+    m = np.maximum(x.mean(axis=1), 1e-9)[:, None]
+    edges = (0.0, *models.KNEE_CS)
+    widths = [b - a for a, b in zip(edges, edges[1:])] + [edges[-1]]
+    ramps = [k[:, j] - k[:, j + 1] for j in range(len(edges) - 1)] + [k[:, -1]]
+    return np.concatenate([r / np.sqrt(w * m) for r, w in zip(ramps, widths)], axis=1)
 
 
 def recall(d: dict, rows, L: int) -> float:
