@@ -32,7 +32,7 @@ def _default_matcher(m, length):
 
 
 _SHORT = pytest.mark.xfail(strict=True, reason=(
-    "known shortfall: 0.016-0.02 below the diagonal at one L on this seed (the flexible "
+    "known shortfall: 0.016-0.023 below the diagonal at one or two L on this seed (the flexible "
     "hypothesis wins a noisy stretch; the flexible matcher alone: 0.07 below; docs/accuracy.md)"))
 
 
@@ -44,7 +44,7 @@ def test_steady_repeat_with_low_confidence_is_the_diagonal(seed, noise):
     before it (the flexible matcher with its speed prior) every seed fails, by 0.022-0.07:
     with no right confident answers to learn from, its speed prior stays broad (or learns
     the wrong answers' steps) and wrong paths win. The paced matcher: within 0.005 on
-    seeds 0, 1 and 4; 0.02 / 0.016 short on seeds 2 / 3 (marked)."""
+    seeds 0, 1 and 4; 0.02 / 0.023 short on seeds 2 / 3 (marked)."""
     n = 200
     rng = np.random.default_rng(seed)
     ref = _route(n=n, seed=seed + 10)
@@ -89,6 +89,61 @@ def test_half_and_double_pace_and_stops_are_followed_where_the_diagonal_fails(de
     ours = _recall(_default_matcher(default_map, L).score_matrix(single, activity), truth, L)
     assert ours >= 0.85, (ours, diag)
     assert ours >= diag + (0.1 if profile == "stops" else 0.3), (ours, diag)
+
+
+def _pace_with_excursions(rng, n):
+    """Positions of a drive at the teach pace with short excursions: 10-24 bins at one place
+    per bin, then 4-9 bins at 0.6x, 1.5x or 2x, repeated to the map's end."""
+    steps: list[float] = []
+    while sum(steps) < n - 5:
+        steps += [1.0] * int(rng.integers(10, 25))
+        steps += [float(rng.choice([0.6, 1.5, 2.0]))] * int(rng.integers(4, 10))
+    pos = np.cumsum([0.0] + steps)
+    return pos[pos < n - 1]
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_pace_change_inside_the_window_is_answered_by_the_flexible_paths(seed):
+    """At L = 30 nearly every window of this drive holds an excursion, though most bins are
+    at the teach pace. The diagonal's sequence score is right only where the diagonal held
+    over its whole window, so the paced matcher answers as the flexible matcher does here.
+    Answering with whichever hypothesis was more probable in the latest bin alone (the rule
+    before) fell to 0.915 / 0.910 on these seeds against the flexible matcher's 0.996."""
+    n, L = 300, 30
+    ref = _route(n=n, seed=seed)
+    pos = _pace_with_excursions(np.random.default_rng(seed), n)
+    single = _scores(_query(ref, pos, np.random.default_rng(seed + 100), noise=2.0), ref)
+    truth = _truth(pos, n)
+    flex = _recall(matching.FlexibleMatcher(n, L).score_matrix(single), truth, L)
+    diag = _recall(matching.OnlineMatcher(n, L).score_matrix(single), truth, L)
+    ours = _recall(matching.PacedMatcher(n, L).score_matrix(single), truth, L)
+    assert ours >= flex - 0.005, (ours, flex)
+    assert ours >= diag + 0.3, (ours, diag)
+
+
+def test_the_diagonal_answers_again_once_it_has_held_for_a_window():
+    """After a stretch at double pace, back at the teach pace: once the diagonal is again the
+    more probable hypothesis, the flexible one still answers for L - 1 bins — the diagonal's
+    window still holds bins of the excursion — and from the L-th bin the diagonal does (its
+    sequence score, bit for bit)."""
+    n, L = 200, 8
+    ref = _route(n=n, seed=5)
+    pos = np.concatenate([np.arange(0, 40, 1.0), np.arange(40, 80, 2.0), np.arange(80, 190, 1.0)])
+    single = _scores(_query(ref, pos, np.random.default_rng(7), noise=0.8), ref)
+    mt = matching.PacedMatcher(n, L)
+    diag = matching.OnlineMatcher(n, L)
+    by_diagonal, flexible_likelier = [], []
+    for row in single:
+        out = mt.push_scores(row)
+        by_diagonal.append(np.array_equal(out, diag.push_scores(row)))
+        flexible_likelier.append(mt.w_flexible > 0.5)
+    by_diagonal, flexible_likelier = np.array(by_diagonal), np.array(flexible_likelier)
+    assert by_diagonal[20:40].all()  # the teach pace from the start: the diagonal
+    assert flexible_likelier[45:65].all()  # the excursion: the flexible hypothesis
+    last = int(np.flatnonzero(flexible_likelier).max())  # the last bin it was the likelier
+    assert 60 <= last < len(single) - 2 * L
+    assert not by_diagonal[last + 1:last + L].any()
+    assert by_diagonal[last + L:].all()
 
 
 def test_the_default_kind_of_a_template_map_is_paced_and_stdp_keeps_the_diagonal(default_map):

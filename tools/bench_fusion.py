@@ -11,7 +11,15 @@ on the host's frames of the same bins, the STDP map), each fed to the paced matc
 - **chosen by smoothness**: every candidate's own estimates, and at each bin the estimate of
   the candidate whose estimates so far moved forward by 0-3 places most often (a label-free
   sign of a right answer on a repeat; ties go to the template map), candidates
-  {template, SAD} and {template, SAD, stdp}.
+  {template, SAD} and {template, SAD, stdp};
+- **chosen by evidence**: every candidate's paced matcher, and at each bin the estimate of
+  the candidate that predicted the bins best — a fixed-share posterior over candidates
+  (switch rate ``1 - DECAY``, as the paced matcher's) from each candidate's predictive
+  likelihood, that of a diagonal and a flexible pace filter (:class:`PaceFilter`) mixed by
+  the candidate's own posterior. The filters read each candidate's scores turned into normal
+  scores by rank (so a candidate whose rows have a few high peaks, the STDP map's, is not
+  believed for its tails), with ``mu`` the running median of that normal score at the
+  candidate's answers; candidates {template, SAD} and {template, stdp}.
 
 Per route profile (``bench_accuracy.PROFILES``, means over the seeds) and L = 1 ... 30:
 Recall@1 of the default (template + paced), of each design, and of the best of the
@@ -76,6 +84,60 @@ def smooth_choice(cands: list[np.ndarray]) -> np.ndarray:
     return np.stack(cands)[best, np.arange(g.shape[1])]
 
 
+def _normal_scores(row: np.ndarray) -> np.ndarray:
+    """The row's ranks as standard normal quantiles: the same distribution for any source."""
+    from statistics import NormalDist
+
+    n = len(row)
+    q = np.array([NormalDist().inv_cdf((k + 1) / (n + 1)) for k in range(n)])
+    out = np.empty(n)
+    out[np.argsort(row, kind="stable")] = q
+    return out
+
+
+def evidence_choice(ds: list[dict], L: int) -> np.ndarray:
+    """Per bin, the estimate of the candidate whose pace filters predicted the bins best."""
+    from lensd.core import matching
+
+    class Candidate:
+        def __init__(self, d):
+            self.d = d
+            self.m = matching.PacedMatcher(d["single"].shape[1], L, gate=d["gate"], usable=d["usable"])
+            eps = 1.0 / len(self.m._cols)
+            self.fd, self.ff = matching.PaceFilter(len(self.m._cols), eps), matching.PaceFilter(len(self.m._cols), eps)
+            self.w, self.mus = 0.5, []
+
+        def push(self, i):
+            m, s = self.m, self.d["single"][i]
+            p_flex, held = m.flexible.speed.probabilities(), m.flexible.held
+            seq = m.push_scores(s, self.d["act"][i])
+            if m.flexible.held > held:  # a stop: no evidence either way
+                return int(np.argmax(seq)), None
+            r = _normal_scores(np.asarray(s, float)[m._cols])
+            mu = max(float(np.median(self.mus[-matching.MU_WINDOW:])), 0.25) if len(self.mus) >= matching.MU_MIN else 1.0
+            ld, lf = self.fd.update(r, np.array([0.0, 1.0]), mu), self.ff.update(r, p_flex, mu)
+            w = (1 - m.switch) * self.w + m.switch * 0.5
+            ev = float(np.logaddexp(np.log(w) + lf, np.log1p(-w) + ld))
+            self.w = float(1.0 / (1.0 + np.exp(-np.clip(np.log(w) - np.log1p(-w) + lf - ld, -50, 50))))
+            j = int(np.argmax(seq[m._cols]))
+            self.mus.append(float(r[j]))
+            return int(m._cols[j]), ev
+
+    cands = [Candidate(d) for d in ds]
+    k = len(cands)
+    post, out = np.full(k, 1.0 / k), []
+    switch = 1.0 - matching.DECAY
+    for i in range(len(ds[0]["single"])):
+        got = [c.push(i) for c in cands]
+        post = (1 - switch) * post + switch / k
+        if all(ev is not None for _, ev in got):
+            lp = np.log(post) + np.array([ev for _, ev in got])
+            post = np.exp(lp - lp.max())
+            post /= post.sum()
+        out.append(got[int(np.argmax(post))][0])  # ties: the first (the template map)
+    return np.array(out)
+
+
 def main(argv=None) -> int:
     from lensd.core import matching
 
@@ -85,7 +147,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     seeds = [int(s) for s in a.seeds.split(",")]
-    designs = ("default", "fused", "smooth2", "smooth3", "best alternative")
+    designs = ("default", "fused", "smooth2", "smooth3", "evidence-SAD", "evidence-stdp", "best alternative")
     table: dict = {}
     for profile in bench.PROFILES:
         acc = {k: {L: [] for L in LENGTHS} for k in designs}
@@ -107,6 +169,8 @@ def main(argv=None) -> int:
                 acc["fused"][L].append(r1(estimates(fused, "paced", L)))
                 acc["smooth2"][L].append(r1(smooth_choice([paced["template"], paced["SAD"]])))
                 acc["smooth3"][L].append(r1(smooth_choice([paced["template"], paced["SAD"], paced["stdp"]])))
+                acc["evidence-SAD"][L].append(r1(evidence_choice([d["template"], d["SAD"]], L)))
+                acc["evidence-stdp"][L].append(r1(evidence_choice([d["template"], d["stdp"]], L)))
                 acc["best alternative"][L].append(max(r1(estimates(d[m], k, L)) for m in ("template", "stdp", "SAD")
                                                       for k in ("diagonal", "flexible")))
         table[profile] = {k: {L: float(np.mean(v)) for L, v in acc[k].items() if v} for k in designs}

@@ -486,10 +486,14 @@ class PacedMatcher:
     scores every bin by how well that hypothesis predicted it (log predictive likelihood).
     The posterior probability ``w`` of the flexible hypothesis follows Bayes' rule with a
     fixed-share switch (Herbster & Warmuth 1998: either hypothesis may take over at a rate
-    ``switch`` per bin), and the answer is the more probable hypothesis's sequence scores,
-    the diagonal's on a tie. The diagonal predicts a drive at the teach pace more sharply
-    than any spread of steps can, so there it keeps the answer; a speed change or a stop the
-    gate missed makes its predictions fail and hands over to the flexible one.
+    ``switch`` per bin). The diagonal's sequence score sums the last L driving bins at one
+    place per bin, so it is the answer only where the diagonal hypothesis held over that
+    whole window — it was at least as probable as the flexible one in each of those bins
+    (ties go to the diagonal); anywhere else the flexible matcher's sequence scores, whose
+    paths can change pace inside the window, answer. The diagonal predicts a drive at the
+    teach pace more sharply than any spread of steps can, so there it keeps the answer; a
+    speed change or a stop the gate missed makes its predictions fail and hands over to the
+    flexible one until the diagonal has held for L bins again.
 
     Where the quantities come from: the step probabilities and ``mu`` (a true match's mean
     z-score, the emission model's) are the flexible matcher's speed prior's, learnt online
@@ -527,6 +531,7 @@ class PacedMatcher:
         self.w_flexible = 0.5
         self.chose_flexible = 0  # bins answered by the flexible hypothesis (status, benchmarks)
         self._last: np.ndarray | None = None
+        self._diagonal_held = 0  # driving bins in a row in which the diagonal was the more probable
 
     @property
     def bins_seen(self) -> int:
@@ -555,7 +560,10 @@ class PacedMatcher:
         w = (1.0 - self.switch) * self.w_flexible + self.switch * 0.5  # fixed share
         lo = np.log(w) - np.log1p(-w) + (ll_f - ll_d)  # Bayes' rule on the log odds
         self.w_flexible = float(1.0 / (1.0 + np.exp(-np.clip(lo, -50.0, 50.0))))
-        if self.w_flexible > 0.5:
+        self._diagonal_held = 0 if self.w_flexible > 0.5 else self._diagonal_held + 1
+        # the diagonal's score spans the last min(L, bins driven) bins: it answers only if it
+        # held in every one of them
+        if self._diagonal_held < min(self.length, self.diagonal.bins_seen):
             self.chose_flexible += 1
             out = seq_f
         else:
