@@ -14,8 +14,10 @@ hypothesis only: its single-bin scores become ``standardise(s + w * l)`` with
 ``b``: the median residual at the flexible matcher's answers over the last ``MU_WINDOW``
 bins) and ``w = mu_l / mu`` (the level's and the shape's mean z-score at those answers: the
 naive-Bayes weight of two standardised sources). The choice between the hypotheses stays on
-the shape scores alone, so the level changes only the diagonal's answers. Prints Recall@1 at
-L = 1 ... 30, chip numerics, the paced matcher with and without the level, per route (means
+the shape scores alone, so the level changes only the diagonal's answers. ``paced + SAD``
+puts SAD's standardised scores on the host's frames of the same bins in place of ``l`` (the
+most a second, level-keeping neuron per place on the chip could carry). Prints Recall@1 at
+L = 1 ... 30, chip numerics, the paced matcher with and without them, per route (means
 over the seeds); routes and ground truth are ``bench_accuracy``'s (cached the same way).
 Figures: docs/accuracy.md, "Matcher designs tried and dropped".
 """
@@ -42,16 +44,21 @@ LENGTHS = (1, 2, 4, 8, 10, 15, 30)
 class LevelPaced(matching.PacedMatcher):
     """The paced matcher with the bin's level in its diagonal hypothesis (module docstring)."""
 
-    def __init__(self, n_places: int, length: int, *, place_activity: np.ndarray, **kw):
+    def __init__(self, n_places: int, length: int, *, place_activity: np.ndarray, sad: np.ndarray | None = None,
+                 **kw):
         super().__init__(n_places, length, **kw)
         self.level = np.log(np.maximum(np.asarray(place_activity, float), 1.0))[self._cols]
+        self.sad = sad  # (Q, places): SAD's scores per query bin, used in place of the level
 
     def reset(self) -> None:
         super().reset()
         self._resid: list[float] = []  # query level - answered place's level
         self._mu_level: list[float] = []  # the level's z-score at the answer
+        self._bin = 0  # bins pushed, held ones too (the row of ``sad``)
 
     def _level_z(self, x: float, b: float) -> np.ndarray:
+        if self.sad is not None:
+            return matching.standardise_rows(self.sad[self._bin - 1][self._cols])
         return matching.standardise_rows(-np.abs(x - self.level - b))
 
     def push_scores(self, scores: np.ndarray, activity: float | None = None) -> np.ndarray:
@@ -60,6 +67,7 @@ class LevelPaced(matching.PacedMatcher):
         mu, p_flex = speed.mu, speed.probabilities()
         held = self.flexible.held
         seq_f = self.flexible.push_scores(s, activity)
+        self._bin += 1
         if self.flexible.held > held:
             return self._last if self._last is not None else np.zeros(self.n_places)
         sc = s[self._cols]
@@ -106,7 +114,8 @@ def route_data(route: str, seed: int, seconds: float, data: Path) -> dict:
     act = np.asarray(m.calibration["place_activity"], float)
     gate, usable = matching.activity_gate(act)
     return dict(single=pipeline.scores(m, resp, "chip"), act=resp.sum(1), place_activity=act, gate=gate,
-                usable=usable, truth=metrics.tolerance_truth(r["gt"], tol, "strict"))
+                usable=usable, truth=metrics.tolerance_truth(r["gt"], tol, "strict"),
+                sad=matching.standardise_rows(-matching.sad_distance(query, ref)))
 
 
 def recall(d: dict, matcher, L: int) -> float:
@@ -129,15 +138,16 @@ def main(argv=None) -> int:
         if route.startswith("brisbane") and not (a.data / "brisbane-event-vpr").is_dir():
             print(f"{route}: skipped, no Brisbane data under {a.data}")
             continue
-        rows: dict = {"paced": [], "paced + level": []}
+        rows: dict = {"paced": [], "paced + level": [], "paced + SAD": []}
         for seed in seeds[:1] if route.startswith("brisbane") else seeds:
             d = route_data(route, seed, a.seconds, a.data)
             n = d["single"].shape[1]
             Ls = [L for L in LENGTHS if L <= len(d["single"]) // 2 or route.startswith("brisbane")]
             rows["paced"].append([recall(d, matching.PacedMatcher(n, L, gate=d["gate"], usable=d["usable"]), L)
                                   for L in Ls])
-            rows["paced + level"].append([recall(d, LevelPaced(n, L, gate=d["gate"], usable=d["usable"],
-                                                               place_activity=d["place_activity"]), L) for L in Ls])
+            for name, sad in (("paced + level", None), ("paced + SAD", d["sad"])):
+                rows[name].append([recall(d, LevelPaced(n, L, gate=d["gate"], usable=d["usable"],
+                                                        place_activity=d["place_activity"], sad=sad), L) for L in Ls])
         print(f"{route} (L = {', '.join(map(str, Ls))})", flush=True)
         for name, v in rows.items():
             print(f"  {name:14s} " + " ".join(f"{x:.3f}" for x in np.mean(v, 0)), flush=True)
