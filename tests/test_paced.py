@@ -32,8 +32,10 @@ def _default_matcher(m, length):
 
 
 _SHORT = pytest.mark.xfail(strict=True, reason=(
-    "known shortfall: 0.016-0.023 below the diagonal at one or two L on this seed (the flexible "
-    "hypothesis wins a noisy stretch; the flexible matcher alone: 0.07 below; docs/accuracy.md)"))
+    "known shortfall: 0.016-0.023 below the diagonal at one or two L on this seed: the flexible "
+    "hypothesis wins a noisy stretch, and the map's gate marks its two quietest places unusable, "
+    "which this query passes through (with every place usable: 0.011 below; the flexible matcher "
+    "alone: 0.07 below; docs/accuracy.md)"))
 
 
 @pytest.mark.parametrize("seed,noise", [(0, 4.0), (1, 4.0), pytest.param(2, 4.0, marks=_SHORT),
