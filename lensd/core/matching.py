@@ -531,7 +531,7 @@ class PacedMatcher:
         self.w_flexible = 0.5
         self.chose_flexible = 0  # bins answered by the flexible hypothesis (status, benchmarks)
         self._last: np.ndarray | None = None
-        self._diagonal_held = 0  # driving bins in a row in which the diagonal was the more probable
+        self._diagonal_held = 0  # driving bins in a row in which the diagonal was at least as probable
 
     @property
     def bins_seen(self) -> int:
