@@ -62,35 +62,17 @@ class LevelPaced(matching.PacedMatcher):
         return matching.standardise_rows(-np.abs(x - self.level - b))
 
     def push_scores(self, scores: np.ndarray, activity: float | None = None) -> np.ndarray:
-        s = np.asarray(scores, float)
-        speed = self.flexible.speed
-        mu, p_flex = speed.mu, speed.probabilities()
-        held = self.flexible.held
-        seq_f = self.flexible.push_scores(s, activity)
         self._bin += 1
-        if self.flexible.held > held:
-            return self._last if self._last is not None else np.zeros(self.n_places)
-        sc = s[self._cols]
+        return super().push_scores(scores, activity)
+
+    def _diagonal_scores(self, sc: np.ndarray, activity: float | None, flexible: np.ndarray) -> np.ndarray:
         x = float(np.log(max(float(activity if activity is not None else 1.0), 1.0)))
-        sd = sc
-        if len(self._resid) >= matching.MU_MIN:
+        out = sc
+        if len(self._resid) >= matching.MU_MIN:  # the weights from the bins before this one
             b = float(np.median(self._resid[-matching.MU_WINDOW:]))
-            w = max(float(np.median(self._mu_level[-matching.MU_WINDOW:])), 0.0) / mu
-            sd = matching.standardise_rows(sc + w * self._level_z(x, b))
-        d = self.diagonal.push_scores(sd)
-        ll_d = self._f_diag.update(sc, np.array([0.0, 1.0]), mu)
-        ll_f = self._f_flex.update(sc, p_flex, mu)
-        share = (1.0 - self.switch) * self.w_flexible + self.switch * 0.5
-        lo = np.log(share) - np.log1p(-share) + (ll_f - ll_d)
-        self.w_flexible = float(1.0 / (1.0 + np.exp(-np.clip(lo, -50.0, 50.0))))
-        self._diagonal_held = 0 if self.w_flexible > 0.5 else self._diagonal_held + 1
-        if self._diagonal_held < min(self.length, self.diagonal.bins_seen):
-            out = seq_f
-        else:
-            out = np.full(self.n_places, float(d.min()) - 1.0)
-            out[self._cols] = d
-        self._last = out
-        j = int(np.argmax(seq_f[self._cols]))  # the flexible's answer: not chosen by the level
+            w = max(float(np.median(self._mu_level[-matching.MU_WINDOW:])), 0.0) / self.flexible.speed.mu
+            out = matching.standardise_rows(sc + w * self._level_z(x, b))
+        j = int(np.argmax(flexible[self._cols]))  # the flexible's answer: not chosen by the level
         self._resid.append(x - float(self.level[j]))
         b = float(np.median(self._resid[-matching.MU_WINDOW:]))
         self._mu_level.append(float(self._level_z(x, b)[j]))

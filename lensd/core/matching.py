@@ -554,7 +554,7 @@ class PacedMatcher:
         if self.flexible.held > held_before:  # a stop: the answer stands
             return self._last if self._last is not None else np.zeros(self.n_places)
         sc = s[self._cols]
-        d = self.diagonal.push_scores(sc)
+        d = self.diagonal.push_scores(self._diagonal_scores(sc, activity, seq_f))
         ll_d = self._f_diag.update(sc, np.array([0.0, 1.0]), mu)
         ll_f = self._f_flex.update(sc, p_flex, mu)
         w = (1.0 - self.switch) * self.w_flexible + self.switch * 0.5  # fixed share
@@ -571,6 +571,13 @@ class PacedMatcher:
             out[self._cols] = d
         self._last = out
         return out
+
+    def _diagonal_scores(self, scores: np.ndarray, activity: float | None, flexible: np.ndarray) -> np.ndarray:
+        """What the diagonal hypothesis sums for this driving bin: the usable places' single-bin
+        scores. A variant may add evidence that only the teach pace makes valid (it is given
+        the bin's activity and the flexible matcher's sequence scores for this bin);
+        ``tools/bench_pace_level.py`` measures one."""
+        return scores
 
     def push(self, scores: np.ndarray, activity: float | None = None) -> Match:
         return self.decide(self.push_scores(scores, activity))
