@@ -30,6 +30,7 @@ way). Figures: docs/accuracy.md, "Map kind".
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -84,14 +85,17 @@ def smooth_choice(cands: list[np.ndarray]) -> np.ndarray:
     return np.stack(cands)[best, np.arange(g.shape[1])]
 
 
-def _normal_scores(row: np.ndarray) -> np.ndarray:
-    """The row's ranks as standard normal quantiles: the same distribution for any source."""
+@functools.lru_cache(maxsize=None)
+def _normal_quantiles(n: int) -> np.ndarray:
     from statistics import NormalDist
 
-    n = len(row)
-    q = np.array([NormalDist().inv_cdf((k + 1) / (n + 1)) for k in range(n)])
-    out = np.empty(n)
-    out[np.argsort(row, kind="stable")] = q
+    return np.array([NormalDist().inv_cdf((k + 1) / (n + 1)) for k in range(n)])
+
+
+def _normal_scores(row: np.ndarray) -> np.ndarray:
+    """The row's ranks as standard normal quantiles: the same distribution for any source."""
+    out = np.empty(len(row))
+    out[np.argsort(row, kind="stable")] = _normal_quantiles(len(row))
     return out
 
 

@@ -120,9 +120,8 @@ class LiveClock:
         with self._lock:
             if not self._pairs:
                 return None
-            w, d = self._pairs[-1]
-            rate = self._rate()
-        return int(d + round((int(wall_ns) - w) / 1000.0 * rate))
+            (w, d), rate = self._pairs[-1], self._rate()
+        return int(ClockAnchor(w / 1e9, d, rate).device_us_at(int(wall_ns) // 1000))  # the sidecar's rule
 
 
 def _slope(a: tuple[int, int], b: tuple[int, int], default: float) -> float:
