@@ -136,8 +136,9 @@ def test_the_diagonal_answers_again_once_it_has_held_for_a_window():
     diag = matching.OnlineMatcher(n, L)
     by_diagonal, flexible_likelier = [], []
     for row in single:
+        seen = mt.background.apply(row)  # what both hypotheses are given for this bin
         out = mt.push_scores(row)
-        by_diagonal.append(np.array_equal(out, diag.push_scores(row)))
+        by_diagonal.append(np.array_equal(out, diag.push_scores(seen)))
         flexible_likelier.append(mt.w_flexible > 0.5)
     by_diagonal, flexible_likelier = np.array(by_diagonal), np.array(flexible_likelier)
     assert by_diagonal[20:40].all()  # the teach pace from the start: the diagonal
@@ -171,9 +172,87 @@ def test_paced_filter_prefers_the_pace_that_predicts_the_bins():
 
 def test_paced_matcher_equals_the_diagonal_at_length_one_and_resets():
     rng = np.random.default_rng(3)
-    s = rng.normal(size=(30, 40))
-    mt = matching.PacedMatcher(40, 1)
-    np.testing.assert_allclose(mt.score_matrix(s), s)
-    mt.push(s[0])
+    s = matching.standardise_rows(rng.normal(size=(30, 40)))
+    plain = matching.PacedMatcher(40, 1, background=False)
+    np.testing.assert_allclose(plain.score_matrix(s), s)
+    mt = matching.PacedMatcher(40, 1)  # the default: each bin against the places' usual scores
+    seen = []
+    for row in s:
+        seen.append(mt.background.apply(row))
+        mt.push_scores(row)
+    mt2 = matching.PacedMatcher(40, 1)
+    np.testing.assert_allclose(mt2.score_matrix(s), np.stack(seen))
     mt.reset()
-    assert mt.bins_seen == 0
+    assert mt.bins_seen == 0 and mt.background.bins == 0
+    assert not mt.background.offsets().any()
+
+
+def _hub_drive(seed, n=200, shift=3.0):
+    """The teach pace, the query in other conditions: its features all moved along one
+    direction (light, another sensor), so the places whose features point that way score
+    high in every bin — biased places a sequence score adds up."""
+    rng = np.random.default_rng(seed)
+    ref = _route(n=n, seed=seed + 20)
+    pos = np.arange(0, n, 1.0)
+    q = _query(ref, pos, rng, noise=3.0) + shift * np.random.default_rng(seed + 50).normal(size=ref.shape[1])
+    return _scores(q, ref), _truth(pos, n)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_places_biased_by_the_query_conditions_are_measured_against_their_usual_score(seed):
+    """Each place's bias is learnt from the query (PlaceBackground): at L = 4 the default
+    gains 0.08-0.13 over the same matcher without it, and over the diagonal (without it
+    0.80-0.84, with it 0.89-0.97); at L = 8 it is not below either."""
+    single, truth = _hub_drive(seed)
+    n = single.shape[1]
+    for L, margin in ((4, 0.05), (8, -0.005)):
+        ours = _recall(matching.PacedMatcher(n, L).score_matrix(single), truth, L)
+        plain = _recall(matching.PacedMatcher(n, L, background=False).score_matrix(single), truth, L)
+        diag = _recall(matching.OnlineMatcher(n, L).score_matrix(single), truth, L)
+        assert ours >= max(plain, diag) + margin, (L, ours, plain, diag)
+    mt = matching.PacedMatcher(n, 8)
+    mt.score_matrix(single)
+    off, bias = mt.background.offsets(), single.mean(axis=0)
+    assert np.corrcoef(off, bias)[0, 1] > 0.9 and np.abs(off).mean() > 0.15
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_where_no_place_is_biased_the_scores_pass_nearly_unchanged(seed):
+    """Unbiased scores (every place's the same distribution): the spread of the places'
+    means is what chance gives, so empirical Bayes shrinks the offsets to (nearly) 0 —
+    against 0.19-0.26 on the biased drive above."""
+    rng = np.random.default_rng(seed)
+    bg, n = matching.PlaceBackground(100), 100
+    worst = 0.0
+    for _ in range(300):
+        worst = max(worst, float(np.abs(bg.offsets()).max()))
+        bg.update(matching.standardise_rows(rng.normal(size=n)), np.full(n, 1.0 / n))
+    assert worst < 0.1
+
+
+def test_a_stop_the_gate_missed_does_not_lower_the_place_it_is_at():
+    """100 bins at one place that the activity gate did not hold (the bins match there),
+    after 60 bins of the biased drive above: the matcher answers that place, so those bins
+    do not count towards its usual score — its offset stays what the drive before gave it.
+    Counted as background (an unweighted running mean), the same bins would raise it by
+    more than 0.5."""
+    single, _ = _hub_drive(0)
+    n = single.shape[1]
+    rng = np.random.default_rng(9)
+    mt = matching.PacedMatcher(n, 8)
+    unweighted = matching.PlaceBackground(n)
+    for row in single[:60]:
+        mt.push_scores(row)
+        unweighted.update(row, np.zeros(n))
+    still = single[60]
+    here = int(np.argmax(still))
+    before, before_unweighted = mt.background.offsets()[here], unweighted.offsets()[here]
+    for _ in range(100):
+        row = matching.standardise_rows(still + 0.3 * rng.normal(size=n))
+        mt.push_scores(row)
+        unweighted.update(row, np.zeros(n))
+    off = mt.background.offsets()
+    assert abs(off[here] - before) < 0.05, (before, off[here])
+    assert unweighted.offsets()[here] - before_unweighted > 0.5
+    assert np.abs(off).mean() > 0.15  # the biased places are still learnt
+    assert abs(int(np.argmax(mt.background.apply(still))) - here) <= 1  # the truth's tolerance here

@@ -472,6 +472,69 @@ class PaceFilter:
         return top - 0.5 * mu * mu + float(np.log(z))
 
 
+class PlaceBackground:
+    """Each place's usual single-bin score over every bin seen so far, the map traverse's and
+    the query's, and each new bin's scores measured against it.
+
+    Why: the map's calibration (``place_mean`` / ``place_std``) measures every place neuron
+    against its own response over the map traverse, so that a neuron that fires for
+    everything stops winning. A query driven in other conditions (light, a lateral offset,
+    another sensor's noise) makes *other* places score high in every bin, and a sequence
+    score adds that bias up L times. This continues the calibration over the query, online.
+    Each place's mean score pools the map traverse's bins (``prior_bins``, one per place: in
+    these z-scored units they average 0 by construction) with the query's driving bins, each
+    of those weighted by the probability that the robot is *not* at that place (given by the
+    matcher, so that where the robot is — a slow crawl, a stop the gate missed — does not
+    lower that place's own score). The mean is then shrunk by empirical Bayes, by
+    ``tau² / (tau² + sigma²)``: ``sigma²`` the sampling variance the pooled mean would have
+    if no place were biased, ``tau²`` the spread of the places' means beyond it. Where no
+    place is biased the offsets stay near 0 and the scores pass unchanged. Nothing in it is
+    set per route. No forgetting: a place's usual score is a property of its neuron and the
+    world, which each pass of the route samples once. O(R) per bin.
+    """
+
+    def __init__(self, n_places: int, prior_bins: int | None = None):
+        self.n_places = int(n_places)
+        self.prior_bins = float(self.n_places if prior_bins is None else prior_bins)
+        if self.n_places < 1 or self.prior_bins <= 0:
+            raise ValueError(f"need at least one place and prior bins > 0, got {n_places}, {prior_bins}")
+        self.reset()
+
+    def reset(self) -> None:
+        self.weight = np.zeros(self.n_places)
+        self._sum = np.zeros(self.n_places)
+        self._sum_sq = np.zeros(self.n_places)
+        self.bins = 0  # query bins added
+
+    def offsets(self) -> np.ndarray:
+        """Each place's bias, as :meth:`apply` subtracts it: its pooled mean, shrunk."""
+        w = self.weight
+        if self.bins < 2:
+            return np.zeros(self.n_places)
+        total = self.prior_bins + w
+        mean = self._sum / total  # pooled with the map traverse's bins
+        n = np.maximum(w, 1e-12)
+        # a score's spread about its place's mean, pooled over places
+        spread = max(float(np.sum(self._sum_sq - self._sum ** 2 / n)) / max(float(w.sum()) - self.n_places, 1.0), 0.0)
+        sigma2 = spread * w / total ** 2  # the pooled mean's sampling variance where no place is biased
+        tau2 = max(float(np.var(mean)) - float(np.mean(sigma2)), 0.0)
+        return mean * (tau2 / (tau2 + sigma2)) if tau2 > 0 else np.zeros(self.n_places)
+
+    def apply(self, scores: np.ndarray) -> np.ndarray:
+        """The bin's scores against every place's usual score so far, standardised across places."""
+        return standardise_rows(np.asarray(scores, dtype=np.float64) - self.offsets())
+
+    def update(self, scores: np.ndarray, here: np.ndarray) -> None:
+        """Add a driving bin's scores (as given to :meth:`apply`), each place's weighted by the
+        probability that the robot is not there (``1 - here``)."""
+        s = np.asarray(scores, dtype=np.float64)
+        w = 1.0 - np.clip(np.asarray(here, dtype=np.float64), 0.0, 1.0)
+        self.weight += w
+        self._sum += w * s
+        self._sum_sq += w * s * s
+        self.bins += 1
+
+
 class PacedMatcher:
     """The teach pace unless the query earns a change: an evidence-weighted choice between
     two hypotheses — the *diagonal* one (one map place per driving bin, the pace the map was
@@ -501,15 +564,18 @@ class PacedMatcher:
     rate (``1 - DECAY``: the pace is taken to change on the timescale the speed prior
     remembers, ~50 bins); the relocalisation probability ``eps`` is one place's worth per
     bin (1 / the map's usable places); gate and usable bins are the map traverse's. Even
-    prior odds at the start. Same interface as :class:`OnlineMatcher`; a bin costs the
-    flexible matcher's DP plus O(L x R) for the diagonal and O(R x steps) for the filters.
+    prior odds at the start. Both hypotheses read each bin's scores against every place's
+    usual score so far (:class:`PlaceBackground`, ``background``; on by default), weighted by
+    where the matcher places the robot (:meth:`_here`). Same interface as
+    :class:`OnlineMatcher`; a bin costs the flexible matcher's DP plus O(L x R) for the
+    diagonal and O(R x steps) for the filters.
     """
 
     kind = "paced"
 
     def __init__(self, n_places: int, length: int, top_k: int = 5, exclusion: int = 2, *,
                  max_step: int = MAX_STEP, gate: float = 0.0, usable: np.ndarray | None = None,
-                 switch: float = 1.0 - DECAY):
+                 switch: float = 1.0 - DECAY, background: bool = True):
         self.flexible = FlexibleMatcher(n_places, length, top_k=top_k, exclusion=exclusion, max_step=max_step,
                                         gate=gate, usable=usable)
         self._cols = self.flexible._cols
@@ -521,6 +587,7 @@ class PacedMatcher:
         self.switch = float(switch)
         eps = 1.0 / len(self._cols)
         self._f_diag, self._f_flex = PaceFilter(len(self._cols), eps), PaceFilter(len(self._cols), eps)
+        self.background = PlaceBackground(self.n_places) if background else None
         self.reset()
 
     def reset(self) -> None:
@@ -528,6 +595,8 @@ class PacedMatcher:
         self.diagonal.reset()
         self._f_diag.reset()
         self._f_flex.reset()
+        if self.background is not None:
+            self.background.reset()
         self.w_flexible = 0.5
         self.chose_flexible = 0  # bins answered by the flexible hypothesis (status, benchmarks)
         self._last: np.ndarray | None = None
@@ -546,7 +615,8 @@ class PacedMatcher:
         return self.flexible._seen
 
     def push_scores(self, scores: np.ndarray, activity: float | None = None) -> np.ndarray:
-        s = np.asarray(scores, dtype=np.float64)
+        raw = np.asarray(scores, dtype=np.float64)
+        s = raw if self.background is None else self.background.apply(raw)
         speed = self.flexible.speed
         mu, p_flex = speed.mu, speed.probabilities()  # the flexible hypothesis before this bin
         held_before = self.flexible.held
@@ -569,8 +639,22 @@ class PacedMatcher:
         else:
             out = np.full(self.n_places, float(d.min()) - 1.0)
             out[self._cols] = d
+        if self.background is not None:
+            self.background.update(raw, self._here(out))
         self._last = out
         return out
+
+    def _here(self, out: np.ndarray) -> np.ndarray:
+        """Where the robot is now, per place (0..1): both hypotheses' beliefs, mixed by their
+        posterior, and certainly the places the matcher answers (its answer and the places
+        within ``exclusion`` of it, what :meth:`decide` counts as the same match). The filters
+        can only move forward, so on a slow crawl their belief runs ahead of a place the
+        robot is still at; the answer does not."""
+        here = np.zeros(self.n_places)
+        here[self._cols] = self.w_flexible * self._f_flex.belief + (1.0 - self.w_flexible) * self._f_diag.belief
+        j = int(np.argmax(out))
+        here[max(0, j - self.exclusion):j + self.exclusion + 1] = 1.0
+        return here
 
     def _diagonal_scores(self, scores: np.ndarray, activity: float | None, flexible: np.ndarray) -> np.ndarray:
         """What the diagonal hypothesis sums for this driving bin: the usable places' single-bin
