@@ -126,6 +126,28 @@ def test_a_swap_starts_the_sequence_afresh(small_map):
     assert est.bins_seen == 1
 
 
+def test_a_device_restart_forgets_the_sequence_but_keeps_the_place_background(small_map):
+    """Localiser.reset (the device came back, the robot was moved): the paced matcher starts
+    its sequence afresh but keeps each place's usual score (a property of the neurons and the
+    world); a swap to another map starts both afresh."""
+    cfg = MatcherConfig(kind="paced")
+    loc = Localiser(cfg)
+    loc.swap(prepare_map(_bytes(small_map), "a", cfg))
+    mt = loc.loaded.matcher
+    rng = np.random.default_rng(0)
+    for b in range(12):
+        spikes = [(int(p), b * 1_000_000 + 10 * i) for i, p in enumerate(rng.integers(0, len(small_map.places), 40))]
+        loc.close_bin(_spikes(spikes), b * 1_000_000, 1_000_000, bin_index=b)
+    learnt = mt.background.bins
+    offsets = mt.background.offsets()
+    assert learnt > 0 and mt.bins_seen > 0
+    loc.reset()
+    assert mt.bins_seen == 0 and mt.background.bins == learnt
+    np.testing.assert_array_equal(mt.background.offsets(), offsets)
+    loc.swap(prepare_map(_bytes(small_map), "b", cfg))
+    assert loc.loaded.matcher.background.bins == 0
+
+
 @pytest.fixture(scope="module")
 def short_route():
     pair = synth.generate_route(synth.RouteConfig(seed=5, duration_s=60.0))

@@ -143,6 +143,11 @@ class OnlineMatcher:
         self._ring = np.zeros((self.length, self.n_places))
         self._seen = 0
 
+    def forget_sequence(self) -> None:
+        """Forget where the robot was (the device restarted, the robot was moved) but keep
+        what the matcher learnt of the map and the world. Here: everything, as :meth:`reset`."""
+        self.reset()
+
     @property
     def bins_seen(self) -> int:
         return self._seen
@@ -358,6 +363,8 @@ class FlexibleMatcher:
         if self.speed is not None:
             self.speed.reset()
         self._cost = self.costs()
+
+    forget_sequence = OnlineMatcher.forget_sequence  # the speed prior restarts too: a new drive's pace
 
     def costs(self) -> np.ndarray:
         """The cost of each step size 0..max_step, in score units, as used for the next bin."""
@@ -591,12 +598,17 @@ class PacedMatcher:
         self.reset()
 
     def reset(self) -> None:
+        self.forget_sequence()
+        if self.background is not None:
+            self.background.reset()
+
+    def forget_sequence(self) -> None:
+        """Everything but the place background: each place's usual score belongs to its
+        neuron and the world, which a device restart or a moved robot does not change."""
         self.flexible.reset()
         self.diagonal.reset()
         self._f_diag.reset()
         self._f_flex.reset()
-        if self.background is not None:
-            self.background.reset()
         self.w_flexible = 0.5
         self.chose_flexible = 0  # bins answered by the flexible hypothesis (status, benchmarks)
         self._last: np.ndarray | None = None

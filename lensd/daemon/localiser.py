@@ -265,9 +265,10 @@ class Localiser:
         return previous
 
     def reset(self) -> None:
-        """Forget the sequence so far (the device restarted, the robot was moved)."""
+        """Forget the sequence so far (the device restarted, the robot was moved); what the
+        matcher learnt of the map and the world (the paced matcher's place background) stays."""
         if self.loaded is not None:
-            self.loaded.matcher.reset()
+            self.loaded.matcher.forget_sequence()
 
     def close_bin(self, spikes: np.ndarray, t0: int, bin_us: int, *, bin_index: int, input_events: int = 0) -> Estimate:
         """Count the bin's spikes per place, score them, push them through the matcher."""
