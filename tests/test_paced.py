@@ -216,6 +216,20 @@ def test_places_biased_by_the_query_conditions_are_measured_against_their_usual_
     assert np.corrcoef(off, bias)[0, 1] > 0.9 and np.abs(off).mean() > 0.15
 
 
+def test_a_row_that_is_not_finite_is_not_added_to_the_place_background():
+    bg = matching.PlaceBackground(20)
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        bg.update(matching.standardise_rows(rng.normal(size=20) + np.arange(20) / 5), np.zeros(20))
+    before = bg.offsets()
+    bad = np.zeros(20)
+    bad[3] = np.nan
+    bg.update(bad, np.zeros(20))
+    bg.update(np.zeros(20), np.full(20, np.nan))
+    assert bg.bins == 30 and np.all(np.isfinite(bg.offsets()))
+    np.testing.assert_array_equal(bg.offsets(), before)
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_where_no_place_is_biased_the_scores_pass_nearly_unchanged(seed):
     """Unbiased scores (every place's the same distribution): the spread of the places'

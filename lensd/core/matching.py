@@ -536,6 +536,8 @@ class PlaceBackground:
         probability that the robot is not there (``1 - here``)."""
         s = np.asarray(scores, dtype=np.float64)
         w = 1.0 - np.clip(np.asarray(here, dtype=np.float64), 0.0, 1.0)
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(w))):
+            return  # sums kept for months: one bad row must not poison them for good
         self.weight += w
         self._sum += w * s
         self._sum_sq += w * s * s
