@@ -26,7 +26,7 @@ dropped".
 """
 from __future__ import annotations
 
-import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -37,12 +37,9 @@ for p in (ROOT, ROOT / "tools"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
-import bench_accuracy as bench  # noqa: E402
 import bench_pace_level as pace_level  # noqa: E402
 
 from lensd.core import matching  # noqa: E402
-
-LENGTHS = pace_level.LENGTHS
 
 
 class NotShrunk(matching.PlaceBackground):
@@ -94,27 +91,8 @@ def matcher(d: dict, L: int, variant: str) -> matching.PacedMatcher:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--seconds", type=float, default=100.0)
-    p.add_argument("--routes", default=",".join(bench.ROUTES))
-    p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
-    a = p.parse_args(argv)
-    seeds = [int(s) for s in a.seeds.split(",")]
-    for route in a.routes.split(","):
-        if route.startswith("brisbane") and not (a.data / "brisbane-event-vpr").is_dir():
-            print(f"{route}: skipped, no Brisbane data under {a.data}")
-            continue
-        rows: dict = {k: [] for k in VARIANTS}
-        for seed in seeds[:1] if route.startswith("brisbane") else seeds:
-            d = pace_level.route_data(route, seed, a.seconds, a.data)
-            Ls = [L for L in LENGTHS if L <= len(d["single"]) // 2 or route.startswith("brisbane")]
-            for k in VARIANTS:
-                rows[k].append([pace_level.recall(d, matcher(d, L, k), L) for L in Ls])
-        print(f"{route} (L = {', '.join(map(str, Ls))})", flush=True)
-        for k, v in rows.items():
-            print(f"  {k:16s} " + " ".join(f"{x:.3f}" for x in np.mean(v, 0)), flush=True)
-    return 0
+    return pace_level.measure({k: functools.partial(matcher, variant=k) for k in VARIANTS}, argv,
+                              __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

@@ -108,8 +108,11 @@ def recall(d: dict, matcher, L: int) -> float:
     return float(ev.recall[1])
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def measure(matchers: dict, argv=None, description: str = "") -> int:
+    """Recall@1 of each of ``matchers`` (name -> ``make(d, L)``, a fresh matcher for route data
+    ``d`` and sequence length ``L``) on the routes the command line names, per route (means
+    over the seeds), printed; shared with tools/bench_background.py."""
+    p = argparse.ArgumentParser(description=description)
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--seconds", type=float, default=100.0)
     p.add_argument("--routes", default=",".join(bench.ROUTES))
@@ -120,20 +123,30 @@ def main(argv=None) -> int:
         if route.startswith("brisbane") and not (a.data / "brisbane-event-vpr").is_dir():
             print(f"{route}: skipped, no Brisbane data under {a.data}")
             continue
-        rows: dict = {"paced": [], "paced + level": [], "paced + SAD": []}
+        rows: dict = {name: [] for name in matchers}
         for seed in seeds[:1] if route.startswith("brisbane") else seeds:
             d = route_data(route, seed, a.seconds, a.data)
-            n = d["single"].shape[1]
             Ls = [L for L in LENGTHS if L <= len(d["single"]) // 2 or route.startswith("brisbane")]
-            rows["paced"].append([recall(d, matching.PacedMatcher(n, L, gate=d["gate"], usable=d["usable"]), L)
-                                  for L in Ls])
-            for name, sad in (("paced + level", None), ("paced + SAD", d["sad"])):
-                rows[name].append([recall(d, LevelPaced(n, L, gate=d["gate"], usable=d["usable"],
-                                                        place_activity=d["place_activity"], sad=sad), L) for L in Ls])
+            for name, make in matchers.items():
+                rows[name].append([recall(d, make(d, L), L) for L in Ls])
         print(f"{route} (L = {', '.join(map(str, Ls))})", flush=True)
+        width = max(map(len, matchers))
         for name, v in rows.items():
-            print(f"  {name:14s} " + " ".join(f"{x:.3f}" for x in np.mean(v, 0)), flush=True)
+            print(f"  {name:{width}s} " + " ".join(f"{x:.3f}" for x in np.mean(v, 0)), flush=True)
     return 0
+
+
+def _level(d: dict, L: int, sad: bool) -> LevelPaced:
+    return LevelPaced(d["single"].shape[1], L, gate=d["gate"], usable=d["usable"],
+                      place_activity=d["place_activity"], sad=d["sad"] if sad else None)
+
+
+def main(argv=None) -> int:
+    return measure({
+        "paced": lambda d, L: matching.PacedMatcher(d["single"].shape[1], L, gate=d["gate"], usable=d["usable"]),
+        "paced + level": lambda d, L: _level(d, L, False),
+        "paced + SAD": lambda d, L: _level(d, L, True),
+    }, argv, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":
