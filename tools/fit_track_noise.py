@@ -35,7 +35,15 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def samples(single: np.ndarray, spikes: np.ndarray, truth_place: np.ndarray, lengths, min_spikes: int = 1):
+def _matcher(m, L: int, own: bool):
+    """The map's own online matcher (``--own-matcher``) or None: the diagonal one."""
+    from lensd.core import matching
+
+    return matching.matcher_for_map(m, length=L) if own else None
+
+
+def samples(single: np.ndarray, spikes: np.ndarray, truth_place: np.ndarray, lengths, min_spikes: int = 1,
+            m=None, own: bool = False):
     """Rows (log margin ratio, log spike ratio, log bins, |error| places) for every estimate."""
     from lensd.core import track
     from lensd.maps import pipeline
@@ -43,7 +51,8 @@ def samples(single: np.ndarray, spikes: np.ndarray, truth_place: np.ndarray, len
     rows = []
     for L in lengths:
         norm = track.QualityNormaliser()
-        for mt, n, tp in zip(pipeline.online_matches(single, L), spikes, truth_place):
+        matches = pipeline.online_matches(single, L, matcher=_matcher(m, L, own), activity=spikes)
+        for mt, n, tp in zip(matches, spikes, truth_place):
             if n < min_spikes:
                 continue
             mr, sr = norm.ratios(mt.margin, n)
@@ -85,7 +94,7 @@ def truth_places(gt: np.ndarray) -> np.ndarray:
     return np.where(gt.any(axis=1), np.argmax(gt, axis=1), -1)
 
 
-def sweep(routes, model, values, overlaps, lengths=(1, 4, 10, 30)) -> dict[tuple[float, float], tuple]:
+def sweep(routes, model, values, overlaps, lengths=(1, 4, 10, 30), own: bool = False) -> dict[tuple[float, float], tuple]:
     """Per (process noise, overlap exponent): (the worst gain in Recall@1 of the track over
     the raw matcher, the mean gain, the mean fraction of tracked queries whose true place lies
     within 2 sigma) over the routes and lengths, tolerance 3."""
@@ -99,7 +108,8 @@ def sweep(routes, model, values, overlaps, lengths=(1, 4, 10, 30)) -> dict[tuple
         for g in overlaps:
             st = track.TrackSettings(process_noise=q, measurement_noise=model.sigma)
             nm = replace(model, overlap=g)
-            ev = [pipeline.evaluate_track(m, single, spk, gt, L, settings=st, noise_model=nm)
+            ev = [pipeline.evaluate_track(m, single, spk, gt, L, settings=st, noise_model=nm,
+                                          matcher=_matcher(m, L, own), activity=spk)
                   for m, single, spk, gt in routes for L in lengths]
             gain = [e["track"]["recall_at_1"] - e["raw"]["recall_at_1"] for e in ev]
             cover = [e["track"]["tracked"]["within_2_sigma"] or 0.0 for e in ev]
@@ -122,11 +132,14 @@ def main(argv=None) -> int:
     ap.add_argument("--inlier", type=float, default=3.0, help="an estimate within this many places is right")
     ap.add_argument("--process-noise", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.5])
     ap.add_argument("--overlap", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
+    ap.add_argument("--own-matcher", action="store_true",
+                    help="fit on the map's own matcher's answers (the paced one for template maps), not the diagonal one's")
     a = ap.parse_args(argv)
     from lensd.core import track
 
     routes = [route_data(s, a.seconds) for s in a.seeds]
-    data = np.vstack([samples(single, spk, truth_places(gt), a.lengths) for _, single, spk, gt in routes])
+    data = np.vstack([samples(single, spk, truth_places(gt), a.lengths, m=m, own=a.own_matcher)
+                      for m, single, spk, gt in routes])
     X, err = data[:, :3], data[:, 3]
     y = (err <= a.inlier).astype(np.float64)
     w = logistic_fit(X, y)
@@ -141,7 +154,7 @@ def main(argv=None) -> int:
         print(f"  {lo:.2f}-{hi:.2f}: predicted {p[s].mean():.3f}, observed {y[s].mean():.3f} ({s.sum()})")
     seeds = " and ".join(map(str, a.seeds))
     model = track.NoiseModel(float(w[0]), float(w[1]), float(w[2]), float(w[3]), sigma, a.inlier)
-    res = sweep(routes, model, a.process_noise, a.overlap)
+    res = sweep(routes, model, a.process_noise, a.overlap, own=a.own_matcher)
     print("process noise (places/s^2), overlap -> Recall@1 gain of the track over the raw matcher "
           "(seeds x L = 1, 4, 10, 30), truth within 2 sigma:")
     for (q, g), (lo, mean, cover) in res.items():
