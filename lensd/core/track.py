@@ -104,8 +104,10 @@ class NoiseModel:
 
 
 #: Fitted by ``python tools/fit_track_noise.py`` (synthetic routes, seeds 1 and 2, 180 s;
-#: sequence lengths 1, 2, 4, 8, 16, 30; online matcher, chip numerics). The evaluation
-#: routes (Brisbane, synthetic seed 0) were not used. Re-run the tool to refit.
+#: sequence lengths 1, 2, 4, 8, 16, 30; the diagonal online matcher, chip numerics) when the
+#: demo maps it trains were STDP maps; on today's template demo maps the tool fits another
+#: model (docs/accuracy.md, "Pose track"). The evaluation routes (Brisbane, synthetic seed 0)
+#: were not used. Re-run the tool to refit.
 NOISE_MODEL = NoiseModel(bias=-0.502, w_margin=0.685, w_spikes=0.054, w_length=0.462, sigma=1.180, inlier_places=3,
                          overlap=0.75, fitted_on="synthetic seeds 1 and 2, 180 s, L 1,2,4,8,16,30")
 
