@@ -495,12 +495,12 @@ class PlaceBackground:
     lower that place's own score). The mean is then shrunk by empirical Bayes, by
     ``tau² / (tau² + sigma²)``: ``sigma²`` the sampling variance the pooled mean would have
     if no place were biased, ``tau²`` the spread of the places' means beyond it. Where no
-    place is biased the offsets stay near 0 and the scores pass unchanged. Nothing in it is
-    set per route. No forgetting: a place's usual score is a property of its neuron and the
+    place is biased the offsets stay near 0 and the scores pass nearly unchanged. Nothing in
+    it is set per route. No forgetting: a place's usual score is a property of its neuron and the
     world, which each pass of the route samples once. O(R) per bin.
     """
 
-    def __init__(self, n_places: int, prior_bins: int | None = None):
+    def __init__(self, n_places: int, prior_bins: float | None = None):
         self.n_places = int(n_places)
         self.prior_bins = float(self.n_places if prior_bins is None else prior_bins)
         if self.n_places < 1 or self.prior_bins <= 0:
@@ -523,7 +523,8 @@ class PlaceBackground:
         n = np.maximum(w, 1e-12)
         # a score's spread about its place's mean, pooled over places
         spread = max(float(np.sum(self._sum_sq - self._sum ** 2 / n)) / max(float(w.sum()) - self.n_places, 1.0), 0.0)
-        sigma2 = spread * w / total ** 2  # the pooled mean's sampling variance where no place is biased
+        # the pooled mean's sampling variance where no place is biased (at most: a bin weighs <= 1)
+        sigma2 = spread * w / total ** 2
         tau2 = max(float(np.var(mean)) - float(np.mean(sigma2)), 0.0)
         return mean * (tau2 / (tau2 + sigma2)) if tau2 > 0 else np.zeros(self.n_places)
 
