@@ -131,8 +131,14 @@ def test_a_track_carried_off_its_segment_is_moved_by_the_periodic_check(atlas_ro
     assert checks and checks[0]["relocalisation"]["best_segment"] == len(at.segments) - 1
     assert any(m["event"] == "segment" and m["map"]["segment"] == len(at.segments) - 1 for m in events)
     places = [m for k, m in got if k.endswith("/place")]
-    late = [m for m in places if m["bin"] >= 16 and m["status"] == "ok"]
-    assert late and all(m["atlas_place"] >= at.segments[-1].first for m in late)  # on the route's end stretch
+    last = len(at.segments) - 1
+    moved = [m["bin"] for m in places if m.get("segment") == last]
+    # when the check runs depends on the host (a thread held to atlas.verify_cpu_share of a
+    # core): from the first bin answered on the last segment on, the answers stay on the
+    # route's end stretch
+    assert moved and moved[0] <= places[-1]["bin"] - 2
+    late = [m for m in places if m["bin"] >= moved[0] and m["status"] == "ok"]
+    assert late and all(m["atlas_place"] >= at.segments[-1].first for m in late)
     assert [m["bin"] for m in places] == list(range(places[0]["bin"], places[0]["bin"] + len(places)))
 
 
