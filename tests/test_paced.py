@@ -32,7 +32,7 @@ def _default_matcher(m, length):
 
 
 _SHORT = pytest.mark.xfail(strict=True, reason=(
-    "known shortfall: 0.016-0.023 below the diagonal at one or two L on this seed: the flexible "
+    "known shortfall: 0.016-0.020 below the diagonal at one or two L on this seed: the flexible "
     "hypothesis wins a noisy stretch, and the map's gate marks its two quietest places unusable, "
     "which this query passes through (with every place usable: 0.011 below; the flexible matcher "
     "alone: 0.07 below; docs/accuracy.md)"))
@@ -46,7 +46,7 @@ def test_steady_repeat_with_low_confidence_is_the_diagonal(seed, noise):
     before it (the flexible matcher with its speed prior) every seed fails, by 0.022-0.07:
     with no right confident answers to learn from, its speed prior stays broad (or learns
     the wrong answers' steps) and wrong paths win. The paced matcher: within 0.005 on
-    seeds 0, 1 and 4; 0.02 / 0.023 short on seeds 2 / 3 (marked)."""
+    seeds 0, 1 and 4; 0.020 / 0.016 short on seeds 2 / 3 (marked)."""
     n = 200
     rng = np.random.default_rng(seed)
     ref = _route(n=n, seed=seed + 10)
@@ -123,30 +123,80 @@ def test_a_pace_change_inside_the_window_is_answered_by_the_flexible_paths(seed)
     assert ours >= diag + 0.3, (ours, diag)
 
 
-def test_the_diagonal_answers_again_once_it_has_held_for_a_window():
-    """After a stretch at double pace, back at the teach pace: once the diagonal is again the
-    more probable hypothesis, the flexible one still answers for L - 1 bins — the diagonal's
-    window still holds bins of the excursion — and from the L-th bin the diagonal does (its
-    sequence score, bit for bit)."""
+def test_the_diagonal_answers_again_once_it_probably_held_over_the_window():
+    """After a stretch at double pace, back at the teach pace: the diagonal answers (its
+    sequence score, bit for bit) exactly where the posterior that it held over the whole
+    window is at least 1/2; never in a bin where the flexible hypothesis is the likelier
+    (that posterior is at most the diagonal's own); again before the window is clear of
+    every such bin, because the bins after them count too; and every answer is right."""
     n, L = 200, 8
     ref = _route(n=n, seed=5)
     pos = np.concatenate([np.arange(0, 40, 1.0), np.arange(40, 80, 2.0), np.arange(80, 190, 1.0)])
     single = _scores(_query(ref, pos, np.random.default_rng(7), noise=0.8), ref)
+    truth = _truth(pos, n)
     mt = matching.PacedMatcher(n, L)
     diag = matching.OnlineMatcher(n, L)
-    by_diagonal, flexible_likelier = [], []
-    for row in single:
+    by_diagonal, flexible_likelier, window, right = [], [], [], []
+    for q, row in enumerate(single):
         seen = mt.background.apply(row)  # what both hypotheses are given for this bin
         out = mt.push_scores(row)
         by_diagonal.append(np.array_equal(out, diag.push_scores(seen)))
         flexible_likelier.append(mt.w_flexible > 0.5)
+        window.append(mt.window_probability())
+        right.append(bool(truth[q, int(np.argmax(out))]))
     by_diagonal, flexible_likelier = np.array(by_diagonal), np.array(flexible_likelier)
+    # (in the first bins both sequence scores span a bin or two and can coincide)
+    np.testing.assert_array_equal(by_diagonal[L:], np.array(window)[L:] >= 0.5)
     assert by_diagonal[20:40].all()  # the teach pace from the start: the diagonal
-    assert flexible_likelier[45:65].all()  # the excursion: the flexible hypothesis
+    assert flexible_likelier[45:65].all() and not by_diagonal[45:65].any()  # the excursion
+    assert not by_diagonal[L:][flexible_likelier[L:]].any()
     last = int(np.flatnonzero(flexible_likelier).max())  # the last bin it was the likelier
     assert 60 <= last < len(single) - 2 * L
-    assert not by_diagonal[last + 1:last + L].any()
+    assert by_diagonal[last + 1:last + L].any()
     assert by_diagonal[last + L:].all()
+    assert all(right[20:])
+
+
+def _changed_scene_drive(seed, n=300, noise=2.5):
+    """The teach pace, and every 6-14 bins a burst of 2-3 bins in which the scene changed:
+    the query sees another place's view, so its true place scores low and some other high."""
+    rng = np.random.default_rng(seed)
+    ref = _route(n=n, seed=seed + 30)
+    pos = np.arange(0, n, 1.0)
+    q = _query(ref, pos, rng, noise=noise)
+    t = 5
+    while t < n:
+        k = int(rng.integers(2, 4))
+        for j in range(t, min(n, t + k)):
+            q[j] = ref[int(rng.integers(0, n))] + noise * rng.normal(size=ref.shape[1])
+        t += k + int(rng.integers(6, 14))
+    return _scores(q, ref), _truth(pos, n)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_bursts_the_flexible_hypothesis_predicts_better_do_not_take_a_long_window_from_the_diagonal(seed):
+    """At L = 30 on this drive the flexible hypothesis is the likelier in a bin or two now
+    and then (a burst whose true place scored low), so a window rule on each bin's filtered
+    posterior (every one of the window's bins for the diagonal: the rule before) answers
+    the diagonal in 59-84 % of the bins on these seeds. On the smoothed posterior of the
+    whole window the diagonal answers in more than 90 %, within 0.02 of the diagonal
+    matcher and well above the flexible one."""
+    n, L = 300, 30
+    single, truth = _changed_scene_drive(seed, n)
+    assert 0.6 <= _recall(single, truth, 1) <= 0.75
+    mt = matching.PacedMatcher(n, L)
+    by_diagonal, filtered = [], []
+    for row in single:
+        mt.push_scores(row)
+        by_diagonal.append(mt.window_probability() >= 0.5)
+        filtered.append(mt.w_flexible <= 0.5)
+    by_diagonal, filtered = np.array(by_diagonal), np.array(filtered)
+    every_bin = np.array([filtered[max(0, t - L + 1):t + 1].all() for t in range(n)])
+    assert every_bin[L:].mean() < 0.9 <= by_diagonal[L:].mean()
+    ours = _recall(matching.PacedMatcher(n, L).score_matrix(single), truth, L)
+    diag = _recall(matching.OnlineMatcher(n, L).score_matrix(single), truth, L)
+    flex = _recall(matching.FlexibleMatcher(n, L).score_matrix(single), truth, L)
+    assert ours >= diag - 0.02 and ours >= flex + 0.04, (ours, diag, flex)
 
 
 def test_the_default_kind_of_a_template_map_is_paced_and_stdp_keeps_the_diagonal(default_map):

@@ -318,17 +318,18 @@ def test_unknown_query_profile_is_refused():
         synth.generate_route(RouteConfig(duration_s=2.0, query_profile="zigzag"))
 
 
-@pytest.mark.parametrize("profile", ["steady-hard", "legged"])
-def test_the_hard_steady_and_legged_profiles(profile):
+@pytest.mark.parametrize("profile", ["steady-hard", "legged", "changed"])
+def test_the_hard_steady_legged_and_changed_profiles(profile):
     """steady-hard: both drives at one speed (the ground truth is the diagonal), the query
     seen further off the line, in lower contrast and with more noise; legged: the pace
-    oscillates with the gait and wanders, no stops; the other profiles' configs unchanged."""
+    oscillates with the gait and wanders, no stops; changed: the steady teach drive, the
+    query through a changed street; the other profiles' configs unchanged."""
     from lensd.io import synth
 
     cfg = RouteConfig(seed=1, duration_s=4.0, sensor_size=(32, 32), query_profile=profile)
     pair = synth.generate_route(cfg)
     vq, vr = pair.query.speed_mps, pair.reference.speed_mps
-    if profile == "steady-hard":
+    if profile in ("steady-hard", "changed"):
         assert np.ptp(vq) == 0 and np.ptp(vr) == 0 and vq[0] == vr[0]
         calm = synth.generate_route(replace(cfg, query_profile="steady"))
         assert np.array_equal(calm.reference.events, pair.reference.events)  # the same teach drive
@@ -337,8 +338,34 @@ def test_the_hard_steady_and_legged_profiles(profile):
         assert vq.min() > 0 and np.ptp(vq) > 0.3 * vq.mean() and np.ptp(vr) > 0.3 * vr.mean()
     keys = cfg.to_json()
     assert keys["query_profile"] == profile
-    assert any(k.startswith("hard_" if profile == "steady-hard" else "gait_") for k in keys)
-    assert not any(k.startswith(("gait_", "hard_")) for k in RouteConfig().to_json())
+    prefix = {"steady-hard": "hard_", "legged": "gait_", "changed": "changed_"}[profile]
+    assert any(k.startswith(prefix) for k in keys)
+    assert not any(k.startswith(("gait_", "hard_", "changed_")) for k in RouteConfig().to_json())
+
+
+def test_a_changed_street_moves_objects_and_relights_facades_but_keeps_its_geometry():
+    from lensd.io import synth
+
+    cfg = RouteConfig(seed=4, query_profile="changed")
+    world = synth.make_world(400.0, cfg, np.random.default_rng(0))
+    other = synth.change_world(world, cfg, np.random.default_rng(1))
+    before, after = synth._runs(world.near_height > 0), synth._runs(other.near_height > 0)
+    kept = set(before) & set(after)
+    assert 0.3 < 1 - len(kept) / len(before) < 0.7  # about half of the objects moved
+    assert abs(len(after) - len(before)) < 0.25 * len(before)  # as many drawn anew (some overlap)
+    assert np.array_equal(world.mid_height, other.mid_height)
+    assert np.array_equal(world.ground_tone, other.ground_tone)
+    facades = synth._runs(world.mid_height > 0)
+    shifts = [float(np.mean(other.mid_tone[a:b] - world.mid_tone[a:b])) for a, b in facades]
+    assert 0.2 < np.std(shifts) < 0.5  # changed_facade_tone 0.35
+    flipped = [np.any(world.mid_window[a:b]) and np.array_equal(other.mid_window[a:b], -world.mid_window[a:b])
+               for a, b in facades]
+    assert 0 < sum(flipped) < len(facades)
+    untouched = synth.change_world(world, replace(cfg, changed_near_fraction=0.0, changed_facade_tone=0.0,
+                                                  changed_window_flip=0.0, changed_far_tone=0.0),
+                                   np.random.default_rng(1))
+    for name in ("near_height", "near_tone", "mid_tone", "mid_window", "far_tone"):
+        assert np.array_equal(getattr(untouched, name), getattr(world, name)), name
 
 
 def test_legged_pace_oscillates_with_the_gait():

@@ -9,7 +9,8 @@ map -> sunset2 queries, ground truth transposed), tolerance +/-3 places, strict;
 synthetic street (:mod:`lensd.io.synth`) over route seeds, query driving profiles
 (``random``, ``steady``, ``stop-and-go``, ``speed-change``, ``steady-hard`` = the teach pace
 repeated with low single-bin confidence, ``legged`` = the pace oscillating with a gait plus
-jitter) and durations (100 s ~ 100 places, and 180 s), tolerance +/-2.
+jitter, ``changed`` = the teach pace through a street that changed between the drives: objects
+moved, facades relit, windows lit or dark) and durations (100 s ~ 100 places, and 180 s), tolerance +/-2.
 Methods: ``stdp`` (the paper's network, chip numerics; Brisbane 49-63-641 as the paper,
 synthetic as many features as fit), ``template`` (:mod:`lensd.core.models`, chip numerics) and
 ``SAD`` (pixels); matchers ``diagonal`` (the paper's, online), ``flexible``
@@ -43,7 +44,7 @@ if str(ROOT) not in sys.path:
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 LENGTHS = (1, 2, 4, 8, 10, 15, 30)
-PROFILES = ("random", "steady", "stop-and-go", "speed-change", "steady-hard", "legged")
+PROFILES = ("random", "steady", "stop-and-go", "speed-change", "steady-hard", "legged", "changed")
 METHODS = ("SAD", "stdp", "template")
 MATCHERS = ("diagonal", "flexible", "paced")
 #: The product's default (what ``lensd train`` makes, with the map's own matcher) and the

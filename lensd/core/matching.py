@@ -7,6 +7,8 @@ seen — the offline and online matchers agree wherever the online one has warme
 """
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -561,12 +563,17 @@ class PacedMatcher:
     fixed-share switch (Herbster & Warmuth 1998: either hypothesis may take over at a rate
     ``switch`` per bin). The diagonal's sequence score sums the last L driving bins at one
     place per bin, so it is the answer only where the diagonal hypothesis held over that
-    whole window — it was at least as probable as the flexible one in each of those bins
-    (ties go to the diagonal); anywhere else the flexible matcher's sequence scores, whose
-    paths can change pace inside the window, answer. The diagonal predicts a drive at the
-    teach pace more sharply than any spread of steps can, so there it keeps the answer; a
-    speed change or a stop the gate missed makes its predictions fail and hands over to the
-    flexible one until the diagonal has held for L bins again.
+    whole window: where the posterior probability that it held in every one of those bins,
+    given every bin so far (:meth:`window_probability`), is at least 1/2 (ties go to the
+    diagonal); anywhere else the flexible matcher's sequence scores, whose paths can change
+    pace inside the window, answer. The diagonal predicts a drive at the teach pace more
+    sharply than any spread of steps can, so there it keeps the answer; a speed change or a
+    stop the gate missed makes its predictions fail and hands over to the flexible one
+    until the window's later bins have shown the diagonal holding again. That probability
+    is the two-state chain's smoothed one over the window, not the filtered one of each bin:
+    a few bins that the flexible hypothesis predicted better (the true place scoring low in a
+    changed scene) raise the flexible posterior for a while, and the bins after them, which
+    the diagonal predicts again, count against that too.
 
     Where the quantities come from: the step probabilities and ``mu`` (a true match's mean
     z-score, the emission model's) are the flexible matcher's speed prior's, learnt online
@@ -615,7 +622,11 @@ class PacedMatcher:
         self.w_flexible = 0.5
         self.chose_flexible = 0  # bins answered by the flexible hypothesis (status, benchmarks)
         self._last: np.ndarray | None = None
-        self._diagonal_held = 0  # driving bins in a row in which the diagonal was at least as probable
+        # per driving bin: log of how much better the diagonal predicted it than the mixture
+        # did (log e_d - log c); and the log posterior of the diagonal after each bin, the
+        # first entry the even prior odds before any bin
+        self._diagonal_gain: deque[float] = deque(maxlen=self.length)
+        self._log_p_diagonal: deque[float] = deque([math.log(0.5)], maxlen=self.length + 1)
 
     @property
     def bins_seen(self) -> int:
@@ -645,10 +656,12 @@ class PacedMatcher:
         w = (1.0 - self.switch) * self.w_flexible + self.switch * 0.5  # fixed share
         lo = np.log(w) - np.log1p(-w) + (ll_f - ll_d)  # Bayes' rule on the log odds
         self.w_flexible = float(1.0 / (1.0 + np.exp(-np.clip(lo, -50.0, 50.0))))
-        self._diagonal_held = 0 if self.w_flexible > 0.5 else self._diagonal_held + 1
+        log_c = float(np.logaddexp(np.log(w) + ll_f, np.log1p(-w) + ll_d))  # the bin's predictive
+        self._diagonal_gain.append(ll_d - log_c)
+        self._log_p_diagonal.append(math.log(max(1.0 - self.w_flexible, 1e-300)))
         # the diagonal's score spans the last min(L, bins driven) bins: it answers only if it
-        # held in every one of them
-        if self._diagonal_held < min(self.length, self.diagonal.bins_seen):
+        # (probably) held in every one of them
+        if self.window_probability() < 0.5:
             self.chose_flexible += 1
             out = seq_f
         else:
@@ -658,6 +671,25 @@ class PacedMatcher:
             self.background.update(raw, self._here(out))
         self._last = out
         return out
+
+    def window_probability(self) -> float:
+        """The posterior probability that the diagonal hypothesis held in every one of the
+        last ``n = min(L, bins driven)`` driving bins, given every bin so far.
+
+        In the fixed-share chain a hypothesis stays with probability ``1 - switch/2`` per bin.
+        With ``P0`` the (filtered) posterior of the diagonal before the window, ``e_d(t)`` the
+        diagonal filter's predictive likelihood of bin ``t`` and ``c(t)`` the mixture's::
+
+            P = (P0 (1 - switch/2) + (1 - P0) switch/2) (1 - switch/2)^(n-1) prod_t e_d(t) / c(t)
+
+        O(L) per bin; 1/2 before any bin (the even prior odds)."""
+        n = len(self._diagonal_gain)
+        if n == 0:
+            return 0.5
+        stay = 1.0 - 0.5 * self.switch
+        p0 = math.exp(self._log_p_diagonal[-n - 1])
+        lp = math.log(p0 * stay + (1.0 - p0) * (1.0 - stay)) + (n - 1) * math.log(stay) + math.fsum(self._diagonal_gain)
+        return math.exp(min(lp, 0.0))
 
     def _here(self, out: np.ndarray) -> np.ndarray:
         """Where the robot is now, per place (0..1): both hypotheses' beliefs, mixed by their

@@ -60,7 +60,7 @@ from lensd.io.mapfile import Preprocessing
 # 8 puts the default route's 99th percentile (~29 events) near 232, like the Brisbane
 # frames' (~237); under 1% of pixels saturate.
 FRAME_SCALE = 8
-QUERY_PROFILES = ("random", "steady", "stop-and-go", "speed-change", "steady-hard", "legged")
+QUERY_PROFILES = ("random", "steady", "stop-and-go", "speed-change", "steady-hard", "legged", "changed")
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,9 @@ class RouteConfig:
     # the reference's line, turned further, in lower scene contrast and with more sensor noise:
     # the teach pace repeated with low single-bin confidence), "legged" (both drives at the
     # same mean pace, which oscillates with a gait of ``gait_hz`` and wanders with a random
-    # jitter, the camera pitching with each stride; no stops).
+    # jitter, the camera pitching with each stride; no stops), "changed" (both drives at one
+    # constant speed through a street that changed between them: objects moved, facades lit
+    # differently, windows lit or dark; the teach pace repeated on another day).
     query_profile: str = "random"
     stop_every_s: float = 15.0
     speed_change_s: float = 12.0
@@ -101,6 +103,13 @@ class RouteConfig:
     gait_pace_amp: float = 0.3
     gait_jitter: float = 0.25
     gait_pitch_deg: float = 1.5
+    # "changed": the fraction of near objects moved (each one removed with this probability,
+    # as many new ones drawn), each facade's tone shift (std, log intensity), the fraction of
+    # facades whose windows swap lit and dark, and the skyline's tone shift (std)
+    changed_near_fraction: float = 0.5
+    changed_facade_tone: float = 0.35
+    changed_window_flip: float = 0.3
+    changed_far_tone: float = 0.15
     lateral_offset_m: float = 0.4  # query relative to reference, towards the facades
     lateral_wobble_m: float = 0.1
     heading_offset_deg: float = 1.5  # query relative to reference
@@ -128,7 +137,7 @@ class RouteConfig:
         """Every field, but a profile's own settings only for that profile (so the configs,
         and the cache keys hashed from them, of the other profiles stay as they were)."""
         d = asdict(self)
-        for prefix, profile in (("hard_", "steady-hard"), ("gait_", "legged")):
+        for prefix, profile in (("hard_", "steady-hard"), ("gait_", "legged"), ("changed_", "changed")):
             if self.query_profile != profile:
                 d = {k: v for k, v in d.items() if not k.startswith(prefix)}
         return d
@@ -216,6 +225,54 @@ def _segments(rng: np.random.Generator, n: int, du: float, length_fn, gap_fn, p_
     return out
 
 
+def _place_near_object(rng: np.random.Generator, near_h: np.ndarray, near_tone: np.ndarray, i: int,
+                       du: float) -> float:
+    """Draw one near object (pole, hedge, box) starting at sample ``i``; its width in metres."""
+    n = near_h.size
+    kind = rng.random()
+    if kind < 0.6:  # pole
+        w, h, tone = rng.uniform(0.1, 0.3), rng.uniform(3, 7), rng.normal(-1.0, 0.3)
+    elif kind < 0.85:  # hedge: textured
+        w, h, tone = rng.uniform(2, 6), rng.uniform(0.8, 1.6), rng.normal(-0.6, 0.2)
+    else:  # box, sign, bus shelter
+        w, h, tone = rng.uniform(0.6, 2.0), rng.uniform(1.0, 2.5), rng.normal(0.3, 0.5)
+    j = min(n, i + max(1, int(w / du)))
+    near_h[i:j] = h
+    near_tone[i:j] = tone
+    if 0.6 <= kind < 0.85:
+        near_tone[i:j] += 0.3 * _noise(rng, j - i, 3)
+    return w
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of every run of True in ``mask``."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
+
+
+def change_world(world: World, config: RouteConfig, rng: np.random.Generator) -> World:
+    """The same street on another day (the ``changed`` profile's query): a fraction of the
+    near objects gone and as many new ones elsewhere, each facade lit differently (a tone
+    shift per building), some facades' windows swapped between lit and dark, the skyline's
+    tone shifted. Geometry that does not move (facades, ground, skyline heights) stays."""
+    near_h, near_tone = world.near_height.copy(), world.near_tone.copy()
+    objects = _runs(near_h > 0)
+    moved = [ab for ab in objects if rng.random() < config.changed_near_fraction]
+    for a, b in moved:
+        near_h[a:b] = 0.0
+        near_tone[a:b] = 0.0
+    for i in rng.integers(0, near_h.size, len(moved)):
+        _place_near_object(rng, near_h, near_tone, int(i), world.du)
+    mid_tone, mid_win = world.mid_tone.copy(), world.mid_window.copy()
+    for a, b in _runs(world.mid_height > 0):
+        mid_tone[a:b] += rng.normal(0.0, config.changed_facade_tone)
+        if rng.random() < config.changed_window_flip:
+            mid_win[a:b] = -mid_win[a:b]
+    far_tone = (world.far_tone + config.changed_far_tone * _noise(rng, world.far_tone.size, 300)).astype(np.float32)
+    return replace(world, near_height=near_h, near_tone=near_tone, mid_tone=mid_tone.astype(np.float32),
+                   mid_window=mid_win.astype(np.float32), far_tone=far_tone)
+
+
 def make_world(length_m: float, config: RouteConfig, rng: np.random.Generator) -> World:
     """A street ``length_m`` long plus enough margin for the widest view of the far layer."""
     du = 0.02
@@ -258,19 +315,7 @@ def make_world(length_m: float, config: RouteConfig, rng: np.random.Generator) -
         i = int(u / du)
         if i >= n:
             break
-        kind = rng.random()
-        if kind < 0.6:  # pole
-            w, h, tone = rng.uniform(0.1, 0.3), rng.uniform(3, 7), rng.normal(-1.0, 0.3)
-        elif kind < 0.85:  # hedge: textured
-            w, h, tone = rng.uniform(2, 6), rng.uniform(0.8, 1.6), rng.normal(-0.6, 0.2)
-        else:  # box, sign, bus shelter
-            w, h, tone = rng.uniform(0.6, 2.0), rng.uniform(1.0, 2.5), rng.normal(0.3, 0.5)
-        j = min(n, i + max(1, int(w / du)))
-        near_h[i:j] = h
-        near_tone[i:j] = tone
-        if 0.6 <= kind < 0.85:
-            near_tone[i:j] += 0.3 * _noise(rng, j - i, 3)
-        u += w
+        u += _place_near_object(rng, near_h, near_tone, i, du)
 
     # Ground: paving slabs with joints, band-limited so a 10 ms step does not alias.
     slab = rng.uniform(0.5, 1.0)
@@ -760,7 +805,7 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
     n_ref_bins = max(1, int(round(config.duration_s * 1e6 / config.bin_us)))
     n_ref = n_ref_bins * steps_per_bin
     profile = config.query_profile
-    if profile in ("steady", "steady-hard"):
+    if profile in ("steady", "steady-hard", "changed"):
         v_ref = np.full(n_ref, float(np.mean(config.speed_range_mps)))
     elif profile == "legged":
         v_ref, f_ref = legged_speed(r_ref, n_ref, config)
@@ -788,7 +833,7 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
                            heading_offset_deg=config.hard_heading_offset_deg,
                            scene_contrast=config.hard_scene_contrast, noise_hz=config.hard_noise_hz)
     n_max = int((length / lo + n_stops * (config.stop_s + 3.0) + 2) / dt) + steps_per_bin
-    if profile in ("steady", "steady-hard"):
+    if profile in ("steady", "steady-hard", "changed"):
         v_q = np.full(n_max, float(v_ref[0]))
     elif profile == "legged":
         v_q, f_q = legged_speed(r_query, n_max, config)
@@ -808,10 +853,13 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
 
     world = make_world(max(length, float(m_q.s[-1])) + 10.0, config, r_world)
     line = _centreline(config, r_line, max(length, float(m_q.s[-1])) + 20.0)
+    # The changed street draws from its own generator (spawned after the others: the other
+    # profiles' bytes stay as they were).
+    q_world = change_world(world, config, np.random.default_rng(root.spawn(1)[0])) if profile == "changed" else world
     # One camera, two drives: the same fixed pattern, fresh noise.
-    jobs = [(m_ref, s_noise_ref, config), (m_q, s_noise_q, q_config)]
+    jobs = [(m_ref, s_noise_ref, config, world), (m_q, s_noise_q, q_config, q_world)]
     block = 100
-    total = sum(-(-m.s.size // block) for m, _, _ in jobs)
+    total = sum(-(-m.s.size // block) for m, _, _, _ in jobs)
     done = [0]
     lock = threading.Lock()
 
@@ -821,9 +869,9 @@ def generate_route(config: RouteConfig = RouteConfig(), *, workers: int = 2,
             progress(done[0], total, "route")
 
     def run(job) -> np.ndarray:
-        motion, noise_seed, cfg = job
+        motion, noise_seed, cfg, wld = job
         rng, cam_rng = np.random.default_rng(noise_seed), np.random.default_rng(s_camera)
-        return simulate(world, motion, cfg, rng, camera_rng=cam_rng, block_steps=block,
+        return simulate(wld, motion, cfg, rng, camera_rng=cam_rng, block_steps=block,
                         on_block=tick if progress is not None else None)
 
     if workers > 1:
