@@ -42,9 +42,12 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from lensd.io.synth import QUERY_PROFILES  # noqa: E402
+
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 LENGTHS = (1, 2, 4, 8, 10, 15, 30)
-PROFILES = ("random", "steady", "stop-and-go", "speed-change", "steady-hard", "legged", "changed")
+#: Every query driving profile the synthetic street has.
+PROFILES = QUERY_PROFILES
 METHODS = ("SAD", "stdp", "template")
 MATCHERS = ("diagonal", "flexible", "paced")
 #: The product's default (what ``lensd train`` makes, with the map's own matcher) and the
