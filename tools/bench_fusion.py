@@ -120,9 +120,7 @@ def evidence_choice(ds: list[dict], L: int) -> np.ndarray:
             r = _normal_scores(np.asarray(s, float)[m._cols])
             mu = max(float(np.median(self.mus[-matching.MU_WINDOW:])), 0.25) if len(self.mus) >= matching.MU_MIN else 1.0
             ld, lf = self.fd.update(r, np.array([0.0, 1.0]), mu), self.ff.update(r, p_flex, mu)
-            w = (1 - m.switch) * self.w + m.switch * 0.5
-            ev = float(np.logaddexp(np.log(w) + lf, np.log1p(-w) + ld))
-            self.w = float(1.0 / (1.0 + np.exp(-np.clip(np.log(w) - np.log1p(-w) + lf - ld, -50, 50))))
+            self.w, ev = matching.fixed_share_step(self.w, lf, ld, m.switch)
             j = int(np.argmax(seq[m._cols]))
             self.mus.append(float(r[j]))
             return int(m._cols[j]), ev

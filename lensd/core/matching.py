@@ -481,6 +481,20 @@ class PaceFilter:
         return top - 0.5 * mu * mu + float(np.log(z))
 
 
+def fixed_share_step(w: float, ll_a: float, ll_b: float, switch: float) -> tuple[float, float]:
+    """One bin of a two-hypothesis fixed-share posterior (Herbster & Warmuth 1998).
+
+    ``w``: the posterior of hypothesis *a* after the last bin; ``ll_a`` / ``ll_b``: each
+    hypothesis's log predictive likelihood of this bin. Returns ``(posterior, log_c)``: *a*'s
+    probability after this bin (its prior lets either hypothesis take over at ``switch`` per
+    bin; then Bayes' rule) and the log predictive likelihood of the bin under the mixture."""
+    prior = (1.0 - switch) * w + switch * 0.5
+    lo = np.log(prior) - np.log1p(-prior) + (ll_a - ll_b)  # Bayes' rule on the log odds
+    post = float(1.0 / (1.0 + np.exp(-np.clip(lo, -50.0, 50.0))))
+    log_c = float(np.logaddexp(np.log(prior) + ll_a, np.log1p(-prior) + ll_b))
+    return post, log_c
+
+
 class PlaceBackground:
     """Each place's usual single-bin score over every bin seen so far, the map traverse's and
     the query's, and each new bin's scores measured against it.
@@ -653,10 +667,7 @@ class PacedMatcher:
         d = self.diagonal.push_scores(self._diagonal_scores(sc, activity, seq_f))
         ll_d = self._f_diag.update(sc, np.array([0.0, 1.0]), mu)
         ll_f = self._f_flex.update(sc, p_flex, mu)
-        w = (1.0 - self.switch) * self.w_flexible + self.switch * 0.5  # fixed share
-        lo = np.log(w) - np.log1p(-w) + (ll_f - ll_d)  # Bayes' rule on the log odds
-        self.w_flexible = float(1.0 / (1.0 + np.exp(-np.clip(lo, -50.0, 50.0))))
-        log_c = float(np.logaddexp(np.log(w) + ll_f, np.log1p(-w) + ll_d))  # the bin's predictive
+        self.w_flexible, log_c = fixed_share_step(self.w_flexible, ll_f, ll_d, self.switch)
         self._diagonal_gain.append(ll_d - log_c)
         self._log_p_diagonal.append(math.log(max(1.0 - self.w_flexible, 1e-300)))
         # the diagonal's score spans the last min(L, bins driven) bins: it answers only if it
