@@ -258,6 +258,75 @@ def cmd_demo_data(a) -> int:
 
 
 
+# --- map choose -----------------------------------------------------------------------------
+
+def cmd_map_choose(a) -> int:
+    """``lensd map choose``: every map x online matcher on one labelled repeat; the best to --out."""
+    from dataclasses import replace
+
+    from lensd.core.experiences import n_places
+    from lensd.io import dataset, mapfile
+    from lensd.maps.evaluate import CHOICE_LEVEL, best_pipeline, compare_pipelines
+
+    if bool(a.query) == bool(a.events):
+        raise UsageError("map choose needs one repeat of the route: --query DIR with --ground-truth GT.npy (frames), "
+                         "or --events FILE with --positions CSV or --ground-truth GT.npy")
+    if a.query and not a.ground_truth:
+        raise UsageError("map choose --query DIR needs --ground-truth GT.npy")
+    maps = []
+    for path in a.map:
+        if _is_atlas_file(path):
+            raise UsageError(f"{path}: map choose compares single maps (choose on one segment's stretch of the route)")
+        maps.append((path, mapfile.load(path)))
+    sizes = {n_places(m) for _, m in maps}
+    if len(sizes) > 1:
+        raise UsageError("the maps hold different numbers of places (" + ", ".join(f"{p}: {n_places(m)}" for p, m in maps)
+                         + "): choose compares maps made from the same drive")
+    L = a.sequence_length or maps[0][1].sequence_length
+    if a.events:
+        teach._positions_beside(a)
+    candidates, tol, tol_note = [], a.tolerance, {"tolerance": a.tolerance}
+    for path, m in maps:
+        if a.events:
+            q, gt, tol, tol_note, resp = teach.event_query(a, m, "map choose")
+        else:
+            q, resp = _input_counts(m, a.query, a.csv), None
+            gt = dataset.load_ground_truth(a.ground_truth, len(q), n_places(m))
+        if L > len(q):
+            raise UsageError(f"sequence length {L} is longer than the repeat's {len(q)} queries: nothing to compare")
+        candidates.append((path, m, q, gt, resp))
+    rows = compare_pipelines(candidates, tolerance=tol, length=L, numerics=a.numerics, tolerance_mode=a.tolerance_mode)
+    b = best_pipeline(rows, L)
+    win = rows[b]
+    m = next(m for path, m in maps if path == win["map"])
+    repeat = a.events or a.query
+    chosen_note = {"repeat": Path(repeat).name, "queries": len(candidates[0][2]), "sequence_length": L, **tol_note,
+                   "tolerance_mode": a.tolerance_mode, "numerics": a.numerics,
+                   "pipelines": [{k: (Path(v).name if k == "map" else v) for k, v in r.items() if k != "correct"}
+                                 for r in rows],
+                   "rule": f"the first map's own matcher, unless others do better than it in more blocks of {L} "
+                           f"queries than they do worse (one-sided sign test at {CHOICE_LEVEL}): then the best of "
+                           "those by Recall@1",
+                   "chosen": {"map": Path(win["map"]).name, "kind": win["kind"], "matcher": win["matcher"]}}
+    out = replace(m, matching={**m.matching, "kind": win["matcher"], "sequence_length": int(L)},
+                  training={**m.training, "chosen": chosen_note})
+    save_output("the map", a.out, lambda: mapfile.save(out, a.out))
+    table = sys.stderr if a.json else sys.stdout
+    where = (f"tolerance {tol_note['tolerance_m']:g} m (positions)" if "tolerance_m" in tol_note
+             else f"tolerance ±{tol} places ({a.tolerance_mode})")
+    print(printable(f"repeat {repeat}: {chosen_note['queries']} queries, L={L}, {where}, {a.numerics} numerics"), file=table)
+    width = max(len(Path(r["map"]).name) for r in rows)
+    print(f"{'map':{width}s}  {'kind':9s}{'matcher':9s}{'R@1':>7s}{'PR-AUC':>8s}{'R@100P':>8s}", file=table)
+    for i, r in enumerate(rows):
+        print(printable(f"{Path(r['map']).name:{width}s}  {r['kind']:9s}{r['matcher']:9s}{r['recall_at_1']:7.3f}"
+                        f"{r['pr_auc']:8.3f}{r['recall_at_100p']:8.3f}" + ("  <- chosen" if i == b else "")), file=table)
+    print(printable(f"chosen: {win['kind']} map {Path(win['map']).name} with the {win['matcher']} matcher, L={L} "
+                    f"-> {a.out} (map {out.map_id})"), file=table)
+    if a.json:
+        print(json.dumps({**chosen_note, "out": str(a.out), "map_id": out.map_id}))
+    return 0
+
+
 def add_arguments(sub) -> argparse._SubParsersAction:
     """``train``, ``map`` (info, check, import) and ``demo-data``; returns the ``map`` subcommands
     for the other modules' ``map`` verbs."""
@@ -317,6 +386,40 @@ def add_arguments(sub) -> argparse._SubParsersAction:
                         f"(a map without one runs at {DEFAULT_SEQUENCE_LENGTH})")
     x.add_argument("--reference", metavar="DIR", help="the model's reference frames, to calibrate the place responses")
     x.add_argument("--csv", metavar="FILE", help="frame order of --reference")
+    x = command(ms, "choose", "choose the map kind and matcher for a route from a labelled repeat of it",
+                "Localise one repeat of the route (frames with --ground-truth, or an event recording with "
+                "--positions) with every --map and every online matcher (paced, flexible, diagonal), at one "
+                "sequence length, chip numerics by default; print Recall@1, PR-AUC and recall at 100 % precision "
+                "of each, and write the choice to --out: the first --map's own matcher, unless other pipelines do "
+                "better than it in more blocks of L queries than they do worse, beyond chance (one-sided sign test "
+                "at 5 %); then the one of those with the highest Recall@1. The map is written set to that matcher "
+                "and length, the table kept in its metadata (training.chosen). No map kind or matcher wins on every "
+                "kind of route; a repeat of your own can say which wins on yours. Choose on one repeat, report on "
+                "another.")
+    x.add_argument("--map", action="append", required=True, metavar="MAP",
+                   help="a .lensmap of the route (repeat for each map kind, e.g. lensd train --model template "
+                        "and --model stdp on the same drive; the first is the tie-breaker)")
+    x.add_argument("--out", required=True, metavar="MAP", type=out_file, help="the .lensmap to write")
+    x.add_argument("--query", metavar="DIR", help="the repeat's frames (or --events FILE)")
+    x.add_argument("--csv", metavar="FILE", help="frame order of --query (Image_name,index); default: name order")
+    x.add_argument("--ground-truth", metavar="GT.npy",
+                   help="(queries x places) matrix, non-zero where a query was taken at a place")
+    x.add_argument("--events", metavar="QUERY", help="the repeat as an event recording instead of frames")
+    x.add_argument("--positions", metavar="CSV", help="the repeat's positions: ground truth from the map's place positions")
+    teach.add_position_source_arguments(x)
+    x.add_argument("--tolerance-m", type=float, metavar="METRES",
+                   help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
+    x.add_argument("--tolerance", type=int_at_least(0), default=3, metavar="PLACES",
+                   help="a match within this many places of a true one counts as correct")
+    x.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict",
+                   help="strict: within the tolerance of the query's own true places; square: the original LENS "
+                        "code's 2-D dilation")
+    x.add_argument("--sequence-length", type=int_at_least(0), default=0, metavar="PLACES",
+                   help="the sequence length to compare at and store; 0 (default): the first map's")
+    x.add_argument("--numerics", choices=("float", "chip"), default="chip",
+                   help="chip: Speck2f integer inference (the software Speck on --events); float: the float network")
+    x.add_argument("--json", action="store_true", help="print the table and the choice as one JSON object on stdout")
+    x.set_defaults(func=cmd_map_choose)
     mp.set_defaults(func=cmd_map, _parser=mp)
 
     from lensd.maps.demo import DEMO_SECONDS, DEMO_SEED, MIN_SECONDS

@@ -304,16 +304,16 @@ def cmd_train_events(a) -> int:
 
 # --- eval --events ----------------------------------------------------------------------------
 
-def cmd_eval_events(a) -> int:
-    _positions_beside(a)
-    from lensd.io import dataset, mapfile
+def event_query(a, m, command: str = "eval"):
+    """A query recording (``--events``) for map ``m``, as ``eval`` and ``map choose`` take it:
+    ``(query bins' counts, ground truth, tolerance in places, what the tolerance was, the map's
+    responses)`` — the ground truth from ``--ground-truth`` or from ``--positions`` (then the
+    tolerance is ``--tolerance-m`` metres and 0 places), the responses the software Speck's on
+    the events (chip numerics) or the float network's on the bins."""
+    from lensd.io import dataset
     from lensd.maps import pipeline
-    from lensd.maps.evaluate import evaluate_all
     from lensd.teach import build as teach
 
-    if getattr(a, "reference", None):
-        raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
-    m = mapfile.load(a.map)
     track = _track(a, a.events, origin=teach.map_origin(m))
     drive, q, qpos = teach.query_bins(m, a.events, track)
     if a.ground_truth:
@@ -323,7 +323,21 @@ def cmd_eval_events(a) -> int:
         gt, tol_m = teach.truth_from_positions(m, qpos, a.tolerance_m)
         tol, tol_note = 0, {"tolerance_m": round(tol_m, 3), "ground_truth": "positions"}
     else:
-        raise UsageError("eval --events needs --positions CSV (ground truth from positions) or --ground-truth GT.npy")
+        raise UsageError(f"{command} --events needs --positions CSV (ground truth from positions) or --ground-truth GT.npy")
+    resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
+    return q, gt, tol, tol_note, resp
+
+
+def cmd_eval_events(a) -> int:
+    _positions_beside(a)
+    from lensd.io import mapfile
+    from lensd.maps.evaluate import evaluate_all
+    from lensd.teach import build as teach
+
+    if getattr(a, "reference", None):
+        raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
+    m = mapfile.load(a.map)
+    q, gt, tol, tol_note, resp = event_query(a, m)
     refs = None
     if a.reference_events:
         from lensd.teach.build import read_positions
@@ -333,7 +347,6 @@ def cmd_eval_events(a) -> int:
         refs = teach.reference_frames(m, a.reference_events, rtracks)
     elif a.reference_positions:
         raise UsageError("--reference-positions goes with --reference-events")
-    resp = drive.chip_responses(m) if a.numerics == "chip" else pipeline.responses(m, q, "float")
     L = a.sequence_length or m.sequence_length
     res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
                        tolerance_mode=a.tolerance_mode, responses=resp, gt_mode=getattr(a, "gt_mode", "tolerance"))
@@ -534,6 +547,13 @@ def add_train_arguments(t) -> None:
     t.add_argument("--place-every-m", type=float, metavar="METRES", help="one place every METRES of travel (needs --positions)")
     t.add_argument("--hot-pixel-hz", default="auto", metavar="HZ|auto|off",
                    help="mute pixels above this rate (auto: from the recording)")
+
+
+def add_position_source_arguments(p) -> None:
+    """``--positions-clock`` and the rosbag2 position source: how a ``--positions`` track is
+    read (``eval``, ``map choose``)."""
+    _add_clock(p)
+    _add_bag(p)
 
 
 def add_eval_arguments(e) -> None:

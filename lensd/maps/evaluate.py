@@ -69,6 +69,80 @@ def matcher_kind(m, matcher: str) -> str:
     return matcher
 
 
+#: The online matchers ``map choose`` tries on every map (the causal ones the daemon runs).
+ONLINE_MATCHERS = ("paced", "flexible", "diagonal")
+
+
+#: How sure ``map choose`` must be before it leaves the first map's own matcher: the one-sided
+#: sign test's level over blocks of L queries (the usual 5 %, a statistical convention, not a
+#: figure of any route). On repeats of ~40-90 queries a plain "highest Recall@1" choice
+#: generalised worse than the default to the rest of the repeat (docs/accuracy.md, "Choosing
+#: on your own route").
+CHOICE_LEVEL = 0.05
+
+
+def compare_pipelines(candidates, *, tolerance=3, length=10, numerics="chip", tolerance_mode="strict") -> list[dict]:
+    """Every map with every online matcher on one labelled repeat of its route: what
+    ``lensd map choose`` decides from. ``candidates``: ``(name, map, query counts, ground
+    truth, responses or None)`` per map, the first the default (the map the route would get
+    without a choice). One row per (map, matcher) — each map's own matcher first — with
+    Recall@1, PR-AUC, recall at 100 % precision and, per query, whether its answer was right
+    (``correct``: the queries with a true place, in order), every row at the same sequence
+    ``length``.
+
+    Why a labelled repeat and not a rule: neither map kind nor matcher wins on every kind of
+    route (docs/accuracy.md), and a route's map traverse alone does not say which one will win
+    on its repeats; a repeat with ground truth (positions, or a drive at the teach pace) can."""
+    rows = []
+    for name, m, q, gt, resp in candidates:
+        own = matcher_kind(m, "auto")
+        for kind in (own, *(k for k in ONLINE_MATCHERS if k != own)):
+            ev, seq, truth = evaluate_all(m, q, gt, tolerance=tolerance, length=length, matcher=kind, numerics=numerics,
+                                          tolerance_mode=tolerance_mode, responses=resp)["lens"]
+            has = truth.any(axis=1)
+            right = truth[np.arange(len(seq)), np.argmax(seq, axis=1)][has]
+            rows.append({"map": name, "kind": m.kind, "matcher": kind, "recall_at_1": float(ev.recall[1]),
+                         "pr_auc": float(ev.pr_auc), "recall_at_100p": float(ev.recall_at_100p),
+                         "correct": [bool(x) for x in right]})
+    return rows
+
+
+def sign_test(wins: int, losses: int) -> float:
+    """One-sided sign test: the probability of at least ``wins`` of ``wins + losses`` fair
+    coin flips (1 when there are none)."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    return sum(math.comb(n, k) for k in range(wins, n + 1)) / 2.0 ** n
+
+
+def beats(row: dict, base: dict, length: int, level: float = CHOICE_LEVEL) -> bool:
+    """Whether ``row`` is better than ``base`` beyond chance on the same queries: over
+    consecutive blocks of ``length`` queries (an answer's sequence spans ``length`` bins, so
+    neighbouring answers share evidence and single queries are not independent trials), the
+    blocks where ``row`` got more right outnumber those where it got fewer, by a one-sided
+    sign test at ``level``."""
+    a, b = np.asarray(row["correct"], float), np.asarray(base["correct"], float)
+    n = min(len(a), len(b)) // max(1, int(length))
+    if n < 1:
+        return False
+    a = a[: n * length].reshape(n, length).mean(axis=1)
+    b = b[: n * length].reshape(n, length).mean(axis=1)
+    return sign_test(int((a > b).sum()), int((a < b).sum())) < level
+
+
+def best_pipeline(rows: list[dict], length: int = 1, level: float = CHOICE_LEVEL) -> int:
+    """The row ``map choose`` takes: the first row (the default) unless other rows
+    :func:`beats` it; then, of those, the one with the highest Recall@1 (the earlier of equals)."""
+    if not rows:
+        raise ValueError("no pipelines to choose from")
+    best = 0
+    for i, r in enumerate(rows[1:], 1):
+        if beats(r, rows[0], length, level) and r["recall_at_1"] > rows[best]["recall_at_1"]:
+            best = i
+    return best
+
+
 MATCH_COLUMNS = ("query", "method", "best_place", "score", "margin", "correct", "ground_truth")
 """``lensd eval --matches FILE.csv``: one row per query and method (lens, sad)."""
 
