@@ -12,7 +12,7 @@ from lensd.cli.main import main
 from lensd.io import mapfile, synth
 from lensd.io.frames import write_png_gray
 from lensd.io.recording import EventRecorder
-from lensd.maps.evaluate import ONLINE_MATCHERS, beats, best_pipeline, sign_test
+from lensd.maps.evaluate import ONLINE_MATCHERS, beats, best_pipeline, fewest_blocks, sign_test
 
 R, Q = 20, 24  # query q was taken at place q % 20
 FAST_STDP = ["--model", "stdp", "--features", "16", "--epochs-feat", "8", "--epochs-out", "16", "--quiet"]
@@ -40,11 +40,14 @@ def route(tmp_path_factory):
     return root
 
 
-def _choose(route, *args, capsys) -> dict:
+def _choose(route, *args, capsys, said: list | None = None) -> dict:
     capsys.readouterr()
     assert main(["map", "choose", *args, "--query", str(route / "qry"), "--ground-truth", str(route / "gt.npy"),
                  "--tolerance", "1", "--json"]) == 0
-    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = capsys.readouterr()
+    if said is not None:
+        said.append(out.err)
+    return json.loads(out.out.strip().splitlines()[-1])
 
 
 def _eval_r1(path, route, capsys, L=3) -> float:
@@ -99,7 +102,22 @@ def test_one_map_chooses_its_matcher_and_a_tie_goes_to_the_first(route, tmp_path
     rows = res["pipelines"]
     assert [r["recall_at_1"] for r in rows[:3]] == [r["recall_at_1"] for r in rows[3:]]
     assert res["chosen"]["map"] == "t.lensmap" and "sign test" in res["rule"]
+    assert res["blocks"] == (Q - 2) // 3  # 22 scored queries (the first L - 1 are warm-up), blocks of L = 3
+    # too few blocks of L for the test ever to leave the default: it says so
+    said: list = []
+    res = _choose(route, "--map", str(route / "t.lensmap"), "--map", str(route / "s.lensmap"), "--sequence-length",
+                  "6", "--out", str(tmp_path / "t6.lensmap"), capsys=capsys, said=said)
+    assert res["blocks"] == (Q - 5) // 6 == 3 and res["chosen"] == {"map": "t.lensmap", "kind": "template",
+                                                                     "matcher": "paced"}
+    assert "cannot choose anything else" in said[0]
+    assert "cannot choose" not in _choose_err(route, tmp_path, capsys)
     assert mapfile.load(tmp_path / "t2.lensmap").training["chosen"]["pipelines"] == rows
+
+
+def _choose_err(route, tmp_path, capsys) -> str:
+    said: list = []
+    _choose(route, "--map", str(route / "t.lensmap"), "--out", str(tmp_path / "e.lensmap"), capsys=capsys, said=said)
+    return said[0]
 
 
 def _row(correct):
@@ -123,6 +141,10 @@ def test_the_default_stays_unless_beaten_beyond_chance():
     # blocks of the sequence length: one block of 40 is a single trial, never enough
     assert not beats(best, base, 40) and best_pipeline([base, best], 40) == 0
     assert best_pipeline([base]) == 0
+    assert fewest_blocks() == 5 and fewest_blocks(0.01) == 7
+    # ahead in all of five blocks passes (p = 1/32), in all of four does not (1/16)
+    assert beats(_row([1, 1, 0, 0] * 5), _row([1, 0, 0, 0] * 5), L)
+    assert not beats(_row([1, 1, 0, 0] * 4), _row([1, 0, 0, 0] * 4), L)
     with pytest.raises(ValueError):
         best_pipeline([])
     assert ONLINE_MATCHERS == ("paced", "flexible", "diagonal")

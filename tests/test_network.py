@@ -36,6 +36,51 @@ def test_train_is_bit_identical_for_a_seed(toy_places):
     assert _same(a, b)
 
 
+#: sha256 (first 16 hex digits) of the four arrays ``train`` makes of the toy places: FAST
+#: with seed 7, and the full defaults with seed 0. The sums are in a fixed order
+#: (:func:`lensd.core.network.ordered_dot`), so BLAS, SIMD width and thread count do not
+#: enter: the same on x86-64 and aarch64 (``tools/aarch64_check.py --tests numerics``). A
+#: numpy release that changed ``Generator``'s streams would change them too.
+TRAINED_BITS = {7: "9e2d55acb0d2f8e4", 0: "fb02cdbb8e09396f"}
+
+
+def _bits(net: LensNetwork) -> str:
+    import hashlib
+
+    return hashlib.sha256(b"".join(getattr(net, k).tobytes() for k in ARRAYS)).hexdigest()[:16]
+
+
+def test_train_gives_the_same_bits_on_every_machine(toy_places):
+    ref, _ = toy_places
+    assert _bits(train(ref, replace(FAST, seed=7), input_scale=1 / 255)) == TRAINED_BITS[7]
+    assert _bits(train(ref, TrainConfig(seed=0), input_scale=1 / 255)) == TRAINED_BITS[0]
+
+
+def test_ordered_products_and_sums_add_in_index_order():
+    from lensd.core.network import ordered_dot, ordered_sum
+
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(size=(7, 33)) * 10.0 ** rng.integers(-8, 8, (7, 33)), rng.normal(size=(33, 5))
+
+    def in_order(i, j):  # Python floats: one rounding per multiply and per add, k = 0, 1, ...
+        t = 0.0
+        for k in range(a.shape[1]):
+            t = t + float(a[i, k]) * float(b[k, j])
+        return t
+
+    got = ordered_dot(a, b)
+    assert got.tobytes() == np.array([[in_order(i, j) for j in range(5)] for i in range(7)]).tobytes()
+    assert np.allclose(got, a @ b, rtol=1e-9, atol=1e-9 * np.abs(a).max())
+    x = rng.normal(size=(50, 4)) * 10.0 ** rng.integers(-8, 8, (50, 4))
+    want = [0.0] * 4
+    for row in x:
+        want = [w + float(v) for w, v in zip(want, row)]
+    assert ordered_sum(x).tobytes() == np.array(want).tobytes()
+    assert ordered_dot(np.zeros((2, 0)), np.zeros((0, 3))).shape == (2, 3)
+    with pytest.raises(ValueError, match="cannot multiply"):
+        ordered_dot(a, a)
+
+
 def test_train_differs_across_seeds(toy_places):
     ref, _ = toy_places
     a = train(ref, replace(FAST, seed=1), input_scale=1 / 255)

@@ -266,7 +266,7 @@ def cmd_map_choose(a) -> int:
 
     from lensd.core.experiences import n_places
     from lensd.io import dataset, mapfile
-    from lensd.maps.evaluate import CHOICE_LEVEL, best_pipeline, compare_pipelines
+    from lensd.maps.evaluate import CHOICE_LEVEL, best_pipeline, compare_pipelines, fewest_blocks
 
     if bool(a.query) == bool(a.events):
         raise UsageError("map choose needs one repeat of the route: --query DIR with --ground-truth GT.npy (frames), "
@@ -297,6 +297,7 @@ def cmd_map_choose(a) -> int:
         candidates.append((path, m, q, gt, resp))
     rows = compare_pipelines(candidates, tolerance=tol, length=L, numerics=a.numerics, tolerance_mode=a.tolerance_mode)
     b = best_pipeline(rows, L)
+    blocks, need = len(rows[0]["correct"]) // L, fewest_blocks()
     win = rows[b]
     m = next(m for path, m in maps if path == win["map"])
     repeat = a.events or a.query
@@ -307,6 +308,7 @@ def cmd_map_choose(a) -> int:
                    "rule": f"the first map's own matcher, unless others do better than it in more blocks of {L} "
                            f"queries than they do worse (one-sided sign test at {CHOICE_LEVEL}): then the best of "
                            "those by Recall@1",
+                   "blocks": blocks,
                    "chosen": {"map": Path(win["map"]).name, "kind": win["kind"], "matcher": win["matcher"]}}
     out = replace(m, matching={**m.matching, "kind": win["matcher"], "sequence_length": int(L)},
                   training={**m.training, "chosen": chosen_note})
@@ -322,6 +324,10 @@ def cmd_map_choose(a) -> int:
                         f"{r['pr_auc']:8.3f}{r['recall_at_100p']:8.3f}" + ("  <- chosen" if i == b else "")), file=table)
     print(printable(f"chosen: {win['kind']} map {Path(win['map']).name} with the {win['matcher']} matcher, L={L} "
                     f"-> {a.out} (map {out.map_id})"), file=table)
+    if blocks < need:
+        print(f"note: {len(rows[0]['correct'])} scored queries make {blocks} blocks of {L}; leaving the first map's own "
+              f"matcher takes at least {need} (another pipeline ahead in every one): this repeat cannot choose "
+              "anything else. A longer repeat, or a shorter --sequence-length, can.", file=sys.stderr)
     if a.json:
         print(json.dumps({**chosen_note, "out": str(a.out), "map_id": out.map_id}))
     return 0

@@ -92,14 +92,43 @@ def _rates(lo_hi: tuple[float, float], n: int) -> np.ndarray:
     return lo + (hi - lo) * (np.arange(1, n + 1) / n)
 
 
+def ordered_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` (float64) with every entry summed over the inner index in order, 0, 1, 2, ...
+
+    Plain multiplies and adds, each rounded once, so the result has the same bits on every
+    CPU, BLAS build and thread count. A BLAS matrix product splits and reorders its sums by
+    machine (SIMD width, blocking, threads); the STDP rules' thresholds and clips turn such a
+    last-bit difference into a different network after a few epochs, so the same drive and
+    seed gave other maps (and other Recall@1) on another machine. O(inner) numpy calls on
+    (rows x columns) arrays: the training's products are small."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[0]:
+        raise ValueError(f"cannot multiply shapes {a.shape} and {b.shape}")
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for k in range(a.shape[1]):
+        out += np.multiply.outer(a[:, k], b[k])
+    return out
+
+
+def ordered_sum(a: np.ndarray) -> np.ndarray:
+    """The sum over the first axis in order (row 0, then 1, ...): numpy's own reductions
+    group their partial sums by the CPU's vector width (see :func:`ordered_dot`)."""
+    a = np.asarray(a, dtype=np.float64)
+    out = np.zeros(a.shape[1:])
+    for row in a:
+        out += row
+    return out
+
+
 def feature_response(w_feat: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Feature layer activity for inputs (N, I): the IAF rate, relu(W x)."""
-    return np.maximum(x @ w_feat.T, 0.0)
+    return np.maximum(ordered_dot(x, np.asarray(w_feat).T), 0.0)
 
 
 def output_response(w_out: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Output layer activity for features (N, F): relu(W f)."""
-    return np.maximum(f @ w_out.T, 0.0)
+    return np.maximum(ordered_dot(f, np.asarray(w_out).T), 0.0)
 
 
 def train_feature_layer(x: np.ndarray, cfg: TrainConfig, rng: np.random.Generator, progress=None):
@@ -129,14 +158,14 @@ def train_feature_layer(x: np.ndarray, cfg: TrainConfig, rng: np.random.Generato
             xb = x[order[b : b + cfg.batch]]
             eta = _anneal(cfg.eta_stdp, step, total)
             eta_ip = _anneal(cfg.eta_itp, step, total)
-            drive = xb @ w.T  # (B, F) before threshold
+            drive = ordered_dot(xb, w.T)  # (B, F) before threshold
             post = np.clip(drive - thr, 0.0, 1.0)
             gate = (post > 0) * (0.5 - post)  # (B, F)
-            dw = eta * (gate.T @ (xb > 0))  # (F, I): sum over the batch
+            dw = eta * ordered_dot(gate.T, xb > 0)  # (F, I): sum over the batch
             w += np.where(exc, dw, 0.0) - np.where(inh, dw, 0.0)
             w = np.where(exc, np.clip(w, 1e-6, 10), np.where(inh, np.clip(w, -10, -1e-6), 0.0))
-            thr = np.maximum(thr + eta_ip * (post - target).sum(axis=0), 0.0)
-            w = np.where(inh, w * (1.0 + cfg.inh_homeostasis * eta * drive.sum(axis=0))[:, None], w)
+            thr = np.maximum(thr + eta_ip * ordered_sum(post - target), 0.0)
+            w = np.where(inh, w * (1.0 + cfg.inh_homeostasis * eta * ordered_sum(drive))[:, None], w)
             w = np.where(inh, np.clip(w, -10, -1e-6), w)
             step += len(xb)
         if progress:
@@ -160,7 +189,7 @@ def train_output_layer(f: np.ndarray, cfg: TrainConfig, rng: np.random.Generator
     # Presynaptic trace: centred per sample (a place is told apart by which features are
     # above its own mean, not by how busy the second was), then modulated by the feature's
     # target rate as in the original (low firing-rate features learn faster).
-    mpre = f - f.mean(axis=1, keepdims=True) if cfg.centre_pre else f
+    mpre = f - (ordered_sum(f.T) / n_feat)[:, None] if cfg.centre_pre else f
     mpre = mpre / np.maximum(rate_prev, 1e-6)
     total = cfg.epochs_out * n
     for epoch in range(cfg.epochs_out):
@@ -168,7 +197,7 @@ def train_output_layer(f: np.ndarray, cfg: TrainConfig, rng: np.random.Generator
         step = epoch * n + pos
         eta = cfg.eta_stdp * (np.maximum(total - step, 0) / total) ** 2
         eta_ip = cfg.eta_itp * (np.maximum(total - step, 0) / total) ** 2
-        own = np.einsum("ij,ij->i", w, f)  # each neuron's drive on its own sample
+        own = ordered_sum((w * f).T)  # each neuron's drive on its own sample
         post = np.clip(own - thr, 0.0, 1.0)
         xdiff = np.clip(target - post, 0.0, 1.0)
         dw = (eta * xdiff)[:, None] * mpre
@@ -190,7 +219,8 @@ def train(counts: np.ndarray, cfg: TrainConfig = TrainConfig(), input_scale: flo
     percentile of the counts, so a saturated 8-bit frame gives 1/255-ish). The same scale is
     used at inference on frames and folded into the chip thresholds, so training and
     inference see one encoding (the original trained on gamma-stretched analog frames and
-    ran inference on a rate code of raw intensities). Deterministic for ``cfg.seed``.
+    ran inference on a rate code of raw intensities). Deterministic for ``cfg.seed``: the
+    same bits on every machine (the sums in fixed order, :func:`ordered_dot`).
     """
     c = np.asarray(counts, dtype=np.float64)
     if c.ndim != 2 or len(c) < 1:

@@ -116,6 +116,15 @@ def sign_test(wins: int, losses: int) -> float:
     return sum(math.comb(n, k) for k in range(wins, n + 1)) / 2.0 ** n
 
 
+def fewest_blocks(level: float = CHOICE_LEVEL) -> int:
+    """How many blocks of L queries the sign test of :func:`beats` needs at the least: the
+    fewest ``n`` with ``2**-n < level`` (an alternative ahead in every one of them). 5 at 5 %."""
+    n = 1
+    while sign_test(n, 0) >= level:
+        n += 1
+    return n
+
+
 def beats(row: dict, base: dict, length: int, level: float = CHOICE_LEVEL) -> bool:
     """Whether ``row`` is better than ``base`` beyond chance on the same queries: over
     consecutive blocks of ``length`` queries (an answer's sequence spans ``length`` bins, so
