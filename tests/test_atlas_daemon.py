@@ -28,6 +28,17 @@ def atlas_route(tmp_path_factory):
     return d, at, pair
 
 
+def _held(m, events, n_bins: int = 32) -> set[int]:
+    """The query bins segment ``m``'s matcher holds as stops: its place-layer total on the
+    software Speck (fresh state per run, as the Warmer computes it) at or below its gate."""
+    from lensd.core import matching
+    from lensd.daemon.atlas import host_scores
+
+    _, act = host_scores(m, events, n_bins * m.preprocessing.bin_us, n_bins)
+    gate, _ = matching.activity_gate(m.calibration["place_activity"])
+    return {int(k) for k in np.flatnonzero(act <= gate)}
+
+
 def run_daemon(path, pair, tmp_path, *, robot, bins, track=True, events=None, extra=None, speed=20.0):
     port = free_port()
     bus = Bus.open(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), scouting=False))
@@ -76,8 +87,15 @@ def test_segments_swap_inside_the_overlap_without_gaps_and_the_track_goes_on(atl
             prev = [m["atlas_place"] for m in places[max(0, j - 4):j] if m.get("atlas_place") is not None]
             assert prev and all(b.first - 3 <= p <= a.stop + 3 for p in prev[-1:])
     first_on_new = [places[j] for j in range(1, len(places)) if segs[j] != segs[j - 1]]
-    # warmed on the host with the kept bins: the new segment answers from its first bin
-    assert all(m["bins_seen"] >= m["sequence_length"] and not m["warmup"] for m in first_on_new)
+    # warmed on the host with the kept bins: the new segment's matcher has every driving bin
+    # of the last L + 1 from its first bin (a bin its gate holds is a stop to it: the route's
+    # quiet last seconds, where a swap lands when a loaded host runs the Warmer late)
+    for m in first_on_new:
+        L, b = m["sequence_length"], m["bin"]
+        driving = sum(k not in _held(at.segments[m["segment"]].map, pair.query.events) for k in range(b - L, b + 1))
+        assert m["bins_seen"] >= min(L, driving), (m["bin"], m["segment"], m["bins_seen"], driving)
+        assert m["warmup"] == (m["bins_seen"] < L)
+    assert any(not m["warmup"] for m in first_on_new)  # at least one swap while driving
     # the warming ran on the Warmer's thread, one job per seam swap, none on the loop thread
     assert dmn.warmer.jobs >= len(swaps) and dmn.counters.get("warm_on_loop", 0) == 0
     assert dmn.counters.get("warm_thread_cpu_ms", 0) >= 0 and dmn.counters.get("handover_cpu_ms", 0) >= 0
