@@ -302,3 +302,23 @@ def wait_until(cond, timeout: float = 5.0) -> bool:
         time.sleep(0.01)
     return bool(cond())
 
+
+def write_frame_pair(root: Path, places: int, queries: int, noise: float, seed: int) -> dict[str, Path]:
+    """A tiny traverse pair of 7x7 8-bit PNG frames in ``root``: ``ref/`` (``places`` random
+    frames), ``qry/`` (query q is reference q % places plus Gaussian noise of sd ``noise``) and
+    ``gt.npy`` (queries x places). Returns the paths."""
+    from lensd.io.frames import write_png_gray
+
+    rng = np.random.default_rng(seed)
+    ref = rng.integers(0, 256, (places, 7, 7))
+    (root / "ref").mkdir()
+    (root / "qry").mkdir()
+    for i in range(places):
+        write_png_gray(root / "ref" / f"images_{i:05d}.png", ref[i].astype(np.uint8))
+    for q in range(queries):
+        img = np.clip(ref[q % places] + rng.normal(0, noise, (7, 7)), 0, 255).round().astype(np.uint8)
+        write_png_gray(root / "qry" / f"images_{q:05d}.png", img)
+    gt = np.zeros((queries, places))
+    gt[np.arange(queries), np.arange(queries) % places] = 1
+    np.save(root / "gt.npy", gt)
+    return {"root": root, "ref": root / "ref", "qry": root / "qry", "gt": root / "gt.npy"}

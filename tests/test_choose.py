@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from helpers import write_frame_pair
 
 from lensd.cli.main import main
 from lensd.io import mapfile, synth
@@ -22,18 +23,7 @@ FAST_STDP = ["--model", "stdp", "--features", "16", "--epochs-feat", "8", "--epo
 def route(tmp_path_factory):
     """A tiny traverse pair of 7x7 frames with ground truth, and a template and an STDP map of it."""
     root = tmp_path_factory.mktemp("choose")
-    rng = np.random.default_rng(3)
-    ref = rng.integers(0, 256, (R, 7, 7))
-    (root / "ref").mkdir()
-    (root / "qry").mkdir()
-    for i in range(R):
-        write_png_gray(root / "ref" / f"images_{i:05d}.png", ref[i].astype(np.uint8))
-    for q in range(Q):
-        img = np.clip(ref[q % R] + rng.normal(0, 60, (7, 7)), 0, 255).round().astype(np.uint8)
-        write_png_gray(root / "qry" / f"images_{q:05d}.png", img)
-    gt = np.zeros((Q, R))
-    gt[np.arange(Q), np.arange(Q) % R] = 1
-    np.save(root / "gt.npy", gt)
+    write_frame_pair(root, R, Q, noise=60, seed=3)
     base = ["train", "--reference", str(root / "ref"), "--sequence-length", "3"]
     assert main([*base, "--out", str(root / "t.lensmap"), "--quiet"]) == 0
     assert main([*base, "--out", str(root / "s.lensmap"), *FAST_STDP]) == 0

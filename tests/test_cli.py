@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import write_frame_pair
 
 from lensd.cli.main import main
 from lensd.errors import EX_DATAERR
 from lensd.io import mapfile
-from lensd.io.frames import write_png_gray
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 BRISBANE = DATA / "brisbane-event-vpr"
@@ -23,20 +23,9 @@ FAST = ["--model", "stdp", "--features", "16", "--epochs-feat", "8", "--epochs-o
 def frames(tmp_path_factory) -> dict[str, Path]:
     """A tiny synthetic traverse pair of 7x7 8-bit frames, a CSV, ground truth."""
     root = tmp_path_factory.mktemp("frames")
-    rng = np.random.default_rng(0)
-    ref = rng.integers(0, 256, (R, 7, 7))
-    (root / "ref").mkdir()
-    (root / "qry").mkdir()
-    for i in range(R):
-        write_png_gray(root / "ref" / f"images_{i:05d}.png", ref[i].astype(np.uint8))
-    for q in range(Q):
-        img = np.clip(ref[q % R] + rng.normal(0, 20, (7, 7)), 0, 255).round().astype(np.uint8)
-        write_png_gray(root / "qry" / f"images_{q:05d}.png", img)
+    out = write_frame_pair(root, R, Q, noise=20, seed=0)
     (root / "ref.csv").write_text("Image_name,index\n" + "".join(f"images_{i:05d}.png,{i}\n" for i in range(R)))
-    gt = np.zeros((Q, R))
-    gt[np.arange(Q), np.arange(Q) % R] = 1
-    np.save(root / "gt.npy", gt)
-    return {"root": root, "ref": root / "ref", "qry": root / "qry", "csv": root / "ref.csv", "gt": root / "gt.npy"}
+    return {**out, "csv": root / "ref.csv"}
 
 
 @pytest.fixture(scope="module")

@@ -217,6 +217,18 @@ def command(sub, name: str, summary: str, description: str | None = None, **kw) 
 
 
 
+def add_truth_arguments(p: argparse.ArgumentParser) -> None:
+    """``--ground-truth``, ``--tolerance`` and ``--tolerance-mode``: how a frame query's
+    answers are scored (``eval``, ``map choose``)."""
+    p.add_argument("--ground-truth", metavar="GT.npy",
+                   help="(queries x references) matrix, non-zero where a query was taken at a reference place")
+    p.add_argument("--tolerance", type=int_at_least(0), default=3, metavar="PLACES",
+                   help="a match within this many places of a true one counts as correct")
+    p.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict",
+                   help="strict: within the tolerance of the query's own true places; square: the original "
+                        "LENS code's 2-D dilation (also a neighbouring query's)")
+
+
 def add_config_argument(p: argparse.ArgumentParser, uses: str) -> None:
     """``--config FILE``: the lensd.toml a command takes ``uses`` from."""
     p.add_argument("--config", metavar="FILE", default=None, help=f"a lensd.toml: {uses}")

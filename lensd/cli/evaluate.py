@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lensd.cli import teach
-from lensd.cli.common import Progress, command, int_at_least, out_dir, out_prefix, save_output
+from lensd.cli.common import Progress, add_truth_arguments, command, int_at_least, out_dir, out_prefix, save_output
 from lensd.cli.text import printable
 from lensd.core.experiences import n_places
 from lensd.errors import OutputError, UsageError
@@ -240,13 +240,7 @@ def add_arguments(sub) -> None:
     e.add_argument("--csv", metavar="FILE", help="frame order of --query (Image_name,index); default: name order")
     e.add_argument("--reference", metavar="DIR", help="reference frames, for the SAD baseline")
     e.add_argument("--reference-csv", metavar="FILE", help="frame order of --reference")
-    e.add_argument("--ground-truth", metavar="GT.npy",
-                   help="(queries x references) matrix, non-zero where a query was taken at a reference place")
-    e.add_argument("--tolerance", type=int_at_least(0), default=3, metavar="PLACES",
-                   help="a match within this many places of a true one counts as correct")
-    e.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict",
-                   help="strict: within the tolerance of the query's own true places; square: the original "
-                        "LENS code's 2-D dilation (also a neighbouring query's)")
+    add_truth_arguments(e)
     e.add_argument("--gt-mode", choices=("tolerance", "paper"), default="tolerance",
                    help="tolerance: a best match within the tolerance is correct (lensd's reading); paper: the "
                         "original LENS code's convention, to reproduce the paper's tables (the ground truth as given "

@@ -9,6 +9,7 @@ from pathlib import Path
 from lensd.cli import teach
 from lensd.cli.common import (
     Progress,
+    add_truth_arguments,
     atlas_path,
     command,
     feature_count,
@@ -404,22 +405,12 @@ def add_arguments(sub) -> argparse._SubParsersAction:
                 "another.")
     x.add_argument("--map", action="append", required=True, metavar="MAP",
                    help="a .lensmap of the route (repeat for each map kind, e.g. lensd train --model template "
-                        "and --model stdp on the same drive; the first is the tie-breaker)")
+                        "and --model stdp on the same drive; the first is the default: it stays unless beaten beyond chance)")
     x.add_argument("--out", required=True, metavar="MAP", type=out_file, help="the .lensmap to write")
     x.add_argument("--query", metavar="DIR", help="the repeat's frames (or --events FILE)")
     x.add_argument("--csv", metavar="FILE", help="frame order of --query (Image_name,index); default: name order")
-    x.add_argument("--ground-truth", metavar="GT.npy",
-                   help="(queries x places) matrix, non-zero where a query was taken at a place")
-    x.add_argument("--events", metavar="QUERY", help="the repeat as an event recording instead of frames")
-    x.add_argument("--positions", metavar="CSV", help="the repeat's positions: ground truth from the map's place positions")
-    teach.add_position_source_arguments(x)
-    x.add_argument("--tolerance-m", type=float, metavar="METRES",
-                   help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
-    x.add_argument("--tolerance", type=int_at_least(0), default=3, metavar="PLACES",
-                   help="a match within this many places of a true one counts as correct")
-    x.add_argument("--tolerance-mode", choices=("strict", "square"), default="strict",
-                   help="strict: within the tolerance of the query's own true places; square: the original LENS "
-                        "code's 2-D dilation")
+    add_truth_arguments(x)
+    teach.add_query_recording_arguments(x)
     x.add_argument("--sequence-length", type=int_at_least(0), default=0, metavar="PLACES",
                    help="the sequence length to compare at and store; 0 (default): the first map's")
     x.add_argument("--numerics", choices=("float", "chip"), default="chip",

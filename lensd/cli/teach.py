@@ -549,25 +549,25 @@ def add_train_arguments(t) -> None:
                    help="mute pixels above this rate (auto: from the recording)")
 
 
-def add_position_source_arguments(p) -> None:
-    """``--positions-clock`` and the rosbag2 position source: how a ``--positions`` track is
-    read (``eval``, ``map choose``)."""
+def add_query_recording_arguments(p) -> None:
+    """``--events QUERY`` with its positions (CSV or rosbag2 bag, their clock) and
+    ``--tolerance-m``: a query recording and its ground truth, as ``eval`` and ``map choose``
+    take them (:func:`event_query`)."""
+    p.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
+    p.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
     _add_clock(p)
     _add_bag(p)
+    p.add_argument("--tolerance-m", type=float, metavar="METRES",
+                   help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
 
 
 def add_eval_arguments(e) -> None:
-    e.add_argument("--events", metavar="QUERY", help="a query event recording instead of frames")
-    e.add_argument("--positions", metavar="CSV", help="the query's positions: ground truth from the map's place positions")
-    _add_clock(e)
-    _add_bag(e)
+    add_query_recording_arguments(e)
     e.add_argument("--reference-events", action="append", metavar="FILE",
                    help="the drive(s) the map was made from, in order: their places' frames (the map's front end and "
                         "spacing) are the SAD baseline's references (a map keeps no frames of its own)")
     e.add_argument("--reference-positions", action="append", metavar="CSV",
                    help="positions of each --reference-events drive (needed for a map of distance places)")
-    e.add_argument("--tolerance-m", type=float, metavar="METRES",
-                   help="with --positions: places within this distance are right (default 3 x the map's place spacing)")
 
 
 def add_arguments(sub, map_sub) -> None:
