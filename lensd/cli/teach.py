@@ -336,6 +336,8 @@ def cmd_eval_events(a) -> int:
 
     if getattr(a, "reference", None):
         raise UsageError("with --events the SAD references are the map's drive(s): --reference-events FILE, not --reference DIR")
+    if a.reference_positions and not a.reference_events:
+        raise UsageError("--reference-positions goes with --reference-events")
     m = mapfile.load(a.map)
     q, gt, tol, tol_note, resp = event_query(a, m)
     refs = None
@@ -345,8 +347,6 @@ def cmd_eval_events(a) -> int:
         rtracks = [read_positions(p, origin=teach.map_origin(m), recording=r, clock=a.positions_clock)
                    for r, p in zip(a.reference_events, a.reference_positions or [])]
         refs = teach.reference_frames(m, a.reference_events, rtracks)
-    elif a.reference_positions:
-        raise UsageError("--reference-positions goes with --reference-events")
     L = a.sequence_length or m.sequence_length
     res = evaluate_all(m, q, gt, r_counts=refs, tolerance=tol, length=L, matcher=a.matcher, numerics=a.numerics,
                        tolerance_mode=a.tolerance_mode, responses=resp, gt_mode=getattr(a, "gt_mode", "tolerance"))

@@ -93,8 +93,12 @@ def compare_pipelines(candidates, *, tolerance=3, length=10, numerics="chip", to
     Why a labelled repeat and not a rule: neither map kind nor matcher wins on every kind of
     route (docs/accuracy.md), and a route's map traverse alone does not say which one will win
     on its repeats; a repeat with ground truth (positions, or a drive at the teach pace) can."""
+    from lensd.maps import pipeline
+
     rows = []
     for name, m, q, gt, resp in candidates:
+        if resp is None:  # once per map, not once per matcher
+            resp = pipeline.responses(m, q, numerics)
         own = matcher_kind(m, "auto")
         for kind in (own, *(k for k in ONLINE_MATCHERS if k != own)):
             ev, seq, truth = evaluate_all(m, q, gt, tolerance=tolerance, length=length, matcher=kind, numerics=numerics,
@@ -132,11 +136,12 @@ def beats(row: dict, base: dict, length: int, level: float = CHOICE_LEVEL) -> bo
     blocks where ``row`` got more right outnumber those where it got fewer, by a one-sided
     sign test at ``level``."""
     a, b = np.asarray(row["correct"], float), np.asarray(base["correct"], float)
-    n = min(len(a), len(b)) // max(1, int(length))
+    L = max(1, int(length))
+    n = min(len(a), len(b)) // L
     if n < 1:
         return False
-    a = a[: n * length].reshape(n, length).mean(axis=1)
-    b = b[: n * length].reshape(n, length).mean(axis=1)
+    a = a[: n * L].reshape(n, L).mean(axis=1)
+    b = b[: n * L].reshape(n, L).mean(axis=1)
     return sign_test(int((a > b).sum()), int((a < b).sum())) < level
 
 
